@@ -1,0 +1,28 @@
+"""Error types.
+
+Every error a user can cause (bad problem file, bad data, parameter out of
+range, a Newton solve that diverges) is raised as a subclass of
+:class:`HybridContError`.  Its message is one line that names the cause and
+the fix; the CLI prints it and exits with status 2 instead of a traceback.
+"""
+from __future__ import annotations
+
+
+class HybridContError(Exception):
+    """Base class of all user-facing errors (one-line message: cause and fix)."""
+
+
+class ProblemDefinitionError(HybridContError):
+    """A hybrid system or problem file is malformed (unknown mode, wrong dimension, ...)."""
+
+
+class InputError(HybridContError, ValueError):
+    """A value given by the user is invalid (unit, range, unknown name, malformed file)."""
+
+
+class ConvergenceError(HybridContError):
+    """A numerical solve failed (Newton diverged, step size underflow, ...)."""
+
+
+class ZenoError(HybridContError):
+    """Infinitely many events in finite time (Zeno behaviour, chattering)."""

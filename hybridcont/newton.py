@@ -1,0 +1,112 @@
+"""Damped Newton iteration with a sparse direct linear solver.
+
+Used by the continuation corrector and by the BVP solvers.  The Jacobian may be
+a dense ``numpy`` array or any ``scipy.sparse`` matrix; sparse matrices are
+factorised with SuperLU (``scipy.sparse.linalg.splu``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = ["NewtonResult", "newton", "solve_linear"]
+
+
+@dataclass
+class NewtonResult:
+    """Outcome of :func:`newton`.
+
+    ``status`` is 0 on convergence, 1 when the iteration limit was reached,
+    2 when the linear system was singular, 3 when the iterate diverged
+    (non-finite residual or residual growing beyond ``divergence_factor``).
+    """
+
+    x: np.ndarray
+    converged: bool
+    status: int
+    iterations: int
+    residual_norm: float
+    step_norm: float
+    message: str
+    history: list = field(default_factory=list)
+
+
+def solve_linear(J, rhs):
+    """Solve ``J dx = rhs`` (sparse LU for sparse ``J``, LAPACK otherwise).
+
+    Raises ``np.linalg.LinAlgError`` if ``J`` is (numerically) singular.
+    """
+    if sp.issparse(J):
+        try:
+            lu = spla.splu(sp.csc_matrix(J))
+        except RuntimeError as exc:  # "Factor is exactly singular"
+            raise np.linalg.LinAlgError(str(exc)) from exc
+        dx = lu.solve(np.asarray(rhs, dtype=float))
+    else:
+        dx = sla.solve(np.asarray(J, dtype=float), np.asarray(rhs, dtype=float))
+    if not np.all(np.isfinite(dx)):
+        raise np.linalg.LinAlgError("linear solve produced non-finite values")
+    return dx
+
+
+def newton(
+    fun: Callable[[np.ndarray], np.ndarray],
+    jac: Callable[[np.ndarray], object],
+    x0,
+    *,
+    tol: float = 1e-10,
+    step_tol: float = 1e-12,
+    max_iter: int = 20,
+    divergence_factor: float = 1e8,
+    damping: bool = True,
+) -> NewtonResult:
+    """Solve ``fun(x) = 0`` by Newton's method.
+
+    Convergence is declared when the max-norm of the residual is below ``tol``
+    *and* the last Newton step is below ``step_tol * (1 + |x|)`` (or the
+    residual is below ``tol`` at the initial guess).  With ``damping`` a
+    step that increases the residual norm is halved up to 8 times.
+    """
+    x = np.array(x0, dtype=float, copy=True)
+    r = np.asarray(fun(x), dtype=float)
+    rn = float(np.max(np.abs(r))) if r.size else 0.0
+    r0 = max(rn, 1e-300)
+    history = [rn]
+    step = np.inf
+    if not np.isfinite(rn):
+        return NewtonResult(x, False, 3, 0, rn, step, "residual is not finite at the initial guess", history)
+    if rn < tol * 1e-3:
+        return NewtonResult(x, True, 0, 0, rn, 0.0, "converged", history)
+    for it in range(1, max_iter + 1):
+        try:
+            dx = solve_linear(jac(x), -r)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            return NewtonResult(x, False, 2, it, rn, step, f"singular Jacobian ({exc})", history)
+        lam = 1.0
+        x_new = x + dx
+        r_new = np.asarray(fun(x_new), dtype=float)
+        rn_new = float(np.max(np.abs(r_new))) if r_new.size else 0.0
+        if damping:
+            for _ in range(8):
+                if np.isfinite(rn_new) and (rn_new <= rn or rn_new < tol):
+                    break
+                lam *= 0.5
+                x_new = x + lam * dx
+                r_new = np.asarray(fun(x_new), dtype=float)
+                rn_new = float(np.max(np.abs(r_new)))
+        step = float(np.max(np.abs(lam * dx))) if dx.size else 0.0
+        x, r, rn = x_new, r_new, rn_new
+        history.append(rn)
+        if not np.isfinite(rn) or rn > divergence_factor * max(r0, 1.0):
+            return NewtonResult(x, False, 3, it, rn, step, "Newton iteration diverged", history)
+        scale = 1.0 + float(np.max(np.abs(x))) if x.size else 1.0
+        if rn < tol and step <= max(step_tol * scale, 1e3 * np.finfo(float).eps * scale) or rn < tol * 1e-3:
+            return NewtonResult(x, True, 0, it, rn, step, "converged", history)
+        if rn < tol and it >= 2 and history[-2] < tol:
+            return NewtonResult(x, True, 0, it, rn, step, "converged", history)
+    return NewtonResult(x, False, 1, max_iter, rn, step, f"no convergence in {max_iter} iterations (residual {rn:.3e})", history)
