@@ -25,4 +25,10 @@ class ConvergenceError(HybridContError):
 
 
 class ZenoError(HybridContError):
-    """Infinitely many events in finite time (Zeno behaviour, chattering)."""
+    """Infinitely many events in finite time (Zeno behaviour, chattering).
+
+    ``t_accumulation`` is the estimated accumulation time (model units) or None."""
+
+    def __init__(self, message, t_accumulation=None):
+        super().__init__(message)
+        self.t_accumulation = t_accumulation

@@ -1,0 +1,193 @@
+"""The vibro-impact capsule with two-sided constraint (Liu, Paez Chavez, Guo, Birler 2020).
+
+Nondimensional 18-mode formulation with an embedded time s (see README and
+../shared/capsule-model.md).  Parameters are physical (SI) so that users
+continue in what they measure (T in ms, Pd in mN, D); the nondimensional
+groups are CasADi expressions of them, so every derivative is exact.
+
+States: z = (vm, xr, vr, s, xc), nondimensional with length scale
+L = Pf / k1 and time scale 1 / Omega0, Omega0 = sqrt(k1 / Mm),
+Pf = mu (Mm + Mc) g.  xc (capsule position) is a drift coordinate: it
+never feeds back and is excluded from periodicity and stability.
+
+Modes: contact R in {NC, Ck2, Ck3} x capsule motion D in {Vc0, Vcp, Vcn}
+x drive H in {ON, OFF}, named e.g. "NC-Vc0-ON".
+"""
+from pathlib import Path
+
+import casadi as ca
+
+from hybridcont import Coordinate, Parameter, Problem, SystemBuilder
+from hybridcont.problem import parameter_sets_from_toml
+
+HERE = Path(__file__).resolve().parent
+
+
+def build_problem(**options):
+    if options:
+        from hybridcont.errors import InputError
+        raise InputError(f"the capsule problem takes no options (got {', '.join(options)})")
+    from hybridcont.system import State
+
+    b = SystemBuilder("capsule", description="vibro-impact capsule, two-sided constraint, Coulomb friction")
+    vm, xr, vr, s, xc = b.states("vm", "xr", "vr", "s", State("xc", periodic=False, description="capsule position"))
+    Mc, Mm, mu, G1, G2, G3, k1, k2, k3, c, Pd, T, D, grav = b.parameters(
+        Parameter("Mc", 0.08242, unit="kg", display_unit="g", bounds=(0, None), description="capsule mass"),
+        Parameter("Mm", 0.0152, unit="kg", display_unit="g", bounds=(0, None), description="shaft (inner) mass"),
+        Parameter("mu", 0.3117, bounds=(0, None), description="Coulomb friction coefficient"),
+        Parameter("G1", 0.0, unit="m", display_unit="mm", bounds=(0, None), strict=False, description="pre-compression of k1"),
+        Parameter("G2", 0.0034, unit="m", display_unit="mm", bounds=(0, None), strict=False, description="gap to front constraint k2"),
+        Parameter("G3", 0.0, unit="m", display_unit="mm", bounds=(0, None), strict=False, description="gap to back constraint k3"),
+        Parameter("k1", 40.0, unit="N/m", display_unit="kN/m", bounds=(0, None), description="helical spring"),
+        Parameter("k2", 16350.0, unit="N/m", display_unit="kN/m", bounds=(0, None), description="front constraint stiffness"),
+        Parameter("k3", 12270.0, unit="N/m", display_unit="kN/m", bounds=(0, None), description="back constraint stiffness"),
+        Parameter("c", 0.53, unit="N*s/m", bounds=(0, None), strict=False, description="damping between shaft and capsule"),
+        Parameter("Pd", 0.1724, unit="N", display_unit="mN", bounds=(0, None), strict=False, description="drive force amplitude"),
+        Parameter("T", 0.0722, unit="s", display_unit="ms", bounds=(0, None), description="drive period",
+                  aliases={"f": ("Hz", lambda f: 1.0 / f)}),
+        Parameter("D", 0.5, bounds=(0, 1), description="duty cycle"),
+        Parameter("grav", 9.81, unit="m/s^2", bounds=(0, None), description="gravitational acceleration"),
+    )
+    # nondimensional groups (exact expressions of the physical parameters)
+    Pf = mu * (Mm + Mc) * grav
+    Om = ca.sqrt(k1 / Mm)
+    L = Pf / k1
+    gamma = Mc / Mm
+    xi = c / (2 * Mm * Om)
+    a = Pd / Pf
+    g1, g2, g3 = G1 / L, G2 / L, G3 / L
+    kap2, kap3 = k2 / k1, k3 / k1
+    Tt = Om * T
+
+    b.factor("contact", ["NC", "Ck2", "Ck3"])
+    b.factor("motion", ["Vc0", "Vcp", "Vcn"])
+    b.factor("drive", ["ON", "OFF"])
+
+    H = {"Vc0": 0, "Vcp": 1, "Vcn": -1}
+
+    def fmc(m):
+        """Force on the shaft from the capsule side, divided by Pf (Fi / Pf)."""
+        fe = 1 if m["drive"] == "ON" else 0
+        f = a * fe - (xr + g1) - 2 * xi * vr
+        if m["contact"] == "Ck2":
+            f = f - kap2 * (xr - g2)
+        if m["contact"] == "Ck3":
+            f = f - kap3 * (xr + g3)
+        return f
+
+    def rhs(m):
+        f = fmc(m)
+        h = H[m["motion"]]
+        return [f, vr, f + abs(h) * (f + h) / gamma, 1, vm - vr]
+
+    b.vector_field(rhs)
+
+    # contact with the front (k2) and back (k3) constraints
+    b.guard("k2", xr - g2)
+    b.guard("k3", xr + g3)
+    b.transition("k2", direction=+1, source={"contact": "NC"}, target={"contact": "Ck2"}, name="k2_on")
+    b.transition("k2", direction=-1, source={"contact": "Ck2"}, target={"contact": "NC"}, name="k2_off")
+    b.transition("k3", direction=-1, source={"contact": "NC"}, target={"contact": "Ck3"}, name="k3_on")
+    b.transition("k3", direction=+1, source={"contact": "Ck3"}, target={"contact": "NC"}, name="k3_off")
+    # capsule stops (velocity vc = vm - vr reaches 0; the reset removes rounding so vc == 0 exactly)
+    b.guard("vc", vm - vr)
+    b.transition("vc", direction=-1, source={"motion": "Vcp"}, target={"motion": "Vc0"}, reset={"vm": vr}, name="stop")
+    b.transition("vc", direction=+1, source={"motion": "Vcn"}, target={"motion": "Vc0"}, reset={"vm": vr}, name="stop")
+    # stuck capsule starts to slide when |Fi| exceeds the friction limit Pf
+    b.guard("slip_fwd", lambda m: fmc(m) + 1)
+    b.guard("slip_bwd", lambda m: fmc(m) - 1)
+    b.transition("slip_fwd", direction=-1, source={"motion": "Vc0"}, target={"motion": "Vcp"}, name="slip_fwd")
+    b.transition("slip_bwd", direction=+1, source={"motion": "Vc0"}, target={"motion": "Vcn"}, name="slip_bwd")
+    b.domain({"motion": "Vc0"}, vm - vr, equality=True)
+    # rectangular drive: on for s in [0, D T), off for s in [D T, T); s -> s - T at s = T
+    b.guard("drive_off", s - D * Tt)
+    b.guard("period", s - Tt)
+    b.transition("drive_off", direction=+1, source={"drive": "ON"}, target={"drive": "OFF"}, name="drive_off")
+    b.transition("period", direction=+1, source={"drive": "OFF"}, target={"drive": "ON"}, reset={"s": s - Tt}, name="drive_on")
+    b.domain({"drive": "OFF"}, s - D * Tt)
+    b.domain({"drive": "ON"}, s)
+    b.poincare_section("drive_on")
+    b.forcing_period(Tt)
+
+    # physical outputs (SI)
+    def contact_force(m):
+        if m["contact"] == "Ck2":
+            return Pf * kap2 * (xr - g2)
+        if m["contact"] == "Ck3":
+            return Pf * kap3 * (xr + g3)
+        return ca.SX(0)
+
+    def friction(m):
+        h = H[m["motion"]]
+        return Pf * fmc(m) if h == 0 else -h * Pf
+
+    b.output("am", lambda m: fmc(m) * Pf / Mm, unit="m/s^2", display_unit="m/s^2")
+    b.output("Fi", lambda m: fmc(m) * Pf, unit="N", display_unit="mN")
+    b.output("Fc", contact_force, unit="N", display_unit="mN")
+    b.output("Ff", friction, unit="N", display_unit="mN")
+    b.output("fe", lambda m: ca.SX(1 if m["drive"] == "ON" else 0), unit="", display_unit="")
+    system = b.build()
+
+    V = L * Om
+    coords = {
+        "Xr": Coordinate("Xr", L * xr, "m", "mm", "shaft position relative to the capsule"),
+        "Vr": Coordinate("Vr", V * vr, "m/s", "mm/s", "shaft velocity relative to the capsule"),
+        "Vm": Coordinate("Vm", V * vm, "m/s", "mm/s", "shaft velocity"),
+        "Vc": Coordinate("Vc", V * (vm - vr), "m/s", "mm/s", "capsule velocity"),
+        "Xc": Coordinate("Xc", L * xc, "m", "mm", "capsule displacement"),
+        "Xm": Coordinate("Xm", L * (xc + xr), "m", "mm", "shaft displacement"),
+        "t": Coordinate("t", s / Om, "s", "ms", "time within the drive period (phase)"),
+    }
+    sets = parameter_sets_from_toml(HERE / "parameters.toml", system)
+    return Problem(
+        system,
+        name="capsule",
+        parameter_sets=sets,
+        set_label="surface",
+        default_set="aluminium",
+        time_unit=1 / Om,
+        coordinates=coords,
+        initial_coordinates=("Xr", "Vr", "Vc", "Xc", "t"),
+        mode_tags=lambda mode: dict(zip(("contact", "motion", "drive"), mode.split("-"))),
+        orbit_summary=_summary,
+        plot_spec={"panels": [("coord", "Xc"), ("output", "am"), ("output", "fe")],
+                   "shade": {"contact": {"Ck2": ("front contact (k2)", "tab:red"),
+                                         "Ck3": ("back contact (k3)", "tab:blue")}}},
+        user_parameters=("Pd", "T", "D"),
+    )
+
+
+def _summary(problem, steady, pvec):
+    """Vavg (mm/s), total contact time Tc (ms) and impact counts of a periodic orbit."""
+    import numpy as np
+
+    sys_ = problem.system
+    ix = sys_.state_index("xc")
+    pv = sys_.param_dict(pvec)
+    Pf = pv["mu"] * (pv["Mm"] + pv["Mc"]) * pv["grav"]
+    Om = (pv["k1"] / pv["Mm"]) ** 0.5
+    L = Pf / pv["k1"]
+    vavg = (steady.z_end[ix] - steady.z_start[ix]) / steady.period * L * Om
+    tc2 = sum(sg.duration for sg in steady.segments if sg.mode.startswith("Ck2")) / Om
+    tc3 = sum(sg.duration for sg in steady.segments if sg.mode.startswith("Ck3")) / Om
+    tstick = sum(sg.duration for sg in steady.segments if "-Vc0-" in sg.mode) / Om
+    n2 = sum(1 for sg in steady.segments if sg.exit == "k2_on")
+    n3 = sum(1 for sg in steady.segments if sg.exit == "k3_on")
+    ixr = sys_.state_index("xr")
+    xr = [sg.z0[ixr] for sg in steady.segments] + [sg.z1[ixr] for sg in steady.segments]
+    kind = ("front and back contacts" if n2 and n3 else "front contacts only" if n2 else
+            "back contacts only" if n3 else "no contact")
+    motion = ("forward progression" if vavg > 1e-9 else "backward progression" if vavg < -1e-9 else "capsule stationary")
+    return {
+        "Vavg": vavg * 1e3,
+        "Tc": (tc2 + tc3) * 1e3,
+        "Tc_k2": tc2 * 1e3,
+        "Tc_k3": tc3 * 1e3,
+        "T_stick": tstick * 1e3,
+        "front_impacts": n2,
+        "back_impacts": n3,
+        "Xr_max_segment_ends": float(np.max(xr) * L * 1e3) if xr else None,
+        "description": f"{kind}, {motion}",
+        "units": {"Vavg": "mm/s", "Tc": "ms", "Tc_k2": "ms", "Tc_k3": "ms", "T_stick": "ms",
+                  "Xr_max_segment_ends": "mm"},
+    }
