@@ -413,3 +413,29 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                 PT_SEG[npz] = nseg
                 npz += 1
             q = TGT[q, i]
+
+
+@njit(cache=True)
+def sample_segment(q, w0, dts, H, PT, PHI, out):
+    """States at local times dts (sorted, >= 0) of affine mode q from augmented w0 -> out rows."""
+    h = H[q]
+    n1 = w0.shape[0]
+    w = w0.copy()
+    wn = np.empty(n1)
+    tmp = np.empty(n1)
+    k = 0
+    for idx in range(dts.shape[0]):
+        dt = dts[idx]
+        while dt - k * h > h:
+            for r in range(n1):
+                s = 0.0
+                for c in range(n1):
+                    s += PHI[q, r, c] * w[c]
+                wn[r] = s
+            w[:] = wn
+            k += 1
+        tau = (dt - k * h) / h
+        if tau < 0.0:
+            tau = 0.0
+        taylor_eval(PT[q], w, tau, tmp)
+        out[idx, :] = tmp[: n1 - 1]

@@ -153,12 +153,18 @@ class SimulationResult:
         idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.segments) - 1)
         Z = np.empty((t.size, self.system.n))
         modes = np.empty(t.size, dtype=object)
+        tab = self._tables()
         for k in np.unique(idx):
             sel = np.nonzero(idx == k)[0]
             seg = self.segments[k]
-            Z[sel] = _segment_states(self.system, self.pvec, seg, t[sel])
+            Z[sel] = _segment_states(self.system, self.pvec, seg, t[sel], tab if seg.dense is None else None)
             modes[sel] = seg.mode
         return Z, modes
+
+    def _tables(self):
+        pf = self.system.period_function()
+        h_cap = min(self.options.max_step, 0.5 * float(pf(self.pvec)) if pf is not None else 1.0)
+        return _mode_tables(self.system, self.pvec, h_cap)
 
     def outputs(self, t):
         """Named outputs of the system at times ``t``: dict name -> array."""
@@ -367,10 +373,20 @@ class _Dense:
         return out
 
 
-def _segment_states(system, pvec, seg: Segment, t):
+def _segment_states(system, pvec, seg: Segment, t, tab=None):
     t = np.clip(t, seg.t0, seg.t1)
     if seg.dense is not None:
         return seg.dense(t)
+    if tab is not None:
+        from . import _flowkernels as fk
+
+        order = np.argsort(t)
+        out = np.empty((t.size, system.n))
+        fk.sample_segment(tab.index[seg.mode], np.append(seg.z0, 1.0), np.ascontiguousarray(t[order] - seg.t0),
+                          tab.H, tab.PT, tab.PHI, out)
+        res = np.empty_like(out)
+        res[order] = out
+        return res
     A, b, _, _ = system.affine_numeric(seg.mode, pvec)
     return flow_exact(A, b, seg.z0, t - seg.t0)
 
@@ -425,10 +441,12 @@ def _firing_numeric(g, dg, ddg, dirs, tol, scale):
 
 
 def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods: int | None = None,
-             mode0: str | None = None, t0: float = 0.0, options: SimulationOptions | None = None) -> SimulationResult:
+             mode0: str | None = None, t0: float = 0.0, options: SimulationOptions | None = None,
+             progress=None) -> SimulationResult:
     """Simulate ``system`` at parameter vector ``pvec`` from state ``z0``.
 
-    Stops after ``t_end`` time units or ``periods`` Poincare samples (whichever
+    ``progress``, if given, is called now and then with the number of Poincare
+    samples (forcing periods) done so far.  Stops after ``t_end`` time units or ``periods`` Poincare samples (whichever
     comes first), at a confirmed steady state when ``options.stop_at_steady``,
     or after ``options.max_events`` events.  ``mode0`` defaults to the mode
     inferred from ``z0`` (:meth:`HybridSystem.infer_mode`).  Raises
@@ -453,9 +471,9 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
     tab = _mode_tables(system, pvec, h_cap)
     t_stop = t0 + t_end if math.isfinite(t_end) else math.inf
     if tab.all_affine:
-        run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts)
+        run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts, progress)
     else:
-        run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts)
+        run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts, progress)
     segments, pt, pz, pseg, t, z, mode, status, message, n_events = run
     res = SimulationResult(system, pvec, segments, [], np.array(pt), np.array(pz).reshape(-1, system.n),
                            np.array(pseg, dtype=int), t, z, mode, status, message, n_events, None, opts)
@@ -475,7 +493,7 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
     return res
 
 
-def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts):
+def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=None):
     from . import _flowkernels as fk
 
     n = system.n
@@ -522,6 +540,8 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts):
             pz.append(PZ[k].copy())
             pseg.append(seg_offset + PT_SEG[k])
         seg_offset += nseg
+        if progress is not None:
+            progress(len(pt))
         if st == fk.ST_FULL:
             continue
         break
@@ -541,7 +561,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts):
     return segments, pt, pz, pseg, t, z, mode, status, message, n_events
 
 
-def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts):
+def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=None):
     """Event loop for systems with non-affine modes or resets (affine modes still use the exact flow)."""
     from . import _flowkernels as fk
 
@@ -631,6 +651,8 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts):
             pt.append(t)
             pz.append(z.copy())
             pseg.append(len(segments))
+            if progress is not None:
+                progress(len(pt))
             if opts.stop_at_steady and len(pt) >= opts.min_periods:
                 k, _ = detect_period(np.array(pz)[:, mask], tol=opts.steady_tol, max_period=opts.max_period)
                 if k is not None:

@@ -14,6 +14,8 @@ from __future__ import annotations
 import functools
 import math
 
+import numpy as np
+
 from .errors import InputError
 
 __all__ = ["ureg", "parse_quantity", "to_si", "from_si", "format_quantity", "dimension_name"]
@@ -32,43 +34,35 @@ def ureg():
     return _registry()
 
 
-_DIM_NAMES = {
-    "": "a dimensionless number",
-    "[time]": "a time",
-    "1 / [time]": "a frequency",
-    "[length]": "a length",
-    "[length] / [time]": "a velocity",
-    "[length] / [time] ** 2": "an acceleration",
-    "[mass]": "a mass",
-    "[length] * [mass] / [time] ** 2": "a force",
-    "[mass] / [time] ** 2": "a stiffness",
-    "[mass] / [time]": "a damping coefficient",
-}
-
-_EXAMPLES = {
-    "": "0.5",
-    "[time]": "72.2ms",
-    "1 / [time]": "18.5Hz",
-    "[length]": "1mm",
-    "[length] / [time]": "10mm/s",
-    "[length] / [time] ** 2": "9.81m/s^2",
-    "[mass]": "15.2g",
-    "[length] * [mass] / [time] ** 2": "172.4mN",
-    "[mass] / [time] ** 2": "0.04kN/m",
-    "[mass] / [time]": "0.53N*s/m",
-}
+# (representative unit, name of the dimension, example) - matched by dimensionality
+_DIMENSIONS = [
+    ("", "a dimensionless number", "0.5"),
+    ("s", "a time", "72.2ms"),
+    ("Hz", "a frequency", "18.5Hz"),
+    ("m", "a length", "1mm"),
+    ("m/s", "a velocity", "10mm/s"),
+    ("m/s^2", "an acceleration", "9.81m/s^2"),
+    ("kg", "a mass", "15.2g"),
+    ("N", "a force", "172.4mN"),
+    ("N/m", "a stiffness", "0.04kN/m"),
+    ("N*s/m", "a damping coefficient", "0.53N*s/m"),
+]
 
 
-def _dimkey(unit: str) -> str:
+@functools.lru_cache(maxsize=256)
+def _dim_entry(unit: str):
     reg = ureg()
     dim = reg.Unit(unit).dimensionality if unit else reg.dimensionless.dimensionality
-    return str(dim) if str(dim) != "dimensionless" else ""
+    for u, name, ex in _DIMENSIONS:
+        d = reg.Unit(u).dimensionality if u else reg.dimensionless.dimensionality
+        if d == dim:
+            return name, ex
+    return f"a quantity in {unit}", f"1{unit}"
 
 
 def dimension_name(unit: str) -> str:
     """Human name of the dimension of ``unit`` ("a time", "a force", ...)."""
-    key = _dimkey(unit)
-    return _DIM_NAMES.get(key, f"a quantity in {unit}")
+    return _dim_entry(unit)[0]
 
 
 def _si_unit(unit: str):
@@ -76,21 +70,25 @@ def _si_unit(unit: str):
     return (1.0 * reg.Unit(unit)).to_base_units().units if unit else reg.dimensionless
 
 
-def to_si(value: float, unit: str) -> float:
-    """Convert ``value`` given in ``unit`` to SI base units."""
+@functools.lru_cache(maxsize=256)
+def si_factor(unit: str) -> float:
+    """SI value of one ``unit`` (units here are multiplicative: no temperature offsets)."""
     if not unit:
-        return float(value)
+        return 1.0
     reg = ureg()
-    return float((value * reg.Unit(unit)).to_base_units().magnitude)
+    return float((1.0 * reg.Unit(unit)).to_base_units().magnitude)
 
 
-def from_si(value: float, unit: str) -> float:
-    """Convert an SI value to ``unit``."""
-    if not unit:
-        return float(value)
-    reg = ureg()
-    q = value * _si_unit(unit)
-    return float(q.to(reg.Unit(unit)).magnitude)
+def to_si(value, unit: str):
+    """Convert ``value`` (number or array) given in ``unit`` to SI base units."""
+    v = value * si_factor(unit)
+    return float(v) if np.ndim(v) == 0 else v
+
+
+def from_si(value, unit: str):
+    """Convert an SI value (number or array) to ``unit``."""
+    v = value / si_factor(unit)
+    return float(v) if np.ndim(v) == 0 else v
 
 
 def parse_quantity(text, unit: str, *, name: str = "value", display_unit: str | None = None) -> float:
@@ -107,7 +105,7 @@ def parse_quantity(text, unit: str, *, name: str = "value", display_unit: str | 
         return to_si(float(text), display_unit)
     s = str(text).strip()
     if not s:
-        raise InputError(f"{name}: empty value; give a number with a unit, e.g. {name}={_EXAMPLES.get(_dimkey(unit), '1')}")
+        raise InputError(f"{name}: empty value; give a number with a unit, e.g. {name}={_dim_entry(unit)[1]}")
     try:
         return to_si(float(s), display_unit)
     except ValueError:
@@ -116,7 +114,7 @@ def parse_quantity(text, unit: str, *, name: str = "value", display_unit: str | 
     import pint
 
     expected = dimension_name(unit)
-    example = _EXAMPLES.get(_dimkey(unit), "1" + (unit or ""))
+    example = _dim_entry(unit)[1]
     try:
         q = reg.Quantity(s)
     except (pint.errors.UndefinedUnitError, pint.errors.DefinitionSyntaxError, AttributeError,

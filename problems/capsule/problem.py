@@ -78,7 +78,8 @@ def build_problem(**options):
     def rhs(m):
         f = fmc(m)
         h = H[m["motion"]]
-        return [f, vr, f + abs(h) * (f + h) / gamma, 1, vm - vr]
+        # while stuck vc = vm - vr is identically zero: xc' = 0 exactly (no rounding drift)
+        return [f, vr, f + abs(h) * (f + h) / gamma, 1, (vm - vr) if h else ca.SX(0)]
 
     b.vector_field(rhs)
 

@@ -1,0 +1,96 @@
+"""CLI: `hybridcont simulate` end to end, bad inputs give one-line errors and exit code 2."""
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hybridcont.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CAPSULE = str(ROOT / "problems" / "capsule")
+
+
+def run(*args):
+    return CliRunner().invoke(main, list(args), catch_exceptions=False)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--surface", "glass"], "unknown surface 'glass'"),
+    (["--D", "1.2"], "parameter D"),
+    (["--D", "0"], "parameter D"),
+    (["--T", "-5ms"], "parameter T"),
+    (["--T", "72.2mss"], "cannot read '72.2mss'"),
+    (["--Pd", "3kg"], "is a mass but a force is expected"),
+    (["--x0", "Q=1mm"], "unknown initial coordinate 'Q'"),
+    (["--x0", "Xr"], "is not NAME=VALUE"),
+    (["--x0", "Xr=1kg"], "Xr"),
+    (["--nonsense", "1"], "unknown parameter 'nonsense'"),
+    (["--f", "0Hz"], "f"),
+    (["--periods", "0"], "--periods"),
+])
+def test_bad_input_one_line_exit_2(args, needle):
+    res = run("simulate", CAPSULE, "--periods", "2", *args) if args[0] != "--periods" else run("simulate", CAPSULE, *args)
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip()
+    assert err.startswith("error: ") and needle in err, err
+    assert len(err.splitlines()) == 1
+    assert "Traceback" not in res.output + res.stderr
+
+
+def test_missing_problem_folder(tmp_path):
+    res = run("simulate", str(tmp_path / "nope"))
+    assert res.exit_code == 2 and "no problem file" in res.stderr
+
+
+def test_malformed_problem_file(tmp_path):
+    (tmp_path / "problem.py").write_text("def build_problem(:\n")
+    res = run("simulate", str(tmp_path))
+    assert res.exit_code == 2 and "error while loading the problem file" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_simulate_json_h5_png(tmp_path):
+    out, png = tmp_path / "run.h5", tmp_path / "run.png"
+    res = run("simulate", CAPSULE, "--surface", "aluminium", "--Pd", "172.4mN", "--T", "72.2ms", "--D", "0.5",
+              "--x0", "Xr=3mm,Vr=-100mm/s", "--periods", "200", "--out", str(out), "--plot", str(png), "--json")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.output)
+    assert s["k"] == 1
+    assert s["mode_sequence"] and all(isinstance(m, str) for m in s["mode_sequence"])
+    assert set(s["final_state"]) >= {"Xr", "Vr", "Vc", "Xc"}
+    assert s["units"]["Vavg"] == "mm/s" and s["units"]["Tc"] == "ms"
+    assert png.stat().st_size > 10_000
+    # independent check of Vavg and Tc from the stored sampled history (SI units)
+    with h5py.File(out, "r") as f:
+        assert f.attrs["hybridcont_version"]
+        h = f["simulation/history"]
+        t, xc, xr = h["time"][()], h["Xc"][()], h["Xr"][()]
+        T = 0.0722
+        t1 = t[-1]
+        t0 = t1 - T
+        sel = t >= t0 - 1e-12
+        vavg = (xc[-1] - np.interp(t0, t, xc)) / T
+        assert vavg * 1e3 == pytest.approx(s["Vavg"], rel=1e-4)
+        dt = np.diff(t[sel])
+        in_contact = (xr[sel][:-1] >= 3.4e-3) | (xr[sel][:-1] <= 0.0)
+        tc = float(np.sum(dt[in_contact]))
+        assert tc * 1e3 == pytest.approx(s["Tc"], abs=2 * float(np.max(dt)) * 1e3)
+
+
+def test_frequency_alias_and_parameter_file(tmp_path):
+    pfile = tmp_path / "p.toml"
+    pfile.write_text('[parameters]\nmu = 0.25\nk1 = "0.05 kN/m"\n')
+    res = run("simulate", CAPSULE, "--surface", "intestine", "--params", str(pfile), "--f", "18.5Hz", "--Pd", "275.8mN",
+              "--periods", "3", "--json")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.output)
+    assert s["parameters"]["T"]["value"] == pytest.approx(1000 / 18.5)
+    assert s["parameters"]["mu"]["value"] == 0.25
+    assert s["parameters"]["k1"]["value"] == pytest.approx(0.05)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[parameters]\nmu = \n")
+    res = run("simulate", CAPSULE, "--params", str(bad), "--periods", "2")
+    assert res.exit_code == 2 and "not valid TOML" in res.stderr
