@@ -9,7 +9,9 @@ classified (contact, motion, drive ...), and a problem-specific summary of a
 periodic orbit (for the capsule: average velocity Vavg and contact time Tc).
 
 **Problem files.**  A problem is a folder holding ``problem.py``, which
-defines ``build_problem(**options) -> Problem``, and usually a
+defines ``build_problem(**options) -> Problem``, optionally ``monitors.py``
+defining ``orbit_monitors(ctx)`` (monitor functions of periodic orbits, see
+:class:`hybridcont.periodic.MonitorContext`), and usually a
 ``parameters.toml`` with parameter sets::
 
     [sets.aluminium]
@@ -73,6 +75,7 @@ class Problem:
     initial_defaults: dict = field(default_factory=dict)
     mode_tags: Callable | None = None  # mode name -> dict of tags
     orbit_summary: Callable | None = None  # (problem, steady, pvec) -> dict
+    orbit_monitors: Callable | None = None  # (MonitorContext) -> {name: (expr, display unit)}
     plot_spec: dict = field(default_factory=dict)
     user_parameters: tuple = ()  # parameters listed first in help texts
     path: Path | None = None
@@ -298,4 +301,13 @@ def load_problem(path, **options) -> Problem:
     if not isinstance(prob, Problem):
         raise ProblemDefinitionError(f"{file}: build_problem() returned {type(prob).__name__}, not a Problem")
     prob.path = file.parent
+    mon_file = file.parent / "monitors.py"
+    if prob.orbit_monitors is None and mon_file.is_file():
+        mspec = importlib.util.spec_from_file_location(modname + "_monitors", mon_file)
+        mmod = importlib.util.module_from_spec(mspec)
+        try:
+            mspec.loader.exec_module(mmod)
+        except Exception as exc:
+            raise ProblemDefinitionError(f"{mon_file}: error while loading ({type(exc).__name__}: {exc}); fix the file") from None
+        prob.orbit_monitors = getattr(mmod, "orbit_monitors", None)
     return prob

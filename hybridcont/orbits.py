@@ -1,0 +1,596 @@
+"""Continuation of hybrid periodic orbits through mode-sequence changes.
+
+This module joins the pieces: the collocation BVP of a signature
+(:mod:`hybridcont.periodic`), Floquet multipliers (:mod:`hybridcont.floquet`),
+bifurcation test functions (:mod:`hybridcont.bifurcation`) and the generic
+continuation core (:mod:`hybridcont.continuation`), which sees only a residual,
+a Jacobian, monitors and test functions.
+
+**Unknowns.**  ``u = [w U, q]``: the BVP unknowns ``U`` scaled by ``w =
+1/sqrt(len(U))`` (so that a step of the pseudo-arclength moves the parameter
+and the profile alike) and the free parameter ``q`` in its display unit (ms,
+mN, ...).
+
+**Validity of a signature.**  A solution of the BVP of a signature is a
+trajectory of the hybrid system only while
+
+* every segment has a positive duration (test ``MS:T@i``);
+* no exit guard of a segment's mode reaches its firing side inside the segment
+  (test ``GR:<exit>@i``: the maximum over the segment of the signed guard, with
+  the known zeros at the segment's ends divided out, so that a crossing that
+  turns tangential at an end is caught too);
+* every zero-duration visit still fires at once (test ``MS:via@i``).
+
+These are test functions of the core; when one changes sign the point is
+located (GR = grazing of a guard, MS = another mode-sequence change), a point
+just beyond it is computed on the old branch, one forcing period is simulated
+from its initial state to read the new mode sequence, the new BVP is posed and
+converged there, and continuation goes on in the same direction.  Folds (FP,
+reported as SN), period doublings (PD) and Neimark-Sacker points (NS) are
+detected on every piece.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .bifurcation import is_stable, ns_test, pd_test
+from .continuation import (ContinuationProblem, ContinuationSettings, HookAction, Monitor, PseudoArclength,
+                           TestFunction, iterate)
+from .errors import ConvergenceError, InputError
+from .floquet import floquet_multipliers
+from .newton import newton
+from .periodic import HybridOrbitBVP, _exit_index, signature_from_steady
+from .simulate import SimulationOptions, SteadyState, simulate
+
+__all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "continue_orbits", "orbit_from_simulation"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class OrbitSettings:
+    """Settings of periodic-orbit continuation (the core's settings are separate).
+
+    ntst, ncol: collocation mesh per segment; adapt_mesh: equidistribute the mesh of
+    every new signature; max_restarts: mode-sequence changes allowed; restart_step:
+    arclength of the step taken beyond a located change; detect_pd, detect_ns;
+    profile_every: store the profile every k-th point."""
+
+    ntst: int = 10
+    ncol: int = 4
+    adapt_mesh: bool = False
+    max_restarts: int = 60
+    restart_step: float = 1e-6
+    detect_pd: bool = True
+    detect_ns: bool = True
+    profile_every: int = 10
+    stability_tol: float = 1e-7
+
+    def __post_init__(self):
+        if self.ntst < 2 or self.ncol < 1 or self.ncol > 8:
+            raise InputError("orbit settings: need ntst >= 2 and 1 <= ncol <= 8")
+        if self.max_restarts < 0:
+            raise InputError("orbit settings: max_restarts must be >= 0")
+        if not self.restart_step > 0:
+            raise InputError("orbit settings: restart_step must be positive")
+
+
+@dataclass
+class OrbitPoint:
+    """A point of a traced orbit branch (all quantities in display units)."""
+
+    index: int
+    param: float
+    monitors: dict
+    multipliers: np.ndarray
+    stable: bool
+    signature_id: int
+    label: str | None
+    kind: str | None
+    info: str = ""
+    U: np.ndarray | None = None
+    pvec: np.ndarray | None = None
+
+
+@dataclass
+class OrbitBranch:
+    parameter: str
+    unit: str
+    points: list = field(default_factory=list)
+    special: list = field(default_factory=list)  # OrbitPoint with label
+    signatures: list = field(default_factory=list)  # (Signature, bvp)
+    status: int = -1
+    message: str = ""
+
+    def monitor(self, name):
+        return np.array([p.monitors[name] for p in self.points])
+
+    @property
+    def params(self):
+        return np.array([p.param for p in self.points])
+
+    @property
+    def stable(self):
+        return np.array([p.stable for p in self.points])
+
+
+# --------------------------------------------------------------------------
+# the continuation problem of one signature
+# --------------------------------------------------------------------------
+class _SignatureProblem:
+    """Residual, Jacobian, monitors and validity tests of one signature's BVP."""
+
+    def __init__(self, problem, bvp: HybridOrbitBVP, pvec, param, factor, settings: OrbitSettings):
+        self.problem = problem
+        self.bvp = bvp
+        self.system = bvp.system
+        self.p0 = np.array(pvec, float)
+        self.ip = self.system.parameter_names.index(param)
+        self.param = param
+        self.factor = factor  # SI per display unit of the free parameter
+        self.w = 1.0 / math.sqrt(bvp.n_unknowns)
+        self.N = bvp.n_unknowns + 1
+        self._cache = {}
+        self.settings = settings
+        self._prepare_validity()
+
+    # ---- coordinates ------------------------------------------------------
+    def split(self, u):
+        u = np.asarray(u, float)
+        U = u[:-1] / self.w
+        p = self.p0.copy()
+        p[self.ip] = u[-1] * self.factor
+        return U, p
+
+    def join(self, U, pvec):
+        return np.append(np.asarray(U, float) * self.w, pvec[self.ip] / self.factor)
+
+    def _eval(self, u):
+        key = u.tobytes()
+        r = self._cache.get(key)
+        if r is None:
+            U, p = self.split(u)
+            F, JU, Jp = self.bvp.evaluate(U, p)
+            m, mU, mp = self.bvp.monitors(U, p)
+            r = (F, JU, Jp, m, mU, mp)
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = r
+        return r
+
+    def residual(self, u):
+        return self._eval(u)[0]
+
+    def jacobian(self, u):
+        import scipy.sparse as sp
+
+        _, JU, Jp, *_ = self._eval(u)
+        return sp.hstack([JU / self.w, sp.csc_matrix(Jp[:, [self.ip]] * self.factor)], format="csc")
+
+    def monitors(self):
+        mons = [Monitor.component(self.param, -1)]
+        for k, name in enumerate(self.bvp.monitor_names):
+            mons.append(Monitor(name, (lambda u, k=k: float(self._eval(u)[3][k])),
+                                (lambda u, k=k: np.append(self._eval(u)[4][k] / self.w, self._eval(u)[5][k, self.ip] * self.factor))))
+        return mons
+
+    # ---- stability -------------------------------------------------------
+    def multipliers(self, u):
+        key = ("mu", u.tobytes())
+        mu = self._cache.get(key)
+        if mu is None:
+            U, p = self.split(u)
+            mu = floquet_multipliers(self.bvp, U, p)
+            self._cache[key] = mu
+        return mu
+
+    # ---- validity tests ----------------------------------------------------
+    def _prepare_validity(self):
+        """Classify, per segment, which exit guards vanish at the segment's start/end."""
+        bvp, sys_ = self.bvp, self.system
+        self.fine = []
+        self.tests = []  # (label, kind, segment, exit index, entry?, terminal?)
+        for i, sg in enumerate(bvp.signature):
+            c = bvp.colls[i]
+            tau = np.linspace(0.0, 1.0, 8 * c.ntst + 1)
+            self.fine.append(tau)
+            term = _exit_index(sys_, sg.mode, sg.exit)
+            self.tests.append((f"MS:T@{i}", "duration", i, None, False, False))
+            for k, ex in enumerate(sys_.mode(sg.mode).exits):
+                self.tests.append((f"GR:{ex.name}@{i}", "guard", i, k, None, k == term))
+            for j, (m, e) in enumerate(sg.via):
+                self.tests.append((f"MS:via{j}@{i}", "via", i, (m, e), False, False))
+        # entry flags from the current solution: guards that are zero at a segment start
+        self.entry = {}
+        self._ref = None
+
+    def set_reference(self, U, p):
+        bvp, sys_ = self.bvp, self.system
+        parts = bvp.unpack(U)
+        for i, sg in enumerate(bvp.signature):
+            X, T = parts[i]
+            g, dg, _ = sys_.guard_function(sg.mode)(X[0], p)
+            g = np.array(g).ravel()
+            dg = np.array(dg).ravel() * T
+            scale = 1.0 + float(np.max(np.abs(X[0])))
+            for k in range(len(g)):
+                # order of the known zero of the guard at the segment start (0: none)
+                order = 0
+                if abs(g[k]) <= 1e-7 * scale:
+                    order = 1 if abs(dg[k]) > 1e-6 * scale else 2
+                self.entry[(i, k)] = order
+
+    def validity(self, u) -> dict:
+        key = ("val", u.tobytes())
+        out = self._cache.get(key)
+        if out is not None:
+            return out
+        U, p = self.split(u)
+        bvp, sys_ = self.bvp, self.system
+        parts = bvp.unpack(U)
+        out = {}
+        for label, kind, i, k, _, term in self.tests:
+            X, T = parts[i]
+            sg = bvp.signature[i]
+            if kind == "duration":
+                out[label] = T
+            elif kind == "guard":
+                out[label] = self._excursion(i, k, X, T, p, term)
+            else:
+                m, e = k
+                # state after the segment's exit and the visits before this one
+                x = X[-1]
+                chain = [(sg.mode, _exit_index(sys_, sg.mode, sg.exit))] + \
+                        [(mm, _exit_index(sys_, mm, ee)) for mm, ee in sg.via]
+                for mm, kk in chain:
+                    if mm == m:
+                        break
+                    x = np.array(sys_.reset_function(mm, kk)(x, p)).ravel()
+                kk = _exit_index(sys_, m, e)
+                ex = sys_.mode(m).exits[kk]
+                g = float(np.array(sys_.guard_function(m)(x, p)[0]).ravel()[kk])
+                s = ex.direction or 1
+                out[label] = s * g
+        self._cache[key] = out
+        return out
+
+    def _excursion(self, i, k, X, T, p, terminal):
+        """max over the segment of the signed guard (firing side positive), deflated at known zeros."""
+        sys_ = self.system
+        sg = self.bvp.signature[i]
+        ex = sys_.mode(sg.mode).exits[k]
+        c = self.bvp.colls[i]
+        tau = self.fine[i]
+        Z = c.evaluate(X, tau)
+        gf = sys_.guard_function(sg.mode).map(len(tau))
+        g, dg, ddg = gf(Z.T, np.tile(p[:, None], (1, len(tau))))
+        g = np.array(g)[k]
+        dg = np.array(dg)[k] * T  # d/dtau
+        ddg = np.array(ddg)[k] * T * T
+        s = ex.direction if ex.direction != 0 else (-1.0 if g[len(g) // 2] > 0 else 1.0)
+        phi = s * g
+        entry = self.entry.get((i, k), 0)
+        div = np.ones_like(tau)
+        if entry:
+            div = div * tau ** entry
+        if terminal:
+            div = div * (1.0 - tau)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            psi = phi / div
+        # limits at the known zeros (the other factor of div is 1 there)
+        if entry == 1:
+            psi[0] = s * dg[0]
+        elif entry == 2:
+            psi[0] = 0.5 * s * ddg[0]
+        if terminal:
+            psi[-1] = -s * dg[-1]
+        j = int(np.nanargmax(psi))
+        best = float(psi[j])
+        if 0 < j < len(tau) - 1 and abs(best) < 0.05 * (1.0 + float(np.max(np.abs(phi)))):
+            best = self._refine_max(c, X, p, sg.mode, k, s, tau[j - 1], tau[j + 1], entry, terminal, best)
+        return best
+
+    def _refine_max(self, c, X, p, mode, k, s, a, b, entry, terminal, best):
+        from scipy.optimize import minimize_scalar
+
+        gf = self.system.guard_function(mode)
+
+        def neg(t):
+            z = c.evaluate(X, [t])[0]
+            v = s * float(np.array(gf(z, p)[0]).ravel()[k])
+            d = (t ** entry if entry else 1.0) * ((1.0 - t) if terminal else 1.0)
+            return -v / d
+
+        r = minimize_scalar(neg, bounds=(a, b), method="bounded", options={"xatol": 1e-12})
+        return max(best, -float(r.fun))
+
+    def test_functions(self):
+        tfs = []
+        for label, *_ in self.tests:
+            tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u)[label])))
+        if self.settings.detect_pd:
+            tfs.append(TestFunction("PD", lambda pt: float(np.real(pd_test(self.multipliers(pt.u))))))
+        if self.settings.detect_ns:
+            def ns_valid(pt):
+                mu = self.multipliers(pt.u)
+                return bool(np.any((np.abs(np.abs(mu) - 1.0) < 1e-4) & (np.abs(np.imag(mu)) > 1e-6)))
+
+            tfs.append(TestFunction("NS", lambda pt: float(np.real(ns_test(self.multipliers(pt.u)))), validate=ns_valid))
+        return tfs
+
+    def continuation_problem(self):
+        return ContinuationProblem(residual=self.residual, jacobian=self.jacobian, monitors=self.monitors(),
+                                   name=f"orbits:{self.bvp.signature.describe()[:60]}")
+
+
+# --------------------------------------------------------------------------
+# driver
+# --------------------------------------------------------------------------
+def orbit_from_simulation(problem, pvec, z0, *, periods=300, options=None):
+    """Simulate to a periodic steady state; returns the SimulationResult (raises if none)."""
+    res = simulate(problem.system, pvec, z0, periods=periods, options=options or SimulationOptions())
+    if res.steady is None:
+        raise InputError(f"the simulation from the given start reached no periodic steady state in {periods} periods "
+                         f"({res.message}); choose another start or more periods")
+    return res
+
+
+def _one_period(problem, pvec, z0, mode0, k=1):
+    """Simulate k Poincare periods from z0 and return a SteadyState-like record of them."""
+    res = simulate(problem.system, pvec, z0, periods=k, mode0=mode0,
+                   options=SimulationOptions(max_period=1, steady_tol=1e300))
+    segs = res.segments
+    fake = SteadyState(k, 0.0, segs[0].t0, res.t_final, segs, z0, res.z_final)
+    return res, fake
+
+
+def continue_orbits(problem, pvec, start, *, parameter: str, settings: ContinuationSettings,
+                    orbit_settings: OrbitSettings = OrbitSettings(), bounds=None, callback=None, log=None):
+    """Trace periodic orbits of ``problem`` in ``parameter`` from ``start``.
+
+    ``start``: a SimulationResult with a steady state, or a tuple ``(bvp, U)``.
+    ``bounds``: (lo, hi) of the parameter in its display unit.  ``callback(point,
+    branch)`` is called with every :class:`OrbitPoint` (e.g. to write HDF5).
+    Returns an :class:`OrbitBranch`.
+    """
+    from .units import si_factor
+
+    sys_ = problem.system
+    q = sys_.parameter(parameter)
+    factor = si_factor(q.shown_unit)
+    unit = q.shown_unit
+    monitors_fn = getattr(problem, "orbit_monitors", None)
+    k_per = 1
+    if isinstance(start, tuple):
+        bvp, U = start
+        U = bvp.solve(U, pvec)
+    else:
+        if start.steady is None:
+            raise InputError("the start simulation has no periodic steady state")
+        k_per = start.steady.k
+        bvp, U0 = HybridOrbitBVP.from_simulation(start, ntst=orbit_settings.ntst, ncol=orbit_settings.ncol,
+                                                 monitors=monitors_fn)
+        U = bvp.solve(U0, pvec)
+    if orbit_settings.adapt_mesh:
+        bvp, U = bvp.remesh(U)
+        U = bvp.solve(U, pvec)
+    branch = OrbitBranch(parameter, unit)
+    p_cur = np.array(pvec, float)
+    direction = settings.direction
+    lo, hi = bounds if bounds is not None else (-math.inf, math.inf)
+    core_bounds = dict(settings.bounds)
+    core_bounds[parameter] = (lo, hi)
+    steps_left = settings.max_steps
+    restarts = 0
+    tangent_hint = None
+    while True:
+        sp = _SignatureProblem(problem, bvp, p_cur, parameter, factor, orbit_settings)
+        sp.set_reference(U, p_cur)
+        branch.signatures.append(bvp.signature)
+        sid = len(branch.signatures) - 1
+        if log:
+            log(f"signature {sid}: {len(bvp.signature)} segments: {bvp.signature.describe()}")
+        cp = sp.continuation_problem()
+        st = _replace(settings, bounds=core_bounds, direction=direction, direction_monitor=parameter,
+                      max_steps=max(1, steps_left), fold_monitors=(parameter,), detect_branch_points=False)
+        u0 = sp.join(U, p_cur)
+        last = {"pt": None}
+
+        def hook(pt):
+            if pt.label and (pt.label.startswith("GR:") or pt.label.startswith("MS:")):
+                return HookAction.RESTART
+            return None
+
+        run = iterate(cp, PseudoArclength(), st, u0, test_functions=sp.test_functions(), callback=hook,
+                      tangent0=tangent_hint)
+        restart = None
+        for pt in run:
+            op = _record(sp, pt, branch, sid, orbit_settings)
+            if callback is not None:
+                callback(op, branch)
+            if log:
+                log(_describe(op, unit))
+            last["pt"] = pt
+            if pt.label and (pt.label.startswith("GR:") or pt.label.startswith("MS:")):
+                restart = pt
+        steps_left -= max(0, (last["pt"].step if last["pt"] is not None else 0))
+        status = run.status
+        if status != 4 or restart is None:
+            branch.status = status
+            branch.message = run.message
+            break
+        if restarts >= orbit_settings.max_restarts:
+            branch.status = 3
+            branch.message = f"stopped after {restarts} mode-sequence changes (max_restarts)"
+            break
+        restarts += 1
+        # a point just beyond the change, on the old branch; the step grows until the
+        # simulated mode sequence there differs from the old one and its BVP converges
+        new = None
+        for fac in (1.0, 10.0, 100.0, 1e3, 1e4):
+            u_b, t_b = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
+            U_b, p_b = sp.split(u_b)
+            new = _new_signature(problem, sp, U_b, p_b, orbit_settings, monitors_fn, k_per)
+            if new is not None and tuple(new[0].signature) != tuple(bvp.signature):
+                break
+            new = None
+        direction = 1 if t_b[-1] >= 0 else -1
+        if new is None:
+            branch.status = 2
+            branch.message = f"could not pose the new mode sequence after {restart.label} (Newton failed)"
+            break
+        old_len = len(bvp.signature)
+        bvp, U, p_cur, k_new = new
+        tangent_hint = None
+        if len(bvp.signature) > old_len:
+            # a segment was inserted: move on in the direction in which it grows
+            th = np.zeros(bvp.n_unknowns + 1)
+            th[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
+            tangent_hint = th
+        if steps_left <= 0:
+            branch.status = 0
+            branch.message = "reached the maximum number of steps"
+            break
+    return branch
+
+
+def _replace(settings, **kw):
+    import dataclasses
+
+    return dataclasses.replace(settings, **kw)
+
+
+def _step_beyond(sp, cp, pt, delta):
+    """Solve the old BVP at arclength ``delta`` beyond point ``pt`` along its tangent."""
+    t = np.asarray(pt.tangent, float)
+    u0 = np.asarray(pt.u, float)
+
+    def fun(u):
+        return np.append(cp.residual(u), t @ (u - u0) - delta)
+
+    def jac(u):
+        import scipy.sparse as sp_
+
+        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(t[None, :])], format="csc")
+
+    res = newton(fun, jac, u0 + delta * t, tol=1e-11, max_iter=20)
+    return (res.x if res.converged else u0 + delta * t), t
+
+
+def _new_signature(problem, sp, U, p, orbit_settings, monitors_fn, k_per):
+    """Read the mode sequence beyond a change by simulating one orbit period, pose and converge the BVP."""
+    bvp_old = sp.bvp
+    X0, _ = bvp_old.unpack(U)[0]
+    z0 = X0[0].copy()
+    mode0 = bvp_old.signature[0].mode
+    try:
+        res, fake = _one_period(problem, p, z0, mode0, k=k_per)
+        from .periodic import signature_from_steady
+
+        sig, times = signature_from_steady(problem.system, fake)
+    except Exception:
+        return None
+    bvp = HybridOrbitBVP(problem.system, sig, ntst=orbit_settings.ntst, ncol=orbit_settings.ncol, monitors=monitors_fn)
+    parts = []
+    segs = [s for s in fake.segments if s.duration > 0]
+    from .simulate import _segment_states
+
+    tab = res._tables()
+    for c, seg in zip(bvp.colls, segs):
+        tt = seg.t0 + c.basis_times() * seg.duration
+        Z = _segment_states(problem.system, p, seg, tt, tab if seg.dense is None else None)
+        parts.append((Z, seg.duration))
+    drift = ~problem.system.periodic_mask
+    off = parts[0][0][0].copy()
+    parts = [(Z - np.where(drift, off, 0.0)[None, :], T) for Z, T in parts]
+    U0 = bvp.pack(parts)
+    # the newest (shortest) segment: the one a grazing has just inserted
+    durs = bvp.durations(U0)
+    k_new = int(np.argmin(durs))
+    try:
+        U1 = bvp.solve(U0, p, tol=1e-10, max_iter=30)
+    except ConvergenceError:
+        # near a fold the parameter is a bad coordinate: free it and hold the new
+        # segment's duration instead
+        U1 = _solve_holding_duration(bvp, U0, p, sp.ip, k_new)
+        if U1 is None:
+            return None
+        U1, p = U1
+    if orbit_settings.adapt_mesh:
+        bvp, U1 = bvp.remesh(U1)
+        try:
+            U1 = bvp.solve(U1, p)
+        except ConvergenceError:
+            return None
+    return bvp, U1, p, k_new
+
+
+def _solve_holding_duration(bvp, U0, p, ip, k):
+    """Newton on the BVP with parameter ip free and the duration of segment k fixed."""
+    import scipy.sparse as sp_
+
+    T_idx = int(bvp.offsets[k]) + bvp.colls[k].nx
+    T_fix = float(U0[T_idx])
+
+    def split(v):
+        pp = p.copy()
+        pp[ip] = v[-1]
+        return v[:-1], pp
+
+    def fun(v):
+        U, pp = split(v)
+        return np.append(bvp.residual(U, pp), U[T_idx] - T_fix)
+
+    def jac(v):
+        U, pp = split(v)
+        _, JU, Jp = bvp.evaluate(U, pp)
+        row = sp_.csr_matrix(([1.0], ([0], [T_idx])), shape=(1, len(v)))
+        return sp_.vstack([sp_.hstack([JU, sp_.csc_matrix(Jp[:, [ip]])]), row], format="csc")
+
+    res = newton(fun, jac, np.append(U0, p[ip]), tol=1e-10, max_iter=30)
+    if not res.converged:
+        return None
+    return split(res.x)
+
+
+_KIND_LABEL = {"fold": "SN", "terminal": "EP"}
+
+
+def _record(sp, pt, branch, sid, orbit_settings):
+    U, p = sp.split(pt.u)
+    mu = sp.multipliers(pt.u)
+    stable = bool(is_stable(mu, orbit_settings.stability_tol)) if len(mu) else True
+    label, info = None, ""
+    if pt.label:
+        if pt.label.startswith("FP"):
+            label, info = "SN", "fold"
+        elif pt.label.startswith("GR:"):
+            exit_name, seg = pt.label[3:].split("@")
+            label, info = "GR", f"grazing: {exit_name} in segment {seg} ({sp.bvp.signature[int(seg)].mode})"
+        elif pt.label.startswith("MS:"):
+            what, seg = pt.label[3:].split("@")
+            mode = sp.bvp.signature[int(seg)].mode
+            label = "MS"
+            info = (f"segment {seg} ({mode}) shrinks to zero duration" if what == "T" else
+                    f"zero-duration visit after segment {seg} ({mode}) starts to last")
+        elif pt.label.startswith("EP"):
+            label, info = "EP", "end point"
+        else:
+            label, info = pt.label, pt.kind or ""
+    mons = dict(pt.monitors)
+    op = OrbitPoint(len(branch.points), float(pt.u[-1]), mons, np.asarray(mu), stable, sid, label, pt.kind, info)
+    keep = label is not None or (len(branch.points) % max(1, orbit_settings.profile_every) == 0)
+    if keep:
+        op.U, op.pvec = U, p
+    branch.points.append(op)
+    if label is not None:
+        branch.special.append(op)
+    return op
+
+
+def _describe(op, unit):
+    mons = ", ".join(f"{k}={v:.6g}" for k, v in op.monitors.items() if k != "period")
+    lab = f"  [{op.label}: {op.info}]" if op.label else ""
+    mu = np.max(np.abs(op.multipliers)) if len(op.multipliers) else 0.0
+    return f"{op.index:5d}  {op.param:.9g} {unit}  {mons}  |mu|max={mu:.4g} {'stable' if op.stable else 'unstable'}{lab}"
