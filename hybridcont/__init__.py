@@ -9,6 +9,15 @@ Public API (see README.md):
 """
 __version__ = "0.1.0"
 
+import os as _os
+
+# hybridcont's dense linear algebra is on tiny matrices (state dimension ~5); a
+# multi-threaded BLAS makes each call up to 100x slower on a busy machine.  Use
+# one BLAS thread unless the user chose otherwise (effective when hybridcont is
+# imported before numpy, as in the CLI; parallel work uses processes instead).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_var, "1")
+
 from .errors import ConvergenceError, HybridContError, InputError, ProblemDefinitionError, ZenoError
 from .system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
 from .problem import Coordinate, Problem, load_problem

@@ -91,6 +91,26 @@ def scan_poly(c, nc, tmax, gtol):
             continue
         if fa >= -gtol and a > 0.0:
             return a
+        if a == 0.0 and fa >= 0.0:
+            # starting exactly at zero (a deflated guard): if phi turns negative first,
+            # the root is the next one, possibly very close to 0: scan geometrically
+            _, da0 = horner2(c, nc, 0.0)
+            if da0 < 0.0 or fa == 0.0:
+                t_neg = -1.0
+                for kk in range(60, -1, -1):
+                    tk = b * 2.0 ** (-kk)
+                    fk_, _ = horner2(c, nc, tk)
+                    if fk_ < 0.0:
+                        t_neg = tk
+                    elif t_neg > 0.0:
+                        return first_root_on(c, nc, t_neg, tk)
+                    elif kk == 60 and fk_ > gtol:
+                        return 0.0
+                if t_neg > 0.0:
+                    fa = fb
+                    continue
+            if fb >= 0.0:
+                return 0.0
         if fb >= 0.0:
             if fa < 0.0:
                 return first_root_on(c, nc, a, b)
@@ -175,6 +195,11 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
                 for j in range(m1 - 1):
                     c[j] = sg * c[j + 1]
                 c[m1 - 1] = 0.0
+                # the immediate-firing check said this guard does not fire now: a
+                # slope towards the firing side below its tolerance must not make a
+                # root at tau = 0 (it would chatter with the reverse transition)
+                if c[0] > 0.0:
+                    c[0] = 0.0
             else:
                 sg = float(d)
                 if d == 0:

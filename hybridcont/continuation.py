@@ -53,16 +53,35 @@ Jacobian.  At a point ``u_k`` with unit tangent ``t_k`` (``A t_k = 0``):
 :class:`NaturalParameter` replaces the arclength equation by
 ``m(u) - m(u_k) = +-ds`` for the direction monitor ``m``; it cannot pass folds.
 
+Starting point
+--------------
+``u0`` is first corrected by Newton on ``[F; m_active - v; m_dir(u) - m_dir(u0)]``
+(the direction monitor is held at its initial value).  If that system is
+singular (``u0`` at a fold of ``m_dir``) the hyperplane through ``u0``
+orthogonal to the local null vector is used instead; if both fail a
+:class:`~hybridcont.errors.ConvergenceError` is raised.  The initial tangent
+is oriented so that ``m_dir`` changes with sign ``settings.direction`` (or
+along ``tangent0`` when given).
+
+Limitations: the arclength is the unweighted Euclidean norm of ``u``, so for
+problems with many state unknowns a step moves the parameters only little
+(scale the unknowns if needed); the corrector uses the shared
+:func:`hybridcont.newton.newton`, whose SuperLU call uses full partial
+pivoting (a dense border row can cause fill for large sparse problems).
+
 Events and special points
 -------------------------
 After every accepted step the following scalar test functions are compared at
 both ends of the step; a sign change is *located* by a safeguarded secant
 method (Illinois regula falsi with bisection fallback) on the step parameter
-``sigma in [0, ds]``: every trial point is re-solved from the chord between the
-two end points with the step's own constraint (for pseudo-arclength
-``t_k . (u - u_k) = sigma``), so located points lie exactly on the branch.
-Location stops when ``|g| <= event_tol * max(|g(0)|, |g(ds)|)`` or the bracket
-is narrower than ``event_tol * ds``.
+``sigma in [0, ds]``: every trial point is re-solved by Newton with the step's
+own constraint (for pseudo-arclength ``t_k . (u - u_k) = sigma``), starting
+from the tangent predictor of the nearest point already computed on the step,
+so located points lie exactly on the branch.  Trial points that land on a
+crossing branch (far from the predictor, or with a tangent turned by more
+than ``max_angle``) are rejected.  Location stops when
+``|g| <= event_tol * max(|g(0)|, |g(ds)|)`` or the bracket is narrower than
+``event_tol * ds``; otherwise the best point is kept with ``located=False``.
 
 * ``FP`` (fold): ``grad m . t`` for each fold monitor (default: the direction
   monitor) -- the tangent component along that continuation parameter.
@@ -536,8 +555,9 @@ class NaturalParameter:
 class ContinuationPoint:
     """One point of a branch.
 
-    ``index`` is the position in ``branch.points`` (-1 for trial points given
-    to test functions during event location), ``step`` the continuation step
+    ``index`` is the position in ``branch.points`` (-1 in the provisional
+    copies handed to test functions, which are evaluated before a point is
+    recorded and at trial points during event location), ``step`` the continuation step
     that produced it, ``ds`` the step length that reached it (for a located
     special point: the distance ``sigma`` from the previous regular point),
     ``monitors`` the values of all monitors, ``tests`` the test function values,
@@ -662,6 +682,9 @@ def _hook_action(value) -> HookAction:
 # --------------------------------------------------------------------------
 # Linear algebra
 # --------------------------------------------------------------------------
+_PIVOT_THRESHOLD = 0.1
+
+
 def _perm_sign(perm) -> int:
     """Sign of a permutation given as an index array: (-1)^(n - #cycles).
 
@@ -686,11 +709,15 @@ def lu_solve_det(M, rhs):
     prod(diag U)`` since ``L`` has a unit diagonal; dense ``M`` uses LAPACK
     ``getrf`` (row pivots only).  Raises ``np.linalg.LinAlgError`` when ``M``
     is singular.
+
+    SuperLU runs with threshold pivoting (``diag_pivot_thresh=0.1``): with
+    full partial pivoting a dense border row (the tangent) tends to be chosen
+    as pivot after it has accumulated updates, which fills ``U`` densely.
     """
     rhs = np.asarray(rhs, dtype=float)
     if sp.issparse(M):
         try:
-            lu = spla.splu(sp.csc_matrix(M, dtype=float))
+            lu = spla.splu(sp.csc_matrix(M, dtype=float), diag_pivot_thresh=_PIVOT_THRESHOLD)
         except RuntimeError as exc:
             raise np.linalg.LinAlgError(str(exc)) from exc
         d = lu.U.diagonal()

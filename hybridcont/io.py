@@ -160,3 +160,161 @@ def read_simulation(path, group: str = "simulation") -> dict:
             return out
     except OSError as exc:
         raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+# --------------------------------------------------------------------------
+# continuation branches
+# --------------------------------------------------------------------------
+class BranchWriter:
+    """Writes an orbit branch point by point into ``/branches/<name>`` (flushed after each).
+
+    Layout::
+
+        /branches/<name>            attrs: parameter, unit, parameters (JSON, SI), settings (JSON),
+                                           status, message, run (the run file, TOML text)
+        /branches/<name>/points/{index, param, stable, n_unstable, mu_max, signature, label,
+                                 <monitor>..., multipliers (complex, padded with NaN)}
+        /branches/<name>/special/{index, label, info, param, <monitor>...}
+        /branches/<name>/signatures   one description string per mode sequence
+        /branches/<name>/profiles/<index>   attrs label, param, signature, modes, durations,
+                                            parameters (JSON); datasets seg<i> (npts x n states)
+                                            and tau<i> (rescaled basis times)
+    """
+
+    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8):
+        self.f = f
+        g = f.require_group("branches")
+        if name in g:
+            del g[name]
+        self.g = g.create_group(name)
+        self.g.attrs["parameter"] = parameter
+        self.g.attrs["unit"] = unit
+        self.g.attrs["status"] = -1
+        self.g.attrs["message"] = "running (or interrupted)"
+        for k, v in (attrs or {}).items():
+            self.g.attrs[k] = v if isinstance(v, (str, int, float)) else _json(v)
+        self.n_mu = n_mu
+        self.n_sig = 0
+        f.flush()
+
+    def point(self, op, branch):
+        g = self.g.require_group("points")
+        while self.n_sig < len(branch.signatures):
+            append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False)
+            self.n_sig += 1
+        mu = np.full(self.n_mu, np.nan + 0j, dtype=complex)
+        m = np.asarray(op.multipliers)[: self.n_mu]
+        mu[: len(m)] = m
+        append_rows(g, "index", [op.index], dtype=np.int64, flush=False)
+        append_rows(g, "param", [op.param], dtype=float, flush=False)
+        append_rows(g, "stable", [int(op.stable)], dtype=np.int8, flush=False)
+        append_rows(g, "n_unstable", [int(np.sum(np.abs(m) > 1 + 1e-7))], dtype=np.int32, flush=False)
+        append_rows(g, "mu_max", [float(np.max(np.abs(m))) if len(m) else 0.0], dtype=float, flush=False)
+        append_rows(g, "signature", [op.signature_id], dtype=np.int32, flush=False)
+        append_rows(g, "label", [op.label or ""], dtype=str, flush=False)
+        append_rows(g, "multipliers", mu[None, :], flush=False)
+        for k, v in op.monitors.items():
+            append_rows(g, k, [float(v)], dtype=float, flush=False)
+        if op.label:
+            s = self.g.require_group("special")
+            append_rows(s, "index", [op.index], dtype=np.int64, flush=False)
+            append_rows(s, "label", [op.label], dtype=str, flush=False)
+            append_rows(s, "info", [op.info], dtype=str, flush=False)
+            append_rows(s, "param", [op.param], dtype=float, flush=False)
+            for k, v in op.monitors.items():
+                append_rows(s, k, [float(v)], dtype=float, flush=False)
+        if op.U is not None:
+            self.profile(op, branch)
+        self.f.flush()
+
+    def profile(self, op, branch):
+        bvp = branch.bvps[op.signature_id] if hasattr(branch, "bvps") else None
+        if bvp is None:
+            return
+        pg = self.g.require_group("profiles").create_group(str(op.index))
+        pg.attrs["label"] = op.label or ""
+        pg.attrs["param"] = op.param
+        pg.attrs["signature"] = op.signature_id
+        pg.attrs["modes"] = _json(bvp.signature.modes)
+        pg.attrs["exits"] = _json([s.exit for s in bvp.signature])
+        pg.attrs["vias"] = _json([list(map(list, s.via)) for s in bvp.signature])
+        parts = bvp.unpack(op.U)
+        pg.attrs["durations"] = _json([float(T) for _, T in parts])
+        pg.attrs["parameters"] = _json(op.pvec)
+        for i, ((X, T), c) in enumerate(zip(parts, bvp.colls)):
+            pg.create_dataset(f"seg{i}", data=X)
+            pg.create_dataset(f"tau{i}", data=c.basis_times())
+            pg.create_dataset(f"mesh{i}", data=c.mesh)
+
+    def close(self, status, message):
+        self.g.attrs["status"] = int(status)
+        self.g.attrs["message"] = message
+        self.f.flush()
+
+
+def _s(x):
+    return x.decode() if isinstance(x, bytes) else str(x)
+
+
+def list_branches(path) -> list:
+    """Names of the branches in a continuation file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        with h5py.File(path, "r") as f:
+            return list(f["branches"]) if "branches" in f else []
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def read_branch(path, name: str | None = None) -> dict:
+    """A branch as arrays: ``points`` (dict of arrays), ``special`` (list of dicts),
+    ``signatures``, ``attrs``, ``profiles`` (indices of stored profiles)."""
+    names = list_branches(path)
+    if not names:
+        raise InputError(f"{path} holds no branches; was it written by 'hybridcont continue'?")
+    if name is None:
+        name = names[0]
+    if name not in names:
+        raise InputError(f"{path} has no branch '{name}'; branches: {', '.join(names)}")
+    with h5py.File(path, "r") as f:
+        g = f["branches"][name]
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+        pts = {}
+        if "points" in g:
+            for k, ds in g["points"].items():
+                v = ds[()]
+                pts[k] = np.array([_s(x) for x in v]) if ds.dtype.kind in "OS" else v
+        special = []
+        if "special" in g and "index" in g["special"]:
+            s = g["special"]
+            n = s["index"].shape[0]
+            for i in range(n):
+                d = {}
+                for k, ds in s.items():
+                    v = ds[i]
+                    d[k] = _s(v) if ds.dtype.kind in "OS" else (v.item() if hasattr(v, "item") else v)
+                special.append(d)
+        sigs = [_s(x) for x in g["signatures"][()]] if "signatures" in g else []
+        profiles = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+        file_attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return {"name": name, "attrs": attrs, "points": pts, "special": special, "signatures": sigs,
+            "profiles": profiles, "file": file_attrs}
+
+
+def read_profile(path, branch: str, index: int) -> dict:
+    """The stored orbit profile of point ``index``: segments' states, modes, durations, parameters."""
+    with h5py.File(path, "r") as f:
+        g = f["branches"][branch]
+        if "profiles" not in g or str(index) not in g["profiles"]:
+            have = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+            raise InputError(f"{path}: branch {branch} stores no profile for point {index}; stored: {have[:20]}")
+        pg = g["profiles"][str(index)]
+        out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
+                   (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
+        n = len(out["modes"])
+        out["segments"] = [pg[f"seg{i}"][()] for i in range(n)]
+        out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
+        out["mesh"] = [pg[f"mesh{i}"][()] for i in range(n)] if "mesh0" in pg else None
+    return out

@@ -55,17 +55,19 @@ class OrbitSettings:
     ntst, ncol: collocation mesh per segment; adapt_mesh: equidistribute the mesh of
     every new signature; max_restarts: mode-sequence changes allowed; restart_step:
     arclength of the step taken beyond a located change; detect_pd, detect_ns;
-    profile_every: store the profile every k-th point."""
+    profile_every: store the profile every k-th point; check_validity: detect
+    mode-sequence changes (switch off when continuing a grazing condition itself)."""
 
     ntst: int = 10
     ncol: int = 4
     adapt_mesh: bool = False
     max_restarts: int = 60
-    restart_step: float = 1e-6
+    restart_step: float = 1e-8
     detect_pd: bool = True
     detect_ns: bool = True
     profile_every: int = 10
     stability_tol: float = 1e-7
+    check_validity: bool = True
 
     def __post_init__(self):
         if self.ntst < 2 or self.ncol < 1 or self.ncol > 8:
@@ -99,7 +101,8 @@ class OrbitBranch:
     unit: str
     points: list = field(default_factory=list)
     special: list = field(default_factory=list)  # OrbitPoint with label
-    signatures: list = field(default_factory=list)  # (Signature, bvp)
+    signatures: list = field(default_factory=list)  # Signature per id
+    bvps: list = field(default_factory=list)  # HybridOrbitBVP per signature id
     status: int = -1
     message: str = ""
 
@@ -121,30 +124,34 @@ class OrbitBranch:
 class _SignatureProblem:
     """Residual, Jacobian, monitors and validity tests of one signature's BVP."""
 
-    def __init__(self, problem, bvp: HybridOrbitBVP, pvec, param, factor, settings: OrbitSettings):
+    def __init__(self, problem, bvp: HybridOrbitBVP, pvec, params, factors, settings: OrbitSettings):
         self.problem = problem
         self.bvp = bvp
         self.system = bvp.system
         self.p0 = np.array(pvec, float)
-        self.ip = self.system.parameter_names.index(param)
-        self.param = param
-        self.factor = factor  # SI per display unit of the free parameter
+        self.params = list(params)  # free parameters, the first is the main one
+        self.ips = [self.system.parameter_names.index(q) for q in self.params]
+        self.ip = self.ips[0]
+        self.param = self.params[0]
+        self.factors = np.asarray(factors, float)  # SI per display unit of each free parameter
+        self.nf = len(self.params)
         self.w = 1.0 / math.sqrt(bvp.n_unknowns)
-        self.N = bvp.n_unknowns + 1
+        self.N = bvp.n_unknowns + self.nf
         self._cache = {}
         self.settings = settings
+        self._mapped = {}
         self._prepare_validity()
 
     # ---- coordinates ------------------------------------------------------
     def split(self, u):
         u = np.asarray(u, float)
-        U = u[:-1] / self.w
+        U = u[:-self.nf] / self.w
         p = self.p0.copy()
-        p[self.ip] = u[-1] * self.factor
+        p[self.ips] = u[-self.nf:] * self.factors
         return U, p
 
     def join(self, U, pvec):
-        return np.append(np.asarray(U, float) * self.w, pvec[self.ip] / self.factor)
+        return np.concatenate([np.asarray(U, float) * self.w, np.asarray(pvec)[self.ips] / self.factors])
 
     def _eval(self, u):
         key = u.tobytes()
@@ -154,25 +161,37 @@ class _SignatureProblem:
             F, JU, Jp = self.bvp.evaluate(U, p)
             m, mU, mp = self.bvp.monitors(U, p)
             r = (F, JU, Jp, m, mU, mp)
-            if len(self._cache) > 64:
+            if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[key] = r
         return r
 
     def residual(self, u):
-        return self._eval(u)[0]
+        key = ("r", u.tobytes())
+        r = self._cache.get(key)
+        if r is None:
+            full = self._cache.get(u.tobytes())
+            if full is not None:
+                return full[0]
+            U, p = self.split(u)
+            r = self.bvp.residual(U, p)
+            self._cache[key] = r
+        return r
 
     def jacobian(self, u):
         import scipy.sparse as sp
 
         _, JU, Jp, *_ = self._eval(u)
-        return sp.hstack([JU / self.w, sp.csc_matrix(Jp[:, [self.ip]] * self.factor)], format="csc")
+        return sp.hstack([JU / self.w, sp.csc_matrix(Jp[:, self.ips] * self.factors[None, :])], format="csc")
 
     def monitors(self):
-        mons = [Monitor.component(self.param, -1)]
+        mons = [Monitor.component(q, j - self.nf) for j, q in enumerate(self.params)]
         for k, name in enumerate(self.bvp.monitor_names):
+            if name in self.params:
+                continue
             mons.append(Monitor(name, (lambda u, k=k: float(self._eval(u)[3][k])),
-                                (lambda u, k=k: np.append(self._eval(u)[4][k] / self.w, self._eval(u)[5][k, self.ip] * self.factor))))
+                                (lambda u, k=k: np.append(self._eval(u)[4][k] / self.w,
+                                                          self._eval(u)[5][k, self.ips] * self.factors))))
         return mons
 
     # ---- stability -------------------------------------------------------
@@ -262,12 +281,10 @@ class _SignatureProblem:
         ex = sys_.mode(sg.mode).exits[k]
         c = self.bvp.colls[i]
         tau = self.fine[i]
-        Z = c.evaluate(X, tau)
-        gf = sys_.guard_function(sg.mode).map(len(tau))
-        g, dg, ddg = gf(Z.T, np.tile(p[:, None], (1, len(tau))))
-        g = np.array(g)[k]
-        dg = np.array(dg)[k] * T  # d/dtau
-        ddg = np.array(ddg)[k] * T * T
+        g, dg, ddg = self._guards_on_grid(i, X, p)
+        g = g[k]
+        dg = dg[k] * T  # d/dtau
+        ddg = ddg[k] * T * T
         s = ex.direction if ex.direction != 0 else (-1.0 if g[len(g) // 2] > 0 else 1.0)
         phi = s * g
         entry = self.entry.get((i, k), 0)
@@ -289,7 +306,28 @@ class _SignatureProblem:
         best = float(psi[j])
         if 0 < j < len(tau) - 1 and abs(best) < 0.05 * (1.0 + float(np.max(np.abs(phi)))):
             best = self._refine_max(c, X, p, sg.mode, k, s, tau[j - 1], tau[j + 1], entry, terminal, best)
-        return best
+        # a short segment's guard profile scales like T^(order of its known zeros): normalise,
+        # so that the sign stays well resolved while a newly inserted segment is still tiny
+        order = entry + (1 if terminal else 0)
+        return best / max(abs(T), 1e-300) ** order if order else best
+
+    def _guards_on_grid(self, i, X, p):
+        """All exit guards of segment i and their time derivatives on its fine grid (cached)."""
+        key = ("grid", i, X.tobytes(), p.tobytes())
+        r = self._cache.get(key)
+        if r is None:
+            sg = self.bvp.signature[i]
+            c = self.bvp.colls[i]
+            tau = self.fine[i]
+            Z = c.evaluate(X, tau)
+            gf = self._mapped.get((sg.mode, len(tau)))
+            if gf is None:
+                gf = self.system.guard_function(sg.mode).map(len(tau))
+                self._mapped[(sg.mode, len(tau))] = gf
+            g, dg, ddg = gf(Z.T, np.tile(p[:, None], (1, len(tau))))
+            r = (np.array(g), np.array(dg), np.array(ddg))
+            self._cache[key] = r
+        return r
 
     def _refine_max(self, c, X, p, mode, k, s, a, b, entry, terminal, best):
         from scipy.optimize import minimize_scalar
@@ -307,7 +345,7 @@ class _SignatureProblem:
 
     def test_functions(self):
         tfs = []
-        for label, *_ in self.tests:
+        for label, *_ in (self.tests if self.settings.check_validity else ()):
             tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u)[label])))
         if self.settings.detect_pd:
             tfs.append(TestFunction("PD", lambda pt: float(np.real(pd_test(self.multipliers(pt.u))))))
@@ -346,25 +384,35 @@ def _one_period(problem, pvec, z0, mode0, k=1):
 
 
 def continue_orbits(problem, pvec, start, *, parameter: str, settings: ContinuationSettings,
-                    orbit_settings: OrbitSettings = OrbitSettings(), bounds=None, callback=None, log=None):
+                    orbit_settings: OrbitSettings = OrbitSettings(), bounds=None, callback=None, log=None,
+                    extra_parameters=(), active=None, events=(), period_k: int = 1):
     """Trace periodic orbits of ``problem`` in ``parameter`` from ``start``.
 
     ``start``: a SimulationResult with a steady state, or a tuple ``(bvp, U)``.
     ``bounds``: (lo, hi) of the parameter in its display unit.  ``callback(point,
     branch)`` is called with every :class:`OrbitPoint` (e.g. to write HDF5).
-    Returns an :class:`OrbitBranch`.
+    ``extra_parameters`` are freed too, and as many monitors must then be held
+    fixed with ``active={monitor: value}`` (e.g. a grazing condition, or Vavg = 0):
+    this is multi-parameter continuation of a condition.  ``events``: user
+    :class:`~hybridcont.continuation.Event` s on monitors.  Returns an
+    :class:`OrbitBranch`.
     """
     from .units import si_factor
 
     sys_ = problem.system
-    q = sys_.parameter(parameter)
-    factor = si_factor(q.shown_unit)
-    unit = q.shown_unit
+    params = [parameter] + [q for q in extra_parameters if q != parameter]
+    factors = [si_factor(sys_.parameter(q).shown_unit) for q in params]
+    unit = sys_.parameter(parameter).shown_unit
     monitors_fn = getattr(problem, "orbit_monitors", None)
-    k_per = 1
+    active = dict(active or {})
+    if len(active) != len(params) - 1:
+        raise InputError(f"{len(params)} free parameters ({', '.join(params)}) need {len(params) - 1} fixed "
+                         f"monitor(s), got {len(active)}; add active monitors or free fewer parameters")
+    k_per = int(period_k)
     if isinstance(start, tuple):
         bvp, U = start
-        U = bvp.solve(U, pvec)
+        if not active:
+            U = bvp.solve(U, pvec)
     else:
         if start.steady is None:
             raise InputError("the start simulation has no periodic steady state")
@@ -385,9 +433,10 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     restarts = 0
     tangent_hint = None
     while True:
-        sp = _SignatureProblem(problem, bvp, p_cur, parameter, factor, orbit_settings)
+        sp = _SignatureProblem(problem, bvp, p_cur, params, factors, orbit_settings)
         sp.set_reference(U, p_cur)
         branch.signatures.append(bvp.signature)
+        branch.bvps.append(bvp)
         sid = len(branch.signatures) - 1
         if log:
             log(f"signature {sid}: {len(bvp.signature)} segments: {bvp.signature.describe()}")
@@ -403,7 +452,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             return None
 
         run = iterate(cp, PseudoArclength(), st, u0, test_functions=sp.test_functions(), callback=hook,
-                      tangent0=tangent_hint)
+                      tangent0=tangent_hint, active=active or None, events=events)
         restart = None
         for pt in run:
             op = _record(sp, pt, branch, sid, orbit_settings)
@@ -428,14 +477,26 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         # a point just beyond the change, on the old branch; the step grows until the
         # simulated mode sequence there differs from the old one and its BVP converges
         new = None
-        for fac in (1.0, 10.0, 100.0, 1e3, 1e4):
+        same = None
+        for fac in (1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6):
             u_b, t_b = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
             U_b, p_b = sp.split(u_b)
             new = _new_signature(problem, sp, U_b, p_b, orbit_settings, monitors_fn, k_per)
-            if new is not None and tuple(new[0].signature) != tuple(bvp.signature):
+            if new is not None and tuple(new[0].signature) == tuple(bvp.signature):
+                same = (U_b, p_b)
+                new = None
+                continue
+            if new is not None and _plausible(problem, new, params, factors, orbit_settings):
                 break
             new = None
         direction = 1 if t_b[-1] >= 0 else -1
+        if new is None and same is not None:
+            # a false alarm: beyond the located point the mode sequence is unchanged
+            if log:
+                log(f"no mode-sequence change beyond {restart.label}; going on")
+            U, p_cur = same
+            tangent_hint = None
+            continue
         if new is None:
             branch.status = 2
             branch.message = f"could not pose the new mode sequence after {restart.label} (Newton failed)"
@@ -445,7 +506,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         tangent_hint = None
         if len(bvp.signature) > old_len:
             # a segment was inserted: move on in the direction in which it grows
-            th = np.zeros(bvp.n_unknowns + 1)
+            th = np.zeros(bvp.n_unknowns + len(params))
             th[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
             tangent_hint = th
         if steps_left <= 0:
@@ -453,6 +514,21 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             branch.message = "reached the maximum number of steps"
             break
     return branch
+
+
+def _plausible(problem, new, params, factors, orbit_settings):
+    """A new signature is accepted when its converged orbit passes its own validity
+    tests with a margin: positive durations, zero-duration visits that fire clearly."""
+    bvp, U, p, _ = new
+    sp = _SignatureProblem(problem, bvp, p, params, factors, orbit_settings)
+    sp.set_reference(U, p)
+    vals = sp.validity(sp.join(U, p))
+    for label, v in vals.items():
+        if label.startswith("MS:T") and not v > 0:
+            return False
+        if label.startswith("MS:via") and not v > 1e-9:
+            return False
+    return True
 
 
 def _replace(settings, **kw):
@@ -489,7 +565,8 @@ def _new_signature(problem, sp, U, p, orbit_settings, monitors_fn, k_per):
         from .periodic import signature_from_steady
 
         sig, times = signature_from_steady(problem.system, fake)
-    except Exception:
+    except Exception as exc:  # e.g. Zeno chatter right at a tangency: the caller steps further
+        _LAST_FAILURE[0] = f"{type(exc).__name__}: {exc}"
         return None
     bvp = HybridOrbitBVP(problem.system, sig, ntst=orbit_settings.ntst, ncol=orbit_settings.ncol, monitors=monitors_fn)
     parts = []
@@ -555,6 +632,7 @@ def _solve_holding_duration(bvp, U0, p, ip, k):
 
 
 _KIND_LABEL = {"fold": "SN", "terminal": "EP"}
+_LAST_FAILURE = [""]
 
 
 def _record(sp, pt, branch, sid, orbit_settings):
@@ -579,7 +657,7 @@ def _record(sp, pt, branch, sid, orbit_settings):
         else:
             label, info = pt.label, pt.kind or ""
     mons = dict(pt.monitors)
-    op = OrbitPoint(len(branch.points), float(pt.u[-1]), mons, np.asarray(mu), stable, sid, label, pt.kind, info)
+    op = OrbitPoint(len(branch.points), float(pt.u[-sp.nf]), mons, np.asarray(mu), stable, sid, label, pt.kind, info)
     keep = label is not None or (len(branch.points) % max(1, orbit_settings.profile_every) == 0)
     if keep:
         op.U, op.pvec = U, p

@@ -125,3 +125,153 @@ def plot_time_history(result, problem, path, *, periods: int | None = 5, samples
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------
+# bifurcation diagrams
+# --------------------------------------------------------------------------
+_SPECIAL_STYLE = {"SN": ("o", "tab:red"), "GR": ("s", "tab:green"), "MS": ("d", "tab:olive"), "PD": ("^", "tab:purple"),
+                  "NS": ("v", "tab:brown"), "EP": ("x", "k")}
+
+
+def _segments_by_stability(x, y, stable):
+    """Split a polyline into runs of equal stability (shared end points)."""
+    runs = []
+    start = 0
+    for i in range(1, len(x) + 1):
+        if i == len(x) or stable[i] != stable[start]:
+            a, b = start, min(i, len(x) - 1)
+            runs.append((x[a:b + 1], y[a:b + 1], bool(stable[start])))
+            start = i
+    return runs
+
+
+def draw_branch(ax, br, xname, yname, *, color="k", label_points=True, name=None):
+    """Draw one branch (dict from :func:`hybridcont.io.read_branch`) on ``ax``."""
+    pts = br["points"]
+    par = br["attrs"].get("parameter")
+    xk = "param" if xname in (None, par) else xname
+    if xk not in pts or yname not in pts:
+        known = [k for k in pts if k not in ("index", "stable", "n_unstable", "signature", "label", "multipliers")]
+        raise InputError(f"branch {br['name']} has no monitor '{xname if xk != 'param' else par}' or '{yname}'; "
+                         f"monitors: {', '.join(known)}")
+    x = np.asarray(pts[xk], float)
+    y = np.asarray(pts[yname], float)
+    st = np.asarray(pts["stable"]).astype(bool)
+    first = True
+    for xs, ys, s in _segments_by_stability(x, y, st):
+        ax.plot(xs, ys, "-" if s else "--", color=color, lw=1.3 if s else 1.0,
+                label=(name or br["name"]) if first else None)
+        first = False
+    if label_points:
+        counts = {}
+        for sp in br["special"]:
+            lab = sp["label"]
+            if lab == "EP":
+                continue
+            counts[lab] = counts.get(lab, 0) + 1
+            mk, col = _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))
+            i = int(sp["index"])
+            if i >= len(x):
+                continue
+            ax.plot(x[i], y[i], mk, color=col, ms=6, mfc="none" if lab in ("GR", "MS") else col)
+            ax.annotate(f"{lab}{counts[lab]}", (x[i], y[i]), textcoords="offset points", xytext=(4, 4), fontsize=7,
+                        color=col)
+
+
+def plot_branch_file(path, png, *, x=None, ys=("Tc",), branch=None, title=None):
+    """Bifurcation diagram(s) of a continuation file: one panel per monitor in ``ys``."""
+    from .io import list_branches, read_branch
+
+    names = list_branches(path)
+    if not names:
+        raise InputError(f"{path} holds no branches")
+    if branch is not None and branch not in names:
+        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(names)}")
+    sel = [branch] if branch else names
+    brs = [read_branch(path, nm) for nm in sel]
+    ys = list(ys)
+    plt = _mpl()
+    fig, axes = plt.subplots(len(ys), 1, figsize=(9, 3.6 * len(ys)), sharex=True, squeeze=False)
+    colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple"]
+    for j, yname in enumerate(ys):
+        ax = axes[j, 0]
+        for k, br in enumerate(brs):
+            draw_branch(ax, br, x, yname, color=colors[k % len(colors)], name=br["name"])
+        unit = _unit_of(brs[0], yname)
+        ax.set_ylabel(f"{yname} [{unit}]" if unit else yname)
+        ax.grid(alpha=0.3)
+    par = brs[0]["attrs"].get("parameter")
+    xl = x or par
+    xunit = brs[0]["attrs"].get("unit", "") if xl == par else _unit_of(brs[0], xl)
+    axes[-1, 0].set_xlabel(f"{xl} [{xunit}]" if xunit else xl)
+    axes[0, 0].plot([], [], "k-", label="stable")
+    axes[0, 0].plot([], [], "k--", label="unstable")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, png)
+
+
+_MON_UNITS = {"Vavg": "mm/s", "Tc": "ms", "Tc_k2": "ms", "Tc_k3": "ms", "T_stick": "ms", "Xr_max": "mm", "period": "ms"}
+
+
+def _unit_of(br, name):
+    units = br["attrs"].get("monitor_units")
+    if isinstance(units, str):
+        import json
+
+        try:
+            return json.loads(units).get(name, "")
+        except ValueError:
+            pass
+    return _MON_UNITS.get(name, "")
+
+
+def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=("Xr", "Vr")):
+    """Phase portraits of the stored profiles of labelled points, contact boundaries drawn."""
+    from .io import list_branches, read_branch, read_profile
+    from .problem import load_problem
+
+    names = [branch] if branch else list_branches(path)
+    items = []
+    for nm in names:
+        br = read_branch(path, nm)
+        prob_path = br["attrs"].get("problem_path")
+        if not prob_path:
+            raise InputError(f"{path}: branch {nm} does not record its problem folder; cannot draw phase portraits")
+        prob = load_problem(prob_path)
+        counts = {}
+        for sp in br["special"]:
+            counts[sp["label"]] = counts.get(sp["label"], 0) + 1
+            if sp["label"] in labels and int(sp["index"]) in br["profiles"]:
+                items.append((prob, read_profile(path, nm, int(sp["index"])), f"{sp['label']}{counts[sp['label']]}",
+                              sp["param"], br["attrs"].get("unit", "")))
+    if not items:
+        raise InputError(f"{path}: no stored profiles for points labelled {', '.join(labels)}")
+    plt = _mpl()
+    ncol = min(4, len(items))
+    nrow = (len(items) + ncol - 1) // ncol
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 3.2 * nrow), squeeze=False)
+    for k, (prob, prof, lab, par, unit) in enumerate(items):
+        ax = axes[k // ncol, k % ncol]
+        pv = np.array(prof["parameters"], float)
+        cx, cy = (prob.coordinates[c] for c in coords)
+        for Z, mode in zip(prof["segments"], prof["modes"]):
+            vals = prob.coordinate_values(Z, pv, list(coords))
+            contact = prob.tags(mode).get("contact", "")
+            col = {"Ck2": "tab:red", "Ck3": "tab:blue"}.get(contact, "k")
+            ax.plot(from_si(vals[coords[0]], cx.shown_unit), from_si(vals[coords[1]], cy.shown_unit), color=col, lw=1)
+        pd = prob.system.param_dict(pv)
+        if "G2" in pd and "G3" in pd:
+            ax.axvline(from_si(pd["G2"], cx.shown_unit), color="tab:red", ls="--", lw=0.8)
+            ax.axvline(-from_si(pd["G3"], cx.shown_unit), color="tab:blue", ls="--", lw=0.8)
+        ax.set_title(f"{lab}: {par:.6g} {unit}", fontsize=9)
+        ax.set_xlabel(f"{coords[0]} [{cx.shown_unit}]", fontsize=8)
+        ax.set_ylabel(f"{coords[1]} [{cy.shown_unit}]", fontsize=8)
+        ax.grid(alpha=0.3)
+    for k in range(len(items), nrow * ncol):
+        axes[k // ncol, k % ncol].axis("off")
+    fig.tight_layout()
+    return save_figure(fig, png)

@@ -334,16 +334,25 @@ def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts):
                     s = s_list[0]
                     pa, pb = s * ga, s * gb
                     root = None
-                    if pa < 0 <= pb or (pa == 0 and pb >= 0 and not (deflate[i] and ta == t0)):
+                    if deflate[i] and ta == t0 and pb >= 0:
+                        # the guard just crossed is zero at t0 and moved to its non-firing side
+                        # (else it would have fired at once): a re-crossing lies after phi's minimum
+                        from scipy.optimize import minimize_scalar
+
                         fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
-                        root = ta if pa == 0 else brentq(fn, ta, tb, xtol=1e-14, rtol=4e-16)
+                        mn = minimize_scalar(fn, bounds=(ta, tb), method="bounded", options={"xatol": 1e-14})
+                        if mn.fun < 0:
+                            root = brentq(fn, mn.x, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
+                    elif pa < 0 <= pb or (pa == 0 and pb >= 0 and not (deflate[i] and ta == t0)):
+                        fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
+                        root = ta if pa == 0 else brentq(fn, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
                     elif pa < 0 and pb < 0 and s * D[j, i] > 0 > s * D[j + 1, i]:
                         # a maximum of phi inside: tangency check
                         fd = lambda tt, i=i, s=s: s * gvals(dense(tt))[1][i]
-                        tm = brentq(fd, ta, tb, xtol=1e-14, rtol=4e-16)
+                        tm = brentq(fd, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
                         if s * gvals(dense(tm))[0][i] >= -opts.guard_tol:
                             fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
-                            root = brentq(fn, ta, tm, xtol=1e-14, rtol=4e-16) if fn(ta) < 0 <= fn(tm) else tm
+                            root = brentq(fn, ta, tm, xtol=1e-14, rtol=4 * np.finfo(float).eps) if fn(ta) < 0 <= fn(tm) else tm
                     if root is not None:
                         if best is None or root < best[0]:
                             best = (root, i)
