@@ -26,7 +26,7 @@ import numpy as np
 from . import __version__
 from .errors import HybridContError, InputError
 
-_COMMAND_MODULES: list[str] = []  # e.g. "hybridcont.cli_continue"
+_COMMAND_MODULES: list[str] = ["hybridcont.cli_continue", "hybridcont.cli_basins", "hybridcont.cli_data"]
 
 
 # --------------------------------------------------------------------------
