@@ -375,11 +375,15 @@ def orbit_from_simulation(problem, pvec, z0, *, periods=300, options=None):
 
 
 def _one_period(problem, pvec, z0, mode0, k=1):
-    """Simulate k Poincare periods from z0 and return a SteadyState-like record of them."""
-    res = simulate(problem.system, pvec, z0, periods=k, mode0=mode0,
+    """Simulate 2k Poincare periods from z0 and return a SteadyState-like record of the
+    last k: their start is a real section crossing, so the mode sequence read from them
+    starts correctly even when an event moved across the section."""
+    res = simulate(problem.system, pvec, z0, periods=2 * k, mode0=mode0,
                    options=SimulationOptions(max_period=1, steady_tol=1e300))
-    segs = res.segments
-    fake = SteadyState(k, 0.0, segs[0].t0, res.t_final, segs, z0, res.z_final)
+    i0 = int(res.poincare_seg[k - 1])
+    i1 = int(res.poincare_seg[2 * k - 1])
+    segs = res.segments[i0:i1]  # the transitions right after the last section belong to the next period
+    fake = SteadyState(k, 0.0, res.poincare_t[k - 1], res.t_final, segs, res.poincare_z[k - 1].copy(), res.z_final)
     return res, fake
 
 
