@@ -714,6 +714,18 @@ def lu_solve_det(M, rhs):
     full partial pivoting a dense border row (the tangent) tends to be chosen
     as pivot after it has accumulated updates, which fills ``U`` densely.
     """
+    from .newton import LINALG_STATS
+    import time as _time
+
+    _t0 = _time.perf_counter()
+    try:
+        return _lu_solve_det(M, rhs)
+    finally:
+        LINALG_STATS["time"] += _time.perf_counter() - _t0
+        LINALG_STATS["count"] += 1
+
+
+def _lu_solve_det(M, rhs):
     rhs = np.asarray(rhs, dtype=float)
     if sp.issparse(M):
         try:

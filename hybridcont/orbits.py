@@ -482,17 +482,27 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         # simulated mode sequence there differs from the old one and its BVP converges
         new = None
         same = None
-        for fac in (1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6):
+        mon_old = dict(restart.monitors)
+        U_s, p_s = sp.split(restart.u)
+        for fac in (1.0, 10.0, 100.0, 1e3, 1e4):
             u_b, t_b = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
             U_b, p_b = sp.split(u_b)
-            new = _new_signature(problem, sp, U_b, p_b, orbit_settings, monitors_fn, k_per)
-            if new is not None and tuple(new[0].signature) == tuple(bvp.signature):
-                same = (U_b, p_b)
+            # the new mode sequence is read beyond the point along the branch, or - when the branch
+            # turns back there (a crossing that becomes tangential and disappears) - from the
+            # point's own state with the parameters moved to the other side
+            for U_c, p_c in ((U_b, p_b), (U_s, 2 * p_s - p_b)):
+                new = _new_signature(problem, sp, U_c, p_c, orbit_settings, monitors_fn, k_per)
+                if new is not None and tuple(new[0].signature) == tuple(bvp.signature):
+                    if same is None:
+                        same = (U_b, p_b)
+                    new = None
+                    continue
+                if new is not None and _plausible(problem, new, params, factors, orbit_settings, bvp.signature,
+                                                  mon_old):
+                    break
                 new = None
-                continue
-            if new is not None and _plausible(problem, new, params, factors, orbit_settings):
+            if new is not None:
                 break
-            new = None
         direction = 1 if t_b[-1] >= 0 else -1
         if new is None and same is not None:
             # a false alarm: beyond the located point the mode sequence is unchanged
@@ -507,12 +517,14 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             break
         old_len = len(bvp.signature)
         bvp, U, p_cur, k_new = new
-        tangent_hint = None
+        # preferred orientation: where an inserted segment grows, else the old parameter direction
+        prefer = np.zeros(bvp.n_unknowns + len(params))
         if len(bvp.signature) > old_len:
-            # a segment was inserted: move on in the direction in which it grows
-            th = np.zeros(bvp.n_unknowns + len(params))
-            th[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
-            tangent_hint = th
+            prefer[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
+        else:
+            prefer[-len(params)] = direction
+        tangent_hint = _choose_tangent(problem, bvp, U, p_cur, params, factors, orbit_settings,
+                                       100 * orbit_settings.restart_step, prefer)
         if steps_left <= 0:
             branch.status = 0
             branch.message = "reached the maximum number of steps"
@@ -520,19 +532,73 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     return branch
 
 
-def _plausible(problem, new, params, factors, orbit_settings):
-    """A new signature is accepted when its converged orbit passes its own validity
-    tests with a margin: positive durations, zero-duration visits that fire clearly."""
+def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon_old):
+    """A new signature is accepted when it is a neighbour of the old one (at most two
+    segments more or fewer), its converged orbit continues the old one (monitors and free
+    parameters close to their values at the change) and it passes its own validity tests
+    with a margin: positive durations, zero-duration visits that fire clearly."""
     bvp, U, p, _ = new
+    if abs(len(bvp.signature) - len(old_signature)) > 2:
+        return False
     sp = _SignatureProblem(problem, bvp, p, params, factors, orbit_settings)
     sp.set_reference(U, p)
-    vals = sp.validity(sp.join(U, p))
+    u = sp.join(U, p)
+    mons = dict(zip(params, u[-len(params):]))
+    mons.update(bvp.monitor_values(U, p))
+    for k, v0 in mon_old.items():
+        if k in mons and abs(mons[k] - v0) > 1e-2 * (1.0 + abs(v0)):
+            return False
+    vals = sp.validity(u)
     for label, v in vals.items():
         if label.startswith("MS:T") and not v > 0:
             return False
         if label.startswith("MS:via") and not v > 1e-9:
             return False
     return True
+
+
+def _n_invalid(vals):
+    """Number of validity tests on their invalid side (durations and visits must be positive,
+    guard excursions negative)."""
+    bad = 0
+    for label, v in vals.items():
+        if label.startswith("GR:"):
+            bad += v > 0
+        else:
+            bad += v <= 0
+    return bad
+
+
+def _choose_tangent(problem, bvp, U, p, params, factors, orbit_settings, delta, prefer):
+    """Orientation of the new branch: a trial step each way along the null vector; the way
+    on which the new mode sequence stays valid wins (ties: the one closer to ``prefer``)."""
+    import scipy.sparse as sp_
+    from .continuation import ContinuationPoint
+
+    sp = _SignatureProblem(problem, bvp, p, params, factors, orbit_settings)
+    sp.set_reference(U, p)
+    cp = sp.continuation_problem()
+    u = sp.join(U, p)
+    J = cp.jacobian(u)
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal(J.shape[1])
+    try:
+        from .newton import solve_linear
+
+        t = solve_linear(sp_.vstack([J, sp_.csr_matrix(r[None, :])], format="csc"),
+                         np.append(np.zeros(J.shape[0]), 1.0))
+    except np.linalg.LinAlgError:
+        return prefer
+    t = t / np.linalg.norm(t)
+    scores = {}
+    for sgn in (1.0, -1.0):
+        pt = ContinuationPoint(0, 0, u, sgn * t, {}, 0.0, 0)
+        ub, _ = _step_beyond(sp, cp, pt, delta)
+        scores[sgn] = _n_invalid(sp.validity(ub))
+    pref = 1.0 if prefer is None else (1.0 if float(np.dot(prefer, t)) >= 0 else -1.0)
+    if scores[1.0] == scores[-1.0]:
+        return pref * t
+    return t if scores[1.0] < scores[-1.0] else -t
 
 
 def _replace(settings, **kw):
