@@ -90,19 +90,28 @@ def _transfer(bvp: HybridOrbitBVP, U, pvec, i):
     if system.is_affine(sg.mode):
         A = system.affine_numeric(sg.mode, pvec)[0]
         return sla.expm(A * T)
-    # general mode: variational equation along the collocation polynomial
-    from scipy.integrate import solve_ivp
+    # general mode: the linearised collocation equations (as COCO's coll): with dX = [dx0; dX_rest],
+    # R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0
+    import scipy.sparse as sp_
+    import scipy.sparse.linalg as spla
+    from .collocation import casadi_to_csc
 
     c = bvp.colls[i]
-    jf = _jac_fun(system, sg.mode)
     n = system.n
-
-    def rhs(tau, y):
-        x = c.evaluate(X, [tau])[0]
-        return (T * np.array(jf(x, pvec)) @ y.reshape(n, n)).ravel()
-
-    sol = solve_ivp(rhs, (0.0, 1.0), np.eye(n).ravel(), method="DOP853", rtol=1e-11, atol=1e-13)
-    return sol.y[:, -1].reshape(n, n)
+    key = ("coll_jac", id(c))
+    jf = system._fun_cache.get(key)
+    if jf is None:
+        Xs = ca.MX.sym("X", c.nx)
+        Ts = ca.MX.sym("T")
+        ps = ca.MX.sym("p", system.p.shape[0])
+        r = c.residual(Xs, Ts, ps)
+        jf = ca.Function("colljac", [Xs, Ts, ps], [ca.jacobian(r, Xs)])
+        system._fun_cache[key] = jf
+    Jx = casadi_to_csc(jf(X.ravel(), T, pvec))
+    A0 = Jx[:, :n]
+    Ar = Jx[:, n:]
+    sol = spla.splu(sp_.csc_matrix(Ar)).solve(-A0.toarray())
+    return sol[-n:, :]
 
 
 def monodromy(bvp: HybridOrbitBVP, U, pvec) -> np.ndarray:

@@ -12,6 +12,11 @@ never feeds back and is excluded from periodicity and stability.
 
 Modes: contact R in {NC, Ck2, Ck3} x capsule motion D in {Vc0, Vcp, Vcn}
 x drive H in {ON, OFF}, named e.g. "NC-Vc0-ON".
+
+Effects (model extensions: speed-dependent friction, actuator lag, ...) compose
+with this base model: ``load_problem("problems/capsule", effects=["speed_friction"])``;
+the library is in effects.py next to this file.  With no effect the model is
+exactly the paper's.
 """
 from pathlib import Path
 
@@ -23,13 +28,97 @@ from hybridcont.problem import parameter_sets_from_toml
 HERE = Path(__file__).resolve().parent
 
 
-def build_problem(**options):
+_EFFECTS_MODULE = None
+
+
+def effects_library() -> dict:
+    """The capsule's effects library (name -> Effect), from effects.py next to this file."""
+    global _EFFECTS_MODULE
+    if _EFFECTS_MODULE is None:
+        from hybridcont.effects import load_module
+
+        _EFFECTS_MODULE = load_module(HERE / "effects.py", "hybridcont_capsule_effects")
+    return dict(_EFFECTS_MODULE.LIBRARY)
+
+
+class CapsuleTerms:
+    """The pieces of the capsule model that effects may change (all forces divided by Pf,
+    nondimensional states).  ``fmc(m) = drive(m) - spring(m) - damping(m) - contact(m)``
+    is Fi / Pf; while the capsule slides in direction h = +-1 the friction on it is
+    ``-h * friction(h, |vc|) + drag(m, vc)`` (times Pf); the static limits are
+    ``static(h)`` (default ``friction(h, 0)``).  Effects wrap these functions, add
+    parameters with ``param(...)`` and states with ``add_state(...)``, and add resets
+    to named transitions in ``resets`` (``"drive_on"``, ``"drive_off"``)."""
+
+    def __init__(self, builder, z, p, groups):
+        self.b = builder
+        self.z = z  # name -> state symbol
+        self.p = p  # name -> parameter symbol
+        for k, v in groups.items():
+            setattr(self, k, v)
+        xr, vr = z["xr"], z["vr"]
+        g1, g2, g3 = self.g1, self.g2, self.g3
+        kap2, kap3 = self.kap2, self.kap3
+        self.drive = lambda m: self.a * (1 if m["drive"] == "ON" else 0)
+        self.spring = lambda m: xr + g1
+        self.damping = lambda m: 2 * self.xi * vr
+
+        def contact(m):
+            if m["contact"] == "Ck2":
+                return kap2 * (xr - g2)
+            if m["contact"] == "Ck3":
+                return kap3 * (xr + g3)
+            return 0
+        self.contact = contact
+        self.friction = lambda h, vabs: 1
+        self.static = None
+        self.drag = lambda m, vc: 0
+        self.extra_states = []  # (State, rhs(m), Coordinate)
+        self.resets = {"drive_on": {}, "drive_off": {}}
+        self.nonaffine = False
+
+    def param(self, q):
+        """Declare an effect parameter; returns its symbol."""
+        sym = self.b.parameters(q)
+        self.p[q.name] = sym
+        return sym
+
+    def add_state(self, state, rhs, coordinate):
+        """Add a state (after the base states) with vector field ``rhs(m)`` and the
+        physical ``coordinate`` that sets its initial value (a Coordinate, or a callable
+        symbol -> Coordinate)."""
+        sym = self.b.states(state)
+        self.z[state.name] = sym
+        if callable(coordinate) and not isinstance(coordinate, Coordinate):
+            coordinate = coordinate(sym)
+        self.extra_states.append((state, rhs, coordinate))
+        return sym
+
+    def fmc(self, m):
+        f = self.drive(m) - self.spring(m) - self.damping(m)
+        c = self.contact(m)
+        return f - c if not (isinstance(c, (int, float)) and c == 0) else f
+
+    def static_limit(self, h):
+        return self.static(h) if self.static is not None else self.friction(h, 0)
+
+
+def build_problem(effects=(), **options):
+    """The capsule problem; ``effects``: names from :func:`effects_library` or Effect
+    objects (see effects.py), composed with the base model.  With no effect this is
+    exactly the paper's model."""
     if options:
         from hybridcont.errors import InputError
-        raise InputError(f"the capsule problem takes no options (got {', '.join(options)})")
+        raise InputError(f"the capsule problem takes no options except effects (got {', '.join(options)})")
+    from hybridcont.effects import resolve_effects
     from hybridcont.system import State
 
-    b = SystemBuilder("capsule", description="vibro-impact capsule, two-sided constraint, Coulomb friction")
+    library = effects_library()
+    chosen = resolve_effects(effects, library)
+    desc = "vibro-impact capsule, two-sided constraint, Coulomb friction"
+    if chosen:
+        desc += " + " + ", ".join(e.name for e in chosen)
+    b = SystemBuilder("capsule", description=desc)
     vm, xr, vr, s, xc = b.states("vm", "xr", "vr", "s", State("xc", periodic=False, description="capsule position"))
     Mc, Mm, mu, G1, G2, G3, k1, k2, k3, c, Pd, T, D, grav = b.parameters(
         Parameter("Mc", 0.08242, unit="kg", display_unit="g", bounds=(0, None), description="capsule mass"),
@@ -58,6 +147,7 @@ def build_problem(**options):
     g1, g2, g3 = G1 / L, G2 / L, G3 / L
     kap2, kap3 = k2 / k1, k3 / k1
     Tt = Om * T
+    V = L * Om
 
     b.factor("contact", ["NC", "Ck2", "Ck3"])
     b.factor("motion", ["Vc0", "Vcp", "Vcn"])
@@ -65,21 +155,33 @@ def build_problem(**options):
 
     H = {"Vc0": 0, "Vcp": 1, "Vcn": -1}
 
-    def fmc(m):
-        """Force on the shaft from the capsule side, divided by Pf (Fi / Pf)."""
-        fe = 1 if m["drive"] == "ON" else 0
-        f = a * fe - (xr + g1) - 2 * xi * vr
-        if m["contact"] == "Ck2":
-            f = f - kap2 * (xr - g2)
-        if m["contact"] == "Ck3":
-            f = f - kap3 * (xr + g3)
-        return f
+    zsym = {"vm": vm, "xr": xr, "vr": vr, "s": s, "xc": xc}
+    psym = dict(zip(["Mc", "Mm", "mu", "G1", "G2", "G3", "k1", "k2", "k3", "c", "Pd", "T", "D", "grav"],
+                    [Mc, Mm, mu, G1, G2, G3, k1, k2, k3, c, Pd, T, D, grav]))
+    terms = CapsuleTerms(b, zsym, psym, dict(Pf=Pf, Om=Om, L=L, V=V, gamma=gamma, xi=xi, a=a, g1=g1, g2=g2, g3=g3,
+                                             kap2=kap2, kap3=kap3, Tt=Tt))
+    for eff in chosen:
+        for q in eff.parameters:
+            terms.param(q)
+        eff.apply(terms)
+
+    fmc = terms.fmc
+
+    def sliding_force(m, h):
+        """Friction (plus drag) on the sliding capsule, divided by Pf."""
+        ff = -h * terms.friction(h, h * (vm - vr))
+        d = terms.drag(m, vm - vr)
+        return ff + d if not (isinstance(d, (int, float)) and d == 0) else ff
 
     def rhs(m):
         f = fmc(m)
         h = H[m["motion"]]
-        # while stuck vc = vm - vr is identically zero: xc' = 0 exactly (no rounding drift)
-        return [f, vr, f + abs(h) * (f + h) / gamma, 1, (vm - vr) if h else ca.SX(0)]
+        extra = [fn(m) for _, fn, _ in terms.extra_states]
+        if not chosen:
+            # while stuck vc = vm - vr is identically zero: xc' = 0 exactly (no rounding drift)
+            return [f, vr, f + abs(h) * (f + h) / gamma, 1, (vm - vr) if h else ca.SX(0)]
+        vrdot = f + (f - sliding_force(m, h)) / gamma if h else f
+        return [f, vr, vrdot, 1, (vm - vr) if h else ca.SX(0)] + extra
 
     b.vector_field(rhs)
 
@@ -94,17 +196,23 @@ def build_problem(**options):
     b.guard("vc", vm - vr)
     b.transition("vc", direction=-1, source={"motion": "Vcp"}, target={"motion": "Vc0"}, reset={"vm": vr}, name="stop")
     b.transition("vc", direction=+1, source={"motion": "Vcn"}, target={"motion": "Vc0"}, reset={"vm": vr}, name="stop")
-    # stuck capsule starts to slide when |Fi| exceeds the friction limit Pf
-    b.guard("slip_fwd", lambda m: fmc(m) + 1)
-    b.guard("slip_bwd", lambda m: fmc(m) - 1)
+    # stuck capsule starts to slide when |Fi| exceeds the (static) friction limit
+    if chosen:
+        b.guard("slip_fwd", lambda m: fmc(m) + terms.static_limit(1))
+        b.guard("slip_bwd", lambda m: fmc(m) - terms.static_limit(-1))
+    else:
+        b.guard("slip_fwd", lambda m: fmc(m) + 1)
+        b.guard("slip_bwd", lambda m: fmc(m) - 1)
     b.transition("slip_fwd", direction=-1, source={"motion": "Vc0"}, target={"motion": "Vcp"}, name="slip_fwd")
     b.transition("slip_bwd", direction=+1, source={"motion": "Vc0"}, target={"motion": "Vcn"}, name="slip_bwd")
     b.domain({"motion": "Vc0"}, vm - vr, equality=True)
     # rectangular drive: on for s in [0, D T), off for s in [D T, T); s -> s - T at s = T
     b.guard("drive_off", s - D * Tt)
     b.guard("period", s - Tt)
-    b.transition("drive_off", direction=+1, source={"drive": "ON"}, target={"drive": "OFF"}, name="drive_off")
-    b.transition("period", direction=+1, source={"drive": "OFF"}, target={"drive": "ON"}, reset={"s": s - Tt}, name="drive_on")
+    b.transition("drive_off", direction=+1, source={"drive": "ON"}, target={"drive": "OFF"},
+                 reset=dict(terms.resets["drive_off"]) or None, name="drive_off")
+    b.transition("period", direction=+1, source={"drive": "OFF"}, target={"drive": "ON"},
+                 reset={"s": s - Tt, **terms.resets["drive_on"]}, name="drive_on")
     b.domain({"drive": "OFF"}, s - D * Tt)
     b.domain({"drive": "ON"}, s)
     b.poincare_section("drive_on")
@@ -112,15 +220,20 @@ def build_problem(**options):
 
     # physical outputs (SI)
     def contact_force(m):
-        if m["contact"] == "Ck2":
-            return Pf * kap2 * (xr - g2)
-        if m["contact"] == "Ck3":
-            return Pf * kap3 * (xr + g3)
-        return ca.SX(0)
+        if not chosen:
+            if m["contact"] == "Ck2":
+                return Pf * kap2 * (xr - g2)
+            if m["contact"] == "Ck3":
+                return Pf * kap3 * (xr + g3)
+            return ca.SX(0)
+        cf = terms.contact(m)
+        return Pf * cf if not isinstance(cf, (int, float)) else ca.SX(Pf * cf)
 
     def friction(m):
         h = H[m["motion"]]
-        return Pf * fmc(m) if h == 0 else -h * Pf
+        if not chosen:
+            return Pf * fmc(m) if h == 0 else -h * Pf
+        return Pf * fmc(m) if h == 0 else Pf * sliding_force(m, h)
 
     b.output("am", lambda m: fmc(m) * Pf / Mm, unit="m/s^2", display_unit="m/s^2")
     b.output("Fi", lambda m: fmc(m) * Pf, unit="N", display_unit="mN")
@@ -129,7 +242,6 @@ def build_problem(**options):
     b.output("fe", lambda m: ca.SX(1 if m["drive"] == "ON" else 0), unit="", display_unit="")
     system = b.build()
 
-    V = L * Om
     coords = {
         "Xr": Coordinate("Xr", L * xr, "m", "mm", "shaft position relative to the capsule"),
         "Vr": Coordinate("Vr", V * vr, "m/s", "mm/s", "shaft velocity relative to the capsule"),
@@ -139,6 +251,10 @@ def build_problem(**options):
         "Xm": Coordinate("Xm", L * (xc + xr), "m", "mm", "shaft displacement"),
         "t": Coordinate("t", s / Om, "s", "ms", "time within the drive period (phase)"),
     }
+    init = ["Xr", "Vr", "Vc", "Xc", "t"]
+    for _, _, co in terms.extra_states:
+        coords[co.name] = co
+        init.append(co.name)
     sets = parameter_sets_from_toml(HERE / "parameters.toml", system)
     return Problem(
         system,
@@ -148,13 +264,15 @@ def build_problem(**options):
         default_set="aluminium",
         time_unit=1 / Om,
         coordinates=coords,
-        initial_coordinates=("Xr", "Vr", "Vc", "Xc", "t"),
+        initial_coordinates=tuple(init),
         mode_tags=lambda mode: dict(zip(("contact", "motion", "drive"), mode.split("-"))),
         orbit_summary=_summary,
         plot_spec={"panels": [("coord", "Xc"), ("output", "am"), ("output", "fe")],
                    "shade": {"contact": {"Ck2": ("front contact (k2)", "tab:red"),
                                          "Ck3": ("back contact (k3)", "tab:blue")}}},
         user_parameters=("Pd", "T", "D"),
+        options={"effects": [e.name for e in chosen], "effects_library": library,
+                 "effect_objects": chosen, "fit_parameters": ("mu", "k1", "k2", "k3", "c")},
     )
 
 

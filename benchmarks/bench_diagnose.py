@@ -1,0 +1,40 @@
+"""Benchmark: diagnose on 6 runs of 3 s at 1 kHz against the whole effects library.
+
+Target: under 3 minutes on a 2-core machine.  Prints the time per candidate.
+    .venv/bin/python benchmarks/bench_diagnose.py [--candidates a,b,...]
+"""
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hybridcont.data import read_dataset  # noqa: E402
+from hybridcont.fitting import diagnose  # noqa: E402
+from hybridcont.synth import synthesize_dataset  # noqa: E402
+
+CAPSULE = str(ROOT / "problems" / "capsule")
+CONDS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),
+                                                       (0.10, 0.3), (0.07, 0.6))]
+
+
+def main():
+    cands = None
+    if "--candidates" in sys.argv:
+        cands = sys.argv[sys.argv.index("--candidates") + 1].split(",")
+    with tempfile.TemporaryDirectory() as d:
+        synthesize_dataset(CAPSULE, d, CONDS, effects=["speed_friction"], parameters={"alpha_v": 9.0}, duration=3.0,
+                           seed=1)
+        runs = read_dataset(d)
+        t0 = time.time()
+        res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr))
+        total = time.time() - t0
+    for name, t in res["timings_s"].items():
+        print(f"{name:20s} {t:7.1f} s")
+    print(f"total {total:.1f} s (target < 180 s); verdict {res['verdict']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,552 @@
+"""Model against measurement (``hybridcont compare``).
+
+For each run the model is simulated at the run's Pd, T, D from rest to its
+periodic steady state; the steady orbit is phase-aligned to the measured
+drive signal (the drive's rising and falling edges give the phase origin to a
+fraction of a sample) and evaluated at every sample of the measured steady
+window (the last ``1 - skip`` of the record, whole drive periods).  Errors:
+
+* ``xc_rms``: capsule displacement after removing the best constant offset
+  (the LVDT zero); it includes the drift, so a wrong Vavg shows here too;
+* ``vavg``: measured (slope over the steady window) minus model average velocity;
+* ``am_rms``: shaft acceleration after removing the accelerometer offset;
+* ``impact_timing``: mean absolute shift between model and measured impacts;
+* ``E``: the combined error in units of the noise floor,
+  ``sqrt((xc_rms / sigma_xc)^2 / 2 + (am_rms / sigma_am)^2 / 2)``; a model
+  that explains the data to the noise gives E = 1.
+
+**Noise floor**: the measured steady window is folded on the drive period
+(k periods for a period-k response, k chosen from the data) and the robust
+spread of the samples about the folded mean cycle gives sigma_xc, sigma_am.
+
+**Where it fails**: the normalized squared residual of each sample is
+attributed to the model's operation mode at that sample (stick, slide
+forward/backward, no contact/contact k2/contact k3, drive on/off, the 5 ms
+after a drive switch) and to model capsule-speed bins; the table gives the
+residual share against the time share of each class.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["PreparedRun", "prepare_run", "model_prediction", "run_errors", "compare_runs", "plot_comparison",
+           "residual_table", "MODE_CLASSES", "limit_blas_threads"]
+
+MODE_CLASSES = ("stick", "slide_fwd", "slide_bwd", "no_contact", "contact_k2", "contact_k3", "drive_on", "drive_off",
+                "after_switch")
+SPEED_BINS_MM_S = (0.0, 1e-6, 5.0, 20.0, 50.0, math.inf)
+
+
+@dataclass
+class PreparedRun:
+    run: object
+    t: np.ndarray  # steady-window sample times (record time, s)
+    xc: np.ndarray
+    am: np.ndarray
+    fe: np.ndarray
+    t_on: float  # a drive rising edge (record time), phase origin
+    n_periods: int
+    k: int  # period of the measured response (in drive periods)
+    sigma_xc: float
+    sigma_am: float
+    vavg: float
+    extra: dict = field(default_factory=dict)
+
+
+def _edge_phase(t, fe, T, D, fs):
+    """Phase origin (time of a rising edge): the interval of origins consistent with every
+    sampled drive edge, and its midpoint.  Returns (t_on, half_width)."""
+    d = np.diff(fe)
+    ir = np.nonzero(d > 0)[0]
+    if_ = np.nonzero(d < 0)[0]
+    if ir.size == 0:
+        raise InputError("the drive signal has no rising edge in the record")
+    ref = t[ir[0] + 1]
+    lo, hi = -math.inf, math.inf
+    for idx, shift in ((ir, 0.0), (if_, D * T)):
+        if idx.size == 0:
+            continue
+        a = t[idx] - shift  # the edge lies in (t[i], t[i+1]]
+        b = t[idx + 1] - shift
+        j = np.round((b - ref) / T)
+        lo = max(lo, float(np.max(a - j * T)))
+        hi = min(hi, float(np.min(b - j * T)))
+    if lo <= hi:
+        return 0.5 * (lo + hi), 0.5 * (hi - lo)
+    # inconsistent edges (jitter, T slightly off): mean of the edge estimates
+    e = np.concatenate([t[ir + 1] - 0.5 / fs, t[if_ + 1] - 0.5 / fs - D * T])
+    dev = (e - ref + 0.5 * T) % T - 0.5 * T
+    return ref + float(np.mean(dev)), 0.5 / fs
+
+
+def _fold_sigma(t, x, t0, P, fs):
+    """Robust spread of x about its mean cycle of period P (folded at t0)."""
+    ph = (t - t0) % P
+    n_per = max(1.0, (t[-1] - t[0]) / P)
+    nb = max(int(round(P * fs)), int(n_per * P * fs / 4))
+    b = np.minimum((ph / P * nb).astype(int), nb - 1)
+    cnt = np.bincount(b, minlength=nb)
+    s = np.bincount(b, weights=x, minlength=nb)
+    ok = cnt[b] >= 2
+    if ok.sum() < 10:
+        return float(np.std(x)), np.zeros_like(x)
+    mean = s[b] / np.maximum(cnt[b], 1)
+    res = (x - mean)[ok] * np.sqrt(cnt[b][ok] / (cnt[b][ok] - 1.0))
+    return float(1.4826 * np.median(np.abs(res))), mean
+
+
+def prepare_run(run, *, skip: float = 0.4) -> PreparedRun:
+    """Data-side preparation: steady window (whole periods), phase origin, noise floor, Vavg."""
+    if not 0 <= skip < 0.9:
+        raise InputError(f"skip must lie in [0, 0.9) (got {skip})")
+    T, D, fs = run.T, run.D, run.sampling_hz
+    t_on, half = _edge_phase(run.t, run.fe, T, D, fs)
+    t_a = run.t[0] + skip * run.duration
+    n0 = math.ceil((t_a - t_on) / T)
+    n_tot = math.floor((run.t[-1] - t_on) / T) - n0
+    n_tot -= n_tot % 2  # an even number of periods (period-2 responses)
+    if n_tot < 4:
+        raise InputError(f"{run.source}: the steady part of the record holds {max(n_tot, 0)} drive periods; "
+                         f"record at least {int(math.ceil(4 / (1 - skip)))} periods (T = {T * 1e3:.4g} ms)")
+    w0 = t_on + n0 * T
+    w1 = w0 + n_tot * T
+    sel = (run.t >= w0) & (run.t < w1)
+    t, xc, am, fe = run.t[sel], run.xc[sel], run.am[sel], run.fe[sel]
+    A = np.column_stack([np.ones_like(t), t - w0])
+    coef = np.linalg.lstsq(A, xc, rcond=None)[0]
+    vavg = float(coef[1])
+    xd = xc - A @ coef
+    best = None
+    for k in (1, 2):
+        sx, _ = _fold_sigma(t, xd, w0, k * T, fs)
+        sa, _ = _fold_sigma(t, am, w0, k * T, fs)
+        if best is None:
+            best = (k, sx, sa)
+        elif sx / best[1] + sa / best[2] < 0.8 * 2:
+            best = (k, sx, sa)
+    k, sx, sa = best
+    sx = max(sx, 1e-9)
+    sa = max(sa, 1e-6)
+    return PreparedRun(run, t, xc, am, fe, w0, n_tot, k, sx, sa, vavg, extra={"phase_halfwidth": half})
+
+
+def _steady(problem, pv, *, max_periods=400):
+    from .simulate import SimulationOptions, simulate
+
+    z0 = problem.initial_state({}, pv)
+    opts = SimulationOptions(stop_at_steady=True, steady_tol=1e-7, max_period=4, min_periods=8, rtol=1e-8, atol=1e-10)
+    res = simulate(problem.system, pv, z0, periods=max_periods, options=opts)
+    steady = res.steady
+    if steady is None:  # no periodic state reached: use the last period as the reference cycle
+        from .simulate import SteadyState
+
+        pt = res.poincare_t
+        if len(pt) < 2:
+            raise InputError("the model did not complete two drive periods; check the parameters")
+        i0 = res.poincare_seg[-2]
+        i1 = res.poincare_seg[-1]
+        steady = SteadyState(1, math.inf, pt[-2], pt[-1], res.segments[i0:i1], res.poincare_z[-2], res.poincare_z[-1])
+    return res, steady
+
+
+def _linear_readout(problem, pv):
+    """Per-mode affine coefficients of the output am and of the coordinates Xc, Vc at ``pv``
+    (None where they are not affine in the state): a fast replacement for CasADi maps."""
+    import casadi as ca
+
+    sysm = problem.system
+    cache = problem.__dict__.setdefault("_hc_readout", {})
+    fun = cache.get("fun")
+    if fun is None:
+        z, p = sysm.z, sysm.p
+        outs, aff = [], {}
+        for md, m in sysm.modes.items():
+            e = m.outputs["am"]
+            J = ca.jacobian(e, z)
+            aff[md] = not ca.depends_on(J, z)
+            if aff[md]:
+                outs += [ca.densify(J), ca.densify(ca.substitute(e, z, ca.DM.zeros(sysm.n)))]
+        cexpr = ca.vertcat(problem.coordinates["Xc"].expr, problem.coordinates["Vc"].expr)
+        cJ = ca.jacobian(cexpr, z)
+        caff = not ca.depends_on(cJ, z)
+        if caff:
+            outs += [ca.densify(cJ), ca.densify(ca.substitute(cexpr, z, ca.DM.zeros(sysm.n)))]
+        fun = (ca.Function("readout", [p], outs), aff, caff)
+        cache["fun"] = fun
+    key = pv.tobytes()
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
+    f, aff, caff = fun
+    vals = [np.array(v) for v in f(pv)]
+    res = {"am": {}, "coords": None}
+    i = 0
+    for md in sysm.modes:
+        if aff[md]:
+            res["am"][md] = (vals[i].ravel(), float(vals[i + 1].ravel()[0]))
+            i += 2
+        else:
+            res["am"][md] = None
+    if caff:
+        res["coords"] = (vals[i].reshape(2, -1), vals[i + 1].ravel())
+    if len(cache) > 64:
+        f0 = cache["fun"]
+        cache.clear()
+        cache["fun"] = f0
+    cache[key] = res
+    return res
+
+
+def model_prediction(problem, pv, prep: PreparedRun, *, with_modes=True) -> dict:
+    """Model steady orbit evaluated at the prepared run's samples (best of the k phase alignments)."""
+    res, st = _steady(problem, pv)
+    sec = problem.seconds(pv)
+    sub = copy.copy(res)
+    sub.segments = st.segments
+    k = st.k
+    T = prep.run.T
+    P = k * T
+    pvd = problem.system.param_dict(pv)
+    cz = problem.coordinate_values(np.vstack([st.z_start, st.z_end]), pv, ["Xc"])["Xc"]
+    dX = float(cz[1] - cz[0])
+    sysm = problem.system
+    names = sysm.output_names
+    iam = names.index("am")
+
+    lin = _linear_readout(problem, pv)
+
+    def signals(tau):
+        Z, modes = sub.sample(tau)
+        am = np.empty(len(tau))
+        for md in set(modes):
+            sel = np.nonzero(modes == md)[0]
+            cd = lin["am"].get(md)
+            if cd is not None:
+                am[sel] = Z[sel] @ cd[0] + cd[1]
+            else:
+                F = sysm.output_function(md).map(len(sel))
+                am[sel] = np.array(F(Z[sel].T, np.tile(pv[:, None], (1, len(sel))))).reshape(len(names), -1)[iam]
+        if lin["coords"] is not None:
+            C, d = lin["coords"]
+            X = Z @ C.T + d
+            cv = {"Xc": X[:, 0], "Vc": X[:, 1]}
+        else:
+            cv = problem.coordinate_values(Z, pv, ["Xc", "Vc"])
+        return Z, modes, cv, am
+
+    def taus(j, delta):
+        u = prep.t - prep.t_on - delta - j * T
+        cyc = np.floor(u / P)
+        return st.t_start + (u - cyc * P) / sec, cyc
+
+    wx, wa = 1.0 / prep.sigma_xc, 1.0 / prep.sigma_am
+
+    def evaluate(j, delta, eps=None):
+        tau, cyc = taus(j, delta)
+        n = len(tau)
+        if eps is not None:
+            tau = np.concatenate([tau, taus(j, delta + eps)[0]])
+            cyc2 = np.concatenate([cyc, taus(j, delta + eps)[1]])
+        else:
+            cyc2 = cyc
+        Z, modes, cv, am = signals(tau)
+        xc = cv["Xc"] + cyc2 * dX
+        rx = xc[:n] - prep.xc
+        ra = am[:n] - prep.am
+        rx = rx - rx.mean()
+        ra = ra - ra.mean()
+        q = float(np.sum((rx * wx) ** 2 + (ra * wa) ** 2))
+        out = dict(xc=xc[:n], am=am[:n], modes=modes[:n], vc=cv["Vc"][:n], rx=rx, ra=ra, shift=j, tau=tau[:n],
+                   delta=delta)
+        if eps is not None:
+            dx = (xc[n:] - xc[:n]) / eps
+            da = (am[n:] - am[:n]) / eps
+            out["_d"] = (dx - dx.mean(), da - da.mean())
+        return q, out
+
+    def refine(j, delta, half, iters=3):
+        best = None
+        step_scale = 1.0
+        last = delta
+        for _ in range(iters + 2):
+            q, o = evaluate(j, delta, eps=1e-6)
+            if best is not None and q >= best[0]:
+                step_scale *= 0.3
+                if step_scale < 0.05:
+                    break
+                delta = last + step_scale * (delta - last)
+                continue
+            last = delta
+            best = (q, o)
+            dx, da = o.pop("_d")
+            num = np.sum(o["rx"] * dx) * wx ** 2 + np.sum(o["ra"] * da) * wa ** 2
+            den = np.sum(dx * dx) * wx ** 2 + np.sum(da * da) * wa ** 2
+            if den <= 0:
+                break
+            step = -num / den
+            new = float(np.clip(delta + step, -half, half)) if half > 0 else delta
+            if abs(new - delta) < 1e-8:
+                break
+            delta = new
+        best[1].pop("_d", None)
+        return best
+
+    half = prep.extra.get("phase_halfwidth", 0.0)
+    prev = prep.extra.get("delta")
+    best = None
+    for j in range(k):
+        if half > 1e-7:
+            # the drive edges fix the phase only within +-half: best phase in that interval
+            if prev is not None and prev[0] == j:
+                starts = [prev[1]]
+            else:
+                grid = np.linspace(-half, half, 9)
+                qs = [evaluate(j, d)[0] for d in grid]
+                starts = [grid[i] for i in np.argsort(qs)[:2]]
+            e = min((refine(j, s0, half) for s0 in starts), key=lambda c: c[0])
+        else:
+            e = evaluate(j, 0.0)
+        if best is None or e[0] < best[0]:
+            best = e
+    prep.extra["delta"] = (best[1]["shift"], best[1]["delta"])
+    out = best[1]
+    impacts = [((sg.t1 - st.t_start) * sec, sg.exit) for sg in st.segments if sg.exit in ("k2_on", "k3_on")]
+    out.update(k=k, vavg=dX / (st.period * sec), steady_error=st.error, impacts=impacts, period_s=st.period * sec,
+               sub=sub, t_start=st.t_start, sec=sec, params=pvd)
+    return out
+
+
+def _impact_timing(prep, pred):
+    """Mean |shift| (s) between model impacts and the measured acceleration extremes near them."""
+    if not pred["impacts"]:
+        return None
+    T, fs = prep.run.T, prep.run.sampling_hz
+    P = pred["k"] * T
+    win = 0.006
+    shifts = []
+    sub = pred["sub"]
+    for ph, kind in pred["impacts"]:
+        # model extreme time near the impact, on a fine grid
+        tt = ph + np.linspace(0, 0.005, 101)
+        amf = sub.outputs(pred["t_start"] + tt / pred["sec"])["am"]
+        sgn = -1.0 if kind == "k2_on" else 1.0
+        t_model = tt[int(np.argmax(sgn * amf))]
+        base = prep.t_on + pred.get("delta", 0.0) + pred["shift"] * T
+        ncyc = int(prep.n_periods // pred["k"])
+        for c in range(ncyc):
+            tc = base + c * P + t_model
+            sel = np.abs(prep.t - tc) <= win
+            if sel.sum() < 3:
+                continue
+            a = sgn * prep.am[sel]
+            i = int(np.argmax(a))
+            # parabolic refinement of the sampled extreme
+            tm = prep.t[sel][i]
+            if 0 < i < len(a) - 1:
+                den = a[i - 1] - 2 * a[i] + a[i + 1]
+                if den < 0:
+                    tm += 0.5 * (a[i - 1] - a[i + 1]) / den / fs
+            shifts.append(tm - tc)
+    if not shifts:
+        return None
+    return float(np.mean(np.abs(shifts)))
+
+
+def run_errors(prep: PreparedRun, pred: dict, problem=None) -> dict:
+    rx, ra = pred["rx"], pred["ra"]
+    xrms = float(np.sqrt(np.mean(rx ** 2)))
+    arms = float(np.sqrt(np.mean(ra ** 2)))
+    q = 0.5 * ((rx / prep.sigma_xc) ** 2 + (ra / prep.sigma_am) ** 2)
+    out = {
+        "run": prep.run.name,
+        "Pd": prep.run.Pd, "T": prep.run.T, "D": prep.run.D,
+        "xc_rms": xrms, "am_rms": arms,
+        "vavg_data": prep.vavg, "vavg_model": pred["vavg"], "vavg_error": pred["vavg"] - prep.vavg,
+        "sigma_xc": prep.sigma_xc, "sigma_am": prep.sigma_am,
+        "E": float(np.sqrt(np.mean(q))),
+        "k_data": prep.k, "k_model": pred["k"],
+        "impact_timing": _impact_timing(prep, pred),
+        "impacts_per_period_model": len(pred["impacts"]) / pred["k"],
+        "n_samples": int(len(rx)),
+    }
+    if problem is not None:
+        out["shares"] = residual_table(prep, pred, problem, q)
+    return out
+
+
+def _classes(prep, pred, problem):
+    tags = {}
+    modes = pred["modes"]
+    uniq = {m: problem.tags(m) for m in set(modes)}
+    cls = {c: np.zeros(len(modes), bool) for c in MODE_CLASSES}
+    for m, tg in uniq.items():
+        sel = modes == m
+        mot = tg.get("motion")
+        con = tg.get("contact")
+        drv = tg.get("drive")
+        cls["stick"] |= sel & (mot == "Vc0")
+        cls["slide_fwd"] |= sel & (mot == "Vcp")
+        cls["slide_bwd"] |= sel & (mot == "Vcn")
+        cls["no_contact"] |= sel & (con == "NC")
+        cls["contact_k2"] |= sel & (con == "Ck2")
+        cls["contact_k3"] |= sel & (con == "Ck3")
+        cls["drive_on"] |= sel & (drv == "ON")
+        cls["drive_off"] |= sel & (drv == "OFF")
+    T, D = prep.run.T, prep.run.D
+    ph = (prep.t - prep.t_on) % T
+    cls["after_switch"] = (ph < 0.005) | ((ph - D * T >= 0) & (ph - D * T < 0.005))
+    del tags
+    return cls
+
+
+def residual_table(prep, pred, problem, q=None) -> dict:
+    """Residual share and time share of each operation-mode class and capsule-speed bin."""
+    if q is None:
+        q = 0.5 * ((pred["rx"] / prep.sigma_xc) ** 2 + (pred["ra"] / prep.sigma_am) ** 2)
+    tot = float(np.sum(q)) or 1.0
+    n = len(q)
+    out = {}
+    for c, sel in _classes(prep, pred, problem).items():
+        out[c] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n)}
+    sp = np.abs(pred["vc"]) * 1e3
+    for lo, hi in zip(SPEED_BINS_MM_S[:-1], SPEED_BINS_MM_S[1:]):
+        sel = (sp >= lo) & (sp < hi)
+        key = "speed_0" if hi <= 1e-6 else f"speed_{lo:g}-{hi:g}mm/s"
+        out[key] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n)}
+    return out
+
+
+def _hint(shares, E):
+    if E < 1.5:
+        return "the model explains this run to the noise floor"
+    conc = {c: v["residual_share"] / max(v["time_share"], 1e-9) for c, v in shares.items()
+            if c in MODE_CLASSES and v["time_share"] > 0.01}
+    top = max(conc, key=conc.get) if conc else None
+    slide = shares["slide_fwd"]["residual_share"] + shares["slide_bwd"]["residual_share"]
+    contact = shares["contact_k2"]["residual_share"] + shares["contact_k3"]["residual_share"]
+    if top == "after_switch":
+        return "residual concentrated right after the drive switches: look at the actuator"
+    if top in ("contact_k2", "contact_k3") or contact > 0.5:
+        return "residual concentrated in contact phases: look at the contact model"
+    if top in ("slide_fwd", "slide_bwd") or slide > 0.5:
+        return "residual concentrated in sliding phases: look at the friction law"
+    return f"residual largest relative to time in class '{top}'"
+
+
+def compare_runs(problem, runs, values_for_run, *, skip=0.4, progress=None) -> dict:
+    """Compare ``problem`` with ``runs``; ``values_for_run(run) -> SI parameter dict``."""
+    per = []
+    preds = []
+    preps = []
+    qsum = 0.0
+    nsum = 0
+    for r in runs:
+        prep = prepare_run(r, skip=skip)
+        pv = problem.pvec(values_for_run(r))
+        pred = model_prediction(problem, pv, prep)
+        e = run_errors(prep, pred, problem)
+        e["hint"] = _hint(e["shares"], e["E"])
+        per.append(e)
+        preds.append(pred)
+        preps.append(prep)
+        qsum += e["E"] ** 2 * e["n_samples"]
+        nsum += e["n_samples"]
+        if progress:
+            progress(f"compare: {r.name}: E = {e['E']:.3g} x noise floor, Vavg data {prep.vavg * 1e3:.3g} mm/s, "
+                     f"model {pred['vavg'] * 1e3:.3g} mm/s")
+    shares = {}
+    for c in per[0]["shares"]:
+        w = [p["shares"][c]["residual_share"] * p["E"] ** 2 * p["n_samples"] for p in per]
+        ts = [p["shares"][c]["time_share"] * p["n_samples"] for p in per]
+        shares[c] = {"residual_share": float(sum(w) / max(qsum, 1e-300)), "time_share": float(sum(ts) / nsum)}
+    E = math.sqrt(qsum / nsum)
+    total = {
+        "E": E,
+        "xc_rms": float(np.sqrt(np.mean(np.concatenate([p["rx"] ** 2 for p in preds])))),
+        "am_rms": float(np.sqrt(np.mean(np.concatenate([p["ra"] ** 2 for p in preds])))),
+        "vavg_rms_error": float(np.sqrt(np.mean([e["vavg_error"] ** 2 for e in per]))),
+        "noise_floor": {"sigma_xc": float(np.median([e["sigma_xc"] for e in per])),
+                        "sigma_am": float(np.median([e["sigma_am"] for e in per])), "E": 1.0},
+        "shares": shares,
+        "hint": _hint(shares, E),
+    }
+    return {"runs": per, "total": total, "_preds": preds, "_preps": preps}
+
+
+def plot_comparison(prep, pred, problem, path, *, periods=4, title=None):
+    """Data against model (xc, am) over the last periods, residual coloured by mode and drive phase."""
+    from .plotting import new_figure, save_figure
+
+    T = prep.run.T
+    t_end = prep.t[-1]
+    sel = prep.t >= t_end - periods * T
+    t = (prep.t[sel] - prep.t[sel][0]) * 1e3
+    fig, ax = new_figure(4, 1, figsize=(10, 10), sharex=True)
+    off = np.mean(pred["xc"] - prep.xc)
+    ax[0].plot(t, (prep.xc[sel]) * 1e3, ".", ms=2, color="0.4", label="data")
+    ax[0].plot(t, (pred["xc"][sel] - off) * 1e3, "-", color="tab:red", lw=1, label="model")
+    ax[0].set_ylabel("Xc (mm)")
+    ax[0].legend(loc="upper left", fontsize=8)
+    aoff = np.mean(pred["am"] - prep.am)
+    ax[1].plot(t, prep.am[sel], ".", ms=2, color="0.4", label="data")
+    ax[1].plot(t, pred["am"][sel] - aoff, "-", color="tab:red", lw=1, label="model")
+    ax[1].set_ylabel("am (m/s$^2$)")
+    q = 0.5 * ((pred["rx"] / prep.sigma_xc) ** 2 + (pred["ra"] / prep.sigma_am) ** 2)
+    r = np.sqrt(q[sel])
+    cls = _classes(prep, pred, problem)
+    colors = {"stick": "tab:gray", "slide_fwd": "tab:green", "slide_bwd": "tab:purple"}
+    for c, col in colors.items():
+        m = cls[c][sel]
+        ax[2].plot(t[m], r[m], ".", ms=3, color=col, label=c)
+    for c, col in (("contact_k2", "tab:red"), ("contact_k3", "tab:blue")):
+        m = cls[c][sel]
+        ax[2].plot(t[m], r[m], "x", ms=4, color=col, label=c)
+    ax[2].axhline(1.0, color="k", lw=0.5, ls="--")
+    ax[2].set_ylabel("|residual| / noise")
+    ax[2].legend(loc="upper left", fontsize=7, ncol=5)
+    for c, col in (("drive_on", "tab:orange"), ("drive_off", "tab:cyan")):
+        m = cls[c][sel]
+        ax[3].plot(t[m], r[m], ".", ms=3, color=col, label=c)
+    ax[3].axhline(1.0, color="k", lw=0.5, ls="--")
+    ax[3].set_ylabel("|residual| / noise")
+    ax[3].set_xlabel("time in the last periods (ms)")
+    ax[3].legend(loc="upper left", fontsize=7)
+    fig.suptitle(title or f"{prep.run.name}: Pd={prep.run.Pd * 1e3:.4g} mN, T={T * 1e3:.4g} ms, D={prep.run.D:.3g}")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def limit_blas_threads(n: int = 1):
+    """Limit OpenBLAS threads in this process (small matrices: threads only cost time).
+
+    scipy's expm of the small mode matrices is several times slower with a
+    multi-threaded BLAS; fits evaluate thousands of them."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {line.split()[-1] for line in fh if "openblas" in line.lower() and line.strip().endswith(".so")
+                    or ("openblas" in line.lower() and ".so" in line)}
+    except OSError:
+        return False
+    done = False
+    for lib in libs:
+        if not lib.startswith("/"):
+            continue
+        try:
+            h = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for sym in ("openblas_set_num_threads", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                    "scipy_openblas_set_num_threads64_"):
+            fn = getattr(h, sym, None)
+            if fn is not None:
+                fn(int(n))
+                done = True
+    return done

@@ -1,0 +1,404 @@
+"""Fitting the model to measured runs, and diagnosing the missing effect.
+
+``fit_model`` fits the base model's uncertain parameters (mu, k1, k2, k3, c,
+within +-25 % of the nominal set) plus the parameters of the chosen effects
+(within their physical ranges) by bounded nonlinear least squares (scipy
+``least_squares``, trust-region reflective) on the residuals of
+:mod:`hybridcont.compare` (capsule displacement and shaft acceleration of
+every steady-window sample, each divided by its noise floor).  Parameter
+uncertainties come from the Gauss-Newton covariance ``s^2 (J^T J)^-1``.
+
+``diagnose``:
+
+1. splits the runs into training runs and held-out runs (every third run);
+2. fits the base model on the training runs;
+3. for every candidate effect fits base + effect on the training runs, starting
+   from the base fit (screening: effect parameters with mu, k1 and c free, from the nominal set) and
+   evaluates the error on the held-out runs (validated error) and the BIC on
+   the training runs;
+4. ranks candidates by validated error; candidates whose validated errors
+   agree within 3 % and whose predictions differ by less than half the noise
+   floor are reported as *equivalent* (one group, listed in library order);
+5. verdict: the best candidate if the fitted base model's error over all runs
+   is above 1.5 x the noise floor, the candidate reduces it by at least 20 %,
+   does not increase the held-out error, and improves the BIC by more than 10;
+   otherwise ``None``;
+6. refits the winner (all base parameters free) on all runs and reports its
+   parameters with uncertainties and whether a residual far above the noise
+   floor remains (E > 2).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .compare import limit_blas_threads, model_prediction, prepare_run
+from .errors import HybridContError, InputError
+
+__all__ = ["FitResult", "fit_model", "diagnose", "evaluate_error", "BASE_FIT_PARAMETERS"]
+
+BASE_FIT_PARAMETERS = ("mu", "k1", "k2", "k3", "c")
+BASE_REL_BOUND = 0.25
+
+
+@dataclass
+class FitResult:
+    effects: tuple
+    names: list
+    values: dict  # fitted SI values
+    sigma: dict  # 1-sigma uncertainties (SI)
+    E: float  # combined error (x noise floor) on the fitted runs
+    chi2: float
+    n: int
+    nfev: int
+    seconds: float
+    base_values: dict = field(default_factory=dict)  # nominal values the base parameters were scaled by
+
+    @property
+    def n_params(self):
+        return len(self.names)
+
+    def bic(self):
+        return self.n * math.log(max(self.chi2, 1e-300) / self.n) + self.n_params * math.log(self.n)
+
+
+class _Problems:
+    """Cache of built problems per effect combination."""
+
+    def __init__(self, path):
+        from .problem import load_problem
+
+        self.path = path
+        self._load = load_problem
+        self._cache = {}
+        self.base = self.get(())
+
+    def get(self, effects):
+        key = tuple(sorted(effects))
+        if key not in self._cache:
+            self._cache[key] = self._load(self.path, effects=key) if key else self._load(self.path)
+        return self._cache[key]
+
+    def library(self):
+        lib = self.base.options.get("effects_library")
+        if not lib:
+            raise InputError(f"problem {self.base.name} has no effects library (options['effects_library'])")
+        return lib
+
+
+def _residuals(problem, preps, fixed, *, surfaces):
+    out = []
+    for prep in preps:
+        r = prep.run
+        vals = problem.parameter_values(r.surface, {**r.conditions, **fixed})
+        pred = model_prediction(problem, problem.pvec(vals), prep)
+        out.append(pred["rx"] / prep.sigma_xc / math.sqrt(2))
+        out.append(pred["ra"] / prep.sigma_am / math.sqrt(2))
+    return np.concatenate(out)
+
+
+def evaluate_error(problem, preps, values) -> tuple:
+    """(E, chi2, n, residual vector) of ``problem`` at SI ``values`` on prepared runs."""
+    try:
+        r = _residuals(problem, preps, values, surfaces=None)
+    except HybridContError:
+        n = sum(2 * len(p.t) for p in preps)
+        return math.inf, math.inf, n, None
+    chi2 = float(r @ r)
+    return math.sqrt(chi2 / len(r)), chi2, len(r), r
+
+
+def _spec(problem, effects, free, nominal, library):
+    """Names, scales, bounds of the fitted parameters."""
+    names, scale, lo, hi = [], [], [], []
+    for nm in free:
+        v = nominal[nm]
+        names.append(nm)
+        scale.append(v)
+        lo.append(1 - BASE_REL_BOUND)
+        hi.append(1 + BASE_REL_BOUND)
+    for eff in effects:
+        e = library[eff] if isinstance(eff, str) else eff
+        for nm in e.parameter_names:
+            a, b = e.range_of(nm)
+            s = e.scale_of(nm)
+            names.append(nm)
+            scale.append(s)
+            lo.append(a / s)
+            hi.append(b / s)
+    return names, np.array(scale), np.array(lo), np.array(hi)
+
+
+def fit_model(problems: _Problems, preps, effects=(), *, start=None, free=BASE_FIT_PARAMETERS, max_nfev=12,
+              fixed=None, progress=None) -> FitResult:
+    """Fit base parameters ``free`` plus all parameters of ``effects`` on prepared runs.
+
+    ``start``: SI values to start from (defaults: the parameter set of the first run's
+    surface and the effects' defaults); ``fixed``: SI values held fixed."""
+    from scipy.optimize import least_squares
+
+    t0 = time.time()
+    effects = tuple(effects)
+    prob = problems.get(effects)
+    lib = problems.library()
+    surface = preps[0].run.surface
+    nominal = prob.parameter_values(surface, {})
+    names, scale, lo, hi = _spec(prob, effects, free, nominal, lib)
+    start = dict(start or {})
+    fixed = dict(fixed or {})
+    x0 = np.array([start.get(nm, nominal[nm]) / s for nm, s in zip(names, scale)])
+    x0 = np.clip(x0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
+    n_res = sum(2 * len(p.t) for p in preps)
+    cache = {}
+
+    def values(x):
+        v = dict(fixed)
+        v.update({nm: float(xi * s) for nm, xi, s in zip(names, x, scale)})
+        return v
+
+    def fun(x):
+        key = x.tobytes()
+        if key in cache:
+            return cache[key]
+        try:
+            r = _residuals(prob, preps, values(x), surfaces=None)
+            if not np.all(np.isfinite(r)):
+                raise InputError("non-finite residual")
+        except HybridContError:
+            r = np.full(n_res, 1e3)
+        cache[key] = r
+        return r
+
+    if not names:
+        r = fun(x0)
+        chi2 = float(r @ r)
+        return FitResult(effects, [], {}, {}, math.sqrt(chi2 / len(r)), chi2, len(r), 1, time.time() - t0, nominal)
+    sol = least_squares(fun, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0, max_nfev=max_nfev,
+                        xtol=1e-6, ftol=1e-6)
+    r = fun(sol.x)
+    chi2 = float(r @ r)
+    n = len(r)
+    sig = {}
+    try:
+        J = sol.jac
+        dof = max(1, n - len(names))
+        cov = np.linalg.pinv(J.T @ J) * chi2 / dof
+        for i, (nm, s) in enumerate(zip(names, scale)):
+            sig[nm] = float(math.sqrt(max(cov[i, i], 0.0)) * s)
+    except (np.linalg.LinAlgError, ValueError):
+        sig = {nm: math.nan for nm in names}
+    res = FitResult(effects, names, values(sol.x), sig, math.sqrt(chi2 / n), chi2, n, int(sol.nfev),
+                    time.time() - t0, nominal)
+    if progress:
+        progress(f"fit {'+'.join(effects) or 'base'}: E = {res.E:.3g} x noise floor ({res.nfev} evaluations, "
+                 f"{res.seconds:.1f} s)")
+    return res
+
+
+def _prepare(runs, skip):
+    return [prepare_run(r, skip=skip) for r in runs]
+
+
+def _split(n):
+    if n < 3:
+        return list(range(n)), list(range(n))
+    val = [i for i in range(n) if i % 3 == 2]
+    train = [i for i in range(n) if i % 3 != 2]
+    return train, val
+
+
+def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progress=None) -> dict:
+    """Rank the effects of the problem's library by how well they explain ``runs`` (see module doc)."""
+    limit_blas_threads(1)
+    problems = _Problems(problem_path)
+    lib = problems.library()
+    names = list(lib) if candidates is None else list(candidates)
+    for nm in names:
+        if nm not in lib:
+            raise InputError(f"unknown effect '{nm}'; known effects: {', '.join(lib)}")
+    surfaces = list(problems.base.parameter_sets)
+    for r in runs:
+        if r.surface not in surfaces:
+            raise InputError(f"{r.source}: unknown surface '{r.surface}'; known: {', '.join(surfaces)}")
+    preps = _prepare(runs, skip)
+    tr, va = _split(len(preps))
+    P_tr = [preps[i] for i in tr]
+    P_va = [preps[i] for i in va]
+    held_out = [runs[i].name for i in va] if va != tr else []
+    t0 = time.time()
+    nominal = problems.base.parameter_values(runs[0].surface, {})
+    E0, _, _, _ = evaluate_error(problems.base, preps, {})
+    base = fit_model(problems, P_tr, (), max_nfev=max(max_nfev, 10), progress=progress)
+    base_val = evaluate_error(problems.base, P_va, base.values)
+    t_base = time.time() - t0
+    if progress:
+        progress(f"diagnose: base model E = {E0:.3g} (nominal), {base.E:.3g} fitted (training), "
+                 f"{base_val[0]:.3g} validated")
+    rows = []
+    timings = {"base": t_base}
+    for nm in names:
+        t1 = time.time()
+        eff = lib[nm]
+        nfev = max_nfev if eff.affine else max(2, max_nfev // 4)
+        try:
+            # start: nominal mu, k1 (the base fit may have bent them to mimic the effect), the other
+            # base parameters from the base fit, effect parameters inside their range
+            st = {}
+            for q in eff.parameter_names:
+                a, bnd = eff.range_of(q)
+                st[q] = a + 0.5 * (bnd - a) if a >= 0 else 0.25 * eff.scale_of(q)
+            f = fit_model(problems, P_tr, (nm,), start=st, free=("mu", "k1", "c"), max_nfev=nfev)
+            prob = problems.get((nm,))
+            v = evaluate_error(prob, P_va, f.values)
+            rows.append({"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3],
+                         "E_all": math.sqrt((f.chi2 + v[1]) / (f.n + v[2])) if math.isfinite(v[1]) else math.inf,
+                         "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
+                         "sigma": {k: f.sigma.get(k) for k in eff.parameter_names}})
+        except HybridContError as exc:
+            rows.append({"name": nm, "fit": None, "E_train": math.inf, "E_val": math.inf, "r_val": None, "E_all": math.inf,
+                         "bic": math.inf, "parameters": {}, "sigma": {}, "error": str(exc)})
+        timings[nm] = time.time() - t1
+        if progress:
+            progress(f"diagnose: {nm}: E = {rows[-1]['E_train']:.3g} (training), {rows[-1]['E_val']:.3g} "
+                     f"(validated), {timings[nm]:.1f} s")
+    # equivalence groups and ranking
+    order = {nm: i for i, nm in enumerate(lib)}
+    rows.sort(key=lambda r: (r["E_val"], order.get(r["name"], 99)))
+    groups = []
+    for r in rows:
+        placed = False
+        for g in groups:
+            h = g[0]
+            if r["r_val"] is None or h["r_val"] is None:
+                continue
+            close = abs(r["E_val"] - h["E_val"]) <= 0.03 * h["E_val"]
+            diff = math.sqrt(float(np.mean((r["r_val"] - h["r_val"]) ** 2)))
+            if close and diff < 0.5:
+                g.append(r)
+                placed = True
+                break
+        if not placed:
+            groups.append([r])
+    ranked = []
+    for rank, g in enumerate(groups, 1):
+        g.sort(key=lambda r: order.get(r["name"], 99))
+        for r in g:
+            ranked.append({"rank": rank, "name": r["name"], "error_after": r["E_train"], "error_validated": r["E_val"],
+                           "bic": r["bic"], "delta_bic": r["bic"] - base.bic(), "parameters": r["parameters"],
+                           "uncertainty": r["sigma"], "equivalent": [x["name"] for x in g if x is not r],
+                           **({"error": r["error"]} if "error" in r else {})})
+    best = ranked[0] if ranked else None
+    E_all_base = math.sqrt((base.chi2 + base_val[1]) / (base.n + base_val[2]))
+    best_row = next((r for r in rows if best and r["name"] == best["name"]), None)
+    significant = bool(best and math.isfinite(best["error_validated"]) and E_all_base > 1.5
+                       and best_row["E_all"] < E_all_base / 1.2
+                       and best["error_validated"] <= 1.05 * base_val[0] and best["delta_bic"] < -10)
+    verdict = best["name"] if significant else None
+    out = {
+        "baseline_error": E0,
+        "baseline_error_fitted": base.E,
+        "baseline_error_validated": base_val[0],
+        "noise_floor": {"E": 1.0, "sigma_xc": float(np.median([p.sigma_xc for p in preps])),
+                        "sigma_am": float(np.median([p.sigma_am for p in preps]))},
+        "held_out_runs": held_out,
+        "base_fit": {"parameters": base.values, "uncertainty": base.sigma},
+        "ranked": ranked,
+        "verdict": verdict,
+        "equivalent": best["equivalent"] if significant else [],
+        "timings_s": timings,
+    }
+    if significant:
+        f = fit_model(problems, preps, (verdict,), start={**base.values, **best["parameters"]}, max_nfev=max_nfev,
+                      progress=progress)
+        out["final_fit"] = {"effect": verdict, "error_after": f.E, "parameters": f.values, "uncertainty": f.sigma}
+        out["residual_remains"] = bool(f.E > 2.0)
+        out["error_after"] = f.E
+    else:
+        out["residual_remains"] = bool(base.E > 2.0)
+        out["error_after"] = base.E
+    out["message"] = _message(out)
+    return out
+
+
+def _message(d):
+    if d["verdict"] is None:
+        if d["baseline_error_fitted"] <= 1.5 and d["baseline_error_validated"] <= 1.5:
+            return "no effect needed: the base model explains the data to the noise floor"
+        return ("no candidate effect explains the discrepancy significantly; a residual of "
+                f"{d['error_after']:.3g} x the noise floor remains")
+    eq = f" (equivalent on these data: {', '.join(d['equivalent'])})" if d["equivalent"] else ""
+    tail = ("; a residual far above the noise floor remains" if d["residual_remains"] else
+            "; the remaining error is close to the noise floor")
+    return (f"{d['verdict']} explains the discrepancy{eq}: error {d['baseline_error_fitted']:.3g} -> "
+            f"{d['error_after']:.3g} x noise floor{tail}")
+
+
+# --------------------------------------------------------------------------
+# fit command helpers
+# --------------------------------------------------------------------------
+def fit_sequence(problem_path, runs, effects, *, skip=0.4, max_nfev=15, progress=None) -> list:
+    """Error at the nominal parameters, after fitting the base model, then after adding each effect in turn."""
+    limit_blas_threads(1)
+    problems = _Problems(problem_path)
+    lib = problems.library()
+    for nm in effects:
+        if nm not in lib:
+            raise InputError(f"unknown effect '{nm}'; known effects: {', '.join(lib)}")
+    preps = _prepare(runs, skip)
+    steps = [{"label": "nominal", "E": evaluate_error(problems.base, preps, {})[0], "effects": [], "parameters": {}}]
+    f = fit_model(problems, preps, (), max_nfev=max_nfev, progress=progress)
+    steps.append({"label": "base fit", "E": f.E, "effects": [], "parameters": f.values, "uncertainty": f.sigma, "fit": f})
+    cur = []
+    for nm in effects:
+        cur.append(nm)
+        f = fit_model(problems, preps, tuple(cur), start=f.values, max_nfev=max_nfev, progress=progress)
+        steps.append({"label": "+ " + nm, "E": f.E, "effects": list(cur), "parameters": f.values,
+                      "uncertainty": f.sigma, "fit": f})
+    return steps
+
+
+def write_parameter_file(path, step, problem):
+    """Write fitted values as a parameter file: base parameters in [parameters] (what
+    ``simulate --params`` and ``continue --params`` read), effect names and parameters in
+    [parameters.effects] (skipped by the base reader; ``compare --params`` applies them)."""
+    base_names = set(problem.system.parameter_names)
+    lines = ["# fitted by hybridcont fit", "[parameters]"]
+    unc = step.get("uncertainty", {})
+    for k, v in step["parameters"].items():
+        if k in base_names:
+            u = problem.system.parameter(k).unit
+            s = f" # +- {unc[k]:.3g}" if k in unc and unc[k] is not None and math.isfinite(unc[k]) else ""
+            lines.append(f'{k} = "{v!r} {u}"{s}' if u else f"{k} = {v!r}{s}")
+    lines.append("")
+    lines.append("[parameters.effects]")
+    lines.append("names = [" + ", ".join(f'"{e}"' for e in step["effects"]) + "]")
+    for k, v in step["parameters"].items():
+        if k not in base_names:
+            s = f" # +- {unc[k]:.3g}" if k in unc and unc[k] is not None and math.isfinite(unc[k]) else ""
+            lines.append(f"{k} = {v!r}{s}")
+    from pathlib import Path
+
+    Path(path).write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _problem_with_file(problem_path, prob, param_file):
+    """(problem with the file's effects, SI values from the file) for ``compare --params``."""
+    if param_file is None:
+        return prob, {}
+    from .problem import load_problem, read_parameter_file, read_toml
+
+    data = read_toml(param_file)
+    eff = (data.get("parameters", {}) or {}).get("effects", {}) or {}
+    names = eff.get("names", [])
+    if names:
+        prob = load_problem(problem_path, effects=tuple(names))
+    vals = read_parameter_file(param_file, prob)
+    for k, v in eff.items():
+        if k != "names":
+            n, val = prob.parse_parameter(k, v)
+            vals[n] = val
+    return prob, vals

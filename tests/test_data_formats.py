@@ -1,0 +1,110 @@
+"""Readers and validators of runs, datasets (folder, HDF5) and sweeps; synth output round trip."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridcont.data import read_dataset, read_run, read_sweep, write_dataset_h5, write_run, Run
+from hybridcont.errors import InputError
+
+SURF = ["aluminium", "intestine"]
+
+
+def _run(tmp_path, name="r1", n=600, fs=1000.0, **meta):
+    t = np.arange(n) / fs
+    fe = ((t % 0.05) < 0.025).astype(float)
+    r = Run(name, t, 1e-3 * np.sin(t), np.cos(t), fe, "aluminium", 0.18, 0.05, 0.5, fs)
+    write_run(tmp_path, r)
+    if meta:
+        p = tmp_path / f"{name}.json"
+        m = json.loads(p.read_text())
+        m.update(meta)
+        m = {k: v for k, v in m.items() if v is not None}
+        p.write_text(json.dumps(m))
+    return tmp_path / f"{name}.csv"
+
+
+def _edit_line(path, line, text):
+    lines = path.read_text().splitlines()
+    lines[line - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_roundtrip_and_units(tmp_path):
+    p = _run(tmp_path)
+    r = read_run(p, surfaces=SURF)
+    assert r.T == 0.05 and r.Pd == 0.18 and len(r.t) == 600
+    # f instead of T, xc in mm
+    m = json.loads((tmp_path / "r1.json").read_text())
+    del m["T"]
+    m["f"] = 20.0
+    m["units"] = {"xc": "mm"}
+    (tmp_path / "r1.json").write_text(json.dumps(m))
+    r2 = read_run(p, surfaces=SURF)
+    assert abs(r2.T - 0.05) < 1e-12
+    assert np.allclose(r2.xc, r.xc * 1e-3)
+
+
+def test_dataset_folder_and_h5(tmp_path):
+    _run(tmp_path, "a")
+    _run(tmp_path, "b")
+    runs = read_dataset(tmp_path, surfaces=SURF)
+    assert [r.name for r in runs] == ["a", "b"]
+    h5 = write_dataset_h5(tmp_path / "d.h5", runs)
+    runs2 = read_dataset(h5, surfaces=SURF)
+    assert [r.name for r in runs2] == ["a", "b"] and np.allclose(runs2[0].am, runs[0].am)
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda p: _edit_line(p, 1, "t,xc,fe"), "line 1: missing column 'am'"),
+    (lambda p: _edit_line(p, 7, "0.005,nan,0.1,1"), "line 7: column 'xc' is nan"),
+    (lambda p: _edit_line(p, 9, "0.001,0,0,1"), "line 9: time is not increasing"),
+    (lambda p: _edit_line(p, 5, "0.003,0,0,0.5"), "line 5: column 'fe' is 0.5"),
+    (lambda p: _edit_line(p, 5, "0.003,abc,0,1"), "line 5: column 'xc' value 'abc' is not a number"),
+])
+def test_bad_csv(tmp_path, edit, needle):
+    p = _run(tmp_path)
+    edit(p)
+    with pytest.raises(InputError) as ei:
+        read_run(p, surfaces=SURF)
+    assert needle in str(ei.value) and str(p) in str(ei.value)
+
+
+@pytest.mark.parametrize("meta, needle", [
+    ({"sampling_hz": 500}, "sampling_hz = 500"),
+    ({"surface": "glass"}, "unknown surface 'glass'"),
+    ({"D": 1.5}, "\"D\" must lie in (0, 1)"),
+    ({"Pd": None}, "missing \"Pd\""),
+    ({"f": 20.0}, "either \"T\" or \"f\""),
+])
+def test_bad_sidecar(tmp_path, meta, needle):
+    p = _run(tmp_path, **meta)
+    with pytest.raises(InputError) as ei:
+        read_run(p, surfaces=SURF)
+    assert needle in str(ei.value) and "r1.json" in str(ei.value)
+
+
+def test_nothing_half_loaded(tmp_path):
+    _run(tmp_path, "a")
+    p = _run(tmp_path, "b")
+    _edit_line(p, 3, "0.001,nan,0,1")
+    with pytest.raises(InputError, match="b.csv, line 3"):
+        read_dataset(tmp_path, surfaces=SURF)
+    (tmp_path / "a.json").unlink()
+    with pytest.raises(InputError, match="sidecar"):
+        read_run(tmp_path / "a.csv")
+
+
+def test_sweep(tmp_path):
+    (tmp_path / "s.csv").write_text("f,vavg\n10,0.001\n12,0.002\n")
+    (tmp_path / "s.json").write_text(json.dumps({"surface": "intestine", "Pd": 0.2758, "D": 0.5}))
+    s = read_sweep(tmp_path / "s.csv", surfaces=SURF)
+    assert s.parameter == "T" and np.allclose(s.values, [0.1, 1 / 12])
+    (tmp_path / "s.csv").write_text("f,D,vavg\n10,0.5,0.001\n11,0.5,0.001\n")
+    with pytest.raises(InputError, match="exactly one parameter column"):
+        read_sweep(tmp_path / "s.csv", surfaces=SURF)
+    # a folder with a sweep and runs: the dataset reader skips the sweep
+    (tmp_path / "s.csv").write_text("T,vavg\n0.1,0.001\n0.2,0.002\n")
+    _run(tmp_path, "a")
+    assert [r.name for r in read_dataset(tmp_path, surfaces=SURF)] == ["a"]
