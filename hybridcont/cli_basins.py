@@ -83,6 +83,9 @@ def register(main):
           hybridcont basins --problem problems/capsule --surface aluminium --Pd 172.4mN --T 72.2ms --D 0.5
               --x Xr:-1mm:5mm:200 --y Vr:-150mm/s:150mm/s:200 --out basins.h5 --plot basins.png
         """
+        if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
+            ctx.args.insert(0, run)
+            run = None
         from .basins import BasinSettings, compute_basins, load_basin_run, plot_basins
         from .problem import load_problem, read_toml
 
@@ -159,13 +162,15 @@ def register(main):
     @click.option("--out", type=click.Path(), default=None, help="HDF5 file the records stream into")
     @click.option("--resume", is_flag=True, help="continue an interrupted --out file of the same sweep")
     @click.option("--plot", type=click.Path(), default=None, help="PNG of Vavg against the parameter")
+    @click.option("--overlay", "overlays", multiple=True, type=click.Path(),
+                  help="continuation file(s) whose branches are drawn under the sweep (writes PLOT_overlay.png)")
     @_executor_options
     @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
     @click.option("--quiet", is_flag=True, help="no progress bar")
     @click.pass_context
     @guarded
-    def sweep_cmd(ctx, run, problem_path, parameter, prange, x0s, options, out, resume, plot, executor, workers,
-                  scheduler, as_json, quiet):
+    def sweep_cmd(ctx, run, problem_path, parameter, prange, x0s, options, out, resume, plot, overlays, executor,
+                  workers, scheduler, as_json, quiet):
         """Brute-force parameter sweep up and down, with fixed initial conditions.
 
         RUN is a TOML run file (see problems/capsule/runs/sweep_183mN.toml); flags override it, e.g.
@@ -173,6 +178,9 @@ def register(main):
           hybridcont sweep --problem problems/capsule --surface aluminium --Pd 183.3mN --D 0.5
               --parameter T --range 50ms:200ms:1ms --x0 Xr=1mm --x0 Xr=3mm,Vr=-100mm/s --plot sweep.png
         """
+        if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
+            ctx.args.insert(0, run)
+            run = None
         from .problem import load_problem, read_toml
         from .sweep import SweepSettings, compute_sweep, load_sweep_run, plot_sweep
 
@@ -227,6 +235,18 @@ def register(main):
                               if k != job.parameter)
             plot_sweep(res, plot, title=f"{job.problem.name}: sweep in {job.parameter} at {fixed}")
             summary["plot"] = str(plot)
+        if overlays:
+            from pathlib import Path as _P
+
+            from .sweep import branches_from_file, plot_overlay
+
+            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter)]
+            png = _P(plot).with_name(_P(plot).stem + "_overlay.png") if plot else _P(f"sweep_{job.parameter}_overlay.png")
+            _, matches = plot_overlay(res, brs, png, title=f"{job.problem.name}: sweep over continuation branches")
+            summary["overlay_plot"] = str(png)
+            ok = matches[:, 0] >= 0
+            summary["on_branch"] = int(np.sum(ok))
+            summary["on_stable_branch"] = int(np.sum(ok & (matches[:, 1] == 1)))
         if as_json:
             emit_json(summary)
             return

@@ -43,7 +43,8 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     run = apply_overrides(run, overrides, prob)
     log = None if quiet else (lambda m: click.echo(m, err=True))
     cr = prepare_run(run, out=out, log=log)
-    branch = execute_run(cr, log=log, command=" ".join(["hybridcont"] + sys.argv[1:]))
+    cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
+    branch = execute_run(cr, log=log, command=" ".join(cmd))
     png = None
     if not no_plot:
         png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")

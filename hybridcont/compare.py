@@ -303,12 +303,13 @@ def model_prediction(problem, pv, prep: PreparedRun, *, with_modes=True) -> dict
     for j in range(k):
         if half > 1e-7:
             # the drive edges fix the phase only within +-half: best phase in that interval
-            if prev is not None and prev[0] == j:
-                starts = [prev[1]]
-            else:
-                grid = np.linspace(-half, half, 9)
-                qs = [evaluate(j, d)[0] for d in grid]
-                starts = [grid[i] for i in np.argsort(qs)[:2]]
+            # always scan the interval (a start from the previous evaluation's phase alone makes
+            # the error depend on the evaluation history and traps fits at the am jumps of impacts)
+            grid = np.linspace(-half, half, 9)
+            qs = [evaluate(j, d)[0] for d in grid]
+            starts = [grid[i] for i in np.argsort(qs)[:2]]
+            if prev is not None and prev[0] == j and all(abs(prev[1] - s0) > 1e-9 for s0 in starts):
+                starts.append(prev[1])
             e = min((refine(j, s0, half) for s0 in starts), key=lambda c: c[0])
         else:
             e = evaluate(j, 0.0)

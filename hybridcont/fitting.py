@@ -100,6 +100,12 @@ def _residuals(problem, preps, fixed, *, surfaces):
     return np.concatenate(out)
 
 
+def _E(chi2, n_res):
+    """Combined error in noise floors from the chi2 of ``n_res`` residuals (2 per sample,
+    each already divided by sqrt(2) x its noise floor): the E of ``compare`` (1 at the noise floor)."""
+    return math.sqrt(2.0 * chi2 / max(n_res, 1))
+
+
 def evaluate_error(problem, preps, values) -> tuple:
     """(E, chi2, n, residual vector) of ``problem`` at SI ``values`` on prepared runs."""
     try:
@@ -108,7 +114,7 @@ def evaluate_error(problem, preps, values) -> tuple:
         n = sum(2 * len(p.t) for p in preps)
         return math.inf, math.inf, n, None
     chi2 = float(r @ r)
-    return math.sqrt(chi2 / len(r)), chi2, len(r), r
+    return _E(chi2, len(r)), chi2, len(r), r
 
 
 def _spec(problem, effects, free, nominal, library):
@@ -175,7 +181,7 @@ def fit_model(problems: _Problems, preps, effects=(), *, start=None, free=BASE_F
     if not names:
         r = fun(x0)
         chi2 = float(r @ r)
-        return FitResult(effects, [], {}, {}, math.sqrt(chi2 / len(r)), chi2, len(r), 1, time.time() - t0, nominal)
+        return FitResult(effects, [], {}, {}, _E(chi2, len(r)), chi2, len(r), 1, time.time() - t0, nominal)
     sol = least_squares(fun, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0, max_nfev=max_nfev,
                         xtol=1e-6, ftol=1e-6)
     r = fun(sol.x)
@@ -190,7 +196,7 @@ def fit_model(problems: _Problems, preps, effects=(), *, start=None, free=BASE_F
             sig[nm] = float(math.sqrt(max(cov[i, i], 0.0)) * s)
     except (np.linalg.LinAlgError, ValueError):
         sig = {nm: math.nan for nm in names}
-    res = FitResult(effects, names, values(sol.x), sig, math.sqrt(chi2 / n), chi2, n, int(sol.nfev),
+    res = FitResult(effects, names, values(sol.x), sig, _E(chi2, n), chi2, n, int(sol.nfev),
                     time.time() - t0, nominal)
     if progress:
         progress(f"fit {'+'.join(effects) or 'base'}: E = {res.E:.3g} x noise floor ({res.nfev} evaluations, "

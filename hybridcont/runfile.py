@@ -160,8 +160,10 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
     from .units import from_si
 
     q = prob.system.parameter(pname)
+    st0 = dict(run.get("start", {}))
+    from_file = "file" in st0 and "attractor" not in st0
     v0 = from_si(values[pname], q.shown_unit)
-    if not (bounds[0] <= v0 <= bounds[1]):
+    if not from_file and not (bounds[0] <= v0 <= bounds[1]):
         raise InputError(f"run file: the start value {pname} = {v0:g} {q.shown_unit} lies outside the range "
                          f"[{bounds[0]:g}, {bounds[1]:g}]; set it in [fixed] or change the range")
     pvec = prob.pvec(values)
@@ -186,7 +188,13 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
             raise InputError("run file: monitors.events entries need 'monitor' and 'value' (and optional 'label')")
         lab = ev.get("label") or (f"{ev['monitor']}0" if float(ev.get("value", 0.0)) == 0.0 else f"{ev['monitor']}={ev['value']}")
         events.append(Event(lab, ev["monitor"], float(ev.get("value", 0.0))))
-    start = _start(run, prob, pvec, base, log, list(fixed))
+    free = {pname, *extra}
+    start = _start(run, prob, pvec, base, log, [k for k in fixed if prob.parse_parameter(k, fixed[k])[0] not in free])
+    if isinstance(start, tuple):
+        v_file = from_si(start[2][prob.system.parameter_names.index(pname)], q.shown_unit)
+        if not (bounds[0] <= v_file <= bounds[1]):
+            raise InputError(f"run file: the stored start point has {pname} = {v_file:g} {q.shown_unit}, outside the "
+                             f"range [{bounds[0]:g}, {bounds[1]:g}]; change the range")
     out_path = out or run.get("out")
     if out_path is None:
         raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
@@ -202,6 +210,8 @@ def _start(run, prob, pvec, base, log, fixed_names=()):
     from .simulate import SimulationOptions, simulate
 
     st = dict(run.get("start", {}))
+    if "file" in st and "attractor" in st:
+        return _start_from_attractor(st, prob, pvec, base, log)
     if "file" in st:
         return _start_from_file(st, prob, pvec, base, fixed_names)
     x0 = st.get("x0", {})
@@ -220,6 +230,24 @@ def _start(run, prob, pvec, base, log, fixed_names=()):
         sm = prob.summarize(res.steady, pvec)
         log(f"start orbit: period {res.steady.k}; " + sm.get("description", "") +
             f"; {len(sm['mode_sequence'])} modes")
+    return res
+
+
+def _start_from_attractor(st, prob, pvec, base, log):
+    """Start from attractor k of a basin file (``hybridcont basins --out``): re-simulated to its
+    periodic orbit at the run's parameters (which may differ slightly from the file's)."""
+    from .basins import attractor_seed
+    from .simulate import SimulationOptions, simulate
+
+    seed = attractor_seed(_resolve(base, st["file"]), st["attractor"], problem=prob)
+    periods = int(st.get("periods", 300))
+    res = simulate(prob.system, pvec, seed.z0, periods=periods, mode0=seed.mode0,
+                   options=SimulationOptions(max_period=int(st.get("max_period", 8))))
+    if res.steady is None:
+        raise InputError(f"start: attractor {st['attractor']} of {st['file']} reached no periodic steady state at "
+                         f"the run's parameters in {periods} periods; check [fixed] against the basin file")
+    if log:
+        log(f"start orbit: attractor {st['attractor']} of {st['file']} ({seed.attractor.description})")
     return res
 
 

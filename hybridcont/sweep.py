@@ -757,6 +757,28 @@ def _as_branches(branches):
     return out
 
 
+def branches_from_file(path, *, monitor="Vavg", parameter=None):
+    """Continuation branches of a ``hybridcont continue`` file as overlay dicts (SI parameter)."""
+    from .io import list_branches, read_branch
+    from .units import si_factor
+
+    out = []
+    for nm in list_branches(path):
+        br = read_branch(path, nm)
+        par = br["attrs"].get("parameter")
+        if parameter is not None and par != parameter:
+            continue
+        pts = br["points"]
+        if monitor not in pts:
+            raise InputError(f"{path}: branch {nm} has no monitor '{monitor}'")
+        out.append({"parameter": np.asarray(pts["param"], float) * si_factor(br["attrs"].get("unit", "")),
+                    "monitor": np.asarray(pts[monitor], float), "stable": np.asarray(pts["stable"]).astype(bool),
+                    "label": nm})
+    if not out:
+        raise InputError(f"{path}: no continuation branch in {parameter or 'any parameter'} to overlay")
+    return out
+
+
 def match_branches(result: SweepResult, branches, *, monitor="Vavg", rel_tol=0.02):
     """Which branch each periodic record lies on.
 
