@@ -122,3 +122,38 @@ def test_first_special_points_of_fig5():
     assert all(p.stable for p in br.points[: f1 - 1])
     assert not any(p.stable for p in br.points[f1 + 2: f3 - 1])
     assert br.points[f3 + 2].stable
+
+
+def test_stability_agrees_with_simulation():
+    """On the branch from 72.0 ms: stable points stay on their orbit under simulation, unstable
+    points (between F1 and F3) leave it."""
+    P = load_problem(ROOT / "problems" / "capsule")
+    pv = P.pvec(P.parameter_values("aluminium", {"T": "72.0ms"}))
+    r = simulate(P.system, pv, P.initial_state({"Xr": "1.5mm", "Vr": "-112mm/s"}, pv), periods=300)
+    st = ContinuationSettings(ds=0.05, ds_min=1e-9, ds_max=0.5, max_steps=40, direction=1)
+    kept = []
+    br = continue_orbits(P, pv, r, parameter="T", settings=st,
+                         orbit_settings=OrbitSettings(ntst=10, ncol=4, profile_every=1), bounds=(72.0, 72.3),
+                         callback=lambda op, b: kept.append((op, b.bvps[op.signature_id])))
+    checked = {True: 0, False: 0}
+    per = P.system.periodic_mask
+    for op, bvp in kept[1::3]:
+        if op.U is None or op.label:
+            continue
+        mu = np.max(np.abs(op.multipliers))
+        if abs(mu - 1) < 0.05:  # too close to a fold to tell in a few periods
+            continue
+        X0, _ = bvp.unpack(op.U)[0]
+        z0 = X0[0].copy()
+        zp = z0.copy()
+        zp[P.system.state_index("xr")] += 1e-7  # a small perturbation at the section
+        zp[P.system.state_index("vr")] += 1e-7
+        zp[P.system.state_index("vm")] += 1e-7
+        sim = simulate(P.system, op.pvec, zp, periods=200, mode0=bvp.signature[0].mode)
+        dev = np.max(np.abs(sim.poincare_z[-1][per] - z0[per]))
+        if op.stable:
+            assert dev < 1e-6, (op.param, dev)
+        else:
+            assert dev > 1e-4, (op.param, dev)
+        checked[op.stable] += 1
+    assert checked[True] >= 2 and checked[False] >= 2, checked
