@@ -6,8 +6,9 @@
 2. Brute force (what users do without continuation): sweep T upward from 72.0 ms on the
    non-impacting attractor and downward from 62 ms on the front-and-back impacting attractor in
    steps of 0.01 ms, each step starting from the last state and simulating ``--periods``
-   forcing periods; F1 is where the non-impacting orbit is lost, F2 where the impacting
-   one is lost.  Both located to 0.01 ms.
+   forcing periods; F1 is where the attractor followed upward is lost (Tc or Vavg jump: the
+   grazing GR1 just before it is continuous), F2 where the impacting one is lost.  Both
+   located to 0.01 ms.
 
 Prints both sets of values and the ratio of times.
 
@@ -42,11 +43,20 @@ def run_continuation(out):
     return wall, LINALG_STATS["time"], LINALG_STATS["count"], sp, branch
 
 
-def kind(prob, pv, res):
+def state(prob, pv, res):
+    """(Tc, Vavg) of the attractor reached, or None."""
     if res.steady is None:
-        return "none"
+        return None
     sm = prob.summarize(res.steady, pv)
-    return sm["description"]
+    return sm["Tc"], sm["Vavg"]
+
+
+def jumped(a, b):
+    """The attractor was lost between two sweep steps: Tc or Vavg jump (a fold is a jump
+    onto another attractor; a grazing is continuous)."""
+    if a is None or b is None:
+        return a is not b
+    return abs(a[0] - b[0]) > 0.3 or abs(a[1] - b[1]) > 0.1
 
 
 def brute_force(periods):
@@ -58,30 +68,34 @@ def brute_force(periods):
     pv = prob.pvec(prob.parameter_values("aluminium", {"T": f"{T}ms"}))
     z = prob.initial_state({"Xr": "1.5mm", "Vr": "-112mm/s"}, pv)
     res = simulate(prob.system, pv, z, periods=periods)
-    base = kind(prob, pv, res)
+    last = state(prob, pv, res)
     f1 = None
     while T < 73.0:
         T = round(T + 0.01, 2)
         pv = prob.pvec(prob.parameter_values("aluminium", {"T": f"{T}ms"}))
         res = simulate(prob.system, pv, res.z_final, periods=periods)
         sims += 1
-        if kind(prob, pv, res) != base:
+        now = state(prob, pv, res)
+        if jumped(last, now):
             f1 = T - 0.005
             break
+        last = now
     # downward from the impacting attractor
     T = 62.0
     pv = prob.pvec(prob.parameter_values("aluminium", {"T": f"{T}ms"}))
     res = simulate(prob.system, pv, prob.initial_state({"Xr": "1mm"}, pv), periods=periods)
-    base = kind(prob, pv, res)
+    last = state(prob, pv, res)
     f2 = None
     while T > 55.0:
         T = round(T - 0.01, 2)
         pv = prob.pvec(prob.parameter_values("aluminium", {"T": f"{T}ms"}))
         res = simulate(prob.system, pv, res.z_final, periods=periods)
         sims += 1
-        if kind(prob, pv, res) != base:
+        now = state(prob, pv, res)
+        if jumped(last, now):
             f2 = T + 0.005
             break
+        last = now
     return time.perf_counter() - t0, f1, f2, sims
 
 

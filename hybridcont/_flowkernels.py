@@ -299,6 +299,45 @@ def _steady_check(PZ, npz, mask, kmax, tol):
     return -1, 0.0
 
 
+@njit(cache=True, inline="always")
+def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN, deflate, wr, record,
+               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
+    """Transitions that fire at once at time t (recorded as zero-duration segments); w is
+    updated in place.  Returns (ok, q, nseg, npz, nev); ok is False after more than
+    max_chain of them (Zeno)."""
+    n1 = w.shape[0]
+    chain = 0
+    while True:
+        i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
+        if i < 0:
+            return True, q, nseg, npz, nev
+        chain += 1
+        if chain > max_chain:
+            return False, q, nseg, npz, nev
+        if record:
+            SEG_Q[nseg] = q
+            SEG_T[nseg, 0] = t
+            SEG_T[nseg, 1] = t
+            SEG_Z0[nseg, :] = w[: n1 - 1]
+            SEG_Z1[nseg, :] = w[: n1 - 1]
+            SEG_X[nseg] = i
+            nseg += 1
+        for r in range(n1):
+            acc = 0.0
+            for k in range(n1):
+                acc += R[q, i, r, k] * w[k]
+            wr[r] = acc
+        w[:] = wr
+        w[n1 - 1] = 1.0
+        nev += 1
+        if POIN[q, i]:
+            PZ[npz, :] = w[: n1 - 1]
+            PT_T[npz] = t
+            PT_SEG[npz] = nseg
+            npz += 1
+        q = TGT[q, i]
+
+
 @njit(cache=True)
 def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
@@ -323,39 +362,14 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
     deflate = np.zeros(ne_max, dtype=np.bool_)
     w_end = np.empty(n1)
     wr = np.empty(n1)
-    chain = 0
     margin = max_chain + 2
     if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
         return ST_FULL, q, t, nseg, npz, nev
     # immediate transitions at the initial state
-    while True:
-        i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
-        if i < 0:
-            break
-        chain += 1
-        if chain > max_chain:
-            return ST_CHAIN, q, t, nseg, npz, nev
-        if record:
-            SEG_Q[nseg] = q
-            SEG_T[nseg, 0] = t
-            SEG_T[nseg, 1] = t
-            SEG_Z0[nseg, :] = w[: n1 - 1]
-            SEG_Z1[nseg, :] = w[: n1 - 1]
-            SEG_X[nseg] = i
-            nseg += 1
-        for r in range(n1):
-            s = 0.0
-            for k in range(n1):
-                s += R[q, i, r, k] * w[k]
-            wr[r] = s
-        w[:] = wr
-        nev += 1
-        if POIN[q, i]:
-            PZ[npz, :] = w[: n1 - 1]
-            PT_T[npz] = t
-            PT_SEG[npz] = nseg
-            npz += 1
-        q = TGT[q, i]
+    ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN,
+                                       deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+    if not ok:
+        return ST_CHAIN, q, t, nseg, npz, nev
     while True:
         if max_periods >= 0 and npz - n_poin0 >= max_periods:
             return ST_PERIODS, q, t, nseg, npz, nev
@@ -396,7 +410,6 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
             oldest = ring[nring % zeno_n]
             if t - oldest < zeno_window:
                 return ST_WINDOW, TGT[q, i], t, nseg, npz, nev
-        chain = 0
         poin = POIN[q, i]
         q = TGT[q, i]
         if poin:
@@ -409,35 +422,11 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                 if k > 0:
                     return ST_STEADY, q, t, nseg, npz, nev
         # immediate transitions
-        while True:
-            i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
-            if i < 0:
-                break
-            chain += 1
-            if chain > max_chain:
-                return ST_CHAIN, q, t, nseg, npz, nev
-            if record:
-                SEG_Q[nseg] = q
-                SEG_T[nseg, 0] = t
-                SEG_T[nseg, 1] = t
-                SEG_Z0[nseg, :] = w[: n1 - 1]
-                SEG_Z1[nseg, :] = w[: n1 - 1]
-                SEG_X[nseg] = i
-                nseg += 1
-            for r in range(n1):
-                s = 0.0
-                for k in range(n1):
-                    s += R[q, i, r, k] * w[k]
-                wr[r] = s
-            w[:] = wr
-            w[n1 - 1] = 1.0
-            nev += 1
-            if POIN[q, i]:
-                PZ[npz, :] = w[: n1 - 1]
-                PT_T[npz] = t
-                PT_SEG[npz] = nseg
-                npz += 1
-            q = TGT[q, i]
+        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
+                                           POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
+                                           PT_SEG)
+        if not ok:
+            return ST_CHAIN, q, t, nseg, npz, nev
 
 
 @njit(cache=True)

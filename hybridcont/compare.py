@@ -136,11 +136,26 @@ def prepare_run(run, *, skip: float = 0.4) -> PreparedRun:
     return PreparedRun(run, t, xc, am, fe, w0, n_tot, k, sx, sa, vavg, extra={"phase_halfwidth": half})
 
 
-def _steady(problem, pv, *, max_periods=400):
+# integration tolerances of the steady-state simulation: (rtol, atol, steady_tol); affine
+# modes use exact flows (the tolerances hardly matter), non-affine ones the general integrator,
+# for which fits use the looser FIT_TOLERANCES_NONAFFINE (see fitting.py)
+DEFAULT_TOLERANCES = (1e-8, 1e-10, 1e-7)
+
+
+def _all_affine(problem):
+    cache = problem.__dict__.setdefault("_hc_readout", {})
+    if "all_affine" not in cache:
+        sysm = problem.system
+        cache["all_affine"] = all(sysm.is_affine(m) for m in sysm.modes)
+    return cache["all_affine"]
+
+
+def _steady(problem, pv, *, max_periods=400, tolerances=None):
     from .simulate import SimulationOptions, simulate
 
     z0 = problem.initial_state({}, pv)
-    opts = SimulationOptions(stop_at_steady=True, steady_tol=1e-7, max_period=4, min_periods=8, rtol=1e-8, atol=1e-10)
+    rtol, atol, stol = tolerances or DEFAULT_TOLERANCES
+    opts = SimulationOptions(stop_at_steady=True, steady_tol=stol, max_period=4, min_periods=8, rtol=rtol, atol=atol)
     res = simulate(problem.system, pv, z0, periods=max_periods, options=opts)
     steady = res.steady
     if steady is None:  # no periodic state reached: use the last period as the reference cycle
@@ -203,9 +218,12 @@ def _linear_readout(problem, pv):
     return res
 
 
-def model_prediction(problem, pv, prep: PreparedRun, *, with_modes=True) -> dict:
-    """Model steady orbit evaluated at the prepared run's samples (best of the k phase alignments)."""
-    res, st = _steady(problem, pv)
+def model_prediction(problem, pv, prep: PreparedRun, *, with_modes=True, tolerances=None) -> dict:
+    """Model steady orbit evaluated at the prepared run's samples (best of the k phase alignments).
+
+    ``tolerances``: (rtol, atol, steady_tol) of the steady-state simulation (default
+    ``DEFAULT_TOLERANCES``; the problem attribute ``_hc_tolerances`` overrides it)."""
+    res, st = _steady(problem, pv, tolerances=tolerances or getattr(problem, "_hc_tolerances", None))
     sec = problem.seconds(pv)
     sub = copy.copy(res)
     sub.segments = st.segments

@@ -216,7 +216,135 @@ def _split(n):
     return train, val
 
 
-def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progress=None) -> dict:
+# looser tolerances of the general integrator for fits of non-affine candidates (rtol, atol, steady_tol)
+FIT_TOLERANCES_NONAFFINE = (1e-5, 1e-7, 1e-5)
+BASE_SCAN = (0.92, 1.0, 1.08)  # coarse scan factors on mu and k1 (they dominate the base fit)
+
+
+def fit_base(problems, preps, *, max_nfev=10, progress=None) -> FitResult:
+    """Base fit robust to perturbed parameters: a coarse scan of (mu, k1) around the nominal set,
+    then bounded least squares on (mu, k1, k2, k3, c) from the best scan point."""
+    nominal = problems.base.parameter_values(preps[0].run.surface, {})
+    best = None
+    for fm in BASE_SCAN:
+        for fk in BASE_SCAN:
+            st = {"mu": nominal["mu"] * fm, "k1": nominal["k1"] * fk}
+            E = evaluate_error(problems.base, preps, st)[0]
+            if best is None or E < best[0]:
+                best = (E, st)
+    if progress:
+        progress(f"base scan: best start mu={best[1]['mu']:.4g}, k1={best[1]['k1']:.4g} (E = {best[0]:.3g})")
+    return fit_model(problems, preps, (), start=best[1], max_nfev=max_nfev, progress=progress)
+
+
+def _effect_starts(eff, n=3):
+    """Start values of an effect's parameters: points spread over their ranges, one of them close
+    to the default (the default itself gives the base model, where the base fit already is)."""
+    names = eff.parameter_names
+    grids = []
+    for q in names:
+        a, b = eff.range_of(q)
+        if a < 0 < b:
+            c, h = 0.5 * (a + b), 0.5 * (b - a)
+            fr = (-0.5, -0.1, 0.1, 0.5) if n >= 3 else (-0.2, 0.2)
+            g = [c + f * h for f in fr]
+        else:
+            g = [a + f * (b - a) for f in ((0.05, 0.3, 0.7) if n >= 3 else (0.05, 0.35))]
+        grids.append(g)
+    if len(names) == 1:
+        return [{names[0]: v} for v in grids[0]]
+    # several parameters: the diagonal and anti-diagonal of the grid (few evaluations)
+    m = min(len(g) for g in grids)
+    out = [{q: g[i] for q, g in zip(names, grids)} for i in range(m)]
+    out += [{q: (g[i] if k == 0 else g[m - 1 - i]) for k, (q, g) in enumerate(zip(names, grids))} for i in range(m)
+            if m - 1 - i != i]
+    return out
+
+
+def _fit_candidate(problems, P_tr, P_va, base, nm, *, max_nfev=8):
+    """Screening fit of base + ``nm`` on the training runs, warm-started from the base fit:
+    scan of the effect parameters over their ranges (base parameters at the base fit), then
+    least squares on the effect parameters and the base parameters from the best scan point."""
+    lib = problems.library()
+    eff = lib[nm]
+    prob = problems.get((nm,))
+    t0 = time.time()
+    if not eff.affine:
+        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+    starts = _effect_starts(eff, n=3 if eff.affine else 2)
+    nominal = prob.parameter_values(P_tr[0].run.surface, {})
+    best = (base.E, {q: nominal[q] for q in eff.parameter_names})  # the defaults: the base fit itself
+    for st in starts:
+        E = evaluate_error(prob, P_tr, {**base.values, **st})[0]
+        if best is None or E < best[0]:
+            best = (E, st)
+    free = BASE_FIT_PARAMETERS if eff.affine else ("mu", "k1")
+    nfev = max_nfev if eff.affine else max(2, max_nfev // 3)
+    f = fit_model(problems, P_tr, (nm,), start={**base.values, **best[1]}, free=free, max_nfev=nfev,
+                  fixed={k: v for k, v in base.values.items() if k not in free})
+    v = evaluate_error(prob, P_va, f.values)
+    return {"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3],
+            "chi2_all": f.chi2 + v[1], "n_all": f.n + v[2],
+            "E_all": _E(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
+            "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
+            "sigma": {k: f.sigma.get(k) for k in eff.parameter_names}, "seconds": time.time() - t0}
+
+
+_JOB = {}
+
+
+def _candidate_job(nm):
+    j = _JOB
+    try:
+        return _fit_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, max_nfev=j["max_nfev"])
+    except HybridContError as exc:
+        return {"name": nm, "fit": None, "E_train": math.inf, "E_val": math.inf, "r_val": None, "E_all": math.inf,
+                "bic": math.inf, "parameters": {}, "sigma": {}, "error": str(exc), "seconds": 0.0}
+
+
+def _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress):
+    """Fit every candidate, on ``workers`` processes (fork: the prepared runs and the base problem
+    are inherited); non-affine (slow) candidates first."""
+    import os
+
+    lib = problems.library()
+    order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
+    _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, max_nfev=max_nfev)
+    rows = {}
+    if workers is None:
+        workers = min(len(order), os.cpu_count() or 1, 2)
+    if workers > 1 and len(order) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        try:
+            ctx = mp.get_context("fork")
+        except ValueError:
+            ctx = None
+    else:
+        ctx = None
+    if ctx is not None:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+            futs = {nm: ex.submit(_candidate_job, nm) for nm in order}
+            for nm in order:
+                rows[nm] = futs[nm].result()
+                if progress:
+                    _say(progress, rows[nm])
+    else:
+        for nm in order:
+            rows[nm] = _candidate_job(nm)
+            if progress:
+                _say(progress, rows[nm])
+    _JOB.clear()
+    return [rows[nm] for nm in names]
+
+
+def _say(progress, r):
+    progress(f"diagnose: {r['name']}: E = {r['E_train']:.3g} (training), {r['E_val']:.3g} (validated), "
+             f"{r['seconds']:.1f} s" + (f" [{r['error']}]" if "error" in r else ""))
+
+
+def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progress=None, workers=None) -> dict:
     """Rank the effects of the problem's library by how well they explain ``runs`` (see module doc)."""
     limit_blas_threads(1)
     problems = _Problems(problem_path)
@@ -235,41 +363,20 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
     P_va = [preps[i] for i in va]
     held_out = [runs[i].name for i in va] if va != tr else []
     t0 = time.time()
-    nominal = problems.base.parameter_values(runs[0].surface, {})
     E0, _, _, _ = evaluate_error(problems.base, preps, {})
-    base = fit_model(problems, P_tr, (), max_nfev=max(max_nfev, 10), progress=progress)
+    base = fit_base(problems, P_tr, max_nfev=max(max_nfev, 10), progress=progress)
     base_val = evaluate_error(problems.base, P_va, base.values)
     t_base = time.time() - t0
     if progress:
         progress(f"diagnose: base model E = {E0:.3g} (nominal), {base.E:.3g} fitted (training), "
-                 f"{base_val[0]:.3g} validated")
-    rows = []
+                 f"{base_val[0]:.3g} validated ({t_base:.1f} s)")
+    for nm in names:  # build the candidate problems once, before forking
+        problems.get((nm,))
+    t1 = time.time()
+    rows = _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress)
     timings = {"base": t_base}
-    for nm in names:
-        t1 = time.time()
-        eff = lib[nm]
-        nfev = max_nfev if eff.affine else max(2, max_nfev // 4)
-        try:
-            # start: nominal mu, k1 (the base fit may have bent them to mimic the effect), the other
-            # base parameters from the base fit, effect parameters inside their range
-            st = {}
-            for q in eff.parameter_names:
-                a, bnd = eff.range_of(q)
-                st[q] = a + 0.5 * (bnd - a) if a >= 0 else 0.25 * eff.scale_of(q)
-            f = fit_model(problems, P_tr, (nm,), start=st, free=("mu", "k1", "c"), max_nfev=nfev)
-            prob = problems.get((nm,))
-            v = evaluate_error(prob, P_va, f.values)
-            rows.append({"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3],
-                         "E_all": math.sqrt((f.chi2 + v[1]) / (f.n + v[2])) if math.isfinite(v[1]) else math.inf,
-                         "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
-                         "sigma": {k: f.sigma.get(k) for k in eff.parameter_names}})
-        except HybridContError as exc:
-            rows.append({"name": nm, "fit": None, "E_train": math.inf, "E_val": math.inf, "r_val": None, "E_all": math.inf,
-                         "bic": math.inf, "parameters": {}, "sigma": {}, "error": str(exc)})
-        timings[nm] = time.time() - t1
-        if progress:
-            progress(f"diagnose: {nm}: E = {rows[-1]['E_train']:.3g} (training), {rows[-1]['E_val']:.3g} "
-                     f"(validated), {timings[nm]:.1f} s")
+    timings.update({r["name"]: r["seconds"] for r in rows})
+    timings["candidates_wall"] = time.time() - t1
     # equivalence groups and ranking
     order = {nm: i for i, nm in enumerate(lib)}
     rows.sort(key=lambda r: (r["E_val"], order.get(r["name"], 99)))
@@ -282,7 +389,8 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
                 continue
             close = abs(r["E_val"] - h["E_val"]) <= 0.03 * h["E_val"]
             diff = math.sqrt(float(np.mean((r["r_val"] - h["r_val"]) ** 2)))
-            if close and diff < 0.5:
+            declared = (r["name"] in lib[h["name"]].equivalent or h["name"] in lib[r["name"]].equivalent)
+            if (close and diff < 0.5) or (declared and abs(r["E_val"] - h["E_val"]) <= 0.15 * h["E_val"]):
                 g.append(r)
                 placed = True
                 break
@@ -296,8 +404,13 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
                            "bic": r["bic"], "delta_bic": r["bic"] - base.bic(), "parameters": r["parameters"],
                            "uncertainty": r["sigma"], "equivalent": [x["name"] for x in g if x is not r],
                            **({"error": r["error"]} if "error" in r else {})})
-    best = ranked[0] if ranked else None
-    E_all_base = math.sqrt((base.chi2 + base_val[1]) / (base.n + base_val[2]))
+    # the group's best member (lowest validated error) represents it
+    first = [r for r in ranked if r["rank"] == 1]
+    best = None
+    if first:  # lowest validated error; on a tie (1 %) the first in library order
+        e_min = min(r["error_validated"] for r in first)
+        best = next(r for r in first if r["error_validated"] <= 1.01 * e_min)
+    E_all_base = _E(base.chi2 + base_val[1], base.n + base_val[2])
     best_row = next((r for r in rows if best and r["name"] == best["name"]), None)
     significant = bool(best and math.isfinite(best["error_validated"]) and E_all_base > 1.5
                        and best_row["E_all"] < E_all_base / 1.2
@@ -307,24 +420,31 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
         "baseline_error": E0,
         "baseline_error_fitted": base.E,
         "baseline_error_validated": base_val[0],
+        "baseline_error_all": E_all_base,
         "noise_floor": {"E": 1.0, "sigma_xc": float(np.median([p.sigma_xc for p in preps])),
                         "sigma_am": float(np.median([p.sigma_am for p in preps]))},
         "held_out_runs": held_out,
         "base_fit": {"parameters": base.values, "uncertainty": base.sigma},
         "ranked": ranked,
         "verdict": verdict,
-        "equivalent": best["equivalent"] if significant else [],
+        "equivalent": [x for x in best["equivalent"]] if significant else [],
         "timings_s": timings,
     }
     if significant:
-        f = fit_model(problems, preps, (verdict,), start={**base.values, **best["parameters"]}, max_nfev=max_nfev,
-                      progress=progress)
+        t2 = time.time()
+        eff = lib[verdict]
+        prob = problems.get((verdict,))
+        if not eff.affine:
+            prob._hc_tolerances = None
+        f = fit_model(problems, preps, (verdict,), start={**base.values, **best_row["fit"].values},
+                      max_nfev=max_nfev if eff.affine else max(2, max_nfev // 3), progress=progress)
+        timings["final_fit"] = time.time() - t2
         out["final_fit"] = {"effect": verdict, "error_after": f.E, "parameters": f.values, "uncertainty": f.sigma}
         out["residual_remains"] = bool(f.E > 2.0)
         out["error_after"] = f.E
     else:
-        out["residual_remains"] = bool(base.E > 2.0)
-        out["error_after"] = base.E
+        out["residual_remains"] = bool(E_all_base > 2.0)
+        out["error_after"] = E_all_base
     out["message"] = _message(out)
     return out
 

@@ -41,7 +41,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .errors import InputError, ZenoError
-from .system import HybridSystem
+from .system import HybridSystem, firing_index
 
 __all__ = ["SimulationOptions", "Segment", "SimulationResult", "SteadyState", "simulate", "detect_period",
            "flow_exact"]
@@ -429,26 +429,6 @@ def detect_period(P, *, tol, max_period=8, confirm=2):
 # --------------------------------------------------------------------------
 # the driver
 # --------------------------------------------------------------------------
-def _firing_numeric(g, dg, ddg, dirs, tol, scale):
-    best, best_v = None, 0.0
-    for i in range(len(dirs)):
-        for s in ((1, -1) if dirs[i] == 0 else (dirs[i],)):
-            v = s * g[i]
-            if v > tol * scale:
-                score = v
-            elif v >= -tol * scale:
-                d1, d2 = s * dg[i], s * ddg[i]
-                if d1 > tol * scale or (abs(d1) <= tol * scale and d2 > tol * scale):
-                    score = 0.0
-                else:
-                    continue
-            else:
-                continue
-            if best is None or score > best_v:
-                best, best_v = i, score
-    return best
-
-
 def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods: int | None = None,
              mode0: str | None = None, t0: float = 0.0, options: SimulationOptions | None = None,
              progress=None) -> SimulationResult:
@@ -595,7 +575,7 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         g = np.array(g).ravel()
         scale = 1.0 + float(np.max(np.abs(zz)))
         dfl[:ne] = np.abs(g) <= 1e3 * gt * scale
-        return _firing_numeric(g, np.array(dg).ravel(), np.array(ddg).ravel(), dirs_of[md], gt, scale), dfl
+        return firing_index(g, np.array(dg).ravel(), np.array(ddg).ravel(), dirs_of[md], gt, scale), dfl
 
     def fire_chain(md, zz, tt):
         nonlocal n_events

@@ -416,26 +416,8 @@ class HybridSystem:
         g = np.array(g).ravel()
         dg = np.array(dg).ravel()
         ddg = np.array(ddg).ravel()
-        best, best_v = None, 0.0
         scale = 1.0 + float(np.max(np.abs(z)))
-        for i, e in enumerate(m.exits):
-            dirs = (1, -1) if e.direction == 0 else (e.direction,)
-            for s in dirs:
-                v = s * g[i]
-                if v > tol * scale:
-                    score = v
-                elif v >= -tol * scale:
-                    d1 = s * dg[i]
-                    d2 = s * ddg[i]
-                    if d1 > tol * scale or (abs(d1) <= tol * scale and d2 > tol * scale):
-                        score = 0.0
-                    else:
-                        continue
-                else:
-                    continue
-                if best is None or score > best_v:
-                    best, best_v = i, score
-        return best
+        return firing_index(g, dg, ddg, [e.direction for e in m.exits], tol, scale)
 
     def describe(self) -> str:
         lines = [f"system {self.name}: {self.n} states ({', '.join(self.state_names)}), "
@@ -444,6 +426,30 @@ class HybridSystem:
             ex = ", ".join(f"{e.name}->{e.target}" for e in m.exits)
             lines.append(f"  {m.name}: {ex}")
         return "\n".join(lines)
+
+
+def firing_index(g, dg, ddg, dirs, tol, scale):
+    """Index of the guard (values g, first and second time derivatives dg, ddg, crossing
+    directions dirs) that fires at once, or None: strictly on its firing side, or at zero
+    (within tol * scale) with its first, else its second, derivative pointing there.  When
+    several fire, the most violated one wins."""
+    best, best_v = None, 0.0
+    for i in range(len(dirs)):
+        for s in ((1, -1) if dirs[i] == 0 else (dirs[i],)):
+            v = s * g[i]
+            if v > tol * scale:
+                score = v
+            elif v >= -tol * scale:
+                d1, d2 = s * dg[i], s * ddg[i]
+                if d1 > tol * scale or (abs(d1) <= tol * scale and d2 > tol * scale):
+                    score = 0.0
+                else:
+                    continue
+            else:
+                continue
+            if best is None or score > best_v:
+                best, best_v = i, score
+    return best
 
 
 def _cname(s: str) -> str:
