@@ -129,3 +129,40 @@ def test_start_from_basin_attractor_and_overlay(tmp_path):
     assert res.exit_code == 0, res.stderr
     brs = branches_from_file(tmp_path / "br.h5", parameter="T")
     assert brs[0]["parameter"][0] == pytest.approx(0.070) and brs[0]["stable"].all()
+
+
+def test_interrupted_run_leaves_valid_file(tmp_path, monkeypatch):
+    """A run that fails after a few points keeps them in a valid file, with the reason."""
+    import hybridcont.orbits as orbits
+    from hybridcont.runfile import execute_run, load_run, prepare_run
+
+    rf = _runfile(tmp_path)
+    cr = prepare_run(load_run(rf))
+    orig = orbits._record
+    calls = {"n": 0}
+
+    def failing(*a, **k):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise RuntimeError("simulated crash")
+        return orig(*a, **k)
+
+    monkeypatch.setattr(orbits, "_record", failing)
+    with pytest.raises(RuntimeError):
+        execute_run(cr)
+    br = read_branch(tmp_path / "br.h5")
+    assert len(br["points"]["param"]) == 3
+    assert br["attrs"]["status"] == 2 and "simulated crash" in br["attrs"]["message"]
+    # the CLI reports an interruption in one line and keeps the file
+    res = run("info", tmp_path / "br.h5", "--json")
+    assert res.exit_code == 0 and json.loads(res.output)["branches"][0]["points"] == 3
+
+
+def test_phase_portraits(tmp_path):
+    rf = _runfile(tmp_path)
+    assert run("continue", rf, "--quiet", "--no-plot").exit_code == 0
+    res = run("plot", tmp_path / "br.h5", "--phase", "EP", "--out", tmp_path / "p.png")
+    assert res.exit_code == 0, res.stderr
+    assert (tmp_path / "p_phase.png").stat().st_size > 5000
+    res = run("plot", tmp_path / "br.h5", "--phase", "PD")
+    assert res.exit_code == 2 and "no stored profiles" in res.stderr
