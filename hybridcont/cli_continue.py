@@ -34,7 +34,7 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     computed) and a PNG of the branch.
     """
     from .problem import load_problem
-    from .runfile import apply_overrides, execute_run, load_run, prepare_run
+    from .runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
 
     run = load_run(runfile)
     base = Path(run["_path"]).parent
@@ -45,20 +45,33 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     cr = prepare_run(run, out=out, log=log)
     cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
     branch = execute_run(cr, log=log, command=" ".join(cmd))
+    branches = [(cr, branch)]
+    follow = switch_run(run, cr.out)
+    if follow is not None:
+        if not any(s.label == "PD" for s in branch.special):
+            raise InputError(f"[switch]: the branch {cr.name} has no period-doubling point to switch at")
+        if log:
+            log(f"switching to the period-doubled branch at PD {follow['start']['occurrence']}")
+        cr2 = prepare_run(follow, out=str(cr.out), log=log)
+        branch2 = execute_run(cr2, log=log, command=" ".join(cmd), append=True)
+        branches.append((cr2, branch2))
     png = None
     if not no_plot:
         png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")
         from .plotting import plot_branch_file
 
         ys = [y for y in cr.plot_y if y in branch.points[0].monitors] if branch.points else []
-        plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or [list(branch.points[0].monitors)[1]], branch=cr.name)
-    summary = _branch_summary(branch, cr, png)
+        plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or [list(branch.points[0].monitors)[1]],
+                         branch=None if len(branches) > 1 else cr.name)
+    summaries = [_branch_summary(b, c, png) for c, b in branches]
     if as_json:
-        emit_json(summary)
+        emit_json(summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
+                                                            "plot": str(png) if png else None})
     else:
-        click.echo(f"{cr.name}: {len(branch.points)} points, {len(branch.special)} special points; {branch.message}")
-        for s in summary["special_points"]:
-            click.echo(f"  {s['label']:3s} {cr.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
+        for (c, b), summary in zip(branches, summaries):
+            click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
+            for s in summary["special_points"]:
+                click.echo(f"  {s['label']:3s} {c.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
         click.echo(f"wrote {cr.out}" + (f" and {png}" if png else ""))
 
 

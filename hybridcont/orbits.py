@@ -45,7 +45,8 @@ from .newton import newton
 from .periodic import HybridOrbitBVP, _exit_index, signature_from_steady
 from .simulate import SimulationOptions, SteadyState, simulate
 
-__all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "continue_orbits", "orbit_from_simulation"]
+__all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "continue_orbits", "orbit_from_simulation",
+           "period_doubling_start"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,6 +140,7 @@ class _SignatureProblem:
         self.N = bvp.n_unknowns + self.nf
         self._cache = {}
         self.settings = settings
+        self.fold_condition = False
         self._mapped = {}
         self._prepare_validity()
 
@@ -184,8 +186,50 @@ class _SignatureProblem:
         _, JU, Jp, *_ = self._eval(u)
         return sp.hstack([JU / self.w, sp.csc_matrix(Jp[:, self.ips] * self.factors[None, :])], format="csc")
 
+    # ---- fold condition (minimally augmented) --------------------------------
+    def _fold(self, u):
+        """g and its gradient: [F_U b; c^T 0] [v; g] = [0; 1]; g = 0 exactly at a fold of the
+        orbit branch in the main parameter (F_U singular); dg/dz = -w^T (F_U)_z v with w from the
+        transposed system.  The borders b, c are null vectors at the start of the piece."""
+        import scipy.sparse as sp_
+        import scipy.sparse.linalg as spla
+
+        key = ("fold", u.tobytes())
+        r = self._cache.get(key)
+        if r is not None:
+            return r
+        U, p = self.split(u)
+        _, JU, _ = self.bvp.evaluate(U, p)
+        n = JU.shape[0]
+        if getattr(self, "_border", None) is None:
+            rng = np.random.default_rng(1)
+            r1, r2 = rng.standard_normal(n), rng.standard_normal(n)
+            M0 = sp_.bmat([[JU, sp_.csc_matrix(r1[:, None])], [sp_.csr_matrix(r2[None, :]), None]], format="csc")
+            lu0 = spla.splu(M0)
+            e = np.zeros(n + 1)
+            e[-1] = 1.0
+            v0 = lu0.solve(e)[:n]
+            w0 = lu0.solve(e, trans="T")[:n]
+            self._border = (w0 / np.linalg.norm(w0), v0 / np.linalg.norm(v0))
+        b, c = self._border
+        M = sp_.bmat([[JU, sp_.csc_matrix(b[:, None])], [sp_.csr_matrix(c[None, :]), None]], format="csc")
+        lu = spla.splu(M)
+        e = np.zeros(n + 1)
+        e[-1] = 1.0
+        vg = lu.solve(e)
+        wh = lu.solve(e, trans="T")
+        v, g = vg[:n], vg[n]
+        w = wh[:n]
+        gU, gp = self.bvp.fold_gradient(U, p, v, w)
+        grad = np.concatenate([-gU / self.w, -gp[self.ips] * self.factors])
+        r = (float(g), grad)
+        self._cache[key] = r
+        return r
+
     def monitors(self):
         mons = [Monitor.component(q, j - self.nf) for j, q in enumerate(self.params)]
+        if self.fold_condition:
+            mons.append(Monitor("fold", lambda u: self._fold(u)[0], lambda u: self._fold(u)[1]))
         for k, name in enumerate(self.bvp.monitor_names):
             if name in self.params:
                 continue
@@ -389,7 +433,7 @@ def _one_period(problem, pvec, z0, mode0, k=1):
 
 def continue_orbits(problem, pvec, start, *, parameter: str, settings: ContinuationSettings,
                     orbit_settings: OrbitSettings = OrbitSettings(), bounds=None, callback=None, log=None,
-                    extra_parameters=(), active=None, events=(), period_k: int = 1):
+                    extra_parameters=(), active=None, events=(), period_k: int = 1, tangent0=None):
     """Trace periodic orbits of ``problem`` in ``parameter`` from ``start``.
 
     ``start``: a SimulationResult with a steady state, or a tuple ``(bvp, U)``.
@@ -435,9 +479,11 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     core_bounds[parameter] = (lo, hi)
     steps_left = settings.max_steps
     restarts = 0
-    tangent_hint = None
+    history = []  # (signature, parameter) at each restart, against ping-pong between two sequences
+    tangent_hint = None if tangent0 is None else np.asarray(tangent0, float)
     while True:
         sp = _SignatureProblem(problem, bvp, p_cur, params, factors, orbit_settings)
+        sp.fold_condition = "fold" in active
         sp.set_reference(U, p_cur)
         branch.signatures.append(bvp.signature)
         branch.bvps.append(bvp)
@@ -484,6 +530,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         same = None
         mon_old = dict(restart.monitors)
         U_s, p_s = sp.split(restart.u)
+        history.append((tuple(bvp.signature), float(restart.u[-sp.nf])))
         for fac in (1.0, 10.0, 100.0, 1e3, 1e4):
             u_b, t_b = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
             U_b, p_b = sp.split(u_b)
@@ -498,7 +545,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
                     new = None
                     continue
                 if new is not None and _plausible(problem, new, params, factors, orbit_settings, bvp.signature,
-                                                  mon_old):
+                                                  mon_old) and not _ping_pong(history, new, sp):
                     break
                 new = None
             if new is not None:
@@ -523,8 +570,8 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             prefer[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
         else:
             prefer[-len(params)] = direction
-        tangent_hint = _choose_tangent(problem, bvp, U, p_cur, params, factors, orbit_settings,
-                                       100 * orbit_settings.restart_step, prefer)
+        tangent_hint = (_choose_tangent(problem, bvp, U, p_cur, params, factors, orbit_settings,
+                                        100 * orbit_settings.restart_step, prefer) if len(params) == 1 else None)
         if steps_left <= 0:
             branch.status = 0
             branch.message = "reached the maximum number of steps"
@@ -555,6 +602,18 @@ def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon
         if label.startswith("MS:via") and not v > 1e-9:
             return False
     return True
+
+
+def _ping_pong(history, new, sp):
+    """True if ``new`` returns to a mode sequence left at (nearly) the same parameter value:
+    switching back and forth between two sequences at one point makes no progress."""
+    bvp, U, p, _ = new
+    q = float(p[sp.ips[0]] / sp.factors[0])
+    sig = tuple(bvp.signature)
+    for old_sig, q_old in history[:-1]:
+        if old_sig == sig and abs(q - q_old) <= 1e-6 * (1.0 + abs(q)):
+            return True
+    return False
 
 
 def _n_invalid(vals):
@@ -742,3 +801,71 @@ def _describe(op, unit):
     lab = f"  [{op.label}: {op.info}]" if op.label else ""
     mu = np.max(np.abs(op.multipliers)) if len(op.multipliers) else 0.0
     return f"{op.index:5d}  {op.param:.9g} {unit}  {mons}  |mu|max={mu:.4g} {'stable' if op.stable else 'unstable'}{lab}"
+
+
+# --------------------------------------------------------------------------
+# branch switching at a period doubling
+# --------------------------------------------------------------------------
+def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, parameter, orbit_settings=OrbitSettings(),
+                          k=1, eps=1e-5):
+    """Start of the period-2k branch born at a period doubling of the period-k orbit ``(bvp, U)``.
+
+    The doubled orbit (its mode sequence read from two simulated orbit periods) is a solution
+    of the period-2k BVP; at the PD point that problem has a branch point, and the new branch
+    leaves it along the critical Floquet eigenvector (multiplier -1), with opposite signs in
+    the two halves.  That direction is built from two simulations started at the orbit's
+    initial state +- eps times the eigenvector.  Returns ``(bvp2, U2, tangent0)`` for
+    :func:`continue_orbits` (``start=(bvp2, U2)``, ``tangent0=...``, ``period_k=2k``)."""
+    from .floquet import monodromy
+    from .units import si_factor
+
+    system = problem.system
+    M = monodromy(bvp, U, pvec)
+    per = system.periodic_mask
+    w, V = np.linalg.eig(M[np.ix_(per, per)])
+    j = int(np.argmin(np.abs(w + 1.0)))
+    if abs(w[j] + 1.0) > 1e-2:
+        raise InputError(f"no Floquet multiplier near -1 at this point (closest {w[j]:.4g}); start from a PD point")
+    v = np.zeros(system.n)
+    v[per] = np.real(V[:, j])
+    v /= np.linalg.norm(v)
+    X0, _ = bvp.unpack(U)[0]
+    z0 = X0[0].copy()
+    mode0 = bvp.signature[0].mode
+    monitors_fn = getattr(problem, "orbit_monitors", None)
+
+    def doubled(z):
+        res, fake = _one_period(problem, pvec, z, mode0, k=2 * k)
+        from .periodic import signature_from_steady
+
+        sig, _ = signature_from_steady(system, fake)
+        return res, fake, sig
+
+    res0, fake0, sig0 = doubled(z0)
+    bvp2 = HybridOrbitBVP(system, sig0, ntst=orbit_settings.ntst, ncol=orbit_settings.ncol, monitors=monitors_fn)
+
+    def pack(res, fake):
+        from .simulate import _segment_states
+
+        tab = res._tables()
+        segs = [s for s in fake.segments if s.duration > 0]
+        parts = []
+        for c, seg in zip(bvp2.colls, segs):
+            tt = seg.t0 + c.basis_times() * seg.duration
+            parts.append((_segment_states(system, pvec, seg, tt, tab), seg.duration))
+        drift = ~per
+        off = parts[0][0][0].copy()
+        return bvp2.pack([(Z - np.where(drift, off, 0.0)[None, :], T) for Z, T in parts])
+
+    U2 = bvp2.solve(pack(res0, fake0), pvec)
+    rp, fp, sp_ = doubled(z0 + eps * v)
+    rm, fm, sm = doubled(z0 - eps * v)
+    if tuple(sp_) != tuple(sig0) or tuple(sm) != tuple(sig0):
+        raise InputError("the period-doubled orbit changes its mode sequence within the switching perturbation; "
+                         "start from a PD point away from grazing")
+    dU = pack(rp, fp) - pack(rm, fm)
+    ip = system.parameter_names.index(parameter)
+    w_scale = 1.0 / math.sqrt(bvp2.n_unknowns)
+    t0 = np.append(dU * w_scale, 0.0)
+    t0 /= np.linalg.norm(t0)
+    return bvp2, U2, t0

@@ -271,6 +271,20 @@ class HybridOrbitBVP:
         m = ca.vertcat(*exprs)
         self._M = ca.Function("mon", [U, p], [m, ca.jacobian(m, U), ca.jacobian(m, p)])
 
+    def fold_gradient(self, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (dF/dU) v: the exact second derivatives that
+        the minimally augmented fold condition needs (one CasADi reverse sweep over a forward
+        directional derivative)."""
+        if getattr(self, "_FG", None) is None:
+            vs = ca.MX.sym("v", self.n_unknowns)
+            ws = ca.MX.sym("w", self.n_equations)
+            r = ca.vertcat(*[self._Fr(self._U, self._p)])
+            sval = ca.dot(ws, ca.jtimes(r, self._U, vs))
+            self._FG = ca.Function("foldgrad", [self._U, self._p, vs, ws],
+                                   [ca.gradient(sval, self._U), ca.gradient(sval, self._p)])
+        gU, gp = self._FG(U, pvec, v, w)
+        return np.array(gU).ravel(), np.array(gp).ravel()
+
     def residual(self, U, pvec):
         return np.array(self._Fr(U, pvec)).ravel()
 

@@ -25,10 +25,12 @@ try:
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
+_PARAM = [None]  # the continuation parameter of the run being prepared
+
 __all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
-_SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot"}
+_SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch"}
 _SETTINGS_CORE = {"ds", "ds_min", "ds_max", "max_steps", "newton_tol", "newton_max_iter", "step_grow",
                   "step_shrink", "fast_iterations", "max_angle", "event_tol", "event_max_iter", "detect_folds"}
 _SETTINGS_ORBIT = {"ntst", "ncol", "adapt_mesh", "max_restarts", "restart_step", "detect_pd", "detect_ns",
@@ -189,6 +191,7 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         lab = ev.get("label") or (f"{ev['monitor']}0" if float(ev.get("value", 0.0)) == 0.0 else f"{ev['monitor']}={ev['value']}")
         events.append(Event(lab, ev["monitor"], float(ev.get("value", 0.0))))
     free = {pname, *extra}
+    _PARAM[0] = pname
     start = _start(run, prob, pvec, base, log, [k for k in fixed if prob.parse_parameter(k, fixed[k])[0] not in free])
     if isinstance(start, tuple):
         v_file = from_si(start[2][prob.system.parameter_names.index(pname)], q.shown_unit)
@@ -286,25 +289,68 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
     for nm in fixed_names:
         key = prob.parse_parameter(nm, 1.0)[0] if nm not in names else nm
         pv[names.index(key)] = pvec[names.index(key)]
+    switch = st.get("switch")
+    if switch is not None:
+        if switch not in ("period_doubling", "pd", "PD"):
+            raise InputError(f"start.switch = {switch!r}: only \"period_doubling\" is known")
+        from .orbits import OrbitSettings, period_doubling_start
+
+        U = bvp.solve(U, pv)
+        k = int(st.get("period_k", 1))
+        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, parameter=st.get("parameter") or _PARAM[0],
+                                             orbit_settings=OrbitSettings(ntst=max(ntst) if isinstance(ntst, list) else ntst,
+                                                                          ncol=max(ncol)), k=k)
+        return (bvp2, U2, pv, t0, 2 * k)
     return (bvp, U, pv)
 
 
-def execute_run(cr: ContinuationRun, *, log=None, command=None):
+def switch_run(run: dict, out) -> dict | None:
+    """The follow-up run of a run file's ``[switch]`` section: branch switching at a special
+    point of the first run (``at = "PD"``, ``occurrence``), continued as branch ``name`` in the
+    same file, with its own ``direction`` and ``range`` (default: the first run's)."""
+    sw = run.get("switch")
+    if not sw:
+        return None
+    if sw.get("at", "PD") != "PD":
+        raise InputError("[switch] at = ...: only \"PD\" (period doubling) is supported")
+    new = copy.deepcopy(run)
+    new.pop("switch")
+    new["start"] = {"file": str(Path(out).resolve()), "label": "PD", "occurrence": int(sw.get("occurrence", 1)),
+                    "switch": "period_doubling", "period_k": int(run.get("start", {}).get("period_k", 1))}
+    new["name"] = sw.get("name", f"{run.get('name', 'branch')}_period2")
+    cont = dict(new.get("continuation", {}))
+    for key in ("direction", "range"):
+        if key in sw:
+            cont[key] = sw[key]
+    new["continuation"] = cont
+    if "settings" in sw:
+        st = dict(new.get("settings", {}))
+        st.update(sw["settings"])
+        new["settings"] = st
+    return new
+
+
+def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
     """Run the continuation, writing the branch to HDF5 point by point; returns the OrbitBranch."""
     from .io import BranchWriter, open_output
     from .orbits import continue_orbits
 
     start = cr.start
     pvec = cr.pvec
+    tangent0 = None
+    period_k = cr.period_k
     if isinstance(start, tuple):
-        bvp, U, pv_file = start
+        if len(start) == 5:  # branch switching: (bvp, U, p, tangent, period)
+            bvp, U, pv_file, tangent0, period_k = start
+        else:
+            bvp, U, pv_file = start
         pvec = pv_file
         start = (bvp, U)
     q = cr.problem.system.parameter(cr.parameter)
     settings_json = {"core": {k: getattr(cr.settings, k) for k in ("ds", "ds_min", "ds_max", "max_steps", "newton_tol",
                                                                      "event_tol", "direction")},
                      "orbit": {k: getattr(cr.orbit_settings, k) for k in sorted(_SETTINGS_ORBIT)}}
-    f = open_output(cr.out, problem=cr.problem.name, command=command)
+    f = open_output(cr.out, problem=cr.problem.name, command=command, mode="a" if append else "w")
     try:
         writer = BranchWriter(f, cr.name, parameter=cr.parameter, unit=q.shown_unit, attrs={
             "parameters": cr.problem.system.param_dict(pvec),
@@ -318,7 +364,7 @@ def execute_run(cr: ContinuationRun, *, log=None, command=None):
                                      orbit_settings=cr.orbit_settings, bounds=cr.bounds,
                                      callback=lambda op, br: writer.point(op, br), log=log,
                                      extra_parameters=cr.extra_parameters, active=cr.active, events=cr.events,
-                                     period_k=cr.period_k)
+                                     period_k=period_k, tangent0=tangent0)
             writer.close(branch.status, branch.message)
         except KeyboardInterrupt:
             writer.close(3, "interrupted by the user; the points so far are stored")
