@@ -34,7 +34,7 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     computed) and a PNG of the branch.
     """
     from .problem import load_problem
-    from .runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
+    from .runfile import apply_overrides, execute_run, expand_branches, load_run, prepare_run, switch_run
 
     run = load_run(runfile)
     base = Path(run["_path"]).parent
@@ -42,10 +42,15 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     prob = load_problem(prob_path, **dict(run.get("options", {})))
     run = apply_overrides(run, overrides, prob)
     log = None if quiet else (lambda m: click.echo(m, err=True))
-    cr = prepare_run(run, out=out, log=log)
     cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
-    branch = execute_run(cr, log=log, command=" ".join(cmd))
-    branches = [(cr, branch)]
+    branches = []
+    for i, sub in enumerate(expand_branches(run)):
+        if log and "branches" in run:
+            log(f"branch {sub.get('name')}")
+        cr = prepare_run(sub, out=out, log=log)
+        branch = execute_run(cr, log=log, command=" ".join(cmd), append=i > 0)
+        branches.append((cr, branch))
+    cr, branch = branches[0]
     follow = switch_run(run, cr.out)
     if follow is not None:
         if not any(s.label == "PD" for s in branch.special):

@@ -556,7 +556,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             if log:
                 log(f"no mode-sequence change beyond {restart.label}; going on")
             U, p_cur = same
-            tangent_hint = None
+            tangent_hint = np.asarray(restart.tangent, float)  # same unknowns: keep the orientation
             continue
         if new is None:
             branch.status = 2

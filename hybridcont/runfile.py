@@ -30,7 +30,7 @@ _PARAM = [None]  # the continuation parameter of the run being prepared
 __all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
-_SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch"}
+_SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
 _SETTINGS_CORE = {"ds", "ds_min", "ds_max", "max_steps", "newton_tol", "newton_max_iter", "step_grow",
                   "step_shrink", "fast_iterations", "max_angle", "event_tol", "event_max_iter", "detect_folds"}
 _SETTINGS_ORBIT = {"ntst", "ncol", "adapt_mesh", "max_restarts", "restart_step", "detect_pd", "detect_ns",
@@ -302,6 +302,33 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
                                                                           ncol=max(ncol)), k=k)
         return (bvp2, U2, pv, t0, 2 * k)
     return (bvp, U, pv)
+
+
+def _merge(base, over):
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def expand_branches(run: dict) -> list:
+    """A run file with ``[[branches]]`` tables is several runs into one file: each table
+    overrides the top-level values (name, start, continuation.direction, ...)."""
+    items = run.get("branches")
+    if not items:
+        return [run]
+    if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
+        raise InputError("run file: [[branches]] must be a list of tables")
+    base = {k: v for k, v in run.items() if k != "branches"}
+    out = []
+    for i, it in enumerate(items):
+        r = _merge(base, it)
+        r.setdefault("name", f"{base.get('name', 'branch')}_{i}")
+        out.append(r)
+    return out
 
 
 def switch_run(run: dict, out) -> dict | None:
