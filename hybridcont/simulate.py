@@ -8,15 +8,18 @@ its guards are linear, ``g = C z + d`` (all the capsule's modes), the flow is
 the matrix exponential of the augmented matrix ``M = [[A, b], [0, 0]]`` acting
 on ``w = (z, 1)``.  The mode is stepped on a grid of spacing ``h`` chosen so
 that the degree-``m`` Taylor polynomial of ``exp(M tau h)`` is exact to
-rounding (``||(M h)^(m+1)|| / (m+1)! <= 1e-17``).  On every grid interval each
+rounding (``||(M h)^(m+1)|| / (m+1)! <= 1e-17``, m = 20).  On every grid interval each
 guard is therefore *a polynomial in the local time* whose coefficients are one
 matrix product away from the state at the interval start.  An interval is
 excluded rigorously when ``phi(0) + sum_j>=1 |q_j| < 0`` (``phi`` the guard
-signed so that it fires on reaching zero from below); otherwise the roots of
-the polynomial on [0, 1] are computed (companion matrix) and polished by
-Newton's method.  Tangencies between grid points (grazing) are therefore
-found like any other root: a touching double root is a root.  Grid states are
-computed in blocks by repeated doubling with cached powers of ``exp(M h)``.
+signed so that it fires on reaching zero from below); otherwise it is split into
+16 sub-intervals, each excluded by the curvature bound ``max(phi_a, phi_b) +
+max|phi''| w^2 / 8 < 0`` or searched (a sign change: safeguarded Newton; an
+interior maximum: bisection on ``phi'``, a root if the maximum reaches zero).  Tangencies between grid points (grazing) are therefore
+found like any other root: a touching double root is a root.  The whole event
+loop of systems whose modes and resets are all affine runs in compiled numba
+kernels (:mod:`hybridcont._flowkernels`); mixed systems use a Python loop that
+calls the same kernels for their affine modes.
 
 **General flows.**  Other modes are integrated with scipy's DOP853 (rtol and
 atol 1e-12 by default), stepping manually; each step's dense output is
