@@ -1,7 +1,8 @@
 """Benchmark: diagnose on 6 runs of 3 s at 1 kHz against the whole effects library.
 
-Target: under 3 minutes on a 2-core machine.  Prints the time per candidate.
-    .venv/bin/python benchmarks/bench_diagnose.py [--candidates a,b,...]
+Target: under 3 minutes on a 2-core machine.  Prints the time per candidate (each candidate's
+own fit; candidates run on two processes, so their sum exceeds the wall time "candidates_wall").
+    .venv/bin/python benchmarks/bench_diagnose.py [--candidates a,b,...] [--workers N]
 """
 import sys
 import tempfile
@@ -24,15 +25,21 @@ def main():
     cands = None
     if "--candidates" in sys.argv:
         cands = sys.argv[sys.argv.index("--candidates") + 1].split(",")
+    workers = int(sys.argv[sys.argv.index("--workers") + 1]) if "--workers" in sys.argv else None
     with tempfile.TemporaryDirectory() as d:
         synthesize_dataset(CAPSULE, d, CONDS, effects=["speed_friction"], parameters={"alpha_v": 9.0}, duration=3.0,
                            seed=1)
         runs = read_dataset(d)
         t0 = time.time()
-        res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr))
+        res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr),
+                       workers=workers)
         total = time.time() - t0
+    errs = {r["name"]: r["error_validated"] for r in res["ranked"]}
+    print(f"{'step':20s} {'time':>9s} {'E held-out':>10s}")
     for name, t in res["timings_s"].items():
-        print(f"{name:20s} {t:7.1f} s")
+        e = errs.get(name)
+        print(f"{name:20s} {t:7.1f} s {'' if e is None else f'{e:10.3g}'}")
+    print(f"baseline E {res['baseline_error_fitted']:.3g} (fitted), after {res['error_after']:.3g}")
     print(f"total {total:.1f} s (target < 180 s); verdict {res['verdict']}")
 
 

@@ -1,4 +1,4 @@
-"""CLI commands for measured data: ``compare``, ``diagnose``, ``fit``, ``synth``."""
+"""CLI commands for measured data: ``compare``, ``compare-sweep``, ``diagnose``, ``fit``, ``synth``."""
 from __future__ import annotations
 
 import math
@@ -123,6 +123,59 @@ def register(main):
         click.echo("residual share (time share) per class:")
         for c, v in tot["shares"].items():
             click.echo(f"  {c:22s} {v['residual_share'] * 100:6.1f} % ({v['time_share'] * 100:5.1f} %)")
+
+    @main.command("compare-sweep")
+    @click.option("--sweep", "sweep_path", required=True, type=click.Path(), help="measured sweep NAME.csv (+ NAME.json)")
+    @click.option("--branches", "branch_files", multiple=True, required=True, type=click.Path(),
+                  help="continuation file (HDF5) of the model; give it again for the refitted model")
+    @click.option("--label", "labels", multiple=True, help="label of each --branches file (default: model, refit, ...)")
+    @click.option("--plot", type=click.Path(), default=None, help="PNG of the sweep over the branches")
+    @click.option("--json", "as_json", is_flag=True)
+    @guarded
+    def compare_sweep_cmd(sweep_path, branch_files, labels, plot, as_json):
+        """A measured sweep (Vavg against T, f, D or Pd) against continuation branches: the
+        discrepancy per measured point to the nearest stable branch value."""
+        from .compare import plot_sweep_discrepancy, sweep_discrepancy
+        from .data import read_sweep
+        from .io import list_branches, read_branch
+
+        sw = read_sweep(sweep_path)
+        default = ["model", "refit"] + [f"model{i}" for i in range(3, 10)]
+        labels = list(labels) + default[len(labels):len(branch_files)]
+        if len(labels) != len(branch_files) or len(set(labels)) != len(labels):
+            raise InputError("give one distinct --label per --branches file")
+        sets = {lab: [read_branch(fn, nm) for nm in list_branches(fn)] for lab, fn in zip(labels, branch_files)}
+        for lab, fn in zip(labels, branch_files):
+            if not sets[lab]:
+                raise InputError(f"{fn} holds no branches; was it written by 'hybridcont continue'?")
+        rep = sweep_discrepancy(sw, sets)
+        if plot:
+            plot_sweep_discrepancy(sw, rep, sets, plot)
+        if as_json:
+            emit_json(_clean(rep))
+            return
+        par = sw.parameter
+        fac, unit = {"T": (1e3, "ms"), "Pd": (1e3, "mN")}.get(par, (1.0, ""))
+        head = f"{par + (' ' + unit if unit else ''):>9s} {'Vavg meas':>10s}"
+        for lab in labels:
+            head += f" {lab + ' mm/s':>12s} {'diff':>8s}"
+        click.echo(head)
+        for p in rep["points"]:
+            line = f"{p[par] * fac:9.4g} {p['measured'] * 1e3:10.3f}"
+            for lab in labels:
+                q = p[lab]
+                if q["model"] is None:
+                    line += f" {'-':>12s} {'-':>8s}"
+                else:
+                    flag = "" if q["stable"] else "u"
+                    line += f" {q['model'] * 1e3:11.3f}{flag or ' '} {q['discrepancy'] * 1e3:8.3f}"
+            click.echo(line)
+        for lab in labels:
+            t = rep["totals"][lab]
+            rms = "-" if t["rms"] is None else f"{t['rms'] * 1e3:.3g} mm/s"
+            mx = "-" if t["max_abs"] is None else f"{t['max_abs'] * 1e3:.3g} mm/s"
+            click.echo(f"{lab}: rms discrepancy {rms}, max {mx} over {t['covered']} of {t['n_points']} points "
+                       f"covered by a stable branch (u: only an unstable branch)")
 
     @main.command("diagnose")
     @click.argument("problem", type=click.Path())

@@ -36,7 +36,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["PreparedRun", "prepare_run", "model_prediction", "run_errors", "compare_runs", "plot_comparison",
-           "residual_table", "MODE_CLASSES", "limit_blas_threads"]
+           "residual_table", "MODE_CLASSES", "limit_blas_threads", "sweep_discrepancy", "plot_sweep_discrepancy"]
 
 MODE_CLASSES = ("stick", "slide_fwd", "slide_bwd", "no_contact", "contact_k2", "contact_k3", "drive_on", "drive_off",
                 "after_switch")
@@ -155,7 +155,10 @@ def _steady(problem, pv, *, max_periods=400, tolerances=None):
 
     z0 = problem.initial_state({}, pv)
     rtol, atol, stol = tolerances or DEFAULT_TOLERANCES
-    opts = SimulationOptions(stop_at_steady=True, steady_tol=stol, max_period=4, min_periods=8, rtol=rtol, atol=atol)
+    # max_events: parameter sets that chatter (millions of events) end early with the last period as
+    # the reference cycle (a large, finite error) instead of stalling a fit for minutes
+    opts = SimulationOptions(stop_at_steady=True, steady_tol=stol, max_period=4, min_periods=8, rtol=rtol, atol=atol,
+                             max_events=200 * max_periods)
     res = simulate(problem.system, pv, z0, periods=max_periods, options=opts)
     steady = res.steady
     if steady is None:  # no periodic state reached: use the last period as the reference cycle
@@ -569,3 +572,124 @@ def limit_blas_threads(n: int = 1):
                 fn(int(n))
                 done = True
     return done
+
+
+# --------------------------------------------------------------------------
+# measured sweep against continuation branches (issue 5, point 7)
+# --------------------------------------------------------------------------
+def _branch_curves(br, parameter, monitor):
+    """(param in SI, monitor in SI, stable) arrays of a branch read by ``io.read_branch``, or None
+    when the branch is continued in another parameter or lacks the monitor."""
+    from .units import to_si
+
+    name = br["attrs"].get("parameter")
+    pts = br["points"]
+    if monitor not in pts or "param" not in pts:
+        return None
+    x = to_si(np.asarray(pts["param"], float), br["attrs"].get("unit", "") or "")
+    if name == "f" and parameter == "T":
+        x = 1.0 / x
+    elif name != parameter:
+        return None
+    y = to_si(np.asarray(pts[monitor], float), _MONITOR_UNITS.get(monitor, ""))
+    st = np.asarray(pts.get("stable", np.ones(len(x))), bool)
+    return x, y, st
+
+
+_MONITOR_UNITS = {"Vavg": "mm/s"}
+
+
+def _values_at(x0, x, y, st, want_stable):
+    """Monitor values of the branch at parameter x0 (linear interpolation on every segment that
+    brackets x0 and has the wanted stability there: that of the segment end nearer to x0)."""
+    out = []
+    for i in range(len(x) - 1):
+        a, b = x[i], x[i + 1]
+        if not (min(a, b) <= x0 <= max(a, b)) or a == b:
+            continue
+        s_here = st[i] if abs(x0 - a) <= abs(x0 - b) else st[i + 1]
+        if bool(s_here) != want_stable:
+            continue
+        out.append(float(y[i] + (x0 - a) / (b - a) * (y[i + 1] - y[i])))
+    return out
+
+
+def sweep_discrepancy(sweep, branch_sets, *, monitor="Vavg") -> dict:
+    """Measured sweep (``data.Sweep``) against continuation branches.
+
+    ``branch_sets``: {label: [branch dicts from ``io.read_branch``]} (e.g. "model" and "refit").
+    Per measured point and label: the branch value nearest to the measurement among the stable
+    branches at that parameter value (``model``), the discrepancy measured - model (SI), and
+    ``stable=False`` when only unstable branches cover the point (None when none does).
+    Totals: rms and max |discrepancy| over the covered points, and the number of points covered."""
+    out = {"sweep": sweep.name, "parameter": sweep.parameter, "monitor": monitor, "points": [], "totals": {}}
+    curves = {}
+    for label, brs in branch_sets.items():
+        cs = [c for c in (_branch_curves(b, sweep.parameter, monitor) for b in brs) if c is not None]
+        if not cs:
+            raise InputError(f"{label}: no branch continued in {sweep.parameter} (or f) with monitor {monitor}; "
+                             f"continue the model in {sweep.parameter} first")
+        curves[label] = cs
+    for x0, v in zip(sweep.values, sweep.vavg):
+        row = {sweep.parameter: float(x0), "measured": float(v)}
+        for label, cs in curves.items():
+            vals = [y for c in cs for y in _values_at(x0, *c, True)]
+            stable = True
+            if not vals:
+                vals = [y for c in cs for y in _values_at(x0, *c, False)]
+                stable = False if vals else None
+            if vals:
+                m = min(vals, key=lambda y: abs(y - v))
+                row[label] = {"model": m, "discrepancy": float(v - m), "stable": stable, "n_branch_values": len(vals)}
+            else:
+                row[label] = {"model": None, "discrepancy": None, "stable": None, "n_branch_values": 0}
+        out["points"].append(row)
+    for label in curves:
+        d = np.array([p[label]["discrepancy"] for p in out["points"] if p[label]["discrepancy"] is not None
+                      and p[label]["stable"]])
+        out["totals"][label] = {"rms": float(np.sqrt(np.mean(d ** 2))) if d.size else None,
+                                "max_abs": float(np.max(np.abs(d))) if d.size else None,
+                                "covered": int(d.size), "n_points": len(out["points"])}
+    out["_curves"] = curves
+    return out
+
+
+def plot_sweep_discrepancy(sweep, rep, branch_sets, path, *, monitor="Vavg"):
+    """Measured sweep over the branches of every label (stable solid, unstable dashed, special
+    points marked), with the per-point discrepancy in a lower panel."""
+    from .plotting import new_figure, save_figure
+
+    par = sweep.parameter
+    xs = {"T": (1e3, "T (ms)"), "D": (1.0, "D"), "Pd": (1e3, "Pd (mN)")}.get(par, (1.0, par))
+    colors = ["tab:blue", "tab:red", "tab:green", "tab:purple"]
+    fig, ax = new_figure(2, 1, figsize=(7, 7), sharex=True)
+    for (label, brs), col in zip(branch_sets.items(), colors):
+        first = True
+        for x, y, st in rep["_curves"][label]:
+            for i in range(len(x) - 1):
+                ls = "-" if st[i] and st[i + 1] else "--"
+                ax[0].plot(x[i:i + 2] * xs[0], y[i:i + 2] * 1e3, ls, color=col, lw=1.3,
+                           label=label if first else None)
+                first = False
+        for b in brs:
+            for sp in b.get("special", []):
+                if sp.get("label") and monitor in sp and b["attrs"].get("parameter") == par:
+                    from .units import to_si
+
+                    xv = to_si(float(sp["param"]), b["attrs"].get("unit", "") or "")
+                    ax[0].plot(xv * xs[0], sp[monitor], "o", mfc="none", color=col, ms=7)
+                    ax[0].annotate(sp["label"], (xv * xs[0], sp[monitor]), fontsize=7, color=col)
+        d = [(p[par], p[label]["discrepancy"]) for p in rep["points"] if p[label]["discrepancy"] is not None]
+        if d:
+            dx, dy = np.array(d).T
+            ax[1].plot(dx * xs[0], dy * 1e3, "o-", color=col, ms=4, label=label)
+    ax[0].plot(sweep.values * xs[0], sweep.vavg * 1e3, "ks", ms=5, label="measured")
+    ax[0].set_ylabel("Vavg (mm/s)")
+    ax[0].legend(fontsize=8)
+    ax[1].axhline(0, color="k", lw=0.5)
+    ax[1].set_ylabel("measured - model (mm/s)")
+    ax[1].set_xlabel(xs[1])
+    ax[1].legend(fontsize=8)
+    fig.suptitle(f"sweep {sweep.name} against the continuation branches")
+    fig.tight_layout()
+    return save_figure(fig, path)

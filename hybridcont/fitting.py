@@ -8,24 +8,38 @@ within +-25 % of the nominal set) plus the parameters of the chosen effects
 every steady-window sample, each divided by its noise floor).  Parameter
 uncertainties come from the Gauss-Newton covariance ``s^2 (J^T J)^-1``.
 
+``E`` is the error of ``compare`` in units of the noise floor (1 when the
+model explains the data to the noise).
+
 ``diagnose``:
 
 1. splits the runs into training runs and held-out runs (every third run);
-2. fits the base model on the training runs;
-3. for every candidate effect fits base + effect on the training runs, starting
-   from the base fit (screening: effect parameters with mu, k1 and c free, from the nominal set) and
-   evaluates the error on the held-out runs (validated error) and the BIC on
-   the training runs;
-4. ranks candidates by validated error; candidates whose validated errors
+2. fits the base model on the training runs robustly (``fit_base``): a coarse
+   3 x 3 scan of (mu, k1) (+-8 % around the nominal set; they dominate), then
+   bounded least squares on (mu, k1, k2, k3, c) from the best scan point;
+3. for every candidate effect fits base + effect on the training runs,
+   warm-started from the base fit (``_fit_candidate``): the effect parameters
+   are scanned over their ranges (3-4 points per parameter, one near the
+   default; the default itself is the base fit) with the base parameters at
+   the base fit, then least squares on the effect parameters and all base
+   parameters from the best scan point.  Non-affine candidates (general
+   integrator) use looser integration tolerances (``FIT_TOLERANCES_NONAFFINE``),
+   a 2-point scan, only mu and k1 free among the base parameters and a third of
+   the evaluations.  Candidates run on up to 2 processes (fork);
+4. evaluates each on the held-out runs (validated error) and the BIC on the
+   training runs, ranks by validated error; candidates whose validated errors
    agree within 3 % and whose predictions differ by less than half the noise
-   floor are reported as *equivalent* (one group, listed in library order);
+   floor, or that the library declares equivalent (``Effect.equivalent``) with
+   validated errors within 15 %, are reported as *equivalent* (one group,
+   listed in library order; the group's lowest validated error, ties within
+   1 % going to the first in library order, represents it);
 5. verdict: the best candidate if the fitted base model's error over all runs
    is above 1.5 x the noise floor, the candidate reduces it by at least 20 %,
-   does not increase the held-out error, and improves the BIC by more than 10;
-   otherwise ``None``;
-6. refits the winner (all base parameters free) on all runs and reports its
-   parameters with uncertainties and whether a residual far above the noise
-   floor remains (E > 2).
+   does not increase the held-out error (5 % tolerance), and improves the BIC
+   by more than 10; otherwise ``None``;
+6. refits the winner (all base parameters free, default tolerances) on all
+   runs and reports its parameters with uncertainties and whether a residual
+   far above the noise floor remains (E > 2).
 """
 from __future__ import annotations
 
@@ -261,7 +275,7 @@ def _effect_starts(eff, n=3):
     return out
 
 
-def _fit_candidate(problems, P_tr, P_va, base, nm, *, max_nfev=8):
+def _fit_candidate(problems, P_tr, P_va, base, nm, *, max_nfev=8, base_val=None):
     """Screening fit of base + ``nm`` on the training runs, warm-started from the base fit:
     scan of the effect parameters over their ranges (base parameters at the base fit), then
     least squares on the effect parameters and the base parameters from the best scan point."""
@@ -273,16 +287,27 @@ def _fit_candidate(problems, P_tr, P_va, base, nm, *, max_nfev=8):
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
     starts = _effect_starts(eff, n=3 if eff.affine else 2)
     nominal = prob.parameter_values(P_tr[0].run.surface, {})
-    best = (base.E, {q: nominal[q] for q in eff.parameter_names})  # the defaults: the base fit itself
-    for st in starts:
-        E = evaluate_error(prob, P_tr, {**base.values, **st})[0]
-        if best is None or E < best[0]:
-            best = (E, st)
+    best = None
+    # base parameters at the base fit (a second scan with them at the nominal set was tried: it
+    # led the 8-evaluation least squares into worse optima, e.g. for contact_damping)
+    for bv in [base.values]:
+        for st in starts:
+            E = evaluate_error(prob, P_tr, {**bv, **st})[0]
+            if best is None or E < best[0]:
+                best = (E, {**bv, **st})
     free = BASE_FIT_PARAMETERS if eff.affine else ("mu", "k1")
     nfev = max_nfev if eff.affine else max(2, max_nfev // 3)
-    f = fit_model(problems, P_tr, (nm,), start={**base.values, **best[1]}, free=free, max_nfev=nfev,
+    f = fit_model(problems, P_tr, (nm,), start=best[1], free=free, max_nfev=nfev,
                   fixed={k: v for k, v in base.values.items() if k not in free})
-    v = evaluate_error(prob, P_va, f.values)
+    if not f.E < base.E:
+        # the effect does not improve on the base fit: its defaults give the base model exactly
+        vals = {**base.values, **{q: nominal[q] for q in eff.parameter_names}}
+        names = list(base.names) + [q for q in eff.parameter_names if q not in base.names]
+        f = FitResult((nm,), names, vals, {q: math.nan for q in names}, base.E, base.chi2, base.n,
+                      f.nfev, f.seconds, f.base_values)
+        v = base_val if base_val is not None else evaluate_error(problems.base, P_va, vals)
+    else:
+        v = evaluate_error(prob, P_va, f.values)
     return {"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3],
             "chi2_all": f.chi2 + v[1], "n_all": f.n + v[2],
             "E_all": _E(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
@@ -296,20 +321,21 @@ _JOB = {}
 def _candidate_job(nm):
     j = _JOB
     try:
-        return _fit_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, max_nfev=j["max_nfev"])
+        return _fit_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, max_nfev=j["max_nfev"],
+                              base_val=j.get("base_val"))
     except HybridContError as exc:
         return {"name": nm, "fit": None, "E_train": math.inf, "E_val": math.inf, "r_val": None, "E_all": math.inf,
                 "bic": math.inf, "parameters": {}, "sigma": {}, "error": str(exc), "seconds": 0.0}
 
 
-def _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress):
+def _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress, base_val=None):
     """Fit every candidate, on ``workers`` processes (fork: the prepared runs and the base problem
     are inherited); non-affine (slow) candidates first."""
     import os
 
     lib = problems.library()
     order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
-    _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, max_nfev=max_nfev)
+    _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, max_nfev=max_nfev, base_val=base_val)
     rows = {}
     if workers is None:
         workers = min(len(order), os.cpu_count() or 1, 2)
@@ -373,7 +399,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
     for nm in names:  # build the candidate problems once, before forking
         problems.get((nm,))
     t1 = time.time()
-    rows = _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress)
+    rows = _run_candidates(problems, P_tr, P_va, base, names, max_nfev, workers, progress, base_val=base_val)
     timings = {"base": t_base}
     timings.update({r["name"]: r["seconds"] for r in rows})
     timings["candidates_wall"] = time.time() - t1
@@ -475,7 +501,7 @@ def fit_sequence(problem_path, runs, effects, *, skip=0.4, max_nfev=15, progress
             raise InputError(f"unknown effect '{nm}'; known effects: {', '.join(lib)}")
     preps = _prepare(runs, skip)
     steps = [{"label": "nominal", "E": evaluate_error(problems.base, preps, {})[0], "effects": [], "parameters": {}}]
-    f = fit_model(problems, preps, (), max_nfev=max_nfev, progress=progress)
+    f = fit_base(problems, preps, max_nfev=max_nfev, progress=progress)
     steps.append({"label": "base fit", "E": f.E, "effects": [], "parameters": f.values, "uncertainty": f.sigma, "fit": f})
     cur = []
     for nm in effects:

@@ -36,9 +36,9 @@ def _truth(effect, seed):
     return p
 
 
-def _data(tmp_path, effect, seed, duration=2.5):
+def _data(tmp_path, effect, seed, duration=2.5, conds=CONDS):
     folder = tmp_path / (effect or "null")
-    synthesize_dataset(CAPSULE, folder, CONDS, effects=[effect] if effect else [], parameters=_truth(effect, seed),
+    synthesize_dataset(CAPSULE, folder, conds, effects=[effect] if effect else [], parameters=_truth(effect, seed),
                        duration=duration, seed=seed)
     return folder
 
@@ -52,25 +52,37 @@ def _check(d, effect):
     assert E1 <= E0 / 5 or E1 <= 1.5, (E0, E1)
 
 
+# fast tier: 4 short runs (3 training, 1 held out), few candidates
+FAST_CONDS = [CONDS[i] for i in (0, 1, 4, 3)]
+
+
 def test_null_verdict(tmp_path):
-    folder = _data(tmp_path, None, 11)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=["speed_friction", "friction_asymmetry", "actuator_lag"])
+    folder = _data(tmp_path, None, 11, duration=1.5, conds=FAST_CONDS)
+    d = diagnose(CAPSULE, read_dataset(folder), candidates=["speed_friction", "friction_asymmetry"])
     assert d["verdict"] is None, d["message"]
 
 
-@pytest.mark.xfail(reason="diagnose screening fit does not yet converge reliably when base parameters are perturbed (see report)", strict=False)
-@pytest.mark.parametrize("effect", ["speed_friction"])
-def test_hidden_effect_fast(tmp_path, effect):
-    folder = _data(tmp_path, effect, 3)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=["speed_friction", "viscous_drag", "friction_asymmetry"])
+@pytest.mark.parametrize("effect, seed, cands", [
+    ("speed_friction", 3, ["speed_friction", "viscous_drag", "friction_asymmetry"]),
+])
+def test_hidden_effect_fast(tmp_path, effect, seed, cands):
+    folder = _data(tmp_path, effect, seed, duration=1.5, conds=FAST_CONDS)
+    d = diagnose(CAPSULE, read_dataset(folder), candidates=cands)
     _check(d, effect)
-    assert "viscous_drag" in d["equivalent"]
+    if effect == "speed_friction":
+        assert "viscous_drag" in d["equivalent"]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="diagnose screening fit does not yet converge reliably when base parameters are perturbed (see report)", strict=False)
-@pytest.mark.parametrize("effect, seed", [("speed_friction", 5), ("friction_asymmetry", 6), ("actuator_lag", 7),
-                                          ("contact_damping", 8), ("solenoid_position", 9), ("spring_preload", 10)])
+@pytest.mark.parametrize("effect, seed", [
+    ("speed_friction", 5), ("friction_asymmetry", 6), ("actuator_lag", 7), ("contact_damping", 8),
+    pytest.param("solenoid_position", 9, marks=pytest.mark.xfail(
+        reason="the base fit drifts far (mu -20 %, k2 +23 %) to mimic beta_x; the screening fit (8 evaluations) "
+               "does not recover from there", strict=False)),
+    pytest.param("spring_preload", 10, marks=pytest.mark.xfail(
+        reason="ranked first, but the error falls only 77 -> 42 (G1 not converged in the evaluation budget)",
+        strict=False)),
+])
 def test_hidden_effect_library(tmp_path, effect, seed):
     folder = _data(tmp_path, effect, seed)
     d = diagnose(CAPSULE, read_dataset(folder), candidates=CANDIDATES)

@@ -108,3 +108,58 @@ def test_sweep(tmp_path):
     (tmp_path / "s.csv").write_text("T,vavg\n0.1,0.001\n0.2,0.002\n")
     _run(tmp_path, "a")
     assert [r.name for r in read_dataset(tmp_path, surfaces=SURF)] == ["a"]
+
+
+def _branch_file(path, T_ms, vavg_mm_s, stable, label_at=None):
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        g = f.create_group("branches").create_group("b1")
+        g.attrs["parameter"] = "T"
+        g.attrs["unit"] = "ms"
+        p = g.create_group("points")
+        p["param"] = np.asarray(T_ms, float)
+        p["Vavg"] = np.asarray(vavg_mm_s, float)
+        p["stable"] = np.asarray(stable, np.int8)
+        if label_at is not None:
+            s = g.create_group("special")
+            s["index"] = np.array([label_at])
+            s["label"] = np.array([b"PD"])
+            s["info"] = np.array([b"period doubling"])
+            s["param"] = np.array([T_ms[label_at]])
+            s["Vavg"] = np.array([vavg_mm_s[label_at]])
+    return path
+
+
+def test_sweep_against_branches(tmp_path):
+    """compare-sweep: discrepancy per measured point to the nearest stable branch value."""
+    from click.testing import CliRunner
+
+    from hybridcont.cli import main
+    from hybridcont.compare import sweep_discrepancy
+    from hybridcont.io import read_branch
+
+    (tmp_path / "sw.csv").write_text("T,vavg\n0.06,0.0100\n0.08,0.0120\n0.105,0.0150\n0.13,0.0100\n")
+    (tmp_path / "sw.json").write_text(json.dumps({"surface": "aluminium", "Pd": 0.1833, "D": 0.5}))
+    T = [50, 70, 90, 110, 120]
+    model = _branch_file(tmp_path / "model.h5", T, [8, 10, 12, 14, 16], [1, 1, 1, 0, 0], label_at=3)
+    refit = _branch_file(tmp_path / "refit.h5", T, [9.5, 10.5, 12.5, 14.5, 15], [1, 1, 1, 1, 1])
+    sw = read_sweep(tmp_path / "sw.csv", surfaces=SURF)
+    rep = sweep_discrepancy(sw, {"model": [read_branch(model)], "refit": [read_branch(refit)]})
+    p0, p2, p3 = rep["points"][0], rep["points"][2], rep["points"][3]
+    assert p0["model"]["model"] == pytest.approx(9e-3) and p0["model"]["discrepancy"] == pytest.approx(1e-3)
+    assert p2["model"]["stable"] is False  # 105 ms: only the unstable part of the model branch
+    assert p2["refit"]["stable"] and p2["refit"]["discrepancy"] == pytest.approx(1e-3)
+    assert p3["model"]["model"] is None  # 130 ms: outside every branch
+    assert rep["totals"]["model"]["covered"] == 2 and rep["totals"]["refit"]["covered"] == 3
+    assert rep["totals"]["refit"]["rms"] < rep["totals"]["model"]["rms"]
+    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model),
+                                  "--branches", str(refit), "--plot", str(tmp_path / "sw.png"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["totals"]["refit"]["covered"] == 3
+    assert (tmp_path / "sw.png").is_file()
+    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model)])
+    assert r.exit_code == 0 and "rms discrepancy" in r.output, r.output
+    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches",
+                                  str(tmp_path / "none.h5")])
+    assert r.exit_code == 2 and "does not exist" in r.stderr
