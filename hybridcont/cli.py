@@ -49,6 +49,12 @@ def guarded(fn):
         except KeyboardInterrupt:
             click.echo("interrupted: results computed so far have been kept", err=True)
             sys.exit(130)
+        except BrokenPipeError:  # output piped into e.g. `head`, which closed early
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+            sys.exit(0)
         except click.exceptions.Exit:
             raise
         except click.ClickException:
