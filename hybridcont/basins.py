@@ -882,14 +882,10 @@ def read_basins(path) -> BasinResult:
     """Read a finished basin file (``/basins``) back."""
     import h5py
 
+    from .io import open_existing
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"file {path} does not exist; check the path")
-    try:
-        fh = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with fh as f:
+    with open_existing(path) as f:
         if _GROUP not in f:
             raise InputError(f"{path} holds no basin computation; was it written by 'hybridcont basins'?")
         g = f[_GROUP]

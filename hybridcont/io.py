@@ -56,6 +56,17 @@ def open_output(path, *, problem: str = "", command: str | None = None, mode: st
     return f
 
 
+def open_existing(path) -> h5py.File:
+    """Open an existing HDF5 file for reading; InputError (one line) if missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
 def str_array(items):
     return np.array([str(s).encode("utf-8") for s in items], dtype=h5py.string_dtype("utf-8"))
 

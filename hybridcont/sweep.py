@@ -633,14 +633,10 @@ def _write_columns(rg, records):
 def read_sweep(path) -> SweepResult:
     import h5py
 
+    from .io import open_existing
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"file {path} does not exist; check the path")
-    try:
-        fh = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with fh as f:
+    with open_existing(path) as f:
         if _GROUP not in f:
             raise InputError(f"{path} holds no sweep; was it written by 'hybridcont sweep'?")
         g = f[_GROUP]
