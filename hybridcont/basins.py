@@ -880,7 +880,6 @@ def _write_final(g, result: BasinResult):
 
 def read_basins(path) -> BasinResult:
     """Read a finished basin file (``/basins``) back."""
-    import h5py
 
     from .io import open_existing
 

@@ -1,13 +1,12 @@
 """CLI commands ``continue``, ``info`` and ``plot`` (continuation branches in HDF5)."""
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
 import numpy as np
 
-from .cli import emit_json, guarded, info
+from .cli import emit_json, guarded
 from .errors import InputError
 
 

@@ -42,7 +42,7 @@ from .continuation import (ContinuationProblem, ContinuationSettings, HookAction
 from .errors import ConvergenceError, InputError
 from .floquet import floquet_multipliers
 from .newton import newton
-from .periodic import HybridOrbitBVP, _exit_index, signature_from_steady
+from .periodic import HybridOrbitBVP, _exit_index
 from .simulate import SimulationOptions, SteadyState, simulate
 
 __all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "continue_orbits", "orbit_from_simulation",
@@ -817,7 +817,6 @@ def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, parameter, o
     initial state +- eps times the eigenvector.  Returns ``(bvp2, U2, tangent0)`` for
     :func:`continue_orbits` (``start=(bvp2, U2)``, ``tangent0=...``, ``period_k=2k``)."""
     from .floquet import monodromy
-    from .units import si_factor
 
     system = problem.system
     M = monodromy(bvp, U, pvec)
@@ -864,7 +863,6 @@ def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, parameter, o
         raise InputError("the period-doubled orbit changes its mode sequence within the switching perturbation; "
                          "start from a PD point away from grazing")
     dU = pack(rp, fp) - pack(rm, fm)
-    ip = system.parameter_names.index(parameter)
     w_scale = 1.0 / math.sqrt(bvp2.n_unknowns)
     t0 = np.append(dU * w_scale, 0.0)
     t0 /= np.linalg.norm(t0)

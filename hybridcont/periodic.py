@@ -28,12 +28,12 @@ a problem whose deficit is not zero.  Residual and exact sparse Jacobians
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from .collocation import SegmentCollocation, casadi_to_csc, uniform_mesh
+from .collocation import SegmentCollocation, casadi_to_csc
 from .errors import ConvergenceError, InputError, ProblemDefinitionError
 from .newton import newton
 from .system import HybridSystem

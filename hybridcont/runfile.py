@@ -11,7 +11,6 @@ parameter name (``--set Pd=183.3mN``: a fixed parameter), a top-level key
 from __future__ import annotations
 
 import copy
-import json
 import math
 from pathlib import Path
 
@@ -129,7 +128,6 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
     """Resolve a run dict: load the problem, parameters, start (simulating if needed)."""
     from .continuation import ContinuationSettings, Event
     from .orbits import OrbitSettings
-    from .simulate import SimulationOptions, simulate
 
     base = Path(run.get("_path", ".")).parent
     prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))

@@ -631,7 +631,6 @@ def _write_columns(rg, records):
 
 
 def read_sweep(path) -> SweepResult:
-    import h5py
 
     from .io import open_existing
 
