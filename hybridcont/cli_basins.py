@@ -56,6 +56,30 @@ def _settings_overrides(pairs, cls):
     return out
 
 
+def _run_data(ctx, run, problem_path, without_run):
+    """The run file's data, the problem and the --NAME VALUE overrides of the basins and sweep
+    commands (the parameter-set word, e.g. --surface, replaces the file's set)."""
+    from .problem import load_problem, read_toml
+
+    if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
+        ctx.args.insert(0, run)
+        run = None
+    data = read_toml(run) if run else {}
+    prob = load_problem(problem_path) if problem_path else None
+    if prob is None and not data:
+        raise InputError(f"give a run file (RUN.toml) or {without_run}")
+    if prob is None:
+        from .basins import _problem_from_run
+
+        prob = _problem_from_run(data, run)
+    set_name, overrides = parse_extra_args(ctx.args, prob)
+    data = dict(data)
+    if set_name is not None:
+        data.pop("set", None)
+        data[prob.set_label] = set_name
+    return run, data, prob, overrides
+
+
 def register(main):
     @main.command("basins", context_settings=_EXTRA)
     @click.argument("run", type=click.Path(), required=False)
@@ -83,25 +107,9 @@ def register(main):
           hybridcont basins --problem problems/capsule --surface aluminium --Pd 172.4mN --T 72.2ms --D 0.5
               --x Xr:-1mm:5mm:200 --y Vr:-150mm/s:150mm/s:200 --out basins.h5 --plot basins.png
         """
-        if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
-            ctx.args.insert(0, run)
-            run = None
         from .basins import BasinSettings, compute_basins, load_basin_run, plot_basins
-        from .problem import load_problem, read_toml
 
-        data = read_toml(run) if run else {}
-        prob = load_problem(problem_path) if problem_path else None
-        if prob is None and not data:
-            raise InputError("give a run file (RUN.toml) or --problem with --x and --y")
-        if prob is None:
-            from .basins import _problem_from_run
-
-            prob = _problem_from_run(data, run)
-        set_name, overrides = parse_extra_args(ctx.args, prob)
-        data = dict(data)
-        if set_name is not None:
-            data.pop("set", None)
-            data[prob.set_label] = set_name
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --x and --y")
         grid = dict(data.get("grid", {}))
         for key, spec in (("x", xspec), ("y", yspec)):
             if spec:
@@ -178,25 +186,9 @@ def register(main):
           hybridcont sweep --problem problems/capsule --surface aluminium --Pd 183.3mN --D 0.5
               --parameter T --range 50ms:200ms:1ms --x0 Xr=1mm --x0 Xr=3mm,Vr=-100mm/s --plot sweep.png
         """
-        if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
-            ctx.args.insert(0, run)
-            run = None
-        from .problem import load_problem, read_toml
         from .sweep import SweepSettings, compute_sweep, load_sweep_run, plot_sweep
 
-        data = read_toml(run) if run else {}
-        prob = load_problem(problem_path) if problem_path else None
-        if prob is None and not data:
-            raise InputError("give a run file (RUN.toml) or --problem with --parameter and --range")
-        if prob is None:
-            from .basins import _problem_from_run
-
-            prob = _problem_from_run(data, run)
-        set_name, overrides = parse_extra_args(ctx.args, prob)
-        data = dict(data)
-        if set_name is not None:
-            data.pop("set", None)
-            data[prob.set_label] = set_name
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --parameter and --range")
         sw = dict(data.get("sweep", {}))
         if parameter:
             sw["parameter"] = parameter
