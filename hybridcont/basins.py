@@ -1074,6 +1074,22 @@ def _run_values(data, prob, where, overrides=None):
 _BASIN_KEYS = {"problem", "set", "parameters", "grid", "fixed", "settings", "output"}
 
 
+def _open_run(path, data, problem, overrides, keys):
+    """Common start of the basin and sweep run files: (where, data, problem, parameter values);
+    unknown top-level keys are refused."""
+    from .problem import read_toml
+
+    where = str(path) if path is not None else "run"
+    if data is None:
+        data = read_toml(path)
+    prob = _problem_from_run(data, path, problem)
+    allowed = keys | {prob.set_label}
+    bad = [k for k in data if k not in allowed]
+    if bad:
+        raise InputError(f"{where}: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(allowed))}")
+    return where, data, prob, _run_values(data, prob, where, overrides)
+
+
 def load_basin_run(path=None, *, data=None, problem=None, overrides=None, settings_overrides=None) -> tuple:
     """Read a basin run file (TOML).  Returns (BasinJob, output dict with 'out' and 'plot').
 
@@ -1096,17 +1112,7 @@ def load_basin_run(path=None, *, data=None, problem=None, overrides=None, settin
         out = "basins_72p2.h5"          # relative to the current directory
         plot = "basins_72p2.png"
     """
-    from .problem import read_toml
-
-    where = str(path) if path is not None else "run"
-    if data is None:
-        data = read_toml(path)
-    prob = _problem_from_run(data, path, problem)
-    allowed = _BASIN_KEYS | {prob.set_label}
-    bad = [k for k in data if k not in allowed]
-    if bad:
-        raise InputError(f"{where}: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(allowed))}")
-    values = _run_values(data, prob, where, overrides)
+    where, data, prob, values = _open_run(path, data, problem, overrides, _BASIN_KEYS)
     grid = data.get("grid")
     if not isinstance(grid, dict) or "x" not in grid or "y" not in grid:
         raise InputError(f"{where}: needs a [grid] table with x = {{name, min, max, n}} and y = {{...}}")

@@ -876,19 +876,10 @@ def load_sweep_run(path=None, *, data=None, problem=None, overrides=None, settin
         out = "sweep_183mN.h5"
         plot = "sweep_183mN.png"
     """
-    from .basins import _problem_from_run, _run_values
-    from .problem import read_toml
+    from .basins import _open_run
     from .units import parse_quantity
 
-    where = str(path) if path is not None else "run"
-    if data is None:
-        data = read_toml(path)
-    prob = _problem_from_run(data, path, problem)
-    allowed = _SWEEP_KEYS | {prob.set_label}
-    bad = [k for k in data if k not in allowed]
-    if bad:
-        raise InputError(f"{where}: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(allowed))}")
-    values = _run_values(data, prob, where, overrides)
+    where, data, prob, values = _open_run(path, data, problem, overrides, _SWEEP_KEYS)
     sw = data.get("sweep")
     if not isinstance(sw, dict) or "parameter" not in sw:
         raise InputError(f"{where}: needs a [sweep] table with parameter, min, max and step (or n)")
