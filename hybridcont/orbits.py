@@ -806,7 +806,7 @@ def _describe(op, unit):
 # --------------------------------------------------------------------------
 # branch switching at a period doubling
 # --------------------------------------------------------------------------
-def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, parameter, orbit_settings=OrbitSettings(),
+def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, orbit_settings=OrbitSettings(),
                           k=1, eps=1e-5):
     """Start of the period-2k branch born at a period doubling of the period-k orbit ``(bvp, U)``.
 
@@ -814,7 +814,8 @@ def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, parameter, o
     of the period-2k BVP; at the PD point that problem has a branch point, and the new branch
     leaves it along the critical Floquet eigenvector (multiplier -1), with opposite signs in
     the two halves.  That direction is built from two simulations started at the orbit's
-    initial state +- eps times the eigenvector.  Returns ``(bvp2, U2, tangent0)`` for
+    initial state +- eps times the eigenvector (the parameter does not change to first order:
+    the tangent is for one free parameter).  Returns ``(bvp2, U2, tangent0)`` for
     :func:`continue_orbits` (``start=(bvp2, U2)``, ``tangent0=...``, ``period_k=2k``)."""
     from .floquet import monodromy
 

@@ -24,8 +24,6 @@ try:
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-_PARAM = [None]  # the continuation parameter of the run being prepared
-
 __all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
@@ -189,7 +187,6 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         lab = ev.get("label") or (f"{ev['monitor']}0" if float(ev.get("value", 0.0)) == 0.0 else f"{ev['monitor']}={ev['value']}")
         events.append(Event(lab, ev["monitor"], float(ev.get("value", 0.0))))
     free = {pname, *extra}
-    _PARAM[0] = pname
     start = _start(run, prob, pvec, base, log, [k for k in fixed if prob.parse_parameter(k, fixed[k])[0] not in free])
     if isinstance(start, tuple):
         v_file = from_si(start[2][prob.system.parameter_names.index(pname)], q.shown_unit)
@@ -295,8 +292,7 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
 
         U = bvp.solve(U, pv)
         k = int(st.get("period_k", 1))
-        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, parameter=st.get("parameter") or _PARAM[0],
-                                             orbit_settings=OrbitSettings(ntst=max(ntst) if isinstance(ntst, list) else ntst,
+        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, orbit_settings=OrbitSettings(ntst=max(ntst) if isinstance(ntst, list) else ntst,
                                                                           ncol=max(ncol)), k=k)
         return (bvp2, U2, pv, t0, 2 * k)
     return (bvp, U, pv)
