@@ -256,14 +256,10 @@ class HybridOrbitBVP:
         Jp = ca.jacobian(r, p)
         self._F = ca.Function("bvp", [U, p], [r, JU, Jp], ["U", "p"], ["r", "JU", "Jp"])
         self._Fr = ca.Function("bvp_r", [U, p], [r])
-        self._JU_sp = JU.sparsity()
-        self._U, self._p = U, p
-        self.monitor_names = []
-        self.monitor_units = {}
-        self._M = None
-        mons = monitors(MonitorContext(self, U, p)) if monitors is not None else {}
-        mons = dict(mons)
-        mons.setdefault("period", (MonitorContext(self, U, p).total_time, ""))
+        self._U, self._p, self._r = U, p, r
+        ctx = MonitorContext(self, U, p)
+        mons = dict(monitors(ctx)) if monitors is not None else {}
+        mons.setdefault("period", (ctx.total_time, ""))
         names = list(mons)
         exprs = [ca.MX(mons[k][0]) if not isinstance(mons[k][0], ca.MX) else mons[k][0] for k in names]
         self.monitor_names = names
@@ -278,8 +274,7 @@ class HybridOrbitBVP:
         if getattr(self, "_FG", None) is None:
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
-            r = ca.vertcat(*[self._Fr(self._U, self._p)])
-            sval = ca.dot(ws, ca.jtimes(r, self._U, vs))
+            sval = ca.dot(ws, ca.jtimes(self._r, self._U, vs))
             self._FG = ca.Function("foldgrad", [self._U, self._p, vs, ws],
                                    [ca.gradient(sval, self._U), ca.gradient(sval, self._p)])
         gU, gp = self._FG(U, pvec, v, w)
