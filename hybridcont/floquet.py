@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
-from .periodic import HybridOrbitBVP, _exit_index, projection_function
+from .periodic import HybridOrbitBVP, _exit_index, exit_chain, projection_function
 
 __all__ = ["monodromy", "floquet_multipliers", "saltation_matrix"]
 
@@ -44,8 +44,7 @@ def _jac_fun(system, mode):
 
 def _composite_reset(system, sg, x, pvec, next_mode):
     """(x+, dx+/dx) of segment spec sg's exit (and via visits, and projection)."""
-    k = _exit_index(system, sg.mode, sg.exit)
-    chain = [(sg.mode, k)] + [(m, _exit_index(system, m, e)) for m, e in sg.via]
+    chain = exit_chain(system, sg)
     J = np.eye(system.n)
     xc = np.asarray(x, float)
     for m, i in chain:

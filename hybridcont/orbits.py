@@ -42,7 +42,7 @@ from .continuation import (ContinuationProblem, ContinuationSettings, HookAction
 from .errors import ConvergenceError, InputError
 from .floquet import floquet_multipliers
 from .newton import newton
-from .periodic import HybridOrbitBVP, _exit_index
+from .periodic import HybridOrbitBVP, _exit_index, exit_chain
 from .simulate import SimulationOptions, SteadyState, simulate
 
 __all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "continue_orbits", "orbit_from_simulation",
@@ -304,9 +304,7 @@ class _SignatureProblem:
                 m, e = k
                 # state after the segment's exit and the visits before this one
                 x = X[-1]
-                chain = [(sg.mode, _exit_index(sys_, sg.mode, sg.exit))] + \
-                        [(mm, _exit_index(sys_, mm, ee)) for mm, ee in sg.via]
-                for mm, kk in chain:
+                for mm, kk in exit_chain(sys_, sg):
                     if mm == m:
                         break
                     x = np.array(sys_.reset_function(mm, kk)(x, p)).ravel()

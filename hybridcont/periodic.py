@@ -87,12 +87,18 @@ def _exit_index(system, mode, exit_name):
     return names.index(exit_name)
 
 
+def exit_chain(system, sg: SegmentSpec):
+    """The transitions ending a segment: [(mode, exit index)] of its exit, then of each
+    zero-duration visit; their resets compose to the segment's reset."""
+    return [(sg.mode, _exit_index(system, sg.mode, sg.exit))] + [(m, _exit_index(system, m, e)) for m, e in sg.via]
+
+
 def _chain_target(system, sg: SegmentSpec):
-    tgt = system.mode(sg.mode).exits[_exit_index(system, sg.mode, sg.exit)].target
-    for m, e in sg.via:
-        if m != tgt:
+    tgt = None
+    for m, k in exit_chain(system, sg):
+        if tgt is not None and m != tgt:
             raise ProblemDefinitionError(f"segment {sg.label()}: zero-duration visit of {m} does not follow {tgt}")
-        tgt = system.mode(m).exits[_exit_index(system, m, e)].target
+        tgt = system.mode(m).exits[k].target
     return tgt
 
 
@@ -231,9 +237,9 @@ class HybridOrbitBVP:
             k = _exit_index(sys_, sg.mode, sg.exit)
             g = ca.Function("g", [sys_.z, sys_.p], [sys_.mode(sg.mode).exits[k].expr])
             eqs.append(g(xe, p))
-            xp = sys_.reset_function(sg.mode, k)(xe, p)
-            for m, e in sg.via:
-                xp = sys_.reset_function(m, _exit_index(sys_, m, e))(xp, p)
+            xp = xe
+            for m, kk in exit_chain(sys_, sg):
+                xp = sys_.reset_function(m, kk)(xp, p)
             j = (i + 1) % S
             proj = projection_function(sys_, self.signature[j].mode)
             if proj is not None:  # entering a mode with equality constraints (sticking): project onto them
