@@ -178,12 +178,14 @@ _EXTRA = {"ignore_unknown_options": True, "allow_extra_args": True}
 @click.option("--plot", type=click.Path(), default=None, help="write a PNG of the time history")
 @click.option("--plot-periods", type=int, default=5, show_default=True, help="periods shown in the plot (the last ones)")
 @click.option("--history-periods", type=int, default=20, show_default=True, help="periods of sampled history stored in --out (0: none, -1: all)")
+@click.option("--vary", default=None, help="simulate once per value of a parameter, e.g. --vary D=0.48,0.47,0.46; "
+                                           "--plot then draws the displacement histories of all runs, one row each")
 @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
 @click.option("--quiet", is_flag=True, help="no progress output")
 @click.pass_context
 @guarded
 def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at_steady, steady_tol, max_period,
-                 out, plot, plot_periods, history_periods, as_json, quiet):
+                 out, plot, plot_periods, history_periods, vary, as_json, quiet):
     """Simulate PROBLEM (a problem folder) and report its steady state.
 
     Problem parameters follow as --NAME VALUE with units, e.g.
@@ -217,6 +219,11 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         raise InputError(f"problem {prob.name} has no forcing period; give --time instead of --periods")
     opts = SimulationOptions(steady_tol=steady_tol, max_period=max_period, stop_at_steady=stop_at_steady,
                              min_periods=min(10, periods))
+    if vary:
+        if out:
+            raise InputError("--out stores one run; with --vary run simulate once per value with --out")
+        return _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end, n_per, opts, plot,
+                              plot_periods, as_json)
     bar = None
     if not quiet and n_per is not None and n_per >= 2000:
         from tqdm import tqdm
@@ -294,6 +301,63 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
             click.echo(f"wrote {out}")
         if plot:
             click.echo(f"wrote {plot}")
+
+
+def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end, n_per, opts, plot, plot_periods,
+                   as_json):
+    """simulate --vary NAME=V1,V2,...: one run per value, displacement histories in one figure."""
+    from .simulate import simulate
+
+    if "=" not in vary:
+        raise InputError(f"--vary {vary}: write NAME=V1,V2,..., e.g. --vary D=0.48,0.47,0.46")
+    name, vals = vary.split("=", 1)
+    name = name.strip()
+    items = [v.strip() for v in vals.split(",") if v.strip()]
+    if not items:
+        raise InputError(f"--vary {vary}: give at least one value")
+    pname, _ = prob.parse_parameter(name, items[0])
+    runs, rows = [], []
+    for v in items:
+        values = prob.parameter_values(set_name, {**overrides, name: v}, parameter_file=param_file)
+        pv = prob.pvec(values)
+        z0 = prob.initial_state(parse_assignments(x0), pv)
+        res = simulate(prob.system, pv, z0, t_end=t_end, periods=n_per, mode0=mode0, options=opts)
+        row = {"value": v, "status": res.status, "message": res.message, "k": None}
+        label = f"{name} = {v}"
+        if res.steady is not None:
+            st = prob.summarize(res.steady, pv)
+            row.update(k=st["period_k"], Vavg=st.get("Vavg"), Tc=st.get("Tc"), description=st.get("description", ""),
+                       units=st.get("units", {}))
+            if st.get("Vavg") is not None:
+                label += f": Vavg = {st['Vavg']:.4g} {row['units'].get('Vavg', '')}".rstrip()
+        runs.append((label, res))
+        rows.append(row)
+    summary = {"problem": prob.name, "parameter": pname, "runs": rows}
+    if plot:
+        from .plotting import plot_displacement_histories
+
+        fixed = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in display_parameters(
+            prob, prob.parameter_values(set_name, overrides, parameter_file=param_file)).items()
+            if k in prob.user_parameters and k != pname)
+        _, data = plot_displacement_histories(runs, prob, plot, periods=plot_periods,
+                                              title=f"{prob.name}: {fixed}")
+        for row, d in zip(rows, data):
+            row["displacement_per_period"] = d["displacement_per_period"]
+            row["displacement_unit"] = d["unit"]
+        summary["plot"] = str(plot)
+    if as_json:
+        emit_json(summary)
+        return
+    for row in rows:
+        extra = "" if row["k"] is None else f"period {row['k']}" + (
+            f", Vavg = {row['Vavg']:.6g} {row['units'].get('Vavg', '')}" if row.get("Vavg") is not None else "") + (
+            f" - {row['description']}" if row.get("description") else "")
+        click.echo(f"{name} = {row['value']}: {extra or row['message']}")
+        if "displacement_per_period" in row:
+            click.echo(f"  displacement per forcing period [{row['displacement_unit']}]: "
+                       + ", ".join(f"{d:+.4g}" for d in row["displacement_per_period"]))
+    if plot:
+        click.echo(f"wrote {plot}")
 
 
 def _register_all():

@@ -133,28 +133,144 @@ def info_cmd(file, as_json):
             click.echo(f"  {s['label']:3s} #{s['index']:<5d} {b['parameter']} = {s['param']:.9g} {b['unit']}  {s['info']}")
 
 
+def _range_arg(text, what):
+    """'MIN:MAX' (numbers in the display unit, or with units) -> (str, str)."""
+    if text is None:
+        return None
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise InputError(f"{what} {text}: write MIN:MAX, e.g. {what} 50ms:78ms")
+    return parts[0].strip(), parts[1].strip()
+
+
+def _grid_arg(text):
+    t = str(text).lower().replace(" ", "")
+    try:
+        nx, ny = (int(v) for v in t.split("x")) if "x" in t else (int(t), int(t))
+    except ValueError:
+        raise InputError(f"--grid {text}: write N or NXxNY, e.g. --grid 12 or --grid 16x12") from None
+    if nx < 2 or ny < 2 or nx * ny > 10_000:
+        raise InputError(f"--grid {text}: each side needs 2 to 100 samples")
+    return nx, ny
+
+
+def run_regions(file, classifiers, png, *, x=None, y=None, branch=None, grid=(12, 12), xrange=None, yrange=None,
+                initial=None, chains=("x", "y"), options=None, store=None, recompute=False, executor=None,
+                quiet=False, vtol=1e-3, log=None):
+    """Regions plot of a continuation file (used by ``plot --regions`` and run files' [plot] regions)."""
+    from .regions import regions_for_file
+    from .sweep import SweepSettings
+
+    settings = SweepSettings.from_dict(dict(options or {}), where="region options")
+    return regions_for_file(file, classifiers, png, x=x, y=y, branch=branch, grid=grid, xrange=xrange, yrange=yrange,
+                            initial=initial, chains=chains, settings=settings, store=store, recompute=recompute,
+                            executor=executor, progress=not quiet, vtol=vtol, log=log)
+
+
+def _region_options(f):
+    from .cli_basins import _executor_options
+
+    opts = [
+        click.option("--regions", "regions", multiple=True,
+                     help="classify the plane bounded by the curves by simulation and label its regions: "
+                          "multistability (number of attractors) or progression (sign of Vavg); repeatable"),
+        click.option("--grid", default="12", show_default=True, help="region samples: N or NXxNY"),
+        click.option("--xrange", default=None, help="region window MIN:MAX on x (default: the curves' extent + 10%)"),
+        click.option("--yrange", default=None, help="region window MIN:MAX on y, e.g. 50ms:78ms"),
+        click.option("--x0", "x0s", multiple=True, help="initial condition simulated at every sample (repeatable), "
+                                                       "e.g. --x0 Xr=3mm,Vr=-100mm/s; default: the problem's"),
+        click.option("--chains", default="x,y", show_default=True,
+                     help="axes along which attractors are followed sample to sample (x, y, both or none)"),
+        click.option("--vtol", type=float, default=1e-3, show_default=True,
+                     help="progression classifier: |Vavg| below this [mm/s] is no progression"),
+        click.option("--region-option", "region_options", default="",
+                     help="simulation settings NAME=VALUE,..., e.g. transient=200,max_periods=300"),
+        click.option("--regions-file", type=click.Path(), default=None,
+                     help="HDF5 file storing the region sampling (default: FILE itself, group /regions)"),
+        click.option("--recompute", is_flag=True, help="simulate the regions again even if stored"),
+        click.option("--quiet", is_flag=True, help="no progress bar"),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return _executor_options(f)
+
+
 @click.command("plot")
 @click.argument("file", type=click.Path())
 @click.option("--x", "x", default=None, help="monitor on the horizontal axis (default: the continuation parameter)")
-@click.option("--y", "ys", multiple=True, help="monitor(s) on the vertical axis (repeatable; default Tc)")
+@click.option("--y", "ys", multiple=True, help="monitor(s) on the vertical axis (repeatable; default Tc; with "
+                                              "--regions the plane's second parameter, default the extra one)")
 @click.option("--branch", default=None, help="branch name (default: all)")
 @click.option("--out", type=click.Path(), default=None, help="PNG file (default: FILE with .png)")
 @click.option("--phase", "phase", multiple=True, help="also draw phase portraits (Xr, Vr) of points with these labels (e.g. GR, SN)")
+@click.option("--profile", "profiles", multiple=True,
+              help="also draw the time histories (Xc, Xr) of the stored orbit profiles of these points over their "
+                   "period: a label (PD: every PD point), a label with its number on the branch (PD2, V01) or "
+                   "a point index (#3; stored profiles: see hybridcont info)")
+@_region_options
 @click.option("--json", "as_json", is_flag=True, help="print JSON")
 @guarded
-def plot_cmd(file, x, ys, branch, out, phase, as_json):
-    """Bifurcation diagram of a continuation file: stable solid, unstable dashed, special points labelled."""
-    from .plotting import plot_branch_file, plot_phase_portraits
+def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, yrange, x0s, chains, vtol,
+             region_options, regions_file, recompute, quiet, executor, workers, scheduler, as_json):
+    """Bifurcation diagram of a continuation file: stable solid, unstable dashed, special points labelled.
+
+    With --regions, the curves of a two-parameter run are drawn in their plane and the regions they
+    bound are classified by simulation on a coarse grid and labelled, e.g.
+
+      hybridcont plot out/fig7b.h5 --regions multistability --regions progression --grid 12
+    """
+    from .plotting import plot_branch_file, plot_phase_portraits, plot_profiles
 
     png = Path(out) if out else Path(file).with_suffix(".png")
-    plot_branch_file(file, png, x=x, ys=list(ys) or ["Tc"], branch=branch)
-    outs = [str(png)]
+    outs = []
+    result = {}
+    if regions:
+        from .cli import info, parse_assignments
+        from .cli_basins import _make_executor, _settings_overrides
+        from .sweep import SweepSettings
+
+        if len(ys) > 1:
+            raise InputError("with --regions give at most one --y (the plane's second parameter)")
+        ch = tuple(c for c in chains.replace(" ", "").split(",") if c and c != "none")
+        opts = _settings_overrides(region_options, SweepSettings)
+        ex = _make_executor(executor, workers, scheduler)
+        try:
+            summ = run_regions(file, list(regions), png, x=x, y=ys[0] if ys else None, branch=branch,
+                               grid=_grid_arg(grid), xrange=_range_arg(xrange, "--xrange"),
+                               yrange=_range_arg(yrange, "--yrange"),
+                               initial=[parse_assignments(v, "--x0") for v in x0s] or None, chains=ch, options=opts,
+                               store=regions_file, recompute=recompute, executor=ex, quiet=quiet or as_json,
+                               vtol=vtol, log=None if (quiet or as_json) else info)
+        finally:
+            ex.close()
+        result["regions"] = summ
+        outs.append(str(png))
+    else:
+        plot_branch_file(file, png, x=x, ys=list(ys) or ["Tc"], branch=branch)
+        outs.append(str(png))
     if phase:
         pp = png.with_name(png.stem + "_phase.png")
         plot_phase_portraits(file, pp, labels=list(phase), branch=branch)
         outs.append(str(pp))
+    if profiles:
+        pp = png.with_name(png.stem + "_profile.png")
+        _, prof = plot_profiles(file, pp, labels=list(profiles), branch=branch)
+        outs.append(str(pp))
+        result["profiles"] = prof
     if as_json:
-        emit_json({"plots": outs})
+        emit_json({"plots": outs, **result})
     else:
+        if "regions" in result:
+            r = result["regions"]
+            click.echo(f"regions of ({r['x']}, {r['y']}): {r['grid'][0]} x {r['grid'][1]} samples, "
+                       f"{r['simulations']} simulations{'' if r['recomputed'] else ' (stored)'}, "
+                       f"{r['seconds']:.1f} s; stored in {r['stored_in']}")
+            for cname, c in r["classifiers"].items():
+                shares = ", ".join(f"{k} {100 * v:.0f}%" for k, v in c["shares"].items())
+                click.echo(f"  {cname}: {shares}; {len(c['regions'])} region(s)")
+        for p in result.get("profiles", []):
+            per = ", ".join(f"{v:+.4g}" for v in p["displacement_per_period"])
+            click.echo(f"  {p['branch']} {p['point']}: period {p['k']}, displacement per forcing period "
+                       f"[{p['unit']}]: {per}")
         for o in outs:
             click.echo(f"wrote {o}")

@@ -8,7 +8,8 @@ import numpy as np
 from .errors import InputError
 from .units import from_si
 
-__all__ = ["plot_time_history", "new_figure", "save_figure"]
+__all__ = ["plot_time_history", "new_figure", "save_figure", "plot_displacement_histories", "plot_profiles",
+           "profile_history"]
 
 
 def _mpl():
@@ -275,3 +276,205 @@ def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=("Xr"
         axes[k // ncol, k % ncol].axis("off")
     fig.tight_layout()
     return save_figure(fig, png)
+
+
+# --------------------------------------------------------------------------
+# displacement per forcing period: time histories of steady states and of stored orbit profiles
+# --------------------------------------------------------------------------
+def _per_period(t, y, marks):
+    """Change of ``y`` over each interval between consecutive ``marks`` (linear interpolation)."""
+    ym = np.interp(marks, t, y)
+    return np.diff(ym)
+
+
+def _draw_history_row(axes, t_ms, cols, units, marks_ms, modes, problem, label, relative=("Xc",), shade=True,
+                      legend=False):
+    """One row of panels: the coordinates ``cols`` (dict name -> display values) against time,
+    forcing periods marked and numbered; written in per period: the change for the coordinates
+    in ``relative`` (drift: the capsule's displacement), the maximum for the others."""
+    spec = problem.plot_spec.get("shade", {}) if shade else {}
+    for ax, (name, y) in zip(axes, cols.items()):
+        ax.plot(t_ms, y, color="k", lw=1.0)
+        if spec:
+            _shade(ax, t_ms, modes, problem, spec)
+        for m in marks_ms:
+            ax.axvline(m, color="0.45", ls=":", lw=0.8)
+        if name in relative:
+            texts = [f"{d:+.3g}" for d in _per_period(t_ms, y, marks_ms)]
+        else:
+            texts = [f"max {np.max(y[(t_ms >= a) & (t_ms <= b)], initial=-np.inf):.4g}"
+                     for a, b in zip(marks_ms[:-1], marks_ms[1:])]
+        top = ax.get_ylim()[1]
+        for j, txt in enumerate(texts):
+            ax.text(0.5 * (marks_ms[j] + marks_ms[j + 1]), top, f"{j + 1}: {txt}", ha="center", va="bottom",
+                    fontsize=7, color="tab:blue")
+        unit = f" [{units[name]}]" if units[name] else ""
+        ax.set_ylabel(f"{name}{unit}", fontsize=8)
+        ax.grid(alpha=0.3)
+        if legend and spec and ax is axes[0]:
+            ax.legend(loc="lower right", fontsize=7)
+    axes[0].set_title(label, fontsize=9, loc="left", pad=12)
+
+
+def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords=("Xc", "Xr"), relative=("Xc",),
+                                samples_per_period: int = 400, title: str | None = None):
+    """Time histories of the last ``periods`` forcing periods of several simulations, one row per
+    run (the paper's Fig. 9b-d): ``coords`` (default capsule displacement Xc and Xr; those in
+    ``relative`` are drawn from their value at the window's start) with every forcing period marked and the change of each coordinate
+    over each period written in (a period-2 orbit alternates).
+
+    ``runs``: list of (label, SimulationResult recorded with segments).  Returns (path, data):
+    per run its label, steady period k, and ``displacement_per_period`` of the first coordinate."""
+    coords = [c for c in coords if c in problem.coordinates]
+    if not coords:
+        raise InputError(f"problem {problem.name} has none of the coordinates to plot; "
+                         f"known: {', '.join(problem.coordinates)}")
+    plt = _mpl()
+    fig, axes = plt.subplots(len(runs), len(coords), figsize=(6.2 * len(coords), 2.6 * len(runs) + 0.6),
+                             squeeze=False)
+    data = []
+    for r, (label, res) in enumerate(runs):
+        if not res.segments:
+            raise InputError(f"{label}: the simulation recorded no segments")
+        pt = np.asarray(res.poincare_t, float)
+        if len(pt) < periods + 1:
+            raise InputError(f"{label}: only {len(pt)} forcing periods simulated; {periods + 1} needed")
+        marks = pt[-periods - 1:]
+        t = np.linspace(marks[0], marks[-1], samples_per_period * periods)
+        ev = np.array([sg.t1 for sg in res.segments if marks[0] <= sg.t1 <= marks[-1]])
+        t = np.unique(np.concatenate([t, ev, np.nextafter(ev, -np.inf)]))
+        t = t[(t >= marks[0]) & (t <= marks[-1])]
+        Z, modes = res.sample(t)
+        vals = problem.coordinate_values(Z, res.pvec, coords)
+        units = {c: problem.coordinates[c].shown_unit for c in coords}
+        cols = {c: from_si(vals[c], units[c]) for c in coords}
+        for c in coords:
+            if c in relative:
+                cols[c] = cols[c] - np.interp(marks[0], t, cols[c])
+        sec = problem.seconds(res.pvec) * 1e3
+        t_ms = (t - marks[0]) * sec
+        marks_ms = (marks - marks[0]) * sec
+        k = res.steady.k if res.steady is not None else None
+        _draw_history_row(axes[r], t_ms, cols, units, marks_ms, modes, problem,
+                          f"{label}" + (f" (period {k})" if k else " (no periodic steady state)"), relative=relative,
+                          legend=r == 0)
+        data.append({"label": label, "k": k, "coordinate": coords[0], "unit": units[coords[0]],
+                     "displacement_per_period": [float(v) for v in _per_period(t_ms, cols[coords[0]], marks_ms)]})
+    for ax in axes[-1]:
+        ax.set_xlabel("time in the window [ms] (dotted: forcing periods)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path), data
+
+
+def _match_points(br, labels):
+    """Indices and names (label + number on the branch, e.g. PD2) of special points matching
+    ``labels`` (a bare label matches all of its points; ``#12`` is the point of index 12)."""
+    counts = {}
+    out = []
+    pts = br["points"]
+    for lab in labels:
+        t = str(lab).lstrip("#")
+        if t.isdigit() and "index" in pts:
+            j = np.nonzero(np.asarray(pts["index"]) == int(t))[0]
+            if j.size:
+                out.append((int(t), f"#{t}", float(pts["param"][j[0]])))
+    for sp in br["special"]:
+        lab = sp["label"]
+        counts[lab] = counts.get(lab, 0) + 1
+        nm = f"{lab}{counts[lab]}"
+        if lab in labels or nm in labels:
+            out.append((int(sp["index"]), nm, float(sp["param"])))
+    return out
+
+
+def profile_history(problem, prof, coords=("Xc", "Xr"), repeat: int = 1):
+    """Time history of a stored orbit profile (see :func:`hybridcont.io.read_profile`) over
+    ``repeat`` orbit periods: dict with ``t`` (model time from the orbit's start), SI coordinate
+    values, ``modes``, the forcing-period marks ``marks`` (model time; the starts of forcing
+    periods: ends of segments leaving through the Poincare transition) and ``k`` (forcing periods
+    per orbit period).  Drift coordinates continue from period to period."""
+    sys_ = problem.system
+    pv = np.array(prof["parameters"], float)
+    pf = sys_.period_function()
+    Tf = float(pf(pv)) if pf is not None else None
+    durs = np.asarray(prof["durations"], float)
+    P = float(durs.sum())
+    k = int(round(P / Tf)) if Tf else 1
+    starts = np.concatenate([[0.0], np.cumsum(durs)[:-1]])
+    ts, Zs, ms, marks = [], [], [], []
+    periodic = np.asarray(sys_.periodic_mask, bool)
+    z_first = np.asarray(prof["segments"][0][0], float)
+    z_last = np.asarray(prof["segments"][-1][-1], float)
+    shift = np.where(periodic, 0.0, z_last - z_first)  # drift per orbit period (only drift states)
+    exits = prof.get("exits") or [None] * len(durs)
+    vias = prof.get("vias") or [[] for _ in durs]
+    for rep in range(repeat):
+        for i, (Z, tau) in enumerate(zip(prof["segments"], prof["tau"])):
+            ts.append(rep * P + starts[i] + np.asarray(tau, float) * durs[i])
+            Zs.append(np.asarray(Z, float) + rep * shift)
+            ms.extend([prof["modes"][i]] * len(tau))
+            names = [exits[i]] + [v[0] if isinstance(v, (list, tuple)) and v else v for v in (vias[i] or [])]
+            if sys_.poincare is not None and sys_.poincare in names:
+                marks.append(rep * P + starts[i] + durs[i])
+    t = np.concatenate(ts)
+    Z = np.vstack(Zs)
+    if not marks and Tf:
+        marks = list(np.arange(0.0, repeat * P + 1e-12, Tf))
+    vals = problem.coordinate_values(Z, pv, [c for c in coords if c in problem.coordinates])
+    return {"t": t, "values": vals, "modes": np.array(ms, dtype=object), "marks": np.array(sorted(marks)), "k": k,
+            "period": P, "forcing_period": Tf, "pvec": pv}
+
+
+def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=("Xc", "Xr"), relative=("Xc",), repeat: int = 2):
+    """Time histories of the stored orbit profiles of labelled points of a continuation file
+    over ``repeat`` orbit periods, one row per point: capsule displacement Xc (from the orbit's
+    start) and Xr, every forcing period marked, the displacement over each forcing period written
+    in (a period-2 orbit alternates).  Returns (path, data per point)."""
+    from .io import list_branches, read_branch, read_profile
+    from .problem import load_problem
+
+    names = [branch] if branch else list_branches(path)
+    items = []
+    for nm in names:
+        br = read_branch(path, nm)
+        prob_path = br["attrs"].get("problem_path")
+        if not prob_path:
+            raise InputError(f"{path}: branch {nm} does not record its problem folder; cannot draw profiles")
+        prob = None
+        for idx, pname, par in _match_points(br, labels):
+            if idx not in br["profiles"]:
+                continue
+            prob = prob or load_problem(prob_path)
+            items.append((nm, pname, par, br["attrs"].get("parameter"), br["attrs"].get("unit", ""), prob,
+                          read_profile(path, nm, idx), br))
+    if not items:
+        raise InputError(f"{path}: no stored profiles for points {', '.join(labels)}")
+    coords0 = [c for c in coords if c in items[0][5].coordinates]
+    plt = _mpl()
+    fig, axes = plt.subplots(len(items), len(coords0), figsize=(6.2 * len(coords0), 2.6 * len(items) + 0.6),
+                             squeeze=False)
+    data = []
+    for r, (bn, pname, par, parname, unit, prob, prof, br) in enumerate(items):
+        h = profile_history(prob, prof, coords0, repeat=repeat)
+        units = {c: prob.coordinates[c].shown_unit for c in coords0}
+        cols = {c: from_si(h["values"][c], units[c]) for c in coords0}
+        sec = prob.seconds(h["pvec"]) * 1e3
+        t_ms = h["t"] * sec
+        marks_ms = h["marks"] * sec
+        if len(marks_ms) and marks_ms[0] > t_ms[0] + 1e-9:
+            marks_ms = np.concatenate([[t_ms[0]], marks_ms])
+        if len(marks_ms) and marks_ms[-1] < t_ms[-1] - 1e-9:
+            marks_ms = np.concatenate([marks_ms, [t_ms[-1]]])
+        lab = f"{bn} {pname}: {parname} = {par:.6g} {unit}".rstrip() + f", period {h['k']}"
+        _draw_history_row(axes[r], t_ms, cols, units, marks_ms, h["modes"], prob, lab, relative=relative,
+                          legend=r == 0)
+        first = coords0[0]
+        data.append({"branch": bn, "point": pname, "param": par, "k": h["k"], "coordinate": first,
+                     "unit": units[first], "displacement_per_period":
+                         [float(v) for v in _per_period(t_ms, cols[first], marks_ms)]})
+    for ax in axes[-1]:
+        ax.set_xlabel(f"time from the orbit's start [ms], {repeat} orbit period(s) (dotted: forcing periods)")
+    fig.tight_layout()
+    return save_figure(fig, png), data
