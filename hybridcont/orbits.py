@@ -199,7 +199,7 @@ class _SignatureProblem:
         if r is not None:
             return r
         U, p = self.split(u)
-        _, JU, _ = self.bvp.evaluate(U, p)
+        JU = self._eval(u)[1]  # cached with the residual's Jacobian
         n = JU.shape[0]
         if getattr(self, "_border", None) is None:
             rng = np.random.default_rng(1)
@@ -224,7 +224,23 @@ class _SignatureProblem:
         grad = np.concatenate([-gU / self.w, -gp[self.ips] * self.factors])
         r = (float(g), grad)
         self._cache[key] = r
+        self._cache[("foldvec", u.tobytes())] = (v, w)
         return r
+
+    def _cusp(self, u):
+        """Cusp test on a fold curve: the normal-form coefficient w^T F_UU[v, v] / (|w| |v|^2)
+        with v, w the null vectors of the fold condition; it changes sign where two fold
+        curves meet (the orientations of v, w are fixed by the borders, so the sign is too)."""
+        key = u.tobytes()
+        vw = self._cache.get(("foldvec", key))
+        if vw is None:  # evicted from the cache: recompute
+            self._cache.pop(("fold", key), None)
+            self._fold(u)
+            vw = self._cache[("foldvec", key)]
+        v, w = vw
+        U, p = self.split(u)
+        a = self.bvp.fold_quadratic(U, p, v, w)
+        return a / (np.linalg.norm(w) * np.linalg.norm(v) ** 2)
 
     def monitors(self):
         mons = [Monitor.component(q, j - self.nf) for j, q in enumerate(self.params)]
@@ -397,6 +413,8 @@ class _SignatureProblem:
                 return bool(np.any((np.abs(np.abs(mu) - 1.0) < 1e-4) & (np.abs(np.imag(mu)) > 1e-6)))
 
             tfs.append(TestFunction("NS", lambda pt: float(np.real(ns_test(self.multipliers(pt.u)))), validate=ns_valid))
+        if self.fold_condition:
+            tfs.append(TestFunction("CP", lambda pt: float(self._cusp(pt.u))))
         return tfs
 
     def continuation_problem(self):
@@ -490,7 +508,8 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             log(f"signature {sid}: {len(bvp.signature)} segments: {bvp.signature.describe()}")
         cp = sp.continuation_problem()
         st = _replace(settings, bounds=core_bounds, direction=direction, direction_monitor=parameter,
-                      max_steps=max(1, steps_left), fold_monitors=(parameter,), detect_branch_points=False)
+                      max_steps=max(1, steps_left), detect_branch_points=False,
+                      fold_monitors=() if sp.fold_condition else (parameter,))  # on a fold curve: CP
         u0 = sp.join(U, p_cur)
         last = {"pt": None}
 
@@ -781,6 +800,8 @@ def _record(sp, pt, branch, sid, orbit_settings):
                     f"zero-duration visit after segment {seg} ({mode}) starts to last")
         elif pt.label.startswith("EP"):
             label, info = "EP", "end point"
+        elif pt.label == "CP":
+            label, info = "CP", "cusp: two fold curves meet (quadratic fold coefficient zero)"
         else:
             label, info = pt.label, pt.kind or ""
     mons = dict(pt.monitors)

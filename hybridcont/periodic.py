@@ -286,6 +286,17 @@ class HybridOrbitBVP:
         gU, gp = self._FG(U, pvec, v, w)
         return np.array(gU).ravel(), np.array(gp).ravel()
 
+    def fold_quadratic(self, U, pvec, v, w):
+        """w^T (d^2F/dU^2)[v, v]: at a fold (v, w the right and left null vectors of dF/dU)
+        the quadratic coefficient of the normal form, which vanishes at a cusp (exact second
+        directional derivative from CasADi, forward over forward)."""
+        if getattr(self, "_FQ", None) is None:
+            vs = ca.MX.sym("v", self.n_unknowns)
+            ws = ca.MX.sym("w", self.n_equations)
+            d2 = ca.jtimes(ca.jtimes(self._r, self._U, vs), self._U, vs)
+            self._FQ = ca.Function("foldquad", [self._U, self._p, vs, ws], [ca.dot(ws, d2)])
+        return float(self._FQ(U, pvec, v, w))
+
     def residual(self, U, pvec):
         return np.array(self._Fr(U, pvec)).ravel()
 
