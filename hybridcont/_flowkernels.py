@@ -255,7 +255,11 @@ def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
             g2 += G[q, i, 2, k] * w[k]
         dg = g1 / h
         ddg = 2.0 * g2 / (h * h)
-        deflate_out[i] = abs(g) <= 1e3 * tol
+        # a guard zero to rounding (e.g. the one just crossed) is deflated by advance(); its
+        # firing must then be decided as if it were exactly zero - by its derivatives - or a
+        # residue of 1e-9 on either side makes two reverse transitions chatter at one instant
+        zero = abs(g) <= 1e3 * tol
+        deflate_out[i] = zero
         d = DIRS[q, i]
         for sidx in range(2):
             if d != 0 and sidx == 1:
@@ -263,9 +267,9 @@ def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
             s = float(d) if d != 0 else (1.0 if sidx == 0 else -1.0)
             v = s * g
             score = -1.0
-            if v > tol:
+            if v > tol and not (zero and s * dg < -tol):
                 score = v
-            elif v >= -tol:
+            elif v >= -tol or zero:
                 d1 = s * dg
                 d2 = s * ddg
                 if d1 > tol or (abs(d1) <= tol and d2 > tol):

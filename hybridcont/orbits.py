@@ -141,6 +141,7 @@ class _SignatureProblem:
         self._cache = {}
         self.settings = settings
         self.fold_condition = False
+        self.pd_condition = False
         self._mapped = {}
         self._prepare_validity()
 
@@ -227,6 +228,24 @@ class _SignatureProblem:
         self._cache[("foldvec", u.tobytes())] = (v, w)
         return r
 
+    def _pd(self, u):
+        """Period-doubling condition and its gradient, minimally augmented as the fold condition
+        but on the anti-periodic Jacobian (:meth:`HybridOrbitBVP.pd_jacobian`): g = 0 exactly
+        where a Floquet multiplier is -1."""
+        key = ("pd", u.tobytes())
+        r = self._cache.get(key)
+        if r is not None:
+            return r
+        U, p = self.split(u)
+        JA = self.bvp.pd_jacobian(U, p)
+        if getattr(self, "_pd_border", None) is None:
+            self._pd_border = _initial_borders(JA)
+        v, g, w = _bordered_solve(JA, *self._pd_border)
+        gU, gp = self.bvp.pd_gradient(U, p, v, w)
+        r = (float(g), np.concatenate([-gU / self.w, -gp[self.ips] * self.factors]))
+        self._cache[key] = r
+        return r
+
     def _cusp(self, u):
         """Cusp test on a fold curve: the normal-form coefficient w^T F_UU[v, v] / (|w| |v|^2)
         with v, w the null vectors of the fold condition; it changes sign where two fold
@@ -246,6 +265,8 @@ class _SignatureProblem:
         mons = [Monitor.component(q, j - self.nf) for j, q in enumerate(self.params)]
         if self.fold_condition:
             mons.append(Monitor("fold", lambda u: self._fold(u)[0], lambda u: self._fold(u)[1]))
+        if self.pd_condition:
+            mons.append(Monitor("pd", lambda u: self._pd(u)[0], lambda u: self._pd(u)[1]))
         for k, name in enumerate(self.bvp.monitor_names):
             if name in self.params:
                 continue
@@ -422,6 +443,38 @@ class _SignatureProblem:
                                    name=f"orbits:{self.bvp.signature.describe()[:60]}")
 
 
+def _initial_borders(J):
+    """Borders (b, c) of a minimally augmented condition: approximate left and right null
+    vectors of J from one solve of J bordered with random vectors."""
+    import scipy.sparse as sp_
+    import scipy.sparse.linalg as spla
+
+    n = J.shape[0]
+    rng = np.random.default_rng(1)
+    r1, r2 = rng.standard_normal(n), rng.standard_normal(n)
+    lu0 = spla.splu(sp_.bmat([[J, sp_.csc_matrix(r1[:, None])], [sp_.csr_matrix(r2[None, :]), None]], format="csc"))
+    e = np.zeros(n + 1)
+    e[-1] = 1.0
+    v0 = lu0.solve(e)[:n]
+    w0 = lu0.solve(e, trans="T")[:n]
+    return w0 / np.linalg.norm(w0), v0 / np.linalg.norm(v0)
+
+
+def _bordered_solve(J, b, c):
+    """[J b; c^T 0] [v; g] = [0; 1] and the transposed system: (v, g, w); g = 0 exactly where
+    J is singular, v and w its right and left null vectors there."""
+    import scipy.sparse as sp_
+    import scipy.sparse.linalg as spla
+
+    n = J.shape[0]
+    lu = spla.splu(sp_.bmat([[J, sp_.csc_matrix(b[:, None])], [sp_.csr_matrix(c[None, :]), None]], format="csc"))
+    e = np.zeros(n + 1)
+    e[-1] = 1.0
+    vg = lu.solve(e)
+    wh = lu.solve(e, trans="T")
+    return vg[:n], float(vg[n]), wh[:n]
+
+
 # --------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------
@@ -475,6 +528,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     k_per = int(period_k)
     if isinstance(start, tuple):
         bvp, U = start
+        k_per = _forcing_periods(sys_, bvp.signature) or k_per
         if not active:
             U = bvp.solve(U, pvec)
     else:
@@ -500,6 +554,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     while True:
         sp = _SignatureProblem(problem, bvp, p_cur, params, factors, orbit_settings)
         sp.fold_condition = "fold" in active
+        sp.pd_condition = "pd" in active
         sp.set_reference(U, p_cur)
         branch.signatures.append(bvp.signature)
         branch.bvps.append(bvp)
@@ -568,6 +623,11 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             if new is not None:
                 break
         direction = 1 if t_b[-1] >= 0 else -1
+        if new is None and _invalid_beyond(sp, cp, restart, orbit_settings):
+            # near a corner (two events coinciding) the simulated order of the events is decided
+            # by the simulation's transient: try the sequences one local change away instead
+            new = _neighbour_signature(problem, sp, cp, restart, orbit_settings, monitors_fn, params, factors,
+                                       mon_old, history, log)
         if new is None and same is not None:
             # a false alarm: beyond the located point the mode sequence is unchanged
             if log:
@@ -596,6 +656,15 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     return branch
 
 
+def _forcing_periods(system, signature):
+    """Number of forcing periods of an orbit of ``signature``: how often its transitions pass
+    the Poincare section (0 if the system has none)."""
+    if system.poincare is None:
+        return 0
+    return sum(1 for sg in signature for m, k in exit_chain(system, sg)
+               if system.mode(m).exits[k].name == system.poincare)
+
+
 def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon_old):
     """A new signature is accepted when it is a neighbour of the old one (at most two
     segments more or fewer), its converged orbit continues the old one (monitors and free
@@ -618,7 +687,61 @@ def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon
             return False
         if label.startswith("MS:via") and not v > 1e-9:
             return False
+    # guard excursions on the firing side: only where the test's deflation leaves the sign
+    # meaningful (not a segment's own exit guard, not a guard that starts tangentially)
+    for label, kind, i, k, _, term in sp.tests:
+        if kind == "guard" and not term and sp.entry.get((i, k), 0) < 2 and vals[label] > _GR_TOL:
+            return False
     return True
+
+
+# a guard excursion above this (firing side, nondimensional) makes a new signature invalid
+_GR_TOL = 1e-9
+
+
+def _invalid_beyond(sp, cp, restart, orbit_settings):
+    """True if the test that located ``restart`` is on its invalid side just beyond it."""
+    label = restart.label or ""
+    if not (label.startswith("GR:") or label.startswith("MS:")):
+        return False
+    u_b, _ = _step_beyond(sp, cp, restart, 10 * orbit_settings.restart_step)
+    v = sp.validity(u_b).get(label)
+    if v is None:
+        return False
+    return v > 0 if label.startswith("GR:") else v <= 0
+
+
+def _neighbour_signature(problem, sp, cp, restart, orbit_settings, monitors_fn, params, factors, mon_old,
+                         history, log=None):
+    """The valid orbit of a sequence one local change away from the old one (see
+    :mod:`hybridcont.neighbours`), converged just beyond ``restart``; None if there is none."""
+    from .neighbours import neighbour_candidates
+
+    seg = int(restart.label.split("@")[1])
+    for fac in (10.0, 100.0, 1e3, 1e4):
+        u_b, _ = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
+        U_b, p_b = sp.split(u_b)
+        best = None
+        for name, bvp, U0 in neighbour_candidates(problem, sp.bvp, U_b, p_b, seg, ntst=orbit_settings.ntst,
+                                                  ncol=orbit_settings.ncol, monitors=monitors_fn):
+            try:
+                U1 = bvp.solve(U0, p_b, tol=1e-10, max_iter=30)
+            except ConvergenceError:
+                continue
+            k_new = int(np.argmin(bvp.durations(U1)))
+            cand = (bvp, U1, p_b, k_new)
+            if not _plausible(problem, cand, params, factors, orbit_settings, sp.bvp.signature, mon_old):
+                continue
+            if _ping_pong(history, cand, sp):
+                continue
+            dev = sum(abs(v - mon_old[k]) for k, v in bvp.monitor_values(U1, p_b).items() if k in mon_old)
+            if best is None or dev < best[0]:
+                best = (dev, name, cand)
+        if best is not None:
+            if log:
+                log(f"new mode sequence from a local change ({best[1]}) at {restart.label}")
+            return best[2]
+    return None
 
 
 def _ping_pong(history, new, sp):

@@ -226,6 +226,7 @@ class HybridOrbitBVP:
         U = ca.MX.sym("U", self.n_unknowns)
         p = ca.MX.sym("p", self.np)
         eqs = []
+        eqs_anti = []  # the same equations with the wrap-around condition anti-periodic (see pd_jacobian)
         drift = ~sys_.periodic_mask
         self.eq_blocks = []
         for i, sg in enumerate(self.signature):
@@ -246,13 +247,17 @@ class HybridOrbitBVP:
                 xp = proj(xp, p)
             xs = self._X(U, j)[:, 0]
             cont = xs - xp
-            if j == 0 and np.any(drift):
-                rows = []
+            anti = cont
+            if j == 0:
+                rows, rows_anti = [], []
                 for r in range(n):
                     rows.append(xs[r] if drift[r] else cont[r])
-                cont = ca.vertcat(*rows)
+                    rows_anti.append(xs[r] if drift[r] else xs[r] + xp[r])
+                cont, anti = ca.vertcat(*rows), ca.vertcat(*rows_anti)
+            eqs_anti += eqs[len(eqs_anti):] + [anti]
             eqs.append(cont)
         r = ca.vertcat(*eqs)
+        self._r_anti = ca.vertcat(*eqs_anti)
         self.n_equations = int(r.shape[0])
         if self.n_equations != self.n_unknowns:
             raise ProblemDefinitionError(
@@ -272,6 +277,25 @@ class HybridOrbitBVP:
         self.monitor_units = {k: mons[k][1] for k in names}
         m = ca.vertcat(*exprs)
         self._M = ca.Function("mon", [U, p], [m, ca.jacobian(m, U), ca.jacobian(m, p)])
+
+    def pd_jacobian(self, U, pvec):
+        """dF/dU with the wrap-around condition made anti-periodic (x_0(0) = -R(x_end) to first
+        order): singular exactly when the orbit has the Floquet multiplier -1 (a period
+        doubling), with the critical eigenvector, event-time shifts included, as null vector."""
+        if getattr(self, "_FA", None) is None:
+            self._FA = ca.Function("bvp_anti", [self._U, self._p], [ca.jacobian(self._r_anti, self._U)])
+        return casadi_to_csc(self._FA(U, pvec))
+
+    def pd_gradient(self, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (pd_jacobian) v (exact, as fold_gradient)."""
+        if getattr(self, "_PG", None) is None:
+            vs = ca.MX.sym("v", self.n_unknowns)
+            ws = ca.MX.sym("w", self.n_equations)
+            sval = ca.dot(ws, ca.jtimes(self._r_anti, self._U, vs))
+            self._PG = ca.Function("pdgrad", [self._U, self._p, vs, ws],
+                                   [ca.gradient(sval, self._U), ca.gradient(sval, self._p)])
+        gU, gp = self._PG(U, pvec, v, w)
+        return np.array(gU).ravel(), np.array(gp).ravel()
 
     def fold_gradient(self, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (dF/dU) v: the exact second derivatives that
