@@ -182,8 +182,15 @@ def main():
     one_T, n1 = per_point(["T_F1", "T_F2"])
     folds, n2 = per_point(["F1_up", "F1_down", "F2_up", "F2_down"])
     vconst, n3 = per_point(["V16_up", "V16_down"])
+    # the same orbit family: F1 curves (few-segment orbits near the non-impacting branch) against
+    # the F1 run, F2 and Vavg curves (front-and-back impacting orbits, 12-13 segments) against the F2 run
+    f1_one, _ = per_point(["T_F1"])
+    f2_one, _ = per_point(["T_F2"])
+    f1_curve, _ = per_point(["F1_up", "F1_down"])
+    f2_curve, _ = per_point(["F2_up", "F2_down"])
     summary = {
         "runs": rows,
+        "F1_ratio": f1_curve / f1_one, "F2_ratio": f2_curve / f2_one, "vavg_ratio_F2_family": vconst / f2_one,
         "one_parameter_s_per_point": one_T, "one_parameter_points": n1,
         "fold_curves_s_per_point": folds, "fold_curves_points": n2, "fold_ratio": folds / one_T,
         "vavg_curve_s_per_point": vconst, "vavg_curve_points": n3, "vavg_ratio": vconst / one_T,
@@ -195,6 +202,8 @@ def main():
     print(f"one-parameter runs in T:          {one_T:.3f} s/point over {n1} points")
     print(f"fold curves F1, F2 in (D, T):     {folds:.3f} s/point over {n2} points: ratio {folds / one_T:.2f}")
     print(f"Vavg = 1.6 mm/s curve in (D, T):  {vconst:.3f} s/point over {n3} points: ratio {vconst / one_T:.2f}")
+    print(f"same orbit family: F1 curves / F1 run {summary['F1_ratio']:.2f}, F2 curves / F2 run "
+          f"{summary['F2_ratio']:.2f}, Vavg curve / F2 run {summary['vavg_ratio_F2_family']:.2f}")
     print(f"total {summary['total_s']:.0f} s")
 
 if __name__ == "__main__":

@@ -67,16 +67,42 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
         ys = [y for y in cr.plot_y if y in branch.points[0].monitors] if branch.points else []
         plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or [list(branch.points[0].monitors)[1]],
                          branch=None if len(branches) > 1 else cr.name)
+    regions = None
+    if not no_plot:
+        regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
     summaries = [_branch_summary(b, c, png) for c, b in branches]
     if as_json:
-        emit_json(summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
-                                                            "plot": str(png) if png else None})
+        obj = summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
+                                                        "plot": str(png) if png else None}
+        if regions is not None:
+            obj = {**obj, "regions": regions}
+        emit_json(obj)
     else:
         for (c, b), summary in zip(branches, summaries):
             click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
             for s in summary["special_points"]:
                 click.echo(f"  {s['label']:3s} {c.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
-        click.echo(f"wrote {cr.out}" + (f" and {png}" if png else ""))
+        click.echo(f"wrote {cr.out}" + (f" and {png}" if png else "") + (f" and {regions['plot']}" if regions else ""))
+
+
+def _run_file_regions(run, out, png, quiet, log):
+    """[plot] regions = "multistability" (or a list; with grid, xrange, yrange, initial, chains,
+    vtol, options) in a run file: the regions plot PNG_regions.png after the run."""
+    pl = run.get("plot") if isinstance(run.get("plot"), dict) else {}
+    want = pl.get("regions")
+    if not want:
+        return None
+    classes = [want] if isinstance(want, str) else list(want)
+    g = pl.get("grid", 12)
+    grid = _grid_arg(g if isinstance(g, (int, str)) else "x".join(str(v) for v in g))
+    initial = pl.get("initial")
+    if isinstance(initial, dict):
+        initial = [initial]
+    rpng = Path(png).with_name(Path(png).stem + "_regions.png")
+    return run_regions(out, classes, rpng, grid=grid, xrange=pl.get("xrange"), yrange=pl.get("yrange"),
+                       initial=[{k: str(v) for k, v in d.items()} for d in initial] if initial else None,
+                       chains=tuple(pl.get("chains", ("x", "y"))), options=pl.get("options"), quiet=quiet,
+                       vtol=float(pl.get("vtol", 1e-3)), log=log)
 
 
 def _branch_summary(branch, cr, png):

@@ -127,6 +127,19 @@ def test_plot_regions_cli_json(tmp_path, capsule):
     assert "unknown region classifier" in bad.stderr
 
 
+def test_run_file_plot_regions(tmp_path, capsule):
+    from hybridcont.cli_continue import _run_file_regions
+
+    h5 = tmp_path / "folds.h5"
+    _fake_fold_file(h5, capsule)
+    run = {"plot": {"y": ["T"], "regions": ["multistability"], "grid": [3, 4], "chains": ["y"],
+                    "initial": [{"Xr": "1 mm"}], "options": {"transient": 100}}}
+    summ = _run_file_regions(run, h5, tmp_path / "folds.png", True, None)
+    assert (tmp_path / "folds_regions.png").is_file() and summ["grid"] == [3, 4]
+    assert summ["simulations"] == 3 * 2 * 4 + 12
+    assert _run_file_regions({"plot": {"y": ["T"]}}, h5, tmp_path / "folds.png", True, None) is None
+
+
 def test_period2_histories_alternate(tmp_path):
     png = tmp_path / "fig9bcd.png"
     r = _cli("simulate", CAPSULE, "--surface", "intestine", "--Pd", "275.8mN", "--f", "18.5Hz",
