@@ -31,6 +31,7 @@ detected on every piece.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -428,6 +429,15 @@ class _SignatureProblem:
             tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u)[label])))
         if self.settings.detect_pd:
             tfs.append(TestFunction("PD", lambda pt: float(np.real(pd_test(self.multipliers(pt.u))))))
+        if self.settings.detect_pd and not self.fold_condition:
+            # a real multiplier through +1 where the parameter does not turn: a branch point, e.g.
+            # where a period-2 branch merges with the doubled period-1 orbit at the other PD
+            def bp_valid(pt):
+                t = np.asarray(pt.tangent, float)
+                return abs(t[-self.nf]) > 1e-2 * np.linalg.norm(t)
+
+            tfs.append(TestFunction("BP", lambda pt: float(np.real(np.prod(self.multipliers(pt.u) - 1.0))),
+                                    validate=bp_valid))
         if self.settings.detect_ns:
             def ns_valid(pt):
                 mu = self.multipliers(pt.u)
@@ -576,7 +586,19 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         run = iterate(cp, PseudoArclength(), st, u0, test_functions=sp.test_functions(), callback=hook,
                       tangent0=tangent_hint, active=active or None, events=events)
         restart = None
-        for pt in run:
+        try:
+            first = [next(run)]
+        except StopIteration:
+            first = []
+        except ConvergenceError as exc:
+            if restarts == 0:
+                raise
+            # the new piece cannot start (a singular point of the extended system right at the
+            # change): the branch ends there, everything computed so far is kept
+            branch.status = 2
+            branch.message = f"the branch ends at the mode-sequence change at {parameter} = {history[-1][1]:.9g}: {exc}"
+            break
+        for pt in itertools.chain(first, run):
             op = _record(sp, pt, branch, sid, orbit_settings)
             if callback is not None:
                 callback(op, branch)
@@ -585,6 +607,16 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             last["pt"] = pt
             if pt.label and (pt.label.startswith("GR:") or pt.label.startswith("MS:")):
                 restart = pt
+            if op.label == "BP" and k_per > 1 and _repeats(sys_, sp.bvp, *sp.split(pt.u), k_per):
+                merged = op
+                break
+        else:
+            merged = None
+        if merged is not None:
+            branch.status = 1
+            branch.message = (f"the period-{k_per} orbit has become the lower-period orbit traversed repeatedly at "
+                              f"BP ({parameter} = {merged.param:.9g}): the branch ends there")
+            break
         steps_left -= max(0, (last["pt"].step if last["pt"] is not None else 0))
         status = run.status
         if status != 4 or restart is None:
@@ -622,7 +654,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
                 new = None
             if new is not None:
                 break
-        direction = 1 if t_b[-1] >= 0 else -1
+        direction = 1 if t_b[-sp.nf] >= 0 else -1  # the main parameter's component
         if new is None and _invalid_beyond(sp, cp, restart, orbit_settings):
             # near a corner (two events coinciding) the simulated order of the events is decided
             # by the simulation's transient: try the sequences one local change away instead
@@ -656,6 +688,25 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
     return branch
 
 
+def _repeats(system, bvp, U, p, k, tol=1e-6):
+    """True if the period-k orbit (bvp, U) repeats itself after fewer forcing periods: the state
+    just after an earlier pass through the Poincare section equals the initial one."""
+    if system.poincare is None:
+        return False
+    per = system.periodic_mask
+    parts = bvp.unpack(U)
+    z0 = parts[0][0][0]
+    passes = 0
+    sig = bvp.signature
+    for i, sg in enumerate(sig[:-1]):
+        passes += sum(1 for m, kk in exit_chain(system, sg) if system.mode(m).exits[kk].name == system.poincare)
+        if 0 < passes < k and k % passes == 0 and sig[i + 1].mode == sig[0].mode:
+            x = parts[i + 1][0][0]
+            if np.max(np.abs(x[per] - z0[per])) <= tol * (1.0 + np.max(np.abs(z0[per]))):
+                return True
+    return False
+
+
 def _forcing_periods(system, signature):
     """Number of forcing periods of an orbit of ``signature``: how often its transitions pass
     the Poincare section (0 if the system has none)."""
@@ -687,10 +738,13 @@ def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon
             return False
         if label.startswith("MS:via") and not v > 1e-9:
             return False
-    # guard excursions on the firing side: only where the test's deflation leaves the sign
-    # meaningful (not a segment's own exit guard, not a guard that starts tangentially)
+    # guard excursions on the firing side, on segments long enough for the sign of the deflated
+    # test to be meaningful (on a just-inserted short segment the guard's known zeros at both ends
+    # dominate) and not for a segment's own exit guard
+    durs = bvp.durations(U)
+    long_ = durs > 1e-4 * float(np.sum(np.abs(durs)))
     for label, kind, i, k, _, term in sp.tests:
-        if kind == "guard" and not term and sp.entry.get((i, k), 0) < 2 and vals[label] > _GR_TOL:
+        if kind == "guard" and not term and long_[i] and vals[label] > _GR_TOL:
             return False
     return True
 

@@ -1,0 +1,108 @@
+"""The paper's Fig. 9 through the run file: period-1 branch in D (intestine, Pd = 275.8 mN,
+f = 18.5 Hz) with PD2 at D = 0.4734 and the second period doubling PD1; branch switching at
+PD2 onto the period-2 branch, whose Vavg = 0 point V0 the paper puts at D = 0.46514; the
+stability of both branches against direct simulation at test points."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridcont import simulate
+from hybridcont.runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def fig9(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fig9") / "fig9.h5"
+    run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig9.toml"),
+                          ["continuation.range=[0.46, 0.5]", "settings.profile_every=1"])
+    cr1 = prepare_run(run, out=out)
+    b1 = execute_run(cr1)
+    sw = switch_run(run, out)
+    cr2 = prepare_run(sw, out=out)
+    b2 = execute_run(cr2, append=True)
+    return cr1.problem, b1, b2, out
+
+
+def _special(branch, label):
+    return [s for s in branch.special if s.label == label]
+
+
+def test_period_doublings_and_v0(fig9):
+    _, b1, b2, _ = fig9
+    pds = sorted((s.param for s in _special(b1, "PD")), reverse=True)
+    assert len(pds) >= 2
+    assert pds[0] == pytest.approx(0.4734, abs=2e-4)  # PD2
+    assert 0.46 < pds[1] < pds[0] - 1e-3  # PD1, further down
+    v0 = [s.param for s in _special(b2, "V0")]
+    assert v0 and min(abs(v - 0.46514) for v in v0) < 2e-4
+    # the period-2 branch is a period-2 orbit: two forcing periods
+    assert b2.points[0].monitors["period"] == pytest.approx(2 * b1.points[0].monitors["period"], rel=0.02)
+
+
+def _check(problem, branch, k, every=3):
+    per = problem.system.periodic_mask
+    checked = {True: 0, False: 0}
+    for op in branch.points[1::every]:
+        if op.U is None or op.label:
+            continue
+        mu = np.max(np.abs(op.multipliers))
+        if abs(mu - 1) < 0.05:  # too close to a bifurcation to tell in a few hundred periods
+            continue
+        bvp = branch.bvps[op.signature_id]
+        X0, _ = bvp.unpack(op.U)[0]
+        z0 = X0[0].copy()
+        zp = z0.copy()
+        for name in ("xr", "vr", "vm"):
+            zp[problem.system.state_index(name)] += 1e-7
+        sim = simulate(problem.system, op.pvec, zp, periods=100 * k, mode0=bvp.signature[0].mode)
+        dev = np.max(np.abs(sim.poincare_z[-1][per] - z0[per]))
+        if op.stable:
+            assert dev < 1e-6, (op.param, dev)
+        else:
+            assert dev > 1e-4, (op.param, dev)
+        checked[op.stable] += 1
+    return checked
+
+
+def test_stability_agrees_with_simulation(fig9):
+    problem, b1, b2, _ = fig9
+    c1 = _check(problem, b1, 1)
+    c2 = _check(problem, b2, 2)
+    assert c1[True] >= 2 and c1[False] >= 1, c1  # stable above PD2 and below PD1, unstable between
+    assert c2[True] >= 2, c2
+
+
+def test_fig10_vavg_zero_curve(fig9, tmp_path):
+    """The Vavg = 0 curve of the period-2 orbit in (D, T) covers D from about 0.447 to 0.471, and
+    direct simulations a little to either side of it progress forward on one side and backward on
+    the other."""
+    from hybridcont.runfile import expand_branches
+
+    problem, _, _, out9 = fig9
+    run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig10.toml"),
+                          [f"start.file={out9}", "settings.profile_every=1"])
+    out = tmp_path / "fig10.h5"
+    pts = []
+    for k, sub in enumerate(expand_branches(run)):
+        br = execute_run(prepare_run(sub, out=out), append=k > 0)
+        pts += [p for p in br.points if p.U is not None]
+    D = np.array([p.param for p in pts])
+    assert D.min() < 0.448 and D.max() > 0.470, (D.min(), D.max())
+    for p in pts:
+        assert abs(p.monitors["Vavg"]) < 1e-9
+    iT = problem.system.parameter_names.index("T")
+    for Dk in (0.45, 0.46, 0.47):
+        p = min(pts, key=lambda q: abs(q.param - Dk) + (0 if q.stable else 1))
+        signs = []
+        for dT in (-2e-5, 2e-5):  # +-0.02 ms
+            pv = p.pvec.copy()
+            pv[iT] += dT
+            r = simulate(problem.system, pv, problem.initial_state({"Xr": "1mm"}, pv), periods=1500)
+            assert r.steady is not None
+            v = problem.summarize(r.steady, pv)["Vavg"]
+            signs.append(np.sign(v) if abs(v) > 1e-6 else 0.0)
+        assert signs[0] * signs[1] < 0, (p.param, signs)
