@@ -52,11 +52,14 @@ def register(main):
     @click.option("--noise-xc", default=1e-5, show_default=True, help="LVDT noise (m)")
     @click.option("--noise-am", default=0.3, show_default=True, help="accelerometer noise (m/s^2)")
     @click.option("--seed", default=0, show_default=True)
+    @click.option("--settle", default="0", show_default=True,
+                  help="simulated time (s) before the record starts, or 'steady': once the response is periodic "
+                       "(0: the record holds the start-up transient)")
     @click.option("--json", "as_json", is_flag=True)
     @click.option("--quiet", is_flag=True)
     @guarded
     def synth_cmd(problem, out, effects, assignments, surface, run_spec, duration, sampling_hz, noise_xc, noise_am,
-                  seed, as_json, quiet):
+                  seed, settle, as_json, quiet):
         """Write measurement-like runs of PROBLEM (plus effects) into --out."""
         from .problem import load_problem
         from .synth import SynthNoise, synthesize_dataset
@@ -78,7 +81,7 @@ def register(main):
         runs = synthesize_dataset(problem, out, conds, effects=effects, parameters=params, surface=surface,
                                   duration=duration, sampling_hz=sampling_hz,
                                   noise=SynthNoise(sigma_xc=noise_xc, sigma_am=noise_am), seed=seed,
-                                  progress=_progress(quiet))
+                                  progress=_progress(quiet), settle=settle)
         summary = {"out": str(out), "runs": [r.name for r in runs], "effects": list(effects), "parameters": params}
         if as_json:
             emit_json(summary)
