@@ -94,10 +94,11 @@ def register(main):
     @click.option("--params", "param_file", type=click.Path(), default=None, help="parameter file (e.g. from fit)")
     @click.option("--skip", default=0.4, show_default=True, help="fraction of each record treated as transient")
     @click.option("--plot", type=click.Path(), default=None, help="folder for one PNG per run")
+    @click.option("--no-scan", is_flag=True, help="skip the effect scan behind the hint (location only)")
     @click.option("--json", "as_json", is_flag=True)
     @click.option("--quiet", is_flag=True)
     @guarded
-    def compare_cmd(problem, data, param_file, skip, plot, as_json, quiet):
+    def compare_cmd(problem, data, param_file, skip, plot, no_scan, as_json, quiet):
         """Compare PROBLEM with the runs in --data (errors, residual share per mode, noise floor)."""
         from .compare import compare_runs, limit_blas_threads, plot_comparison
         from .fitting import _problem_with_file
@@ -107,6 +108,15 @@ def register(main):
         prob, extra = _problem_with_file(problem, prob, param_file)
         rep = compare_runs(prob, runs, lambda r: prob.parameter_values(r.surface, {**r.conditions, **extra}), skip=skip,
                            progress=_progress(quiet))
+        tot = rep["total"]
+        if not no_scan and tot["E"] >= 1.5 and prob.options.get("effects_library"):
+            from .fitting import effect_scan, scan_hint
+
+            _progress(quiet)("compare: scanning the effects library for the hint")
+            tot["effect_scan"] = effect_scan(problem, prob, rep["_preps"], extra)
+            h = scan_hint(tot["effect_scan"])
+            tot["hint_location"] = tot["hint"]
+            tot["hint"] = h or ("no family of the effects library stands out; by location: " + tot["hint"])
         if plot:
             for prep, pred in zip(rep["_preps"], rep["_preds"]):
                 plot_comparison(prep, pred, prob, Path(plot) / f"{prep.run.name}.png")
@@ -123,9 +133,15 @@ def register(main):
         tot = rep["total"]
         click.echo(f"total: E = {tot['E']:.3g} x noise floor (sigma_xc = {tot['noise_floor']['sigma_xc'] * 1e6:.2g} um, "
                    f"sigma_am = {tot['noise_floor']['sigma_am']:.2g} m/s^2); {tot['hint']}")
-        click.echo("residual share (time share) per class:")
+        click.echo(f"{'class':24s} {'residual':>9s} {'local am':>9s} {'time':>7s}")
         for c, v in tot["shares"].items():
-            click.echo(f"  {c:22s} {v['residual_share'] * 100:6.1f} % ({v['time_share'] * 100:5.1f} %)")
+            loc = "" if c == "impact_timing" else f"{v['local_share'] * 100:8.1f}%"
+            click.echo(f"  {c:22s} {v['residual_share'] * 100:8.1f}% {loc:>9s} {v['time_share'] * 100:6.1f}%")
+        scan = tot.get("effect_scan")
+        if scan:
+            fam = sorted(scan["families"].items(), key=lambda kv: -kv[1]["gain"])
+            click.echo("effect scan (share of the residual left by the base parameters that the family's best "
+                       "effect removes): " + ", ".join(f"{f} {v['gain'] * 100:.0f} % ({v['effect']})" for f, v in fam))
 
     @main.command("compare-sweep")
     @click.option("--sweep", "sweep_path", required=True, type=click.Path(), help="measured sweep NAME.csv (+ NAME.json)")

@@ -427,38 +427,151 @@ def _classes(prep, pred, problem):
     return cls
 
 
+# impact timing: the model's signals around each contact event are shifted in time by the best
+# shift within +-IMPACT_SHIFT_MAX_S; the residual this removes is a timing error (made before the
+# contact), the rest is local.  The window runs from IMPACT_WINDOW_S[0] before the contact to
+# IMPACT_WINDOW_S[1] after it (the rebound).
+IMPACT_WINDOW_S = (0.002, 0.006)
+IMPACT_SHIFT_MAX_S = 0.005
+IMPACT_SHIFT_STEP_S = 2.5e-4
+IMPACT_SHIFT_EXPLAINS = 0.25
+
+
+def timing_split(prep, pred, cls, q):
+    """Split the per-sample residual ``q`` into a local part and the part explained by shifting
+    the model in time around each contact event (a mistimed impact: the error that made it
+    arrives early or late is made before the contact, e.g. in the sliding phase).
+
+    Returns (q_local, window mask, per-event shifts in s)."""
+    contact = cls["contact_k2"] | cls["contact_k3"]
+    n = len(q)
+    if not contact.any():
+        return q.copy(), np.zeros(n, bool), []
+    fs = prep.run.sampling_hz
+    nb, na = int(round(IMPACT_WINDOW_S[0] * fs)), int(round(IMPACT_WINDOW_S[1] * fs))
+    d = np.diff(contact.astype(int))
+    s0 = list(np.nonzero(d > 0)[0] + 1)
+    s1 = list(np.nonzero(d < 0)[0] + 1)
+    if contact[0]:
+        s0.insert(0, 0)
+    if contact[-1]:
+        s1.append(n)
+    wins = []
+    for a, b in zip(s0, s1):
+        a, b = max(0, a - nb), min(n, b + na)
+        if wins and a <= wins[-1][1]:
+            wins[-1][1] = b
+        else:
+            wins.append([a, b])
+    shifts = np.arange(-IMPACT_SHIFT_MAX_S, IMPACT_SHIFT_MAX_S + 1e-12, IMPACT_SHIFT_STEP_S)
+    idx = np.concatenate([np.arange(a, b) for a, b in wins])
+    sub, sec, ts = pred["sub"], pred["sec"], pred["t_start"]
+    per = pred["period_s"] / sec
+    tz = pred["tau"][idx][None, :] + shifts[:, None] / sec
+    tz = ts + np.mod(tz - ts, per)
+    am_s = sub.outputs(tz.ravel())["am"].reshape(len(shifts), len(idx))
+    ra = pred["ra"][idx][None, :] + am_s - pred["am"][idx][None, :]
+    qs = 0.5 * (ra / prep.sigma_am) ** 2
+    q_local = q.copy()
+    mask = np.zeros(n, bool)
+    out_shifts = []
+    pos = 0
+    for a, b in wins:
+        m = b - a
+        tot = qs[:, pos:pos + m].sum(axis=1)
+        j = int(np.argmin(tot))
+        # a timing error only when the shifted model explains most of the window's residual
+        # (a shape error - other contact physics - is reduced by a shift too, but not removed)
+        if tot[j] <= IMPACT_SHIFT_EXPLAINS * q[a:b].sum() and 0 < j < len(shifts) - 1:
+            q_local[a:b] = qs[j, pos:pos + m]
+            out_shifts.append(float(shifts[j]))
+        mask[a:b] = True
+        pos += m
+    return q_local, mask, out_shifts
+
+
 def residual_table(prep, pred, problem, q=None) -> dict:
-    """Residual share and time share of each operation-mode class and capsule-speed bin."""
+    """Residual share and time share of each operation-mode class and capsule-speed bin.
+
+    ``residual_share``: share of the residual; ``local_share``: share of the acceleration
+    residual left after the impact-timing part is removed (see :func:`timing_split`); the
+    entry ``impact_timing`` holds the share of the acceleration residual explained by mistimed
+    impacts (its time share: the samples around contacts) and the mean |shift|."""
     if q is None:
         q = 0.5 * ((pred["rx"] / prep.sigma_xc) ** 2 + (pred["ra"] / prep.sigma_am) ** 2)
     tot = float(np.sum(q)) or 1.0
     n = len(q)
+    cls = _classes(prep, pred, problem)
+    # the location of the error: the acceleration residual (the force balance at that moment;
+    # the displacement residual accumulates the drift of every earlier phase)
+    qa = 0.5 * (pred["ra"] / prep.sigma_am) ** 2
+    q_local, win, shifts = timing_split(prep, pred, cls, qa)
+    ltot = float(np.sum(q_local)) or 1.0
     out = {}
-    for c, sel in _classes(prep, pred, problem).items():
-        out[c] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n)}
+    for c, sel in cls.items():
+        out[c] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n),
+                  "local_share": float(np.sum(q_local[sel]) / ltot)}
     sp = np.abs(pred["vc"]) * 1e3
     for lo, hi in zip(SPEED_BINS_MM_S[:-1], SPEED_BINS_MM_S[1:]):
         sel = (sp >= lo) & (sp < hi)
         key = "speed_0" if hi <= 1e-6 else f"speed_{lo:g}-{hi:g}mm/s"
-        out[key] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n)}
+        out[key] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n),
+                    "local_share": float(np.sum(q_local[sel]) / ltot)}
+    atot = float(np.sum(qa))
+    out["impact_timing"] = {"residual_share": float(1.0 - float(np.sum(q_local)) / atot) if atot > 0 else 0.0,
+                            "time_share": float(np.sum(win) / n), "local_share": 0.0,
+                            "mean_abs_shift_s": float(np.mean(np.abs(shifts))) if shifts else 0.0,
+                            "local_total": float(np.sum(q_local)), "am_total": atot}
+    return out
+
+
+# classes the hint compares (unions of MODE_CLASSES) and what each points to
+HINT_GROUPS = {"sliding": (("slide_fwd", "slide_bwd"), "sliding phases: look at the friction law"),
+               "contact": (("contact_k2", "contact_k3"), "contact phases: look at the contact model"),
+               "after_switch": (("after_switch",), "right after the drive switches: look at the actuator")}
+HINT_MIN_CONCENTRATION = 1.5
+HINT_CONTACT_DOMINANCE = 4.0
+
+
+def hint_concentrations(shares) -> dict:
+    """Concentration (share of the local residual / share of time) of each hint group."""
+    out = {}
+    for g, (members, _) in HINT_GROUPS.items():
+        ls = sum(shares[c]["local_share"] for c in members)
+        ts = sum(shares[c]["time_share"] for c in members)
+        if ts > 0.005:
+            out[g] = ls / ts
     return out
 
 
 def _hint(shares, E):
+    """Where the model fails: the hint group whose share of the local acceleration residual most
+    exceeds its share of time (concentration).  Mistimed impacts are not counted for the contact
+    phases they fall in (a wrong friction law or actuator makes the impacts early or late).
+    Even so, impacts amplify any earlier error of the shaft's motion into a large acceleration
+    error (on synthetic data with a hidden friction, actuator or contact effect the contact
+    phases show 1.5 to 3 times the concentration of the sliding phases), so contact phases
+    point to the contact model only when their concentration exceeds every other group's
+    ``HINT_CONTACT_DOMINANCE`` times; otherwise the hint says it is not conclusive."""
     if E < 1.5:
         return "the model explains this run to the noise floor"
-    conc = {c: v["residual_share"] / max(v["time_share"], 1e-9) for c, v in shares.items()
-            if c in MODE_CLASSES and v["time_share"] > 0.01}
-    top = max(conc, key=conc.get) if conc else None
-    slide = shares["slide_fwd"]["residual_share"] + shares["slide_bwd"]["residual_share"]
-    contact = shares["contact_k2"]["residual_share"] + shares["contact_k3"]["residual_share"]
-    if top == "after_switch":
-        return "residual concentrated right after the drive switches: look at the actuator"
-    if top in ("contact_k2", "contact_k3") or contact > 0.5:
-        return "residual concentrated in contact phases: look at the contact model"
-    if top in ("slide_fwd", "slide_bwd") or slide > 0.5:
-        return "residual concentrated in sliding phases: look at the friction law"
-    return f"residual largest relative to time in class '{top}'"
+    conc = hint_concentrations(shares)
+    tim = shares.get("impact_timing", {})
+    tail = ""
+    if tim.get("residual_share", 0.0) > 0.3:
+        tail = (f"; {tim['residual_share'] * 100:.0f} % of the acceleration residual is mistimed impacts "
+                f"(by {tim.get('mean_abs_shift_s', 0.0) * 1e3:.2g} ms on average)")
+    if not conc:
+        return "residual spread over the cycle" + tail
+    top = max(conc, key=conc.get)
+    others = [v for g, v in conc.items() if g != top]
+    table = ", ".join(f"{g} {v:.2g}" for g, v in conc.items())
+    if conc[top] < HINT_MIN_CONCENTRATION:
+        return f"residual spread over the cycle (concentration: {table})" + tail
+    if top == "contact" and others and conc[top] < HINT_CONTACT_DOMINANCE * max(others):
+        return (f"residual largest in contact phases, where impacts amplify earlier errors (concentration: {table}); "
+                f"not conclusive: run diagnose" + tail)
+    return f"residual concentrated in {HINT_GROUPS[top][1]} (concentration: {table})" + tail
 
 
 def compare_runs(problem, runs, values_for_run, *, skip=0.4, progress=None) -> dict:
@@ -483,10 +596,19 @@ def compare_runs(problem, runs, values_for_run, *, skip=0.4, progress=None) -> d
             progress(f"compare: {r.name}: E = {e['E']:.3g} x noise floor, Vavg data {prep.vavg * 1e3:.3g} mm/s, "
                      f"model {pred['vavg'] * 1e3:.3g} mm/s")
     shares = {}
+    qloc = [p["shares"]["impact_timing"]["local_total"] for p in per]
     for c in per[0]["shares"]:
         w = [p["shares"][c]["residual_share"] * p["E"] ** 2 * p["n_samples"] for p in per]
+        wl = [p["shares"][c]["local_share"] * ql for p, ql in zip(per, qloc)]
         ts = [p["shares"][c]["time_share"] * p["n_samples"] for p in per]
-        shares[c] = {"residual_share": float(sum(w) / max(qsum, 1e-300)), "time_share": float(sum(ts) / nsum)}
+        shares[c] = {"residual_share": float(sum(w) / max(qsum, 1e-300)), "time_share": float(sum(ts) / nsum),
+                     "local_share": float(sum(wl) / max(sum(qloc), 1e-300))}
+    sh = [p["shares"]["impact_timing"]["mean_abs_shift_s"] for p in per]
+    shares["impact_timing"]["mean_abs_shift_s"] = float(np.mean(sh))
+    shares["impact_timing"]["local_total"] = float(sum(qloc))
+    shares["impact_timing"]["am_total"] = float(sum(p["shares"]["impact_timing"]["am_total"] for p in per))
+    shares["impact_timing"]["residual_share"] = 1.0 - shares["impact_timing"]["local_total"] / max(
+        shares["impact_timing"]["am_total"], 1e-300)
     E = math.sqrt(qsum / nsum)
     total = {
         "E": E,

@@ -44,6 +44,9 @@ class Effect:
     on the order the user lists them).  ``affine``: the effect keeps every
     mode's vector field affine (fast exact flows).  ``equivalent``: names of
     effects that give the same model on any data (reported as equivalent).
+    ``family``: the part of the model the effect changes, for ``compare``'s hint:
+    ``"friction"`` (sliding), ``"contact"``, ``"actuator"`` (the drive force), or None
+    (e.g. a spring acting in every phase).
     """
 
     name: str
@@ -56,6 +59,7 @@ class Effect:
     order: int = 50
     affine: bool = True
     equivalent: Sequence[str] = ()
+    family: str | None = None
 
     @property
     def parameter_names(self) -> list:

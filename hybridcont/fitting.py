@@ -489,6 +489,93 @@ def _message(d):
 
 
 # --------------------------------------------------------------------------
+# compare's hint: which part of the model would reduce the residual (effect scan)
+# --------------------------------------------------------------------------
+HINT_SCAN_FRACTIONS = (0.1, 0.3, 0.6)  # effect parameter values scanned, as fractions of the range's end
+HINT_FAMILY_MESSAGES = {"friction": "the friction law (sliding phases)", "contact": "the contact model",
+                        "actuator": "the actuator (drive force)"}
+HINT_MIN_GAIN = 0.2  # share of the residual (beyond the base parameters) the best family must remove
+HINT_MARGIN = 1.3  # ... and this many times the next family's share
+
+
+def effect_scan(problem_path, problem, preps, extra=None, *, free=BASE_FIT_PARAMETERS) -> dict:
+    """Which family of the problem's effects library (``Effect.family``: friction, contact,
+    actuator) reduces the residual of ``problem`` at ``extra`` on prepared runs?
+
+    The base parameters ``free`` enter linearised (one 1 % finite-difference column each; the
+    residual and every scanned residual are projected on the complement of their span, i.e.
+    the base parameters are refitted to first order).  Each affine effect with a family is
+    evaluated at ``HINT_SCAN_FRACTIONS`` of its range (both signs for two-sided ranges): its
+    gain is the largest share of the projected residual it removes (negative: it only makes
+    things worse).  Non-affine effects are skipped (slow).  Cost: one evaluation of the runs
+    per base parameter and per scanned value."""
+    extra = dict(extra or {})
+    problems = _Problems(problem_path)
+    lib = problem.options.get("effects_library") or {}
+    current = list(problem.options.get("effects", []))
+    r0 = _residuals(problem, preps, extra, surfaces=None)
+    vals0 = problem.parameter_values(preps[0].run.surface, extra)
+    cols = []
+    for k in free:
+        v = {**extra, k: vals0[k] * 1.01}
+        try:
+            cols.append(_residuals(problem, preps, v, surfaces=None) - r0)
+        except HybridContError:
+            continue
+    Q = np.linalg.qr(np.array(cols).T)[0] if cols else np.zeros((len(r0), 0))
+
+    def proj(r):
+        return r - Q @ (Q.T @ r)
+
+    rp = proj(r0)
+    chi = float(rp @ rp) or 1e-300
+    effects = {}
+    for nm, eff in lib.items():
+        if nm in current or not eff.affine or not eff.family:
+            continue
+        prob = problems.get(tuple(current + [nm]))
+        best = None
+        for f in HINT_SCAN_FRACTIONS:
+            for sign in ((1, -1) if any(eff.range_of(q)[0] < 0 < eff.range_of(q)[1] for q in eff.parameter_names)
+                         else (1,)):
+                v = dict(extra)
+                for q in eff.parameter_names:
+                    a, b = eff.range_of(q)
+                    v[q] = sign * f * max(abs(a), abs(b)) if a < 0 < b else a + f * (b - a)
+                try:
+                    r = proj(_residuals(prob, preps, v, surfaces=None))
+                except HybridContError:
+                    continue
+                g = 1.0 - float(r @ r) / chi
+                if best is None or g > best[0]:
+                    best = (g, {q: v[q] for q in eff.parameter_names})
+        if best is not None:
+            effects[nm] = {"family": eff.family, "gain": best[0], "at": best[1]}
+    fam = {}
+    for nm, e in effects.items():
+        if e["family"] not in fam or e["gain"] > fam[e["family"]]["gain"]:
+            fam[e["family"]] = {"gain": e["gain"], "effect": nm}
+    return {"effects": effects, "families": fam, "residual_after_base": chi / max(float(r0 @ r0), 1e-300)}
+
+
+def scan_hint(scan) -> str | None:
+    """The hint from :func:`effect_scan`: the family whose best effect removes the largest share
+    of the residual, when it removes at least HINT_MIN_GAIN and HINT_MARGIN times the next
+    family's share; None when no family stands out."""
+    fam = sorted(scan["families"].items(), key=lambda kv: -kv[1]["gain"])
+    if not fam or fam[0][1]["gain"] < HINT_MIN_GAIN:
+        return None
+    top, info = fam[0]
+    second = fam[1][1]["gain"] if len(fam) > 1 else 0.0
+    if second > 0 and info["gain"] < HINT_MARGIN * second:
+        return None
+    others = ", ".join(f"{f} {max(v['gain'], 0.0) * 100:.0f} %" for f, v in fam[1:])
+    return (f"look at {HINT_FAMILY_MESSAGES.get(top, top)}: {info['effect']} removes "
+            f"{info['gain'] * 100:.0f} % of the residual left by the base parameters"
+            + (f" (best of the other families: {others})" if others else ""))
+
+
+# --------------------------------------------------------------------------
 # fit command helpers
 # --------------------------------------------------------------------------
 def fit_sequence(problem_path, runs, effects, *, skip=0.4, max_nfev=15, progress=None) -> list:

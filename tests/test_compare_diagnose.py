@@ -132,3 +132,50 @@ def test_cli_errors(args, needle):
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 2, r.output
     assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_hint_logic():
+    """The hint compares each group's share of the local residual with its share of time; contact
+    phases point to the contact model only when they stand out clearly (impacts amplify errors
+    made earlier in the cycle)."""
+    from hybridcont.compare import _hint
+
+    def shares(local, time, timing=0.0):
+        out = {c: {"residual_share": local.get(c, 0.0), "local_share": local.get(c, 0.0),
+                   "time_share": time.get(c, 0.0)} for c in ("stick", "slide_fwd", "slide_bwd", "contact_k2",
+                                                             "contact_k3", "after_switch")}
+        out["impact_timing"] = {"residual_share": timing, "time_share": 0.1, "mean_abs_shift_s": 1e-3}
+        return out
+
+    t = {"stick": 0.7, "slide_fwd": 0.1, "slide_bwd": 0.1, "contact_k2": 0.05, "contact_k3": 0.05, "after_switch": 0.1}
+    assert "explains" in _hint(shares({"stick": 0.7}, t), 1.2)
+    # the README's speed-friction case: contact 33 % of the residual in 3.5 % of the time, sliding 69 % in 23 %
+    h = _hint(shares({"stick": 0.0, "slide_fwd": 0.4, "slide_bwd": 0.29, "contact_k2": 0.33, "after_switch": 0.05},
+                     {**t, "contact_k2": 0.035, "contact_k3": 0.0, "slide_fwd": 0.14, "slide_bwd": 0.09}), 40)
+    assert "not conclusive" in h and "contact model" not in h
+    assert "friction" in _hint(shares({"slide_fwd": 0.5, "slide_bwd": 0.3, "contact_k2": 0.1}, t), 10)
+    assert "actuator" in _hint(shares({"after_switch": 0.6, "slide_fwd": 0.1}, t), 10)
+    assert "contact model" in _hint(shares({"contact_k2": 0.6, "contact_k3": 0.3, "slide_fwd": 0.05}, t), 10)
+    assert "spread" in _hint(shares({"stick": 0.7, "slide_fwd": 0.1, "slide_bwd": 0.1, "contact_k2": 0.05,
+                                     "contact_k3": 0.05, "after_switch": 0.1}, t), 10)
+    assert "mistimed impacts" in _hint(shares({"slide_fwd": 0.8}, t, timing=0.6), 10)
+
+
+HINT_CONDS = [{"Pd": 0.1833, "T": 0.09, "D": 0.5}, {"Pd": 0.1833, "T": 0.07, "D": 0.6}]
+
+
+@pytest.mark.parametrize("effect, values, expect", [
+    ("speed_friction", {"alpha_v": 10.0}, "friction law"),
+    ("contact_damping", {"c_contact": 6.0}, "contact model"),
+    ("actuator_lag", {"tau_a": 0.005}, "actuator"),
+])
+def test_hint_on_hidden_effect(tmp_path, effect, values, expect):
+    """compare's hint on two short runs with a hidden effect (base parameters at Table 1) names the
+    part of the model the effect changes (the effect scan; the location alone does not)."""
+    out = tmp_path / "d"
+    synthesize_dataset(CAPSULE, out, HINT_CONDS, effects=[effect], parameters=values, duration=1.5, seed=1,
+                       settle="steady")
+    r = CliRunner().invoke(main, ["compare", CAPSULE, "--data", str(out), "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    tot = json.loads(r.stdout)["total"]
+    assert tot["E"] > 3 and expect in tot["hint"], (tot["hint"], tot["effect_scan"]["families"])
