@@ -17,15 +17,17 @@ model explains the data to the noise).
 2. fits the base model on the training runs robustly (``fit_base``): a coarse
    3 x 3 scan of (mu, k1) (+-8 % around the nominal set; they dominate), then
    bounded least squares on (mu, k1, k2, k3, c) from the best scan point;
-3. for every candidate effect fits base + effect on the training runs,
-   warm-started from the base fit (``_fit_candidate``): the effect parameters
-   are scanned over their ranges (3-4 points per parameter, one near the
-   default; the default itself is the base fit) with the base parameters at
-   the base fit, then least squares on the effect parameters and all base
-   parameters from the best scan point.  Non-affine candidates (general
-   integrator) use looser integration tolerances (``FIT_TOLERANCES_NONAFFINE``),
-   a 2-point scan, only mu and k1 free among the base parameters and a third of
-   the evaluations.  Candidates run on up to 2 processes (fork);
+3. for every candidate effect fits base + effect on the training runs
+   (``_fit_candidate``): the effect parameter is scanned over its range (7
+   points, 14 for two-sided ranges, ``EFFECT_SCAN_DENSE``: the optimum's basin
+   is narrow because impacts move with the parameter) twice, with the base
+   parameters at the base fit and at Table 1 (the base fit often drifts to
+   mimic the missing effect), then least squares on the effect parameters and
+   all base parameters from the best scan point of each; the better fit is
+   kept.  Non-affine candidates (general integrator) use looser integration
+   tolerances (``FIT_TOLERANCES_NONAFFINE``), a 2-point scan, one least squares
+   (from the better start), only mu and k1 free among the base parameters and
+   a third of the evaluations.  Candidates run on up to 2 processes (fork);
 4. evaluates each on the held-out runs (validated error) and the BIC on the
    training runs, ranks by validated error; candidates whose validated errors
    agree within 3 % and whose predictions differ by less than half the noise
@@ -251,19 +253,30 @@ def fit_base(problems, preps, *, max_nfev=10, progress=None) -> FitResult:
     return fit_model(problems, preps, (), start=best[1], max_nfev=max_nfev, progress=progress)
 
 
+# scan of a one-parameter affine effect (fractions of its range; both signs for two-sided ranges):
+# the fit's basin around the true value is narrow (impacts move with the effect parameter), so
+# the scan is dense; each point costs one evaluation of the training runs
+EFFECT_SCAN_DENSE = (0.05, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
+
+
 def _effect_starts(eff, n=3):
     """Start values of an effect's parameters: points spread over their ranges, one of them close
-    to the default (the default itself gives the base model, where the base fit already is)."""
+    to the default (the default itself gives the base model, where the base fit already is).
+    ``n``: 2 (non-affine candidates), 3, or ``"dense"`` (EFFECT_SCAN_DENSE)."""
     names = eff.parameter_names
     grids = []
     for q in names:
         a, b = eff.range_of(q)
         if a < 0 < b:
             c, h = 0.5 * (a + b), 0.5 * (b - a)
-            fr = (-0.5, -0.1, 0.1, 0.5) if n >= 3 else (-0.2, 0.2)
+            if n == "dense":
+                fr = tuple(-f for f in reversed(EFFECT_SCAN_DENSE)) + EFFECT_SCAN_DENSE
+            else:
+                fr = (-0.5, -0.1, 0.1, 0.5) if n >= 3 else (-0.2, 0.2)
             g = [c + f * h for f in fr]
         else:
-            g = [a + f * (b - a) for f in ((0.05, 0.3, 0.7) if n >= 3 else (0.05, 0.35))]
+            fr = EFFECT_SCAN_DENSE if n == "dense" else ((0.05, 0.3, 0.7) if n >= 3 else (0.05, 0.35))
+            g = [a + f * (b - a) for f in fr]
         grids.append(g)
     if len(names) == 1:
         return [{names[0]: v} for v in grids[0]]
@@ -276,29 +289,43 @@ def _effect_starts(eff, n=3):
 
 
 def _fit_candidate(problems, P_tr, P_va, base, nm, *, max_nfev=8, base_val=None):
-    """Screening fit of base + ``nm`` on the training runs, warm-started from the base fit:
-    scan of the effect parameters over their ranges (base parameters at the base fit), then
-    least squares on the effect parameters and the base parameters from the best scan point."""
+    """Screening fit of base + ``nm`` on the training runs: a scan of the effect parameters over
+    their ranges with the base parameters at the base fit and at Table 1, then least squares on
+    the effect parameters and the base parameters from the best scan point of each (the better
+    fit is kept)."""
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
     t0 = time.time()
     if not eff.affine:
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
-    starts = _effect_starts(eff, n=3 if eff.affine else 2)
+    starts = _effect_starts(eff, n=("dense" if len(eff.parameter_names) == 1 else 3) if eff.affine else 2)
     nominal = prob.parameter_values(P_tr[0].run.surface, {})
-    best = None
-    # base parameters at the base fit (a second scan with them at the nominal set was tried: it
-    # led the 8-evaluation least squares into worse optima, e.g. for contact_damping)
-    for bv in [base.values]:
+    # two starts for the base parameters: the base fit and Table 1.  The base fit often drifts
+    # (up to the +-25 % bounds) to mimic the missing effect, and from there the least squares
+    # ends in a wrong optimum even when the scan found the effect's value (solenoid_position);
+    # the truth lies within a few % of Table 1.  Each start's best scan point is refined by
+    # least squares (affine candidates; non-affine ones, slow, refine the better of the two)
+    # and the better fit is kept, so the second start can only help.
+    sets = [dict(base.values), {k: nominal[k] for k in base.values}]
+    bests = []
+    for bv in sets:
+        best = None
         for st in starts:
             E = evaluate_error(prob, P_tr, {**bv, **st})[0]
             if best is None or E < best[0]:
                 best = (E, {**bv, **st})
+        bests.append(best)
+    if not eff.affine:
+        bests = [min(bests, key=lambda b: b[0])]
     free = BASE_FIT_PARAMETERS if eff.affine else ("mu", "k1")
     nfev = max_nfev if eff.affine else max(2, max_nfev // 3)
-    f = fit_model(problems, P_tr, (nm,), start=best[1], free=free, max_nfev=nfev,
-                  fixed={k: v for k, v in base.values.items() if k not in free})
+    f = None
+    for _, st in bests:
+        g = fit_model(problems, P_tr, (nm,), start=st, free=free, max_nfev=nfev,
+                      fixed={k: v for k, v in st.items() if k not in free and k in base.values})
+        if f is None or g.E < f.E:
+            f = g
     if not f.E < base.E:
         # the effect does not improve on the base fit: its defaults give the base model exactly
         vals = {**base.values, **{q: nominal[q] for q in eff.parameter_names}}
@@ -370,6 +397,50 @@ def _say(progress, r):
              f"{r['seconds']:.1f} s" + (f" [{r['error']}]" if "error" in r else ""))
 
 
+def _better_base(problems, P_tr, P_va, base, base_val, rows, lib, max_nfev, progress, timings):
+    """The base fit is the best base model found from any start: a candidate's fit (which also
+    starts from Table 1) may end with base parameters that fit better than the base fit even
+    with the effect switched off (on data without a hidden effect the base fit can stop at
+    E = 5.5 where the truth gives 1).  Then the base model is refitted from the best of them,
+    and candidates that do not beat the new base fit fall back to it (their effect explains
+    nothing the base parameters do not)."""
+    t0 = time.time()
+    starts = []
+    for r in rows:
+        f = r.get("fit")
+        if f is None or not f.E < base.E:
+            continue
+        bv = {k: f.values[k] for k in base.values if k in f.values}
+        E = evaluate_error(problems.base, P_tr, bv)[0]
+        if E < base.E:
+            starts.append((E, r["name"], bv))
+    if not starts:
+        return base, base_val
+    E, nm, bv = min(starts, key=lambda s: s[0])
+    nb = fit_model(problems, P_tr, (), start=bv, max_nfev=max(max_nfev, 10), progress=progress)
+    if not nb.E < base.E:
+        return base, base_val
+    if progress:
+        progress(f"diagnose: the base parameters of the {nm} fit give a better base fit: E = {base.E:.3g} -> "
+                 f"{nb.E:.3g} (training)")
+    base, base_val = nb, evaluate_error(problems.base, P_va, nb.values)
+    for r in rows:
+        if r.get("fit") is None or r["E_train"] < base.E:
+            continue
+        eff = lib[r["name"]]
+        nominal = problems.get((r["name"],)).parameter_values(P_tr[0].run.surface, {})
+        vals = {**base.values, **{q: nominal[q] for q in eff.parameter_names}}
+        names = list(base.names) + [q for q in eff.parameter_names if q not in base.names]
+        r["fit"] = FitResult((r["name"],), names, vals, {q: math.nan for q in names}, base.E, base.chi2, base.n,
+                             r["fit"].nfev, r["fit"].seconds, r["fit"].base_values)
+        r.update(E_train=base.E, E_val=base_val[0], r_val=base_val[3], chi2_all=base.chi2 + base_val[1],
+                 n_all=base.n + base_val[2], E_all=_E(base.chi2 + base_val[1], base.n + base_val[2]),
+                 bic=base.bic(), parameters={q: nominal[q] for q in eff.parameter_names},
+                 sigma={q: math.nan for q in eff.parameter_names})
+    timings["base_refit"] = time.time() - t0
+    return base, base_val
+
+
 def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progress=None, workers=None) -> dict:
     """Rank the effects of the problem's library by how well they explain ``runs`` (see module doc)."""
     limit_blas_threads(1)
@@ -403,6 +474,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
     timings = {"base": t_base}
     timings.update({r["name"]: r["seconds"] for r in rows})
     timings["candidates_wall"] = time.time() - t1
+    base, base_val = _better_base(problems, P_tr, P_va, base, base_val, rows, lib, max_nfev, progress, timings)
     # equivalence groups and ranking
     order = {nm: i for i, nm in enumerate(lib)}
     rows.sort(key=lambda r: (r["E_val"], order.get(r["name"], 99)))

@@ -1,10 +1,14 @@
 """compare / diagnose / fit / synth on synthetic data with a hidden effect.
 
 Each dataset: runs at several (T, D) from the capsule model plus one hidden effect whose
-parameters are drawn (seeded) within physical ranges, base parameters perturbed up to 10 %
-from Table 1.  diagnose must rank the true effect first (or in the first group of equivalent
-candidates) and the error must fall 5-fold or to within 1.5 x the noise floor; without a
-hidden effect the verdict is null.  Data lives in tmp_path (never in git)."""
+parameters are drawn (seeded) within the physical ranges of the effects library (between a
+quarter of the range and its end, either sign for two-sided ranges: weaker effects are below
+what the runs resolve), with the uncertain base parameters (mu, k1, k2, k3, c: those the fit
+frees) drawn up to 10 % away from Table 1.  The runs are recorded once the response is steady
+(``settle="steady"``: near a period doubling the transient outlasts a record).  diagnose must
+rank the true effect first (or in the first group of equivalent candidates) and the error must
+fall 5-fold or to within 1.5 x the noise floor; without a hidden effect the verdict is null.
+Data lives in tmp_path (never in git)."""
 import json
 from pathlib import Path
 
@@ -14,36 +18,50 @@ from click.testing import CliRunner
 
 from hybridcont.cli import main
 from hybridcont.data import read_dataset
-from hybridcont.fitting import diagnose
+from hybridcont.fitting import BASE_FIT_PARAMETERS, diagnose
+from hybridcont.problem import load_problem
 from hybridcont.synth import synthesize_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = str(ROOT / "problems" / "capsule")
 CONDS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),
                                                        (0.10, 0.3), (0.07, 0.6))]
-RANGES = {"speed_friction": {"alpha_v": (5.0, 15.0)}, "friction_asymmetry": {"delta_mu": (0.1, 0.25)},
-          "actuator_lag": {"tau_a": (0.002, 0.006)}, "contact_damping": {"c_contact": (3.0, 8.0)},
-          "solenoid_position": {"beta_x": (60.0, 120.0)}, "spring_preload": {"G1": (0.0005, 0.0015)}}
 CANDIDATES = ["speed_friction", "viscous_drag", "friction_asymmetry", "contact_damping", "actuator_lag",
               "solenoid_position", "spring_preload"]
 
 
-def _truth(effect, seed):
+def _truth(effect, seed, spread=0.10):
+    """Hidden truth: the effect's parameters drawn within its physical range, base parameters
+    up to ``spread`` off Table 1 (all seeded)."""
+    prob = load_problem(CAPSULE)
+    nominal = prob.parameter_values("aluminium", {})
     rng = np.random.default_rng(seed)
-    p = {k: float(rng.uniform(*r)) for k, r in RANGES.get(effect, {}).items()}
-    for k, nominal in (("mu", 0.3117), ("k1", 40.0), ("c", 0.53)):
-        p[k] = nominal * float(rng.uniform(0.95, 1.05))
+    p = {}
+    if effect:
+        eff = prob.options["effects_library"][effect]
+        for q in eff.parameter_names:
+            a, b = eff.range_of(q)
+            if a < 0 < b:
+                p[q] = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.25, 1.0) * max(-a, b))
+            else:
+                p[q] = float(a + rng.uniform(0.25, 1.0) * (b - a))
+    for k in BASE_FIT_PARAMETERS:
+        p[k] = nominal[k] * float(rng.uniform(1 - spread, 1 + spread))
     return p
 
 
-def _data(tmp_path, effect, seed, duration=2.5, conds=CONDS):
+def _data(tmp_path, effect, seed, duration=2.5, conds=CONDS, spread=0.10):
     folder = tmp_path / (effect or "null")
-    synthesize_dataset(CAPSULE, folder, conds, effects=[effect] if effect else [], parameters=_truth(effect, seed),
-                       duration=duration, seed=seed)
+    synthesize_dataset(CAPSULE, folder, conds, effects=[effect] if effect else [],
+                       parameters=_truth(effect, seed, spread),
+                       duration=duration, seed=seed, settle="steady")
     return folder
 
 
 def _check(d, effect):
+    print(f"{effect}: verdict {d['verdict']}, rank 1: {[r['name'] for r in d['ranked'] if r['rank'] == 1]}, "
+          f"E {d['baseline_error_fitted']:.3g} -> {d['error_after']:.3g}, "
+          f"fitted {d.get('final_fit', {}).get('parameters')}")
     first = [r for r in d["ranked"] if r["rank"] == 1]
     names = [r["name"] for r in first]
     assert effect in names, d["ranked"]
@@ -52,12 +70,16 @@ def _check(d, effect):
     assert E1 <= E0 / 5 or E1 <= 1.5, (E0, E1)
 
 
-# fast tier: 4 short runs (3 training, 1 held out), few candidates
+# fast tier (a smoke test; the slow tier below is the acceptance test): 4 short runs (3 training,
+# 1 held out), few candidates, base parameters up to 3 % off Table 1.  With three runs of 1.5 s a
+# 10 % error of mu is nearly degenerate with speed_friction's alpha_v (seed 3: the base fit alone
+# reaches E = 1.6 on the training runs, 3.0 held out, and the candidate fits do not separate them).
 FAST_CONDS = [CONDS[i] for i in (0, 1, 4, 3)]
+FAST_SPREAD = 0.03
 
 
 def test_null_verdict(tmp_path):
-    folder = _data(tmp_path, None, 11, duration=1.5, conds=FAST_CONDS)
+    folder = _data(tmp_path, None, 11, duration=1.5, conds=FAST_CONDS, spread=FAST_SPREAD)
     d = diagnose(CAPSULE, read_dataset(folder), candidates=["speed_friction", "friction_asymmetry"])
     assert d["verdict"] is None, d["message"]
 
@@ -66,7 +88,7 @@ def test_null_verdict(tmp_path):
     ("speed_friction", 3, ["speed_friction", "viscous_drag", "friction_asymmetry"]),
 ])
 def test_hidden_effect_fast(tmp_path, effect, seed, cands):
-    folder = _data(tmp_path, effect, seed, duration=1.5, conds=FAST_CONDS)
+    folder = _data(tmp_path, effect, seed, duration=1.5, conds=FAST_CONDS, spread=FAST_SPREAD)
     d = diagnose(CAPSULE, read_dataset(folder), candidates=cands)
     _check(d, effect)
     if effect == "speed_friction":
@@ -76,12 +98,7 @@ def test_hidden_effect_fast(tmp_path, effect, seed, cands):
 @pytest.mark.slow
 @pytest.mark.parametrize("effect, seed", [
     ("speed_friction", 5), ("friction_asymmetry", 6), ("actuator_lag", 7), ("contact_damping", 8),
-    pytest.param("solenoid_position", 9, marks=pytest.mark.xfail(
-        reason="the base fit drifts far (mu -20 %, k2 +23 %) to mimic beta_x; the screening fit (8 evaluations) "
-               "does not recover from there", strict=False)),
-    pytest.param("spring_preload", 10, marks=pytest.mark.xfail(
-        reason="ranked first, but the error falls only 77 -> 42 (G1 not converged in the evaluation budget)",
-        strict=False)),
+    ("solenoid_position", 9), ("spring_preload", 10),
 ])
 def test_hidden_effect_library(tmp_path, effect, seed):
     folder = _data(tmp_path, effect, seed)
@@ -93,6 +110,7 @@ def test_hidden_effect_library(tmp_path, effect, seed):
 def test_null_verdict_library(tmp_path):
     folder = _data(tmp_path, None, 12)
     d = diagnose(CAPSULE, read_dataset(folder), candidates=CANDIDATES)
+    print(f"null: verdict {d['verdict']}, E fitted {d['baseline_error_fitted']:.3g}, {d['message']}")
     assert d["verdict"] is None, d["message"]
 
 
