@@ -163,3 +163,64 @@ def test_sweep_against_branches(tmp_path):
     r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches",
                                   str(tmp_path / "none.h5")])
     assert r.exit_code == 2 and "does not exist" in r.stderr
+
+
+def test_sweep_against_real_continuation(tmp_path):
+    """compare-sweep on a branch written by `hybridcont continue` (capsule, T from 90 to 94 ms) and a
+    measured sweep made of simulated Vavg plus known offsets: the per-point discrepancy is the
+    offset (the model value at each T from an independent steady-state simulation)."""
+    from click.testing import CliRunner
+
+    from hybridcont.cli import main
+    from hybridcont.problem import load_problem
+    from hybridcont.simulate import SimulationOptions, simulate
+
+    capsule = Path(__file__).resolve().parents[1] / "problems" / "capsule"
+    rf = tmp_path / "run.toml"
+    rf.write_text(f'''problem = "{capsule}"
+surface = "aluminium"
+out = "{tmp_path / 'br.h5'}"
+name = "T90"
+[fixed]
+Pd = "183.3 mN"
+D = 0.5
+T = "90 ms"
+[continuation]
+parameter = "T"
+range = ["88 ms", "94 ms"]
+direction = "up"
+[start]
+x0 = {{Xr = "0 mm", Vr = "0 mm/s"}}
+periods = 200
+[settings]
+ds = 0.5
+ds_max = 1.0
+max_steps = 14
+''')
+    runner = CliRunner()
+    r = runner.invoke(main, ["continue", str(rf), "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    prob = load_problem(capsule)
+    Ts = [0.0905, 0.0915, 0.0925, 0.0935]
+    offsets = [1e-4, -2e-4, 0.0, 3e-4]
+    model = []
+    for T in Ts:
+        pv = prob.pvec(prob.parameter_values("aluminium", {"Pd": 0.1833, "T": T, "D": 0.5}))
+        res = simulate(prob.system, pv, prob.initial_state({}, pv), periods=400,
+                       options=SimulationOptions(stop_at_steady=True, steady_tol=1e-10, rtol=1e-10, atol=1e-12))
+        model.append(float(prob.summarize(res.steady, pv)["Vavg"]) * 1e-3)
+    (tmp_path / "sw.csv").write_text("T,vavg\n" + "".join(f"{T},{v + o!r}\n" for T, v, o in zip(Ts, model, offsets)))
+    (tmp_path / "sw.json").write_text(json.dumps({"surface": "aluminium", "Pd": 0.1833, "D": 0.5}))
+    r = runner.invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(tmp_path / "br.h5"),
+                             "--plot", str(tmp_path / "sw.png"), "--json"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    for p, T, v, o in zip(rep["points"], Ts, model, offsets):
+        assert p["T"] == pytest.approx(T)
+        assert p["model"]["stable"] is True
+        assert p["model"]["model"] == pytest.approx(v, abs=2e-6)
+        assert p["model"]["discrepancy"] == pytest.approx(o, abs=2e-6)
+    tot = rep["totals"]["model"]
+    assert tot["covered"] == 4 and tot["rms"] == pytest.approx(np.sqrt(np.mean(np.square(offsets))), abs=2e-6)
+    assert tot["max_abs"] == pytest.approx(3e-4, abs=2e-6)
+    assert (tmp_path / "sw.png").is_file()
