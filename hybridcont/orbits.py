@@ -193,35 +193,15 @@ class _SignatureProblem:
         """g and its gradient: [F_U b; c^T 0] [v; g] = [0; 1]; g = 0 exactly at a fold of the
         orbit branch in the main parameter (F_U singular); dg/dz = -w^T (F_U)_z v with w from the
         transposed system.  The borders b, c are null vectors at the start of the piece."""
-        import scipy.sparse as sp_
-        import scipy.sparse.linalg as spla
-
         key = ("fold", u.tobytes())
         r = self._cache.get(key)
         if r is not None:
             return r
         U, p = self.split(u)
         JU = self._eval(u)[1]  # cached with the residual's Jacobian
-        n = JU.shape[0]
         if getattr(self, "_border", None) is None:
-            rng = np.random.default_rng(1)
-            r1, r2 = rng.standard_normal(n), rng.standard_normal(n)
-            M0 = sp_.bmat([[JU, sp_.csc_matrix(r1[:, None])], [sp_.csr_matrix(r2[None, :]), None]], format="csc")
-            lu0 = spla.splu(M0)
-            e = np.zeros(n + 1)
-            e[-1] = 1.0
-            v0 = lu0.solve(e)[:n]
-            w0 = lu0.solve(e, trans="T")[:n]
-            self._border = (w0 / np.linalg.norm(w0), v0 / np.linalg.norm(v0))
-        b, c = self._border
-        M = sp_.bmat([[JU, sp_.csc_matrix(b[:, None])], [sp_.csr_matrix(c[None, :]), None]], format="csc")
-        lu = spla.splu(M)
-        e = np.zeros(n + 1)
-        e[-1] = 1.0
-        vg = lu.solve(e)
-        wh = lu.solve(e, trans="T")
-        v, g = vg[:n], vg[n]
-        w = wh[:n]
+            self._border = _initial_borders(JU)
+        v, g, w = _bordered_solve(JU, *self._border)
         gU, gp = self.bvp.fold_gradient(U, p, v, w)
         grad = np.concatenate([-gU / self.w, -gp[self.ips] * self.factors])
         r = (float(g), grad)
@@ -583,10 +563,9 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
                 return HookAction.RESTART
             return None
 
-        run = iterate(cp, PseudoArclength(), st, u0, test_functions=sp.test_functions(), callback=hook,
-                      tangent0=tangent_hint, active=active or None, events=events)
-        restart = None
         try:
+            run = iterate(cp, PseudoArclength(), st, u0, test_functions=sp.test_functions(), callback=hook,
+                          tangent0=tangent_hint, active=active or None, events=events)
             first = [next(run)]
         except StopIteration:
             first = []
@@ -598,8 +577,12 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             branch.status = 2
             branch.message = f"the branch ends at the mode-sequence change at {parameter} = {history[-1][1]:.9g}: {exc}"
             break
+        restart = None
         for pt in itertools.chain(first, run):
             op = _record(sp, pt, branch, sid, orbit_settings)
+            ends = op.label in ("BP", "SN") and k_per > 1 and _repeats(sys_, sp.bvp, *sp.split(pt.u), k_per)
+            if ends:  # through this point the branch would go on as the phase-shifted copy of itself
+                op.label, op.info = "BP", f"the period-{k_per} orbit merges with the lower-period orbit (its PD)"
             if callback is not None:
                 callback(op, branch)
             if log:
@@ -607,7 +590,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             last["pt"] = pt
             if pt.label and (pt.label.startswith("GR:") or pt.label.startswith("MS:")):
                 restart = pt
-            if op.label == "BP" and k_per > 1 and _repeats(sys_, sp.bvp, *sp.split(pt.u), k_per):
+            if ends:
                 merged = op
                 break
         else:
