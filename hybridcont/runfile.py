@@ -378,7 +378,9 @@ def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
             "parameter_names": cr.problem.system.parameter_names,
             "settings": settings_json, "run": cr.run.get("_text", ""),
             "problem_path": str(cr.problem.path) if cr.problem.path else "",
-            "bounds": list(cr.bounds), "extra_parameters": cr.extra_parameters, "active": cr.active})
+            "bounds": list(cr.bounds), "extra_parameters": cr.extra_parameters, "active": cr.active,
+            "monitor_units": {n: cr.problem.system.parameter(n).shown_unit
+                              for n in [cr.parameter, *cr.extra_parameters]}})
         branch = None
         try:
             branch = continue_orbits(cr.problem, pvec, start, parameter=cr.parameter, settings=cr.settings,
