@@ -35,6 +35,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 
 from .bifurcation import is_stable, ns_test, pd_test
@@ -143,6 +144,8 @@ class _SignatureProblem:
         self.settings = settings
         self.fold_condition = False
         self.pd_condition = False
+        self.graze = []  # transitions whose grazing condition is held (monitors "graze:<exit>")
+        self._guard_jacobians = {}
         self._mapped = {}
         self._prepare_validity()
 
@@ -227,6 +230,69 @@ class _SignatureProblem:
         self._cache[key] = r
         return r
 
+    def _graze(self, u, exit_name):
+        """Grazing condition of transition ``exit_name``: the largest value over the orbit of its
+        signed guard (firing side positive; zero where the orbit touches the guard tangentially)
+        and its exact gradient.  At an interior maximum only the state at the maximising time
+        moves the value to first order (envelope theorem), and that state is the collocation
+        polynomial's interpolation of the basis-point states."""
+        from scipy.optimize import minimize_scalar
+
+        from .collocation import lagrange_matrix
+
+        key = ("graze", exit_name, u.tobytes())
+        r = self._cache.get(key)
+        if r is not None:
+            return r
+        U, p = self.split(u)
+        bvp, sys_ = self.bvp, self.system
+        parts = bvp.unpack(U)
+        best = None
+        for i, sg in enumerate(bvp.signature):
+            exits = sys_.mode(sg.mode).exits
+            ks = [k for k, e in enumerate(exits) if e.name == exit_name]
+            if not ks:
+                continue
+            k = ks[0]
+            sgn = float(exits[k].direction or 1)
+            X, _ = parts[i]
+            c = bvp.colls[i]
+            tau = self.fine[i]
+            phi = sgn * self._guards_on_grid(i, X, p)[0][k]
+            j = int(np.argmax(phi))
+            gf = sys_.guard_function(sg.mode)
+
+            def neg(t, X=X, c=c, gf=gf, k=k, sgn=sgn):
+                return -sgn * float(np.array(gf(c.evaluate(X, [t])[0], p)[0]).ravel()[k])
+
+            res = minimize_scalar(neg, bounds=(tau[max(j - 1, 0)], tau[min(j + 1, len(tau) - 1)]), method="bounded",
+                                  options={"xatol": 1e-13})
+            t_star, val = (float(res.x), -float(res.fun)) if -res.fun >= phi[j] else (float(tau[j]), float(phi[j]))
+            if best is None or val > best[0]:
+                best = (val, i, k, t_star, sgn)
+        if best is None:
+            raise InputError(f"graze:{exit_name}: no segment of the orbit ({bvp.signature.describe()[:80]}) is in a "
+                             f"mode with the transition '{exit_name}'; hold the grazing of an exit of a visited mode")
+        val, i, k, t_star, sgn = best
+        c = bvp.colls[i]
+        X, _ = parts[i]
+        x = c.evaluate(X, [t_star])[0]
+        jf = self._guard_jacobians.get((bvp.signature[i].mode, k))
+        if jf is None:
+            expr = sys_.mode(bvp.signature[i].mode).exits[k].expr
+            jf = ca.Function("gj", [sys_.z, sys_.p], [ca.jacobian(expr, sys_.z), ca.jacobian(expr, sys_.p)])
+            self._guard_jacobians[(bvp.signature[i].mode, k)] = jf
+        gx, gp = (np.array(a).ravel() for a in jf(x, p))
+        jint = int(np.clip(np.searchsorted(c._mesh, t_star, side="right") - 1, 0, c.ntst - 1))
+        B = lagrange_matrix(c.scheme.nodes, [(t_star - c._mesh[jint]) / c._h[jint]])[0]
+        gU = np.zeros(bvp.n_unknowns)
+        n, off = sys_.n, int(bvp.offsets[i])
+        for b_, row in zip(B, jint * c.ncol + np.arange(c.ncol + 1)):
+            gU[off + row * n: off + (row + 1) * n] += sgn * b_ * gx
+        r = (val, np.concatenate([gU / self.w, sgn * gp[self.ips] * self.factors]))
+        self._cache[key] = r
+        return r
+
     def _cusp(self, u):
         """Cusp test on a fold curve: the normal-form coefficient w^T F_UU[v, v] / (|w| |v|^2)
         with v, w the null vectors of the fold condition; it changes sign where two fold
@@ -248,6 +314,9 @@ class _SignatureProblem:
             mons.append(Monitor("fold", lambda u: self._fold(u)[0], lambda u: self._fold(u)[1]))
         if self.pd_condition:
             mons.append(Monitor("pd", lambda u: self._pd(u)[0], lambda u: self._pd(u)[1]))
+        for name in self.graze:
+            mons.append(Monitor(f"graze:{name}", lambda u, name=name: self._graze(u, name)[0],
+                                lambda u, name=name: self._graze(u, name)[1]))
         for k, name in enumerate(self.bvp.monitor_names):
             if name in self.params:
                 continue
@@ -406,6 +475,8 @@ class _SignatureProblem:
     def test_functions(self):
         tfs = []
         for label, *_ in (self.tests if self.settings.check_validity else ()):
+            if any(label.startswith(f"GR:{name}@") for name in self.graze):
+                continue  # held at zero: its own grazing is the curve, not a change of sequence
             tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u)[label])))
         if self.settings.detect_pd:
             tfs.append(TestFunction("PD", lambda pt: float(np.real(pd_test(self.multipliers(pt.u))))))
@@ -545,6 +616,7 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         sp = _SignatureProblem(problem, bvp, p_cur, params, factors, orbit_settings)
         sp.fold_condition = "fold" in active
         sp.pd_condition = "pd" in active
+        sp.graze = [k.split(":", 1)[1] for k in active if k.startswith("graze:")]
         sp.set_reference(U, p_cur)
         branch.signatures.append(bvp.signature)
         branch.bvps.append(bvp)

@@ -429,3 +429,45 @@ def test_run_files_are_consistent(P, name):
     assert run["out"].endswith(".h5")
     if "file" in run.get("start", {}):  # the grazing run starts from the one-parameter run's output
         assert run["start"]["file"] == load_run(PROBLEM / "runs" / "continue_A.toml")["out"]
+
+
+# ----------------------------------------------------------------------------
+# (5) the generic grazing condition {graze:<exit> = 0} on the non-impacting orbit
+# ----------------------------------------------------------------------------
+def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
+    """The non-impacting orbit held at tangency with the stop (largest value of the impact guard
+    over the orbit = 0, exact gradient by the envelope theorem) and continued in (w, A) lies on
+    the closed-form grazing curve A = d sqrt((k - w^2)^2 + (c w)^2)."""
+    from hybridcont.orbits import _SignatureProblem
+    from hybridcont.units import si_factor
+
+    pv = P.pvec(P.parameter_values("recipes", {"A": 0.05, "w": 1.2}))
+    z0 = [0.0, 0.0, -PI]
+    sim = simulate(P.system, pv, z0, periods=200, options=SimulationOptions(stop_at_steady=True, steady_tol=1e-12))
+    bvp, U0 = HybridOrbitBVP.from_simulation(sim, ntst=10, ncol=4, monitors=P.orbit_monitors)
+    U = bvp.solve(U0, pv)
+    assert len(bvp.signature) == 1  # non-impacting
+    # the exact gradient of the condition against central differences
+    params = ["w", "A"]
+    fac = [si_factor(P.system.parameter(q).shown_unit) for q in params]
+    sp = _SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
+    u = sp.join(U, pv)
+    val, grad = sp._graze(u, "impact")
+    amp = 0.05 / math.sqrt(_D(1.0, 0.1, 1.2))
+    assert val == pytest.approx(amp - 1.0, abs=1e-7)  # max x1 - d (collocation error 2.5e-8 at ntst = 10)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        dv = rng.standard_normal(len(u))
+        dv /= np.linalg.norm(dv)
+        h = 1e-6
+        fd = (sp._graze(u + h * dv, "impact")[0] - sp._graze(u - h * dv, "impact")[0]) / (2 * h)
+        assert grad @ dv == pytest.approx(fd, rel=1e-5, abs=1e-8)
+    # the curve: A is corrected onto the grazing at w = 1.2, then followed up to w = 1.5
+    st = ContinuationSettings(ds=0.02, ds_max=0.05, max_steps=60, direction=1)
+    curve = continue_orbits(P, pv, (bvp, U), parameter="w", extra_parameters=["A"], active={"graze:impact": 0.0},
+                            settings=st, orbit_settings=OrbitSettings(ntst=10, ncol=4, detect_pd=False,
+                                                                      detect_ns=False), bounds=(1.2, 1.5))
+    w = curve.params
+    A = curve.monitor("A")
+    assert w[-1] == pytest.approx(1.5) and len(w) > 5
+    assert np.max(np.abs(A - grazing_amplitude(w))) < 1e-6
