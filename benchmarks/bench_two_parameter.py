@@ -86,38 +86,18 @@ ncol = 4
 """),
 }
 
-FOLD = """
+CURVE = """
 [fixed]
 Pd = "172.4 mN"
 [continuation]
 parameter = "D"
 range = [0.47, 0.51]
 extra_parameters = ["T"]
-active = {{fold = 0.0}}
+active = {{{active} = {value}}}
 direction = "{direction}"
 [start]
 file = "{start}"
-label = "SN"
-[settings]
-ds = 0.02
-ds_max = 0.1
-max_steps = {max_steps}
-detect_pd = false
-detect_ns = false
-"""
-
-VCONST = """
-[fixed]
-Pd = "172.4 mN"
-[continuation]
-parameter = "D"
-range = [0.47, 0.51]
-extra_parameters = ["T"]
-active = {{Vavg = 1.6}}
-direction = "{direction}"
-[start]
-file = "{start}"
-label = "V16"
+label = "{label}"
 [settings]
 ds = 0.02
 ds_max = 0.1
@@ -167,12 +147,14 @@ def main():
             for d in ("up", "down"):
                 nm = f"{fold}_{d}"
                 _, rows[nm] = run_one(tmp, nm, "aluminium",
-                                      FOLD.format(direction=d, start=files[src], max_steps=args.max_steps))
+                                      CURVE.format(active="fold", value=0.0, label="SN", direction=d,
+                                                   start=files[src], max_steps=args.max_steps))
                 log(f"{nm}: {rows[nm]['points']} points, {rows[nm]['s_per_point']:.3f} s/point - {rows[nm]['message']}")
         for d in ("up", "down") if args.part != "folds" else ():
             nm = f"V16_{d}"
             _, rows[nm] = run_one(tmp, nm, "aluminium",
-                                  VCONST.format(direction=d, start=files["T_F2"], max_steps=args.vavg_steps))
+                                  CURVE.format(active="Vavg", value=1.6, label="V16", direction=d,
+                                               start=files["T_F2"], max_steps=args.vavg_steps))
             log(f"{nm}: {rows[nm]['points']} points, {rows[nm]['s_per_point']:.3f} s/point - {rows[nm]['message']}")
 
     def per_point(names):

@@ -288,26 +288,23 @@ class HybridOrbitBVP:
 
     def pd_gradient(self, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (pd_jacobian) v (exact, as fold_gradient)."""
-        if getattr(self, "_PG", None) is None:
-            vs = ca.MX.sym("v", self.n_unknowns)
-            ws = ca.MX.sym("w", self.n_equations)
-            sval = ca.dot(ws, ca.jtimes(self._r_anti, self._U, vs))
-            self._PG = ca.Function("pdgrad", [self._U, self._p, vs, ws],
-                                   [ca.gradient(sval, self._U), ca.gradient(sval, self._p)])
-        gU, gp = self._PG(U, pvec, v, w)
-        return np.array(gU).ravel(), np.array(gp).ravel()
+        return self._jacobian_form_gradient("_PG", self._r_anti, U, pvec, v, w)
 
     def fold_gradient(self, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (dF/dU) v: the exact second derivatives that
-        the minimally augmented fold condition needs (one CasADi reverse sweep over a forward
-        directional derivative)."""
-        if getattr(self, "_FG", None) is None:
+        the minimally augmented fold condition needs."""
+        return self._jacobian_form_gradient("_FG", self._r, U, pvec, v, w)
+
+    def _jacobian_form_gradient(self, attr, r, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (dr/dU) v (one CasADi reverse sweep over a forward
+        directional derivative), its Function built once and kept in ``attr``."""
+        if getattr(self, attr, None) is None:
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
-            sval = ca.dot(ws, ca.jtimes(self._r, self._U, vs))
-            self._FG = ca.Function("foldgrad", [self._U, self._p, vs, ws],
-                                   [ca.gradient(sval, self._U), ca.gradient(sval, self._p)])
-        gU, gp = self._FG(U, pvec, v, w)
+            sval = ca.dot(ws, ca.jtimes(r, self._U, vs))
+            setattr(self, attr, ca.Function(attr.strip("_").lower(), [self._U, self._p, vs, ws],
+                                            [ca.gradient(sval, self._U), ca.gradient(sval, self._p)]))
+        gU, gp = getattr(self, attr)(U, pvec, v, w)
         return np.array(gU).ravel(), np.array(gp).ravel()
 
     def fold_quadratic(self, U, pvec, v, w):

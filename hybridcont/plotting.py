@@ -232,23 +232,8 @@ def _unit_of(br, name):
 
 def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=("Xr", "Vr")):
     """Phase portraits of the stored profiles of labelled points, contact boundaries drawn."""
-    from .io import list_branches, read_branch, read_profile
-    from .problem import load_problem
-
-    names = [branch] if branch else list_branches(path)
-    items = []
-    for nm in names:
-        br = read_branch(path, nm)
-        prob_path = br["attrs"].get("problem_path")
-        if not prob_path:
-            raise InputError(f"{path}: branch {nm} does not record its problem folder; cannot draw phase portraits")
-        prob = load_problem(prob_path)
-        counts = {}
-        for sp in br["special"]:
-            counts[sp["label"]] = counts.get(sp["label"], 0) + 1
-            if sp["label"] in labels and int(sp["index"]) in br["profiles"]:
-                items.append((prob, read_profile(path, nm, int(sp["index"])), f"{sp['label']}{counts[sp['label']]}",
-                              sp["param"], br["attrs"].get("unit", "")))
+    items = [(prob, prof, pname, par, br["attrs"].get("unit", ""))
+             for _, br, prob, pname, par, prof in _stored_profiles(path, branch, labels, "phase portraits")]
     if not items:
         raise InputError(f"{path}: no stored profiles for points labelled {', '.join(labels)}")
     plt = _mpl()
@@ -389,6 +374,25 @@ def _match_points(br, labels):
     return out
 
 
+def _stored_profiles(path, branch, labels, what):
+    """(branch name, branch, problem, point name, parameter value, profile) for every stored
+    profile of a point matching ``labels`` (see :func:`_match_points`) in the branches of ``path``
+    (or only ``branch``); the problem is loaded from the folder each branch records."""
+    from .io import list_branches, read_branch, read_profile
+    from .problem import load_problem
+
+    for nm in [branch] if branch else list_branches(path):
+        br = read_branch(path, nm)
+        prob_path = br["attrs"].get("problem_path")
+        if not prob_path:
+            raise InputError(f"{path}: branch {nm} does not record its problem folder; cannot draw {what}")
+        prob = None
+        for idx, pname, par in _match_points(br, labels):
+            if idx in br["profiles"]:
+                prob = prob or load_problem(prob_path)
+                yield nm, br, prob, pname, par, read_profile(path, nm, idx)
+
+
 def profile_history(problem, prof, coords=("Xc", "Xr"), repeat: int = 1):
     """Time history of a stored orbit profile (see :func:`hybridcont.io.read_profile`) over
     ``repeat`` orbit periods: dict with ``t`` (model time from the orbit's start), SI coordinate
@@ -432,23 +436,8 @@ def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=("Xc", "Xr")
     over ``repeat`` orbit periods, one row per point: capsule displacement Xc (from the orbit's
     start) and Xr, every forcing period marked, the displacement over each forcing period written
     in (a period-2 orbit alternates).  Returns (path, data per point)."""
-    from .io import list_branches, read_branch, read_profile
-    from .problem import load_problem
-
-    names = [branch] if branch else list_branches(path)
-    items = []
-    for nm in names:
-        br = read_branch(path, nm)
-        prob_path = br["attrs"].get("problem_path")
-        if not prob_path:
-            raise InputError(f"{path}: branch {nm} does not record its problem folder; cannot draw profiles")
-        prob = None
-        for idx, pname, par in _match_points(br, labels):
-            if idx not in br["profiles"]:
-                continue
-            prob = prob or load_problem(prob_path)
-            items.append((nm, pname, par, br["attrs"].get("parameter"), br["attrs"].get("unit", ""), prob,
-                          read_profile(path, nm, idx), br))
+    items = [(nm, pname, par, br["attrs"].get("parameter"), br["attrs"].get("unit", ""), prob, prof, br)
+             for nm, br, prob, pname, par, prof in _stored_profiles(path, branch, labels, "profiles")]
     if not items:
         raise InputError(f"{path}: no stored profiles for points {', '.join(labels)}")
     coords0 = [c for c in coords if c in items[0][5].coordinates]

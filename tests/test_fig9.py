@@ -9,6 +9,7 @@ import pytest
 
 from hybridcont import simulate
 from hybridcont.runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
+from orbit_checks import stability_by_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -44,28 +45,8 @@ def test_period_doublings_and_v0(fig9):
 
 
 def _check(problem, branch, k, every=3):
-    per = problem.system.periodic_mask
-    checked = {True: 0, False: 0}
-    for op in branch.points[1::every]:
-        if op.U is None or op.label:
-            continue
-        mu = np.max(np.abs(op.multipliers))
-        if abs(mu - 1) < 0.05:  # too close to a bifurcation to tell in a few hundred periods
-            continue
-        bvp = branch.bvps[op.signature_id]
-        X0, _ = bvp.unpack(op.U)[0]
-        z0 = X0[0].copy()
-        zp = z0.copy()
-        for name in ("xr", "vr", "vm"):
-            zp[problem.system.state_index(name)] += 1e-7
-        sim = simulate(problem.system, op.pvec, zp, periods=100 * k, mode0=bvp.signature[0].mode)
-        dev = np.max(np.abs(sim.poincare_z[-1][per] - z0[per]))
-        if op.stable:
-            assert dev < 1e-6, (op.param, dev)
-        else:
-            assert dev > 1e-4, (op.param, dev)
-        checked[op.stable] += 1
-    return checked
+    return stability_by_simulation(problem, [(op, branch.bvps[op.signature_id]) for op in branch.points[1::every]],
+                                   periods=100 * k)
 
 
 def test_stability_agrees_with_simulation(fig9):

@@ -13,6 +13,7 @@ from hybridcont.continuation import ContinuationSettings
 from hybridcont.floquet import floquet_multipliers
 from hybridcont.orbits import OrbitSettings, continue_orbits
 from hybridcont.periodic import HybridOrbitBVP, SegmentSpec, Signature
+from orbit_checks import stability_by_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 STARTS = {  # initial conditions (capsule at rest at switch-on) of the three attractors at T = 72.2 ms
@@ -135,25 +136,5 @@ def test_stability_agrees_with_simulation():
     br = continue_orbits(P, pv, r, parameter="T", settings=st,
                          orbit_settings=OrbitSettings(ntst=10, ncol=4, profile_every=1), bounds=(72.0, 72.3),
                          callback=lambda op, b: kept.append((op, b.bvps[op.signature_id])))
-    checked = {True: 0, False: 0}
-    per = P.system.periodic_mask
-    for op, bvp in kept[1::3]:
-        if op.U is None or op.label:
-            continue
-        mu = np.max(np.abs(op.multipliers))
-        if abs(mu - 1) < 0.05:  # too close to a fold to tell in a few periods
-            continue
-        X0, _ = bvp.unpack(op.U)[0]
-        z0 = X0[0].copy()
-        zp = z0.copy()
-        zp[P.system.state_index("xr")] += 1e-7  # a small perturbation at the section
-        zp[P.system.state_index("vr")] += 1e-7
-        zp[P.system.state_index("vm")] += 1e-7
-        sim = simulate(P.system, op.pvec, zp, periods=200, mode0=bvp.signature[0].mode)
-        dev = np.max(np.abs(sim.poincare_z[-1][per] - z0[per]))
-        if op.stable:
-            assert dev < 1e-6, (op.param, dev)
-        else:
-            assert dev > 1e-4, (op.param, dev)
-        checked[op.stable] += 1
+    checked = stability_by_simulation(P, kept[1::3], periods=200)
     assert checked[True] >= 2 and checked[False] >= 2, checked
