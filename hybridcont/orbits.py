@@ -690,8 +690,16 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
         mon_old = dict(restart.monitors)
         U_s, p_s = sp.split(restart.u)
         history.append((tuple(bvp.signature), float(restart.u[-sp.nf])))
+        beyond = {}  # restart_step factor -> point that far beyond on the old branch (solved once)
+
+        def step(fac, sp=sp, cp=cp, restart=restart):
+            if fac not in beyond:
+                beyond[fac] = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)[0]
+            return beyond[fac]
+
+        t_b = np.asarray(restart.tangent, float)  # _step_beyond steps along the restart's tangent
         for fac in (1.0, 10.0, 100.0, 1e3, 1e4):
-            u_b, t_b = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
+            u_b = step(fac)
             U_b, p_b = sp.split(u_b)
             # the new mode sequence is read beyond the point along the branch, or - when the branch
             # turns back there (a crossing that becomes tangential and disappears) - from the
@@ -710,10 +718,10 @@ def continue_orbits(problem, pvec, start, *, parameter: str, settings: Continuat
             if new is not None:
                 break
         direction = 1 if t_b[-sp.nf] >= 0 else -1  # the main parameter's component
-        if new is None and _invalid_beyond(sp, cp, restart, orbit_settings):
+        if new is None and _invalid_beyond(sp, restart, step):
             # near a corner (two events coinciding) the simulated order of the events is decided
             # by the simulation's transient: try the sequences one local change away instead
-            new = _neighbour_signature(problem, sp, cp, restart, orbit_settings, monitors_fn, params, factors,
+            new = _neighbour_signature(problem, sp, restart, step, orbit_settings, monitors_fn, params, factors,
                                        mon_old, history, log)
         if new is None and same is not None:
             # a false alarm: beyond the located point the mode sequence is unchanged
@@ -751,10 +759,9 @@ def _repeats(system, bvp, U, p, k, tol=1e-6):
     per = system.periodic_mask
     parts = bvp.unpack(U)
     z0 = parts[0][0][0]
-    passes = 0
     sig = bvp.signature
-    for i, sg in enumerate(sig[:-1]):
-        passes += sum(1 for m, kk in exit_chain(system, sg) if system.mode(m).exits[kk].name == system.poincare)
+    for i in range(len(sig) - 1):
+        passes = _forcing_periods(system, sig[:i + 1])
         if 0 < passes < k and k % passes == 0 and sig[i + 1].mode == sig[0].mode:
             x = parts[i + 1][0][0]
             if np.max(np.abs(x[per] - z0[per])) <= tol * (1.0 + np.max(np.abs(z0[per]))):
@@ -808,19 +815,19 @@ def _plausible(problem, new, params, factors, orbit_settings, old_signature, mon
 _GR_TOL = 1e-9
 
 
-def _invalid_beyond(sp, cp, restart, orbit_settings):
-    """True if the test that located ``restart`` is on its invalid side just beyond it."""
+def _invalid_beyond(sp, restart, step):
+    """True if the test that located ``restart`` is on its invalid side just beyond it
+    (``step(fac)``: the point fac restart steps beyond it on the old branch)."""
     label = restart.label or ""
     if not (label.startswith("GR:") or label.startswith("MS:")):
         return False
-    u_b, _ = _step_beyond(sp, cp, restart, 10 * orbit_settings.restart_step)
-    v = sp.validity(u_b).get(label)
+    v = sp.validity(step(10.0)).get(label)
     if v is None:
         return False
     return v > 0 if label.startswith("GR:") else v <= 0
 
 
-def _neighbour_signature(problem, sp, cp, restart, orbit_settings, monitors_fn, params, factors, mon_old,
+def _neighbour_signature(problem, sp, restart, step, orbit_settings, monitors_fn, params, factors, mon_old,
                          history, log=None):
     """The valid orbit of a sequence one local change away from the old one (see
     :mod:`hybridcont.neighbours`), converged just beyond ``restart``; None if there is none."""
@@ -828,8 +835,7 @@ def _neighbour_signature(problem, sp, cp, restart, orbit_settings, monitors_fn, 
 
     seg = int(restart.label.split("@")[1])
     for fac in (10.0, 100.0, 1e3, 1e4):
-        u_b, _ = _step_beyond(sp, cp, restart, orbit_settings.restart_step * fac)
-        U_b, p_b = sp.split(u_b)
+        U_b, p_b = sp.split(step(fac))
         best = None
         for name, bvp, U0 in neighbour_candidates(problem, sp.bvp, U_b, p_b, seg, ntst=orbit_settings.ntst,
                                                   ncol=orbit_settings.ncol, monitors=monitors_fn):
