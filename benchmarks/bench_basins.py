@@ -18,8 +18,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from hybridcont import load_problem
-from hybridcont.basins import compute_basins, grid_states, load_basin_run
-from hybridcont.parallel import DaskExecutor, ProcessExecutor, local_workers
+from hybridcont.explore.basins import compute_basins, grid_states, load_basin_run
+from hybridcont.explore.parallel import DaskExecutor, ProcessExecutor, local_workers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +73,7 @@ def main():
     ap.add_argument("--ivp-points", type=int, default=400)
     ap.add_argument("--no-dask", action="store_true")
     args = ap.parse_args()
-    from hybridcont.problem import read_toml
+    from hybridcont.model.problem import read_toml
 
     run = ROOT / "problems" / "capsule" / "runs" / "basins_72p2.toml"
     data = read_toml(run)
@@ -102,7 +102,7 @@ def main():
                                       dashboard_address=None) as cl:
             dex = DaskExecutor(scheduler=cl.scheduler_address)
             # warm the workers (import + kernel load), as a running cluster would be
-            dex.client.run(lambda: __import__("hybridcont.basins"))
+            dex.client.run(lambda: __import__("hybridcont.explore.basins"))
             t0 = time.perf_counter()
             res_d = compute_basins(job, executor=dex, progress=False)
             t_dask = time.perf_counter() - t0

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from hybridcont.continuation import ContinuationProblem, ContinuationSettings, Monitor, PseudoArclength, continuation
+from hybridcont.core.continuation import ContinuationProblem, ContinuationSettings, Monitor, PseudoArclength, continuation
 
 
 def chain_problem(n):

@@ -12,9 +12,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hybridcont.data import read_dataset  # noqa: E402
-from hybridcont.fitting import diagnose  # noqa: E402
-from hybridcont.synth import synthesize_dataset  # noqa: E402
+from hybridcont.measure.data import read_dataset  # noqa: E402
+from hybridcont.measure.fitting import diagnose  # noqa: E402
+from hybridcont.measure.synth import synthesize_dataset  # noqa: E402
 
 CAPSULE = str(ROOT / "problems" / "capsule")
 CONDS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),

@@ -46,9 +46,9 @@ import numpy as np
 
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
 from hybridcont import load_problem
-from hybridcont.continuation import ContinuationSettings
-from hybridcont.orbits import OrbitSettings, continue_orbits
-from hybridcont.periodic import HybridOrbitBVP, SegmentSpec, Signature
+from hybridcont.core.continuation import ContinuationSettings
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
 
 ROOT = Path(__file__).resolve().parents[1]
 C, K, B = 0.2, 1.0, 1.0

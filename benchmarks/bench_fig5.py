@@ -26,8 +26,8 @@ import numpy as np
 
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
 from hybridcont import load_problem, simulate
-from hybridcont.newton import LINALG_STATS
-from hybridcont.runfile import execute_run, load_run, prepare_run
+from hybridcont.core.newton import LINALG_STATS
+from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
-from hybridcont.runfile import execute_run, load_run, prepare_run
+from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"

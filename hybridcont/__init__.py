@@ -19,9 +19,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
 from .errors import ConvergenceError, HybridContError, InputError, ProblemDefinitionError, ZenoError
-from .system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
-from .problem import Coordinate, Problem, load_problem
-from .simulate import SimulationOptions, SimulationResult, SteadyState, detect_period, simulate
+from .model.system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
+from .model.problem import Coordinate, Problem, load_problem
+from .simulation.simulator import SimulationOptions, SimulationResult, SteadyState, detect_period, simulate
 
 __all__ = [
     "__version__",

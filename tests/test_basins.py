@@ -6,10 +6,10 @@ import pytest
 from click.testing import CliRunner
 
 from hybridcont import SimulationOptions, load_problem, simulate
-from hybridcont.basins import (FAILED, UNRESOLVED, BasinJob, BasinSettings, GridAxis, attractor_seed, compute_basins,
+from hybridcont.explore.basins import (FAILED, UNRESOLVED, BasinJob, BasinSettings, GridAxis, attractor_seed, compute_basins,
                                grid_states, infer_modes, load_basin_run, read_basins)
 from hybridcont.errors import InputError
-from hybridcont.parallel import SerialExecutor
+from hybridcont.explore.parallel import SerialExecutor
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"
@@ -177,7 +177,7 @@ def test_attractor_seed_for_continuation(prob, small, tmp_path):
     ({"fixed": {"Zz": 0}}, "fixed coordinate 'Zz'"),
 ])
 def test_bad_run_files_raise_input_error(prob, patch, needle):
-    from hybridcont.problem import read_toml
+    from hybridcont.model.problem import read_toml
 
     data = read_toml(RUNS / "basins_72p2.toml")
     data.update(patch)
@@ -197,7 +197,7 @@ def test_run_files_load(prob):
 def test_cli_basins_json_and_errors(tmp_path):
     import json
 
-    from hybridcont.cli import main
+    from hybridcont.cli.app import main
 
     r = CliRunner().invoke(main, ["basins", str(RUNS / "basins_72p2.toml"), "--x", "Xr:0mm:4mm:4", "--y",
                                   "Vr:-100mm/s:100mm/s:3", "--executor", "serial", "--json", "--quiet",

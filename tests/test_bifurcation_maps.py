@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hybridcont.bifurcation import (
+from hybridcont.core.bifurcation import (
     bifurcation_test_functions,
     fold_test,
     fold_test_function,
@@ -21,7 +21,7 @@ from hybridcont.bifurcation import (
     pd_test,
     period_doubling_test_function,
 )
-from hybridcont.continuation import (
+from hybridcont.core.continuation import (
     ContinuationProblem,
     ContinuationSettings,
     Monitor,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hybridcont.cli import main
+from hybridcont.cli.app import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = str(ROOT / "problems" / "capsule")

@@ -1,4 +1,4 @@
-"""Tests of hybridcont.collocation (Gauss-Legendre collocation of ODE segments).
+"""Tests of hybridcont.orbits.collocation (Gauss-Legendre collocation of ODE segments).
 
 Every test compares against an independent truth: closed-form solutions of
 ODEs, a literature value of the van der Pol period, finite differences, exact
@@ -12,7 +12,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.integrate import solve_ivp
 
-from hybridcont.collocation import (
+from hybridcont.orbits.collocation import (
     SegmentCollocation,
     SparseResidual,
     casadi_to_csc,

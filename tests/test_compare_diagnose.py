@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hybridcont.cli import main
-from hybridcont.data import read_dataset
-from hybridcont.fitting import BASE_FIT_PARAMETERS, diagnose
-from hybridcont.problem import load_problem
-from hybridcont.synth import synthesize_dataset
+from hybridcont.cli.app import main
+from hybridcont.measure.data import read_dataset
+from hybridcont.measure.fitting import BASE_FIT_PARAMETERS, diagnose
+from hybridcont.model.problem import load_problem
+from hybridcont.measure.synth import synthesize_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = str(ROOT / "problems" / "capsule")
@@ -156,7 +156,7 @@ def test_hint_logic():
     """The hint compares each group's share of the local residual with its share of time; contact
     phases point to the contact model only when they stand out clearly (impacts amplify errors
     made earlier in the cycle)."""
-    from hybridcont.compare import _hint
+    from hybridcont.measure.compare import _hint
 
     def shares(local, time, timing=0.0):
         out = {c: {"residual_share": local.get(c, 0.0), "local_share": local.get(c, 0.0),

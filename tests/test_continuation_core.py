@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from hybridcont.continuation import (
+from hybridcont.core.continuation import (
     STATUS_BOUNDS,
     STATUS_MAX_STEPS,
     STATUS_RESTART,

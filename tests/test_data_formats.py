@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridcont.data import read_dataset, read_run, read_sweep, write_dataset_h5, write_run, Run
+from hybridcont.measure.data import read_dataset, read_run, read_sweep, write_dataset_h5, write_run, Run
 from hybridcont.errors import InputError
 
 SURF = ["aluminium", "intestine"]
@@ -135,9 +135,9 @@ def test_sweep_against_branches(tmp_path):
     """compare-sweep: discrepancy per measured point to the nearest stable branch value."""
     from click.testing import CliRunner
 
-    from hybridcont.cli import main
-    from hybridcont.compare import sweep_discrepancy
-    from hybridcont.io import read_branch
+    from hybridcont.cli.app import main
+    from hybridcont.measure.compare import sweep_discrepancy
+    from hybridcont.io.hdf5 import read_branch
 
     (tmp_path / "sw.csv").write_text("T,vavg\n0.06,0.0100\n0.08,0.0120\n0.105,0.0150\n0.13,0.0100\n")
     (tmp_path / "sw.json").write_text(json.dumps({"surface": "aluminium", "Pd": 0.1833, "D": 0.5}))
@@ -171,9 +171,9 @@ def test_sweep_against_real_continuation(tmp_path):
     offset (the model value at each T from an independent steady-state simulation)."""
     from click.testing import CliRunner
 
-    from hybridcont.cli import main
-    from hybridcont.problem import load_problem
-    from hybridcont.simulate import SimulationOptions, simulate
+    from hybridcont.cli.app import main
+    from hybridcont.model.problem import load_problem
+    from hybridcont.simulation.simulator import SimulationOptions, simulate
 
     capsule = Path(__file__).resolve().parents[1] / "problems" / "capsule"
     rf = tmp_path / "run.toml"

@@ -27,10 +27,10 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize_scalar, root
 
-from hybridcont.continuation import ContinuationSettings
-from hybridcont.orbits import OrbitSettings, continue_orbits
-from hybridcont.periodic import HybridOrbitBVP, SegmentSpec, Signature
-from hybridcont.problem import load_problem
+from hybridcont.core.continuation import ContinuationSettings
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
+from hybridcont.model.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "problems" / "duffing"
@@ -182,7 +182,7 @@ def test_cusp_against_shooting(runs):
 
 @pytest.mark.slow
 def test_run_files(tmp_path):
-    from hybridcont.runfile import execute_run, load_run, prepare_run
+    from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
     run = load_run(PROBLEM / "runs" / "continue_w.toml")
     out = tmp_path / "w.h5"

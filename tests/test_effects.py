@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridcont.effects import Effect
+from hybridcont.model.effects import Effect
 from hybridcont.errors import InputError
-from hybridcont.problem import load_problem
-from hybridcont.simulate import SimulationOptions, simulate
-from hybridcont.system import Parameter
+from hybridcont.model.problem import load_problem
+from hybridcont.simulation.simulator import SimulationOptions, simulate
+from hybridcont.model.system import Parameter
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = str(ROOT / "problems" / "capsule")

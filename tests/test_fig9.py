@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hybridcont import simulate
-from hybridcont.runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
+from hybridcont.runs.runfile import apply_overrides, execute_run, load_run, prepare_run, switch_run
 from orbit_checks import stability_by_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +61,7 @@ def test_fig10_vavg_zero_curve(fig9, tmp_path):
     """The Vavg = 0 curve of the period-2 orbit in (D, T) covers D from about 0.447 to 0.471, and
     direct simulations a little to either side of it progress forward on one side and backward on
     the other."""
-    from hybridcont.runfile import expand_branches
+    from hybridcont.runs.runfile import expand_branches
 
     problem, _, _, out9 = fig9
     run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig10.toml"),

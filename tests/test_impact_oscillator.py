@@ -36,12 +36,12 @@ import scipy.linalg as sla
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize_scalar
 
-from hybridcont.continuation import ContinuationSettings, Event
-from hybridcont.floquet import floquet_multipliers, monodromy
-from hybridcont.orbits import OrbitSettings, continue_orbits
-from hybridcont.periodic import HybridOrbitBVP
-from hybridcont.problem import load_problem, read_toml
-from hybridcont.simulate import SimulationOptions, simulate
+from hybridcont.core.continuation import ContinuationSettings, Event
+from hybridcont.orbits.floquet import floquet_multipliers, monodromy
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+from hybridcont.orbits.bvp import HybridOrbitBVP
+from hybridcont.model.problem import load_problem, read_toml
+from hybridcont.simulation.simulator import SimulationOptions, simulate
 
 PROBLEM = Path(__file__).resolve().parents[1] / "problems" / "impact_oscillator"
 PI = math.pi
@@ -411,7 +411,7 @@ def test_branch_A_single_grazing_restart(P, pv, sim):
 # --------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["continue_A", "grazing_wA"])
 def test_run_files_are_consistent(P, name):
-    from hybridcont.runfile import load_run
+    from hybridcont.runs.runfile import load_run
 
     run = load_run(PROBLEM / "runs" / f"{name}.toml")  # checks the allowed keys
     assert (PROBLEM / "runs" / run["problem"]).resolve() == PROBLEM and run["set"] in P.parameter_sets
@@ -438,8 +438,8 @@ def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
     """The non-impacting orbit held at tangency with the stop (largest value of the impact guard
     over the orbit = 0, exact gradient by the envelope theorem) and continued in (w, A) lies on
     the closed-form grazing curve A = d sqrt((k - w^2)^2 + (c w)^2)."""
-    from hybridcont.orbits import _SignatureProblem
-    from hybridcont.units import si_factor
+    from hybridcont.orbits.driver import _SignatureProblem
+    from hybridcont.model.units import si_factor
 
     pv = P.pvec(P.parameter_values("recipes", {"A": 0.05, "w": 1.2}))
     z0 = [0.0, 0.0, -PI]

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from hybridcont import ProblemDefinitionError, load_problem, simulate
-from hybridcont.continuation import ContinuationSettings
-from hybridcont.floquet import floquet_multipliers
-from hybridcont.orbits import OrbitSettings, continue_orbits
-from hybridcont.periodic import HybridOrbitBVP, SegmentSpec, Signature
+from hybridcont.core.continuation import ContinuationSettings
+from hybridcont.orbits.floquet import floquet_multipliers
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
 from orbit_checks import stability_by_simulation
 
 ROOT = Path(__file__).resolve().parents[1]

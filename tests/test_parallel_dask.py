@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from hybridcont import load_problem
-from hybridcont.basins import BasinJob, BasinSettings, GridAxis, compute_basins, read_basins
-from hybridcont.parallel import BARRIER, WAIT, ProcessExecutor, SerialExecutor, Task, run_streaming
+from hybridcont.explore.basins import BasinJob, BasinSettings, GridAxis, compute_basins, read_basins
+from hybridcont.explore.parallel import BARRIER, WAIT, ProcessExecutor, SerialExecutor, Task, run_streaming
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,7 +71,7 @@ def test_process_pool_equals_serial(job, serial, tmp_path):
 
 def test_dask_local_cluster_equals_serial(job, serial, tmp_path):
     distributed = pytest.importorskip("distributed")
-    from hybridcont.parallel import DaskExecutor
+    from hybridcont.explore.parallel import DaskExecutor
 
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
         # by scheduler address, as the CLI does
@@ -87,7 +87,7 @@ def test_dask_local_cluster_equals_serial(job, serial, tmp_path):
 def test_dask_bad_scheduler_is_input_error():
     pytest.importorskip("distributed")
     from hybridcont.errors import InputError
-    from hybridcont.parallel import DaskExecutor, make_executor
+    from hybridcont.explore.parallel import DaskExecutor, make_executor
 
     with pytest.raises(InputError, match="--scheduler"):
         make_executor("dask")

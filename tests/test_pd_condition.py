@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from hybridcont import load_problem, simulate
-from hybridcont.continuation import ContinuationSettings
-from hybridcont.floquet import floquet_multipliers
-from hybridcont.orbits import OrbitSettings, _SignatureProblem, continue_orbits
-from hybridcont.periodic import HybridOrbitBVP
-from hybridcont.units import si_factor
+from hybridcont.core.continuation import ContinuationSettings
+from hybridcont.orbits.floquet import floquet_multipliers
+from hybridcont.orbits.driver import OrbitSettings, _SignatureProblem, continue_orbits
+from hybridcont.orbits.bvp import HybridOrbitBVP
+from hybridcont.model.units import si_factor
 
 ROOT = Path(__file__).resolve().parents[1]
 

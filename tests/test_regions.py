@@ -1,4 +1,4 @@
-"""Regions of a two-parameter plane classified by simulation (hybridcont.regions, plot --regions),
+"""Regions of a two-parameter plane classified by simulation (hybridcont.explore.regions, plot --regions),
 and displacement histories of period-2 orbits (simulate --vary, plot --profile)."""
 import json
 from pathlib import Path
@@ -9,8 +9,8 @@ import pytest
 from click.testing import CliRunner
 
 from hybridcont import load_problem, simulate
-from hybridcont.cli import main
-from hybridcont.regions import RegionJob, classify, compute_regions, read_regions, regions_for_file
+from hybridcont.cli.app import main
+from hybridcont.explore.regions import RegionJob, classify, compute_regions, read_regions, regions_for_file
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"
@@ -64,7 +64,7 @@ _F2 = ([0.47, 0.48, 0.49, 0.50, 0.51], [57.292, 57.10, 57.09, 57.260, 57.605])
 
 
 def _fake_fold_file(path, P):
-    """A continuation file holding two curves in (D, T) in the layout of hybridcont.io."""
+    """A continuation file holding two curves in (D, T) in the layout of hybridcont.io.hdf5."""
     vals = P.parameter_values("aluminium", {"Pd": "172.4mN", "D": 0.5, "T": "72.2ms"})
     with h5py.File(path, "w") as f:
         for name, (D, T) in (("F1", _F1), ("F2", _F2)):
@@ -128,7 +128,7 @@ def test_plot_regions_cli_json(tmp_path, capsule):
 
 
 def test_run_file_plot_regions(tmp_path, capsule):
-    from hybridcont.cli_continue import _run_file_regions
+    from hybridcont.cli.continuation import _run_file_regions
 
     h5 = tmp_path / "folds.h5"
     _fake_fold_file(h5, capsule)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hybridcont.cli import main
-from hybridcont.io import read_branch, read_profile
+from hybridcont.cli.app import main
+from hybridcont.io.hdf5 import read_branch, read_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"
@@ -113,9 +113,9 @@ def test_malformed_run_file(tmp_path):
 
 
 def test_start_from_basin_attractor_and_overlay(tmp_path):
-    from hybridcont.basins import BasinJob, BasinSettings, GridAxis, compute_basins
+    from hybridcont.explore.basins import BasinJob, BasinSettings, GridAxis, compute_basins
     from hybridcont import load_problem
-    from hybridcont.sweep import branches_from_file
+    from hybridcont.explore.sweep import branches_from_file
 
     P = load_problem(CAPSULE)
     vals = P.parameter_values("aluminium", {"T": "70ms"})
@@ -133,8 +133,8 @@ def test_start_from_basin_attractor_and_overlay(tmp_path):
 
 def test_interrupted_run_leaves_valid_file(tmp_path, monkeypatch):
     """A run that fails after a few points keeps them in a valid file, with the reason."""
-    import hybridcont.orbits as orbits
-    from hybridcont.runfile import execute_run, load_run, prepare_run
+    import hybridcont.orbits.driver as orbits
+    from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
     rf = _runfile(tmp_path)
     cr = prepare_run(load_run(rf))

@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from hybridcont import SimulationOptions, ZenoError, load_problem, simulate
-from hybridcont.simulate import flow_exact
+from hybridcont.simulation.simulator import flow_exact
 
 import reference_problems as rp
 

@@ -6,8 +6,8 @@ import pytest
 
 from hybridcont import SimulationOptions, load_problem, simulate
 from hybridcont.errors import InputError
-from hybridcont.parallel import SerialExecutor
-from hybridcont.sweep import (ST_PERIODIC, SweepJob, SweepSettings, compute_sweep, load_sweep_run, match_branches,
+from hybridcont.explore.parallel import SerialExecutor
+from hybridcont.explore.sweep import (ST_PERIODIC, SweepJob, SweepSettings, compute_sweep, load_sweep_run, match_branches,
                               plot_overlay, plot_sweep, read_sweep)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,7 +145,7 @@ def test_overlay_matches_branches_and_plots(small, tmp_path):
     ({"settings": {"transient": -1}}, "transient must be a non-negative integer"),
 ])
 def test_bad_sweep_run_files(prob, patch, needle):
-    from hybridcont.problem import read_toml
+    from hybridcont.model.problem import read_toml
 
     data = read_toml(RUN)
     data.update(patch)
@@ -159,7 +159,7 @@ def test_run_file_and_cli(tmp_path):
 
     from click.testing import CliRunner
 
-    from hybridcont.cli import main
+    from hybridcont.cli.app import main
 
     job, out = load_sweep_run(RUN)
     assert job.grid.size == 151 and job.grid[0] == pytest.approx(0.05) and job.grid[-1] == pytest.approx(0.2)

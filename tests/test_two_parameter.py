@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from hybridcont import load_problem, simulate
-from hybridcont.continuation import ContinuationSettings
-from hybridcont.orbits import OrbitSettings, continue_orbits
+from hybridcont.core.continuation import ContinuationSettings
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
 
 ROOT = Path(__file__).resolve().parents[1]
 OS = OrbitSettings(ntst=10, ncol=4, detect_pd=False, detect_ns=False)

@@ -21,9 +21,9 @@ it changes, and pass it to ``build_problem(effects=[...])`` (see README).
 """
 import casadi as ca
 
-from hybridcont.effects import Effect
-from hybridcont.system import Parameter, State
-from hybridcont.problem import Coordinate
+from hybridcont.model.effects import Effect
+from hybridcont.model.system import Parameter, State
+from hybridcont.model.problem import Coordinate
 
 
 def _speed_friction(t):

@@ -23,7 +23,7 @@ from pathlib import Path
 import casadi as ca
 
 from hybridcont import Coordinate, Parameter, Problem, SystemBuilder
-from hybridcont.problem import parameter_sets_from_toml
+from hybridcont.model.problem import parameter_sets_from_toml
 
 HERE = Path(__file__).resolve().parent
 
@@ -35,7 +35,7 @@ def effects_library() -> dict:
     """The capsule's effects library (name -> Effect), from effects.py next to this file."""
     global _EFFECTS_MODULE
     if _EFFECTS_MODULE is None:
-        from hybridcont.effects import load_module
+        from hybridcont.model.effects import load_module
 
         _EFFECTS_MODULE = load_module(HERE / "effects.py", "hybridcont_capsule_effects")
     return dict(_EFFECTS_MODULE.LIBRARY)
@@ -110,8 +110,8 @@ def build_problem(effects=(), **options):
     if options:
         from hybridcont.errors import InputError
         raise InputError(f"the capsule problem takes no options except effects (got {', '.join(options)})")
-    from hybridcont.effects import resolve_effects
-    from hybridcont.system import State
+    from hybridcont.model.effects import resolve_effects
+    from hybridcont.model.system import State
 
     library = effects_library()
     chosen = resolve_effects(effects, library)

@@ -1,7 +1,7 @@
 """Monitor functions of the forced Duffing oscillator's periodic orbits.
 
 ``orbit_monitors(ctx)`` returns ``{name: (CasADi expression, display unit)}``
-(see :class:`hybridcont.periodic.MonitorContext`):
+(see :class:`hybridcont.orbits.bvp.MonitorContext`):
 
 - ``x1_start``, ``x2_start``: the state at the Poincare section (just after the
   phase reset, x3 = -pi, i.e. forcing phase 0 modulo 2 pi);

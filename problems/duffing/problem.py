@@ -24,8 +24,8 @@ from pathlib import Path
 
 import casadi as ca
 
-from hybridcont.problem import Coordinate, Problem, parameter_sets_from_toml
-from hybridcont.system import Parameter, SystemBuilder
+from hybridcont.model.problem import Coordinate, Problem, parameter_sets_from_toml
+from hybridcont.model.system import Parameter, SystemBuilder
 
 HERE = Path(__file__).resolve().parent
 

@@ -1,7 +1,7 @@
 """Monitor functions of the impact oscillator's periodic orbits.
 
 ``orbit_monitors(ctx)`` returns ``{name: (CasADi expression, display unit)}`` of
-the BVP unknowns and the parameters (see :class:`hybridcont.periodic.MonitorContext`):
+the BVP unknowns and the parameters (see :class:`hybridcont.orbits.bvp.MonitorContext`):
 
 - ``v_post``: the velocity x2 just after the impact reset, i.e. at the start of
   the segment that follows the segment ending in ``impact``.  It equals

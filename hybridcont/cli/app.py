@@ -1,0 +1,375 @@
+"""Command-line interface (click).
+
+``hybridcont COMMAND --help`` documents each command.  Problem parameters are
+given as ``--NAME VALUE`` with units (``--Pd 172.4mN --T 72.2ms --D 0.5``,
+``--f 18.5Hz``); the parameter set as ``--set NAME`` or by the problem's own
+word (``--surface aluminium`` for the capsule); a parameter file with
+``--params FILE.toml``.  Every command prints a machine-readable summary with
+``--json``.  Errors are one line on stderr with exit status 2.
+
+Further commands are registered by modules listed in ``_COMMAND_MODULES``;
+each defines ``register(main)``.
+"""
+from __future__ import annotations
+
+import functools
+import importlib
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .. import __version__
+from ..errors import HybridContError, InputError
+
+_COMMAND_MODULES: list[str] = ["hybridcont.cli.continuation", "hybridcont.cli.explore", "hybridcont.cli.measure"]
+
+
+# --------------------------------------------------------------------------
+# shared helpers (used by every command module)
+# --------------------------------------------------------------------------
+def fail(message: str, code: int = 2):
+    click.echo(f"error: {message}", err=True)
+    sys.exit(code)
+
+
+def guarded(fn):
+    """Turn library errors into a one-line message and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kw):
+        try:
+            return fn(*args, **kw)
+        except HybridContError as exc:
+            fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        except KeyboardInterrupt:
+            click.echo("interrupted: results computed so far have been kept", err=True)
+            sys.exit(130)
+        except BrokenPipeError:  # output piped into e.g. `head`, which closed early
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+            sys.exit(0)
+        except click.exceptions.Exit:
+            raise
+        except click.ClickException:
+            raise
+        except Exception as exc:  # a bug: say so in one line unless debugging
+            if os.environ.get("HYBRIDCONT_DEBUG"):
+                raise
+            fail(f"internal error {type(exc).__name__}: {exc} (set HYBRIDCONT_DEBUG=1 for the traceback and "
+                 f"please report it)", code=1)
+
+    return wrapper
+
+
+def parse_extra_args(args, problem):
+    """Split ``--NAME VALUE`` / ``--NAME=VALUE`` pairs into (set name, parameter overrides)."""
+    set_name = None
+    overrides = {}
+    i = 0
+    words = list(args)
+    while i < len(words):
+        w = words[i]
+        if not w.startswith("--") or len(w) <= 2:
+            raise InputError(f"unexpected argument '{w}'; parameters are given as --NAME VALUE (e.g. --T 72.2ms)")
+        key = w[2:]
+        if "=" in key:
+            key, val = key.split("=", 1)
+            i += 1
+        else:
+            if i + 1 >= len(words):
+                raise InputError(f"option --{key} needs a value (e.g. --{key} 1.0)")
+            val = words[i + 1]
+            i += 2
+        if key in ("set", problem.set_label):
+            set_name = val
+        else:
+            problem.parse_parameter(key, val)  # validates name and value now (clear error)
+            overrides[key] = val
+    return set_name, overrides
+
+
+def parse_assignments(text: str | None, what: str = "--x0") -> dict:
+    """'Xr=1mm,Vr=0' -> {'Xr': '1mm', 'Vr': '0'}."""
+    out = {}
+    if not text:
+        return out
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" not in part:
+            raise InputError(f"{what}: '{part}' is not NAME=VALUE; write e.g. {what} Xr=1mm,Vr=0")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def load_problem_arg(path):
+    from ..model.problem import load_problem
+
+    return load_problem(path)
+
+
+def emit_json(obj):
+    def default(o):
+        if isinstance(o, (np.floating, np.integer)):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, Path):
+            return str(o)
+        return str(o)
+
+    click.echo(json.dumps(obj, indent=2, default=default))
+
+
+def display_parameters(problem, values):
+    from ..model.units import from_si
+
+    out = {}
+    for q in problem.system.parameters:
+        out[q.name] = {"value": from_si(values[q.name], q.shown_unit), "unit": q.shown_unit}
+    return out
+
+
+def display_state(problem, z, pvec):
+    from ..model.units import from_si
+
+    vals = problem.coordinate_values(z, pvec)
+    return {k: {"value": from_si(float(v[0]), problem.coordinates[k].shown_unit), "unit": problem.coordinates[k].shown_unit}
+            for k, v in vals.items()}
+
+
+def info(msg, quiet=False):
+    if not quiet:
+        click.echo(msg, err=True)
+
+
+# --------------------------------------------------------------------------
+# the group
+# --------------------------------------------------------------------------
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="hybridcont")
+def main():
+    """hybridcont: continuation and bifurcation analysis of hybrid dynamical systems."""
+
+
+_EXTRA = {"ignore_unknown_options": True, "allow_extra_args": True}
+
+
+@main.command("simulate", context_settings=_EXTRA)
+@click.argument("problem", type=click.Path())
+@click.option("--params", "param_file", type=click.Path(), help="parameter file (TOML) with values and units")
+@click.option("--x0", default="", help="initial coordinates, e.g. Xr=1mm,Vr=0 (others default, capsule at rest)")
+@click.option("--mode", "mode0", default=None, help="initial mode (default: inferred from the state)")
+@click.option("--periods", type=int, default=300, show_default=True, help="forcing periods to simulate")
+@click.option("--time", "duration", default=None, help="simulate this long instead (e.g. 2s)")
+@click.option("--stop-at-steady", is_flag=True, help="stop as soon as a periodic steady state is confirmed")
+@click.option("--steady-tol", type=float, default=1e-9, show_default=True, help="steady-state tolerance (relative max-norm at Poincare samples)")
+@click.option("--max-period", type=int, default=8, show_default=True, help="largest period k looked for")
+@click.option("--out", type=click.Path(), default=None, help="write the run to this HDF5 file")
+@click.option("--plot", type=click.Path(), default=None, help="write a PNG of the time history")
+@click.option("--plot-periods", type=int, default=5, show_default=True, help="periods shown in the plot (the last ones)")
+@click.option("--history-periods", type=int, default=20, show_default=True, help="periods of sampled history stored in --out (0: none, -1: all)")
+@click.option("--vary", default=None, help="simulate once per value of a parameter, e.g. --vary D=0.48,0.47,0.46; "
+                                           "--plot then draws the displacement histories of all runs, one row each")
+@click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
+@click.option("--quiet", is_flag=True, help="no progress output")
+@click.pass_context
+@guarded
+def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at_steady, steady_tol, max_period,
+                 out, plot, plot_periods, history_periods, vary, as_json, quiet):
+    """Simulate PROBLEM (a problem folder) and report its steady state.
+
+    Problem parameters follow as --NAME VALUE with units, e.g.
+
+      hybridcont simulate problems/capsule --surface aluminium --Pd 172.4mN --T 72.2ms --D 0.5 --x0 Xr=1mm,Vr=0
+    """
+    from ..simulation.simulator import SimulationOptions, simulate
+    from ..model.units import parse_quantity
+
+    prob = load_problem_arg(problem)
+    set_name, overrides = parse_extra_args(ctx.args, prob)
+    values = prob.parameter_values(set_name, overrides, parameter_file=param_file)
+    pv = prob.pvec(values)
+    if periods < 1:
+        raise InputError(f"--periods must be at least 1 (got {periods})")
+    if max_period < 1:
+        raise InputError("--max-period must be at least 1")
+    if not steady_tol > 0:
+        raise InputError("--steady-tol must be positive")
+    z0 = prob.initial_state(parse_assignments(x0), pv)
+    sec = prob.seconds(pv)
+    t_end = math.inf
+    n_per = periods
+    if duration is not None:
+        t_s = parse_quantity(duration, "s", name="--time")
+        if not t_s > 0:
+            raise InputError("--time must be positive")
+        t_end = t_s / sec
+        n_per = None
+    if prob.system.poincare is None and n_per is not None:
+        raise InputError(f"problem {prob.name} has no forcing period; give --time instead of --periods")
+    opts = SimulationOptions(steady_tol=steady_tol, max_period=max_period, stop_at_steady=stop_at_steady,
+                             min_periods=min(10, periods))
+    if vary:
+        if out:
+            raise InputError("--out stores one run; with --vary run simulate once per value with --out")
+        return _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end, n_per, opts, plot,
+                              plot_periods, as_json)
+    bar = None
+    if not quiet and n_per is not None and n_per >= 2000:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_per, unit="period", file=sys.stderr, desc="simulate")
+
+    def progress(k):
+        if bar is not None:
+            bar.n = min(k, bar.total)
+            bar.refresh()
+
+    res = simulate(prob.system, pv, z0, t_end=t_end, periods=n_per, mode0=mode0, options=opts, progress=progress)
+    if bar is not None:
+        bar.close()
+    summary = {
+        "problem": prob.name,
+        "status": res.status,
+        "message": res.message,
+        "periods_simulated": int(len(res.poincare_t)),
+        "events": int(res.n_events),
+        "simulated_time_s": (res.t_final - 0.0) * sec,
+        "parameters": display_parameters(prob, values),
+        "initial_state": display_state(prob, z0, pv),
+        "final_state": display_state(prob, res.z_final, pv),
+        "final_mode": res.mode_final,
+        "steady_state": None,
+        "k": None,
+        "Vavg": None,
+        "Tc": None,
+        "mode_sequence": None,
+    }
+    if res.steady is not None:
+        st = prob.summarize(res.steady, pv)
+        summary["steady_state"] = st
+        summary["k"] = st["period_k"]
+        summary["mode_sequence"] = st["mode_sequence"]
+        for key in ("Vavg", "Tc"):
+            if key in st:
+                summary[key] = st[key]
+        summary["units"] = st.get("units", {})
+    if out:
+        from ..io.hdf5 import open_output, write_simulation
+
+        th = None
+        if history_periods != 0 and res.segments:
+            pt = res.poincare_t
+            t_a = res.segments[0].t0 if history_periods < 0 or len(pt) <= history_periods else pt[-history_periods - 1]
+            nper = max(1, int(np.sum(pt >= t_a)))
+            th = np.linspace(t_a, res.t_final, min(500_000, 400 * nper))
+        with open_output(out, problem=prob.name) as f:
+            write_simulation(f, res, prob, t_history=th, summary=summary)
+        summary["out"] = str(out)
+    if plot:
+        from ..plot.figures import plot_time_history
+
+        desc = summary["steady_state"]["description"] if summary["steady_state"] and "description" in summary["steady_state"] else res.message
+        ttl = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in summary["parameters"].items() if k in prob.user_parameters)
+        plot_time_history(res, prob, plot, periods=plot_periods, title=f"{prob.name}: {ttl} - {desc}")
+        summary["plot"] = str(plot)
+    if as_json:
+        emit_json(summary)
+    else:
+        click.echo(f"{prob.name}: {res.message}; {summary['periods_simulated']} periods, {res.n_events} events")
+        if summary["steady_state"]:
+            st = summary["steady_state"]
+            units = st.get("units", {})
+            extras = ", ".join(f"{k} = {st[k]:.6g} {units.get(k, '')}".strip() for k in ("Vavg", "Tc") if k in st)
+            click.echo(f"steady state: period {st['period_k']} (mismatch {st['steady_error']:.2g}); {extras}")
+            if "description" in st:
+                click.echo(f"  {st['description']}")
+            click.echo("  mode sequence: " + " -> ".join(st["mode_sequence"]))
+        fs = summary["final_state"]
+        click.echo("final state: " + ", ".join(f"{k} = {v['value']:.6g} {v['unit']}".strip() for k, v in fs.items()))
+        if out:
+            click.echo(f"wrote {out}")
+        if plot:
+            click.echo(f"wrote {plot}")
+
+
+def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end, n_per, opts, plot, plot_periods,
+                   as_json):
+    """simulate --vary NAME=V1,V2,...: one run per value, displacement histories in one figure."""
+    from ..simulation.simulator import simulate
+
+    if "=" not in vary:
+        raise InputError(f"--vary {vary}: write NAME=V1,V2,..., e.g. --vary D=0.48,0.47,0.46")
+    name, vals = vary.split("=", 1)
+    name = name.strip()
+    items = [v.strip() for v in vals.split(",") if v.strip()]
+    if not items:
+        raise InputError(f"--vary {vary}: give at least one value")
+    pname, _ = prob.parse_parameter(name, items[0])
+    runs, rows = [], []
+    for v in items:
+        values = prob.parameter_values(set_name, {**overrides, name: v}, parameter_file=param_file)
+        pv = prob.pvec(values)
+        z0 = prob.initial_state(parse_assignments(x0), pv)
+        res = simulate(prob.system, pv, z0, t_end=t_end, periods=n_per, mode0=mode0, options=opts)
+        row = {"value": v, "status": res.status, "message": res.message, "k": None}
+        label = f"{name} = {v}"
+        if res.steady is not None:
+            st = prob.summarize(res.steady, pv)
+            row.update(k=st["period_k"], Vavg=st.get("Vavg"), Tc=st.get("Tc"), description=st.get("description", ""),
+                       units=st.get("units", {}))
+            if st.get("Vavg") is not None:
+                label += f": Vavg = {st['Vavg']:.4g} {row['units'].get('Vavg', '')}".rstrip()
+        runs.append((label, res))
+        rows.append(row)
+    summary = {"problem": prob.name, "parameter": pname, "runs": rows}
+    if plot:
+        from ..plot.figures import plot_displacement_histories
+
+        fixed = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in display_parameters(
+            prob, prob.parameter_values(set_name, overrides, parameter_file=param_file)).items()
+            if k in prob.user_parameters and k != pname)
+        _, data = plot_displacement_histories(runs, prob, plot, periods=plot_periods,
+                                              title=f"{prob.name}: {fixed}")
+        for row, d in zip(rows, data):
+            row["displacement_per_period"] = d["displacement_per_period"]
+            row["displacement_unit"] = d["unit"]
+        summary["plot"] = str(plot)
+    if as_json:
+        emit_json(summary)
+        return
+    for row in rows:
+        extra = "" if row["k"] is None else f"period {row['k']}" + (
+            f", Vavg = {row['Vavg']:.6g} {row['units'].get('Vavg', '')}" if row.get("Vavg") is not None else "") + (
+            f" - {row['description']}" if row.get("description") else "")
+        click.echo(f"{name} = {row['value']}: {extra or row['message']}")
+        if "displacement_per_period" in row:
+            click.echo(f"  displacement per forcing period [{row['displacement_unit']}]: "
+                       + ", ".join(f"{d:+.4g}" for d in row["displacement_per_period"]))
+    if plot:
+        click.echo(f"wrote {plot}")
+
+
+def _register_all():
+    for modname in _COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(modname)
+        except ImportError:  # pragma: no cover - a command module under construction
+            continue
+        mod.register(main)
+
+
+_register_all()
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,302 @@
+"""CLI commands ``continue``, ``info`` and ``plot`` (continuation branches in HDF5)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .app import emit_json, guarded
+from ..errors import InputError
+
+
+def register(main):
+    main.add_command(continue_cmd)
+    main.add_command(info_cmd)
+    main.add_command(plot_cmd)
+
+
+@click.command("continue")
+@click.argument("runfile", type=click.Path())
+@click.option("--set", "overrides", multiple=True, help="override a run-file value: --set Pd=183.3mN, --set settings.max_steps=50")
+@click.option("--out", type=click.Path(), default=None, help="output HDF5 file (default: the run file's 'out')")
+@click.option("--plot", "plot_path", type=click.Path(), default=None, help="PNG of the branch (default: next to the output)")
+@click.option("--no-plot", is_flag=True, help="do not write the PNG")
+@click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
+@click.option("--quiet", is_flag=True, help="no line per point")
+@guarded
+def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
+    """Continue periodic orbits as described by RUNFILE (TOML).
+
+    Prints a line per point (parameter, monitors, stability, special points);
+    writes the branch point by point to HDF5 (an interrupted run keeps what it
+    computed) and a PNG of the branch.
+    """
+    from ..model.problem import load_problem
+    from ..runs.runfile import apply_overrides, execute_run, expand_branches, load_run, prepare_run, switch_run
+
+    run = load_run(runfile)
+    base = Path(run["_path"]).parent
+    prob_path = Path(run["problem"]) if Path(run["problem"]).is_absolute() else base / run["problem"]
+    prob = load_problem(prob_path, **dict(run.get("options", {})))
+    run = apply_overrides(run, overrides, prob)
+    log = None if quiet else (lambda m: click.echo(m, err=True))
+    cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
+    branches = []
+    for i, sub in enumerate(expand_branches(run)):
+        if log and "branches" in run:
+            log(f"branch {sub.get('name')}")
+        cr = prepare_run(sub, out=out, log=log)
+        branch = execute_run(cr, log=log, command=" ".join(cmd), append=i > 0)
+        branches.append((cr, branch))
+    cr, branch = branches[0]
+    follow = switch_run(run, cr.out)
+    if follow is not None:
+        if not any(s.label == "PD" for s in branch.special):
+            raise InputError(f"[switch]: the branch {cr.name} has no period-doubling point to switch at")
+        if log:
+            log(f"switching to the period-doubled branch at PD {follow['start']['occurrence']}")
+        cr2 = prepare_run(follow, out=str(cr.out), log=log)
+        branch2 = execute_run(cr2, log=log, command=" ".join(cmd), append=True)
+        branches.append((cr2, branch2))
+    png = None
+    if not no_plot:
+        png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")
+        from ..plot.figures import plot_branch_file
+
+        ys = [y for y in cr.plot_y if y in branch.points[0].monitors] if branch.points else []
+        plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or [list(branch.points[0].monitors)[1]],
+                         branch=None if len(branches) > 1 else cr.name)
+    regions = None
+    if not no_plot:
+        regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
+    summaries = [_branch_summary(b, c, png) for c, b in branches]
+    if as_json:
+        obj = summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
+                                                        "plot": str(png) if png else None}
+        if regions is not None:
+            obj = {**obj, "regions": regions}
+        emit_json(obj)
+    else:
+        for (c, b), summary in zip(branches, summaries):
+            click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
+            for s in summary["special_points"]:
+                click.echo(f"  {s['label']:3s} {c.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
+        click.echo(f"wrote {cr.out}" + (f" and {png}" if png else "") + (f" and {regions['plot']}" if regions else ""))
+
+
+def _run_file_regions(run, out, png, quiet, log):
+    """[plot] regions = "multistability" (or a list; with grid, xrange, yrange, initial, chains,
+    vtol, options) in a run file: the regions plot PNG_regions.png after the run."""
+    pl = run.get("plot") if isinstance(run.get("plot"), dict) else {}
+    want = pl.get("regions")
+    if not want:
+        return None
+    classes = [want] if isinstance(want, str) else list(want)
+    g = pl.get("grid", 12)
+    grid = _grid_arg(g if isinstance(g, (int, str)) else "x".join(str(v) for v in g))
+    initial = pl.get("initial")
+    if isinstance(initial, dict):
+        initial = [initial]
+    rpng = Path(png).with_name(Path(png).stem + "_regions.png")
+    return run_regions(out, classes, rpng, grid=grid, xrange=pl.get("xrange"), yrange=pl.get("yrange"),
+                       initial=[{k: str(v) for k, v in d.items()} for d in initial] if initial else None,
+                       chains=tuple(pl.get("chains", ("x", "y"))), options=pl.get("options"), quiet=quiet,
+                       vtol=float(pl.get("vtol", 1e-3)), log=log)
+
+
+def _branch_summary(branch, cr, png):
+    return {
+        "name": cr.name,
+        "out": str(cr.out),
+        "plot": str(png) if png else None,
+        "parameter": cr.parameter,
+        "unit": branch.unit,
+        "status": branch.status,
+        "message": branch.message,
+        "points": len(branch.points),
+        "mode_sequences": len(branch.signatures),
+        "special_points": [{"label": s.label, "index": s.index, "param": s.param, "unit": branch.unit, "info": s.info,
+                            "stable": bool(s.stable), "monitors": s.monitors} for s in branch.special],
+    }
+
+
+@click.command("info")
+@click.argument("file", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="print JSON")
+@guarded
+def info_cmd(file, as_json):
+    """List the branches and special points of a continuation file (or describe a simulation file)."""
+    from ..io.hdf5 import list_branches, read_branch
+
+    names = list_branches(file)
+    out = {"file": str(file), "branches": []}
+    for nm in names:
+        br = read_branch(file, nm)
+        pts = br["points"]
+        n = len(pts.get("index", []))
+        out["branches"].append({
+            "name": nm, "parameter": br["attrs"].get("parameter"), "unit": br["attrs"].get("unit"),
+            "points": n, "status": int(br["attrs"].get("status", -1)), "message": br["attrs"].get("message", ""),
+            "range": [float(np.min(pts["param"])), float(np.max(pts["param"]))] if n else None,
+            "monitors": [k for k in pts if k not in ("index", "param", "stable", "n_unstable", "mu_max", "signature",
+                                                      "label", "multipliers")],
+            "mode_sequences": len(br["signatures"]),
+            "special_points": br["special"],
+            "profiles": len(br["profiles"]),
+        })
+    if not names:
+        raise InputError(f"{file} holds no continuation branches (a simulation file? use h5py or hybridcont.io.hdf5.read_simulation)")
+    if as_json:
+        emit_json(out)
+        return
+    for b in out["branches"]:
+        click.echo(f"branch {b['name']}: {b['points']} points in {b['parameter']} [{b['unit']}] "
+                   f"{b['range'][0]:.6g}..{b['range'][1]:.6g}; {b['mode_sequences']} mode sequences; status "
+                   f"{b['status']} ({b['message']})")
+        click.echo(f"  monitors: {', '.join(b['monitors'])}")
+        for s in b["special_points"]:
+            click.echo(f"  {s['label']:3s} #{s['index']:<5d} {b['parameter']} = {s['param']:.9g} {b['unit']}  {s['info']}")
+
+
+def _range_arg(text, what):
+    """'MIN:MAX' (numbers in the display unit, or with units) -> (str, str)."""
+    if text is None:
+        return None
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise InputError(f"{what} {text}: write MIN:MAX, e.g. {what} 50ms:78ms")
+    return parts[0].strip(), parts[1].strip()
+
+
+def _grid_arg(text):
+    t = str(text).lower().replace(" ", "")
+    try:
+        nx, ny = (int(v) for v in t.split("x")) if "x" in t else (int(t), int(t))
+    except ValueError:
+        raise InputError(f"--grid {text}: write N or NXxNY, e.g. --grid 12 or --grid 16x12") from None
+    if nx < 2 or ny < 2 or nx * ny > 10_000:
+        raise InputError(f"--grid {text}: each side needs 2 to 100 samples")
+    return nx, ny
+
+
+def run_regions(file, classifiers, png, *, x=None, y=None, branch=None, grid=(12, 12), xrange=None, yrange=None,
+                initial=None, chains=("x", "y"), options=None, store=None, recompute=False, executor=None,
+                quiet=False, vtol=1e-3, log=None):
+    """Regions plot of a continuation file (used by ``plot --regions`` and run files' [plot] regions)."""
+    from ..explore.regions import regions_for_file
+    from ..explore.sweep import SweepSettings
+
+    settings = SweepSettings.from_dict(dict(options or {}), where="region options")
+    return regions_for_file(file, classifiers, png, x=x, y=y, branch=branch, grid=grid, xrange=xrange, yrange=yrange,
+                            initial=initial, chains=chains, settings=settings, store=store, recompute=recompute,
+                            executor=executor, progress=not quiet, vtol=vtol, log=log)
+
+
+def _region_options(f):
+    from .explore import _executor_options
+
+    opts = [
+        click.option("--regions", "regions", multiple=True,
+                     help="classify the plane bounded by the curves by simulation and label its regions: "
+                          "multistability (number of attractors) or progression (sign of Vavg); repeatable"),
+        click.option("--grid", default="12", show_default=True, help="region samples: N or NXxNY"),
+        click.option("--xrange", default=None, help="region window MIN:MAX on x (default: the curves' extent + 10%)"),
+        click.option("--yrange", default=None, help="region window MIN:MAX on y, e.g. 50ms:78ms"),
+        click.option("--x0", "x0s", multiple=True, help="initial condition simulated at every sample (repeatable), "
+                                                       "e.g. --x0 Xr=3mm,Vr=-100mm/s; default: the problem's"),
+        click.option("--chains", default="x,y", show_default=True,
+                     help="axes along which attractors are followed sample to sample (x, y, both or none)"),
+        click.option("--vtol", type=float, default=1e-3, show_default=True,
+                     help="progression classifier: |Vavg| below this [mm/s] is no progression"),
+        click.option("--region-option", "region_options", default="",
+                     help="simulation settings NAME=VALUE,..., e.g. transient=200,max_periods=300"),
+        click.option("--regions-file", type=click.Path(), default=None,
+                     help="HDF5 file storing the region sampling (default: FILE itself, group /regions)"),
+        click.option("--recompute", is_flag=True, help="simulate the regions again even if stored"),
+        click.option("--quiet", is_flag=True, help="no progress bar"),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return _executor_options(f)
+
+
+@click.command("plot")
+@click.argument("file", type=click.Path())
+@click.option("--x", "x", default=None, help="monitor on the horizontal axis (default: the continuation parameter)")
+@click.option("--y", "ys", multiple=True, help="monitor(s) on the vertical axis (repeatable; default Tc; with "
+                                              "--regions the plane's second parameter, default the extra one)")
+@click.option("--branch", default=None, help="branch name (default: all)")
+@click.option("--out", type=click.Path(), default=None, help="PNG file (default: FILE with .png)")
+@click.option("--phase", "phase", multiple=True, help="also draw phase portraits (Xr, Vr) of points with these labels (e.g. GR, SN)")
+@click.option("--profile", "profiles", multiple=True,
+              help="also draw the time histories (Xc, Xr) of the stored orbit profiles of these points over their "
+                   "period: a label (PD: every PD point), a label with its number on the branch (PD2, V01) or "
+                   "a point index (#3; stored profiles: see hybridcont info)")
+@_region_options
+@click.option("--json", "as_json", is_flag=True, help="print JSON")
+@guarded
+def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, yrange, x0s, chains, vtol,
+             region_options, regions_file, recompute, quiet, executor, workers, scheduler, as_json):
+    """Bifurcation diagram of a continuation file: stable solid, unstable dashed, special points labelled.
+
+    With --regions, the curves of a two-parameter run are drawn in their plane and the regions they
+    bound are classified by simulation on a coarse grid and labelled, e.g.
+
+      hybridcont plot out/fig7b.h5 --regions multistability --regions progression --grid 12
+    """
+    from ..plot.figures import plot_branch_file, plot_phase_portraits, plot_profiles
+
+    png = Path(out) if out else Path(file).with_suffix(".png")
+    outs = []
+    result = {}
+    if regions:
+        from .app import info, parse_assignments
+        from .explore import _make_executor, _settings_overrides
+        from ..explore.sweep import SweepSettings
+
+        if len(ys) > 1:
+            raise InputError("with --regions give at most one --y (the plane's second parameter)")
+        ch = tuple(c for c in chains.replace(" ", "").split(",") if c and c != "none")
+        opts = _settings_overrides(region_options, SweepSettings)
+        ex = _make_executor(executor, workers, scheduler)
+        try:
+            summ = run_regions(file, list(regions), png, x=x, y=ys[0] if ys else None, branch=branch,
+                               grid=_grid_arg(grid), xrange=_range_arg(xrange, "--xrange"),
+                               yrange=_range_arg(yrange, "--yrange"),
+                               initial=[parse_assignments(v, "--x0") for v in x0s] or None, chains=ch, options=opts,
+                               store=regions_file, recompute=recompute, executor=ex, quiet=quiet or as_json,
+                               vtol=vtol, log=None if (quiet or as_json) else info)
+        finally:
+            ex.close()
+        result["regions"] = summ
+        outs.append(str(png))
+    else:
+        plot_branch_file(file, png, x=x, ys=list(ys) or ["Tc"], branch=branch)
+        outs.append(str(png))
+    if phase:
+        pp = png.with_name(png.stem + "_phase.png")
+        plot_phase_portraits(file, pp, labels=list(phase), branch=branch)
+        outs.append(str(pp))
+    if profiles:
+        pp = png.with_name(png.stem + "_profile.png")
+        _, prof = plot_profiles(file, pp, labels=list(profiles), branch=branch)
+        outs.append(str(pp))
+        result["profiles"] = prof
+    if as_json:
+        emit_json({"plots": outs, **result})
+    else:
+        if "regions" in result:
+            r = result["regions"]
+            click.echo(f"regions of ({r['x']}, {r['y']}): {r['grid'][0]} x {r['grid'][1]} samples, "
+                       f"{r['simulations']} simulations{'' if r['recomputed'] else ' (stored)'}, "
+                       f"{r['seconds']:.1f} s; stored in {r['stored_in']}")
+            for cname, c in r["classifiers"].items():
+                shares = ", ".join(f"{k} {100 * v:.0f}%" for k, v in c["shares"].items())
+                click.echo(f"  {cname}: {shares}; {len(c['regions'])} region(s)")
+        for p in result.get("profiles", []):
+            per = ", ".join(f"{v:+.4g}" for v in p["displacement_per_period"])
+            click.echo(f"  {p['branch']} {p['point']}: period {p['k']}, displacement per forcing period "
+                       f"[{p['unit']}]: {per}")
+        for o in outs:
+            click.echo(f"wrote {o}")

@@ -1,0 +1,264 @@
+"""CLI commands ``hybridcont basins`` and ``hybridcont sweep`` (registered by :func:`register`)."""
+from __future__ import annotations
+
+import math
+
+import click
+import numpy as np
+
+from .app import _EXTRA, emit_json, guarded, info, parse_assignments, parse_extra_args
+from ..errors import InputError
+
+
+def _executor_options(f):
+    f = click.option("--executor", type=click.Choice(["process", "serial", "dask"]), default="process",
+                     show_default=True, help="where the simulations run: local process pool (all cores), this "
+                                             "process, or a Dask cluster")(f)
+    f = click.option("--workers", type=int, default=None, help="processes of the local pool (default: all cores)")(f)
+    f = click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. "
+                                                       "tcp://127.0.0.1:8786")(f)
+    return f
+
+
+def _make_executor(executor, workers, scheduler):
+    from ..explore.parallel import make_executor
+
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be at least 1 (got {workers})")
+    if executor != "dask" and scheduler:
+        raise InputError("--scheduler is only used with --executor dask")
+    if executor == "dask" and workers is not None:
+        raise InputError("--workers sets the local pool; a Dask cluster has its own workers")
+    return make_executor(executor, workers=workers, scheduler=scheduler)
+
+
+def _settings_overrides(pairs, cls):
+    """--set-option NAME=VALUE pairs -> dict with values typed like the dataclass defaults."""
+    out = {}
+    fields = cls.__dataclass_fields__
+    for k, v in parse_assignments(pairs, "--option").items():
+        if k not in fields:
+            raise InputError(f"--option: unknown setting '{k}'; known: {', '.join(sorted(fields))}")
+        default = fields[k].default
+        try:
+            if isinstance(default, bool):
+                out[k] = v.lower() in ("1", "true", "yes")
+            elif isinstance(default, int):
+                out[k] = int(v)
+            elif isinstance(default, float):
+                out[k] = float(v)
+            elif isinstance(default, tuple):
+                out[k] = tuple(x for x in v.replace("+", " ").split() if x)
+            else:
+                out[k] = v
+        except ValueError:
+            raise InputError(f"--option {k}={v}: not a valid {type(default).__name__}") from None
+    return out
+
+
+def _run_data(ctx, run, problem_path, without_run):
+    """The run file's data, the problem and the --NAME VALUE overrides of the basins and sweep
+    commands (the parameter-set word, e.g. --surface, replaces the file's set)."""
+    from ..model.problem import load_problem, read_toml
+
+    if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
+        ctx.args.insert(0, run)
+        run = None
+    data = read_toml(run) if run else {}
+    prob = load_problem(problem_path) if problem_path else None
+    if prob is None and not data:
+        raise InputError(f"give a run file (RUN.toml) or {without_run}")
+    if prob is None:
+        from ..explore.basins import _problem_from_run
+
+        prob = _problem_from_run(data, run)
+    set_name, overrides = parse_extra_args(ctx.args, prob)
+    data = dict(data)
+    if set_name is not None:
+        data.pop("set", None)
+        data[prob.set_label] = set_name
+    return run, data, prob, overrides
+
+
+def register(main):
+    @main.command("basins", context_settings=_EXTRA)
+    @click.argument("run", type=click.Path(), required=False)
+    @click.option("--problem", "problem_path", type=click.Path(), default=None,
+                  help="problem folder (instead of, or overriding, the run file's)")
+    @click.option("--x", "xspec", default=None, help="grid coordinate NAME:MIN:MAX:N, e.g. Xr:-1mm:5mm:200")
+    @click.option("--y", "yspec", default=None, help="grid coordinate NAME:MIN:MAX:N, e.g. Vr:-150mm/s:150mm/s:200")
+    @click.option("--fixed", default="", help="other initial coordinates, e.g. Vc=0,t=0 (default 0)")
+    @click.option("--option", "options", default="", help="basin settings NAME=VALUE,..., e.g. max_periods=300,tol=1e-3")
+    @click.option("--out", type=click.Path(), default=None, help="HDF5 file the results stream into")
+    @click.option("--resume", is_flag=True, help="continue an interrupted --out file of the same job")
+    @click.option("--plot", type=click.Path(), default=None, help="PNG basin map")
+    @_executor_options
+    @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
+    @click.option("--quiet", is_flag=True, help="no progress bar")
+    @click.pass_context
+    @guarded
+    def basins_cmd(ctx, run, problem_path, xspec, yspec, fixed, options, out, resume, plot, executor, workers,
+                   scheduler, as_json, quiet):
+        """Basins of attraction on a grid of initial conditions.
+
+        RUN is a TOML run file (see problems/capsule/runs/basins_72p2.toml); flags override it.
+        Without a run file give --problem, --x and --y, e.g.
+
+          hybridcont basins --problem problems/capsule --surface aluminium --Pd 172.4mN --T 72.2ms --D 0.5
+              --x Xr:-1mm:5mm:200 --y Vr:-150mm/s:150mm/s:200 --out basins.h5 --plot basins.png
+        """
+        from ..explore.basins import BasinSettings, compute_basins, load_basin_run, plot_basins
+
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --x and --y")
+        grid = dict(data.get("grid", {}))
+        for key, spec in (("x", xspec), ("y", yspec)):
+            if spec:
+                parts = spec.split(":")
+                if len(parts) != 4:
+                    raise InputError(f"--{key} {spec}: write NAME:MIN:MAX:N, e.g. Xr:-1mm:5mm:200")
+                try:
+                    n = int(parts[3])
+                except ValueError:
+                    raise InputError(f"--{key} {spec}: N must be an integer") from None
+                grid[key] = {"name": parts[0], "min": parts[1], "max": parts[2], "n": n}
+        data["grid"] = grid
+        if fixed:
+            data["fixed"] = parse_assignments(fixed, "--fixed")
+        job, output = load_basin_run(run, data=data, problem=prob, overrides=overrides,
+                                     settings_overrides=_settings_overrides(options, BasinSettings))
+        out = out or output.get("out")
+        plot = plot or output.get("plot")
+        if resume and not out:
+            raise InputError("--resume needs --out (or output.out in the run file)")
+        ex = _make_executor(executor, workers, scheduler)
+        info(f"basins: {job.n_points} points ({len(job.x.values)} {job.x.name} x {len(job.y.values)} {job.y.name}) "
+             f"on {getattr(ex, 'workers', 1)} {ex.name} worker(s)", quiet or as_json)
+        try:
+            res = compute_basins(job, executor=ex, out=out, resume=resume, progress=not quiet)
+        finally:
+            ex.close()
+        summary = res.summary()
+        summary["problem"] = job.problem.name
+        if out:
+            summary["out"] = str(out)
+        if plot:
+            ttl = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters)
+            plot_basins(res, plot, job.problem, title=f"{job.problem.name}: basins at {ttl}")
+            summary["plot"] = str(plot)
+        if as_json:
+            emit_json(summary)
+            return
+        click.echo(f"{job.problem.name}: {summary['n_points']} points, {len(res.attractors)} attractor(s), "
+                   f"unresolved {100 * summary['unresolved_share']:.2f}%, failed {100 * summary['failed_share']:.2f}%, "
+                   f"{summary['mean_periods']:.1f} periods per point on average")
+        for a in summary["attractors"]:
+            click.echo(f"  A{a['id']}: {100 * a['share']:6.2f}% of the grid - period {a['k']}, "
+                       f"Vavg = {a['Vavg']:.6g} mm/s, Tc = {a['Tc']:.6g} ms - {a['description']}")
+        if out:
+            click.echo(f"wrote {out}")
+        if plot:
+            click.echo(f"wrote {plot}")
+
+    @main.command("sweep", context_settings=_EXTRA)
+    @click.argument("run", type=click.Path(), required=False)
+    @click.option("--problem", "problem_path", type=click.Path(), default=None, help="problem folder")
+    @click.option("--parameter", default=None, help="swept parameter, e.g. T")
+    @click.option("--range", "prange", default=None, help="MIN:MAX:STEP with units, e.g. 50ms:200ms:1ms")
+    @click.option("--x0", "x0s", multiple=True, help="an initial condition (repeatable), e.g. --x0 Xr=1mm "
+                                                    "--x0 Xr=3mm,Vr=-100mm/s; the first starts the up/down chains")
+    @click.option("--option", "options", default="", help="sweep settings NAME=VALUE,..., e.g. transient=200")
+    @click.option("--out", type=click.Path(), default=None, help="HDF5 file the records stream into")
+    @click.option("--resume", is_flag=True, help="continue an interrupted --out file of the same sweep")
+    @click.option("--plot", type=click.Path(), default=None, help="PNG of Vavg against the parameter")
+    @click.option("--overlay", "overlays", multiple=True, type=click.Path(),
+                  help="continuation file(s) whose branches are drawn under the sweep (writes PLOT_overlay.png)")
+    @_executor_options
+    @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
+    @click.option("--quiet", is_flag=True, help="no progress bar")
+    @click.pass_context
+    @guarded
+    def sweep_cmd(ctx, run, problem_path, parameter, prange, x0s, options, out, resume, plot, overlays, executor,
+                  workers, scheduler, as_json, quiet):
+        """Brute-force parameter sweep up and down, with fixed initial conditions.
+
+        RUN is a TOML run file (see problems/capsule/runs/sweep_183mN.toml); flags override it, e.g.
+
+          hybridcont sweep --problem problems/capsule --surface aluminium --Pd 183.3mN --D 0.5
+              --parameter T --range 50ms:200ms:1ms --x0 Xr=1mm --x0 Xr=3mm,Vr=-100mm/s --plot sweep.png
+        """
+        from ..explore.sweep import SweepSettings, compute_sweep, load_sweep_run, plot_sweep
+
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --parameter and --range")
+        sw = dict(data.get("sweep", {}))
+        if parameter:
+            sw["parameter"] = parameter
+        if prange:
+            parts = prange.split(":")
+            if len(parts) != 3:
+                raise InputError(f"--range {prange}: write MIN:MAX:STEP, e.g. 50ms:200ms:1ms")
+            sw.pop("n", None)
+            sw.pop("values", None)
+            sw.update(min=parts[0], max=parts[1], step=parts[2])
+        data["sweep"] = sw
+        if x0s:
+            data["initial"] = [parse_assignments(x, "--x0") for x in x0s]
+        if sw.get("parameter") in overrides:
+            overrides.pop(sw["parameter"])
+        job, output = load_sweep_run(run, data=data, problem=prob, overrides=overrides,
+                                     settings_overrides=_settings_overrides(options, SweepSettings))
+        out = out or output.get("out")
+        plot = plot or output.get("plot")
+        if resume and not out:
+            raise InputError("--resume needs --out (or output.out in the run file)")
+        ex = _make_executor(executor, workers, scheduler)
+        info(f"sweep: {job.parameter} over {job.grid.size} values, {len(job.initial)} initial condition(s), "
+             f"chains {', '.join(job.settings.directions) or 'none'}, on {getattr(ex, 'workers', 1)} {ex.name} worker(s)",
+             quiet or as_json)
+        try:
+            res = compute_sweep(job, executor=ex, out=out, resume=resume, progress=not quiet)
+        finally:
+            ex.close()
+        summary = res.summary()
+        summary["problem"] = job.problem.name
+        if out:
+            summary["out"] = str(out)
+        if plot:
+            fixed = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters
+                              if k != job.parameter)
+            plot_sweep(res, plot, title=f"{job.problem.name}: sweep in {job.parameter} at {fixed}")
+            summary["plot"] = str(plot)
+        if overlays:
+            from pathlib import Path as _P
+
+            from ..explore.sweep import branches_from_file, plot_overlay
+
+            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter)]
+            png = _P(plot).with_name(_P(plot).stem + "_overlay.png") if plot else _P(f"sweep_{job.parameter}_overlay.png")
+            _, matches = plot_overlay(res, brs, png, title=f"{job.problem.name}: sweep over continuation branches")
+            summary["overlay_plot"] = str(png)
+            ok = matches[:, 0] >= 0
+            summary["on_branch"] = int(np.sum(ok))
+            summary["on_stable_branch"] = int(np.sum(ok & (matches[:, 1] == 1)))
+        if as_json:
+            emit_json(summary)
+            return
+        rng = summary["multistable_range"]
+        click.echo(f"{job.problem.name}: {summary['n_records']} simulations over {summary['n_values']} values of "
+                   f"{job.parameter}; unresolved {summary['unresolved']}, failed {summary['failed']}")
+        if rng:
+            click.echo(f"  coexisting attractors for {job.parameter} in [{rng[0]:.6g}, {rng[1]:.6g}] {res.display_unit} "
+                       f"({len(summary['multistable_values'])} values)")
+        else:
+            click.echo("  one attractor at every value")
+        if out:
+            click.echo(f"wrote {out}")
+        if plot:
+            click.echo(f"wrote {plot}")
+
+
+def _show(problem, name, value):
+    from ..model.units import from_si
+
+    q = problem.system.parameter(name)
+    v = from_si(value, q.shown_unit)
+    return f"{v:.6g} {q.shown_unit}".strip() if math.isfinite(v) else str(v)

@@ -1,0 +1,2 @@
+"""Brute-force exploration by simulation: sweeps, basins of attraction, regions; executors.
+"""

@@ -1,0 +1,1155 @@
+"""Basins of attraction on a grid of initial conditions.
+
+A grid over two of the problem's initial coordinates (the capsule: ``Xr`` and
+``Vr``, the other coordinates fixed - capsule at rest at the drive's
+switch-on) is simulated point by point to its attractor.
+
+**Batch kernel.**  :func:`classify_points` advances a whole chunk of initial
+conditions through the exact flows in one compiled call
+(:func:`_classify_kernel`); the numeric mode tables of the parameter vector
+are built once and shared by every point (and shipped to workers as plain
+arrays, so workers need neither CasADi nor the problem file).  Each point is
+advanced one forcing period at a time with the simulator's own event loop
+(:func:`hybridcont.simulation.kernels.run_kernel`), so its trajectory is the one
+:func:`hybridcont.simulation.simulator.simulate` computes.  After ``settle`` periods every
+Poincare sample is compared with the orbit points of the attractors known so
+far (relative max-norm over the periodic states, ``tol``); ``confirm``
+consecutive samples within tolerance, following the orbit's own order,
+recognise the attractor and stop the point.  Otherwise, after
+``min_periods``, the period-``k`` test of the simulator (``steady_tol``,
+``k <= max_period``) finds a *new* attractor.  A point that neither is
+recognised nor settles within ``max_periods`` is *unresolved* (long
+transients, a period above ``max_period``, chaos); a point whose run ends in
+Zeno behaviour is *failed*.
+
+**Identification and merging.**  A new attractor is re-simulated (with
+segments) from the point's final state to its :class:`SteadyState`; it is
+the same as a known attractor when the period ``k``, the cyclic mode
+sequence, the summary's ``Vavg`` and the orbit points (up to a cyclic shift)
+agree within ``merge_tol``.  At the end attractors get canonical numbers
+(sorted by decreasing ``Vavg``, then ``k``, ``Tc``, orbit point), so the
+result does not depend on the order in which the grid was visited.
+
+**Files.**  Results stream into HDF5 (:mod:`hybridcont.io.hdf5`), one chunk at a
+time; a job interrupted at any moment resumes with ``resume=True`` and gives
+the same result as one run.  Layout (group ``/basins``)::
+
+    /basins                 attrs: problem, parameters (JSON, SI), settings (JSON),
+                                   x_name, y_name, fixed (JSON), complete, version
+    /basins/grid/x, y       grid values (SI; attrs name, unit, display_unit)
+    /basins/progress/{index, raw, periods, status}
+                            one row per finished point: flat index iy*nx+ix, raw
+                            attractor id (discovery order), periods simulated, status
+    /basins/raw/{k, points, z_seed, mode_seed, summary}
+                            attractors in discovery order (points padded with NaN)
+    /basins/attractor_index (ny, nx) canonical attractor number per point,
+                            -1 unresolved, -2 failed (written when complete)
+    /basins/periods         (ny, nx) periods simulated per point
+    /basins/attractors/{id, raw_id, k, Vavg, Tc, share, description, mode_sequence,
+                        z_seed, mode_seed, points, summary}
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from ..simulation import kernels as fk
+from ..errors import InputError
+
+__all__ = ["BasinSettings", "GridAxis", "BasinJob", "Attractor", "BasinResult", "AttractorSeed",
+           "grid_states", "infer_modes", "numeric_tables", "classify_points", "AttractorRegistry",
+           "compute_basins", "read_basins", "plot_basins", "attractor_seed", "load_basin_run",
+           "UNRESOLVED", "FAILED"]
+
+UNRESOLVED = -1
+FAILED = -2
+
+# point status codes (kernel output)
+PS_KNOWN, PS_NEW, PS_BUDGET, PS_ZENO = 0, 1, 2, 3
+_STATUS_NAMES = {PS_KNOWN: "recognised", PS_NEW: "new attractor", PS_BUDGET: "unresolved", PS_ZENO: "failed (Zeno)"}
+
+
+# --------------------------------------------------------------------------
+# settings and job description
+# --------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class BasinSettings:
+    """Per-point budget and tolerances of a basin computation.
+
+    ``max_periods``: forcing periods simulated at most per point; ``tol``:
+    recognition tolerance (relative max-norm at Poincare samples) against
+    known attractors' orbit points, checked after ``settle`` periods and
+    required for ``confirm`` consecutive samples; ``steady_tol``,
+    ``max_period``, ``min_periods``: period detection of new attractors;
+    ``merge_tol``: orbit points of two attractors that are the same;
+    ``chunk``: points per task; ``seed_points``: a strided subset of the grid
+    computed first (serially) to discover the attractors before the rest is
+    farmed out."""
+
+    max_periods: int = 300
+    tol: float = 1e-3
+    settle: int = 2
+    confirm: int = 2
+    steady_tol: float = 1e-9
+    max_period: int = 8
+    min_periods: int = 10
+    merge_tol: float = 1e-6
+    chunk: int = 500
+    seed_points: int = 200
+
+    def __post_init__(self):
+        for name in ("max_periods", "confirm", "max_period", "min_periods", "chunk"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise InputError(f"basin setting {name} must be an integer of at least 1 (got {v!r})")
+        for name in ("settle", "seed_points"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise InputError(f"basin setting {name} must be a non-negative integer (got {v!r})")
+        for name in ("tol", "steady_tol", "merge_tol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
+                raise InputError(f"basin setting {name} must be a positive number (got {v!r})")
+
+    @classmethod
+    def from_dict(cls, d, where="settings"):
+        known = {f for f in cls.__dataclass_fields__}
+        bad = [k for k in d if k not in known]
+        if bad:
+            raise InputError(f"{where}: unknown setting(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        return cls(**d)
+
+
+@dataclass
+class GridAxis:
+    """One grid coordinate: ``name`` (an initial coordinate of the problem), SI ``values``."""
+
+    name: str
+    values: np.ndarray
+    unit: str = ""  # SI unit
+    display_unit: str = ""
+
+    @classmethod
+    def linspace(cls, problem, name, lo, hi, n):
+        from ..model.units import parse_quantity
+
+        if name not in problem.initial_coordinates:
+            raise InputError(f"grid coordinate '{name}' is not an initial coordinate of problem {problem.name}; "
+                             f"use one of {', '.join(problem.initial_coordinates)}")
+        c = problem.coordinates[name]
+        a = parse_quantity(lo, c.unit, name=f"{name} min", display_unit=c.shown_unit)
+        b = parse_quantity(hi, c.unit, name=f"{name} max", display_unit=c.shown_unit)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise InputError(f"grid coordinate {name}: n must be a positive integer (got {n!r})")
+        if n > 1 and not b > a:
+            raise InputError(f"grid coordinate {name}: max must be above min")
+        return cls(name, np.linspace(a, b, int(n)), c.unit, c.shown_unit)
+
+
+@dataclass
+class BasinJob:
+    """A basin computation: problem, SI parameter values, two grid axes, fixed coordinates."""
+
+    problem: object
+    values: dict
+    x: GridAxis
+    y: GridAxis
+    fixed: dict = field(default_factory=dict)
+    settings: BasinSettings = field(default_factory=BasinSettings)
+
+    def __post_init__(self):
+        if self.x.name == self.y.name:
+            raise InputError(f"the two grid coordinates must differ (both are {self.x.name})")
+        for k in self.fixed:
+            if k in (self.x.name, self.y.name):
+                raise InputError(f"coordinate {k} is a grid coordinate and cannot also be fixed")
+
+    @property
+    def pvec(self):
+        return self.problem.pvec(self.values)
+
+    @property
+    def shape(self):
+        return (len(self.y.values), len(self.x.values))
+
+    @property
+    def n_points(self):
+        return len(self.x.values) * len(self.y.values)
+
+
+@dataclass
+class Attractor:
+    """An attractor found on the grid (canonical number ``id``)."""
+
+    id: int
+    k: int
+    points: np.ndarray  # (k, n) Poincare samples of the orbit
+    z_seed: np.ndarray  # a state on the orbit (at a Poincare sample, after immediate transitions)
+    mode_seed: str
+    summary: dict
+    share: float = 0.0
+    raw_id: int = -1
+
+    @property
+    def Vavg(self):
+        return float(self.summary.get("Vavg", math.nan))
+
+    @property
+    def Tc(self):
+        return float(self.summary.get("Tc", math.nan))
+
+    @property
+    def description(self):
+        return str(self.summary.get("description", f"period-{self.k} orbit"))
+
+    @property
+    def mode_sequence(self):
+        return list(self.summary.get("mode_sequence", []))
+
+    def label(self):
+        parts = [f"A{self.id}: {self.description}"]
+        if math.isfinite(self.Vavg):
+            parts.append(f"Vavg = {self.Vavg:.4g} mm/s")
+        if math.isfinite(self.Tc):
+            parts.append(f"Tc = {self.Tc:.4g} ms")
+        if self.k > 1:
+            parts.append(f"period {self.k}")
+        return ", ".join(parts)
+
+
+@dataclass
+class BasinResult:
+    x: GridAxis
+    y: GridAxis
+    labels: np.ndarray  # (ny, nx): attractor id, UNRESOLVED, FAILED
+    periods: np.ndarray  # (ny, nx)
+    attractors: list
+    values: dict
+    settings: BasinSettings
+    fixed: dict = field(default_factory=dict)
+    problem_path: str = ""
+    path: Path | None = None
+
+    def shares(self):
+        """Share of the grid per attractor id and for 'unresolved' / 'failed'."""
+        n = self.labels.size
+        out = {a.id: float(np.sum(self.labels == a.id)) / n for a in self.attractors}
+        out["unresolved"] = float(np.sum(self.labels == UNRESOLVED)) / n
+        out["failed"] = float(np.sum(self.labels == FAILED)) / n
+        return out
+
+    def summary(self):
+        sh = self.shares()
+        return {
+            "grid": {"x": self.x.name, "nx": len(self.x.values), "y": self.y.name, "ny": len(self.y.values)},
+            "n_points": int(self.labels.size),
+            "attractors": [{"id": a.id, "k": a.k, "Vavg": a.Vavg, "Tc": a.Tc, "description": a.description,
+                            "mode_sequence": a.mode_sequence, "share": sh[a.id],
+                            "units": {"Vavg": "mm/s", "Tc": "ms"}} for a in self.attractors],
+            "unresolved_share": sh["unresolved"],
+            "failed_share": sh["failed"],
+            "mean_periods": float(np.mean(self.periods)) if self.periods.size else 0.0,
+        }
+
+
+# --------------------------------------------------------------------------
+# grid states and initial modes
+# --------------------------------------------------------------------------
+def grid_states(job: BasinJob):
+    """States of every grid point (N x n, flat index iy*nx + ix) and their initial mode numbers."""
+    prob = job.problem
+    pv = job.pvec
+    base = dict(job.fixed)
+    nm_x, nm_y = job.x.name, job.y.name
+    z00 = prob.initial_state({**base, nm_x: 0.0, nm_y: 0.0}, pv)
+    zx = prob.initial_state({**base, nm_x: 1.0, nm_y: 0.0}, pv) - z00
+    zy = prob.initial_state({**base, nm_x: 0.0, nm_y: 1.0}, pv) - z00  # initial_state is affine
+    X, Y = np.meshgrid(job.x.values, job.y.values)  # (ny, nx)
+    Z = z00[None, :] + X.reshape(-1, 1) * zx[None, :] + Y.reshape(-1, 1) * zy[None, :]
+    Q = infer_modes(prob.system, Z, pv)
+    return Z, Q
+
+
+def infer_modes(system, Z, pvec, *, tol: float = 1e-12, tables=None):
+    """Vectorised :meth:`HybridSystem.infer_mode`: mode number (index into ``system.mode_names``)
+    of every row of ``Z``.  Guards are checked with the compiled ``firing`` test on the numeric
+    mode tables, affine domain conditions with one matrix product; rows whose mode is not
+    unique fall back to ``infer_mode`` (which raises its InputError)."""
+    import casadi as ca
+
+    Z = np.ascontiguousarray(np.atleast_2d(np.asarray(Z, float)))
+    N = len(Z)
+    names = system.mode_names
+    pvec = np.asarray(pvec, float)
+    tab = tables if tables is not None else numeric_tables(system, pvec)
+    ok = np.empty((len(names), N), dtype=np.bool_)
+    _no_exit_fires(Z, tab["H"], tab["G"], tab["NE"], tab["DIRS"], float(tol), ok)
+    for qi, nm in enumerate(names):
+        md = system.modes[nm]
+        for exprs, eq in ((md.domain, False), (md.domain_eq, True)):
+            if not exprs:
+                continue
+            e = ca.vertcat(*exprs)
+            J = ca.jacobian(e, system.z)
+            if not ca.depends_on(J, system.z):
+                e0, J0 = ca.Function("dom", [system.z, system.p], [e, J])(np.zeros(system.n), pvec)
+                vals = np.array(e0).reshape(-1, 1) + np.array(J0) @ Z.T
+            else:
+                vals = np.array(ca.Function("dom", [system.z, system.p], [e]).map(N)(
+                    Z.T, np.tile(pvec[:, None], (1, N)))).reshape(-1, N)
+            ok[qi] &= np.all(np.abs(vals) <= tol * 1e3, axis=0) if eq else np.all(vals >= -tol, axis=0)
+    count = ok.sum(axis=0)
+    Q = np.argmax(ok, axis=0).astype(np.int64)
+    for i in np.nonzero(count != 1)[0]:
+        Q[i] = names.index(system.infer_mode(Z[i], pvec, tol=tol))
+    return Q
+
+
+@njit(cache=True)
+def _no_exit_fires(Z, H, G, NE, DIRS, tol, out):
+    N, n = Z.shape
+    nq = H.shape[0]
+    w = np.empty(n + 1)
+    dfl = np.zeros(max(1, G.shape[1]), dtype=np.bool_)
+    for i in range(N):
+        for r in range(n):
+            w[r] = Z[i, r]
+        w[n] = 1.0
+        for q in range(nq):
+            out[q, i] = fk.firing(q, w, tol, H, G, NE, DIRS, dfl) < 0
+
+
+def numeric_tables(system, pvec, options=None):
+    """The plain-array payload the batch kernel needs (mode tables built once per parameter vector)."""
+    from ..simulation.simulator import SimulationOptions, _mode_tables
+
+    opts = options or SimulationOptions()
+    pf = system.period_function()
+    if pf is None or system.poincare is None:
+        raise InputError(f"system {system.name} has no forcing period / Poincare section: basins need one")
+    h_cap = min(opts.max_step, 0.5 * float(pf(pvec)))
+    tab = _mode_tables(system, np.asarray(pvec, float), h_cap)
+    if not tab.all_affine:
+        raise InputError(f"system {system.name} has non-affine modes or resets; the batch basin kernel needs "
+                         f"exact (affine) flows in every mode")
+    return {"H": tab.H, "PT": tab.PT, "PHI": tab.PHI, "G": tab.G, "NE": tab.NE, "DIRS": tab.DIRS,
+            "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
+            "gtol": opts.guard_tol, "max_chain": opts.max_chain, "zeno_n": opts.zeno_events,
+            "zeno_window": opts.zeno_window}
+
+
+# --------------------------------------------------------------------------
+# the batch kernel
+# --------------------------------------------------------------------------
+@njit(cache=True)
+def _classify_kernel(Z0, Q0, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, max_chain, zeno_n, zeno_window,
+                     AZ, AID, ANEXT, tol, settle, confirm, max_periods, steady_tol, kmax, min_periods,
+                     STATUS, LABEL, NPER, ZF, QF, KOUT, PLAST):
+    N, n = Z0.shape
+    n1 = n + 1
+    cap = max_periods + max_chain + 8
+    PZ = np.empty((cap, n))
+    PT_T = np.empty(cap)
+    PT_SEG = np.empty(cap, dtype=np.int64)
+    SEG_Q = np.empty(1, dtype=np.int64)
+    SEG_T = np.empty((1, 2))
+    SEG_Z0 = np.empty((1, n))
+    SEG_Z1 = np.empty((1, n))
+    SEG_X = np.empty(1, dtype=np.int64)
+    w = np.empty(n1)
+    M = AZ.shape[0]
+    big = 1 << 62
+    for i in range(N):
+        for r in range(n):
+            w[r] = Z0[i, r]
+        w[n] = 1.0
+        q = Q0[i]
+        t = 0.0
+        npz = 0
+        nev = 0
+        status = PS_BUDGET
+        label = -1
+        kf = 0
+        prev = -1
+        count = 0
+        while npz < max_periods:
+            st, q, t, nseg, npz_new, nev = fk.run_kernel(
+                q, w, t, np.inf, 1, npz, big, nev, H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
+                gtol, max_chain, zeno_n, zeno_window, False, steady_tol, kmax, 0, mask,
+                False, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+            if st != fk.ST_PERIODS:
+                status = PS_ZENO
+                break
+            npz = npz_new
+            j = npz - 1
+            if M > 0 and npz > settle:
+                scale = 1.0
+                for r in range(n):
+                    if mask[r]:
+                        scale = max(scale, 1.0 + abs(PZ[j, r]))
+                best = -1
+                bd = np.inf
+                for m in range(M):
+                    d = 0.0
+                    for r in range(n):
+                        if mask[r]:
+                            d = max(d, abs(PZ[j, r] - AZ[m, r]))
+                    if d < bd:
+                        bd = d
+                        best = m
+                if bd <= tol * scale:
+                    if count > 0 and ANEXT[prev] == best:
+                        count += 1
+                    else:
+                        count = 1
+                    prev = best
+                    if count >= confirm:
+                        status = PS_KNOWN
+                        label = AID[best]
+                        break
+                else:
+                    count = 0
+            if npz >= min_periods:
+                k, err = fk._steady_check(PZ, npz, mask, kmax, steady_tol)
+                if k > 0:
+                    status = PS_NEW
+                    kf = k
+                    break
+        STATUS[i] = status
+        LABEL[i] = label
+        NPER[i] = npz
+        for r in range(n):
+            ZF[i, r] = w[r]
+            PLAST[i, r] = PZ[npz - 1, r] if npz > 0 else w[r]
+        QF[i] = q
+        KOUT[i] = kf
+
+
+def _refresh_stale_cache():
+    """Numba's on-disk cache of a kernel is keyed on its own file only; these kernels call
+    :mod:`._flowkernels`, so a change there must invalidate them.  A fingerprint of that file is
+    kept next to the cache; when it differs the cached kernels are flushed (recompiled once)."""
+    import hashlib
+
+    try:
+        fp = hashlib.sha1(Path(fk.__file__).read_bytes()).hexdigest()
+        for disp in (_classify_kernel, _no_exit_fires):
+            cache = getattr(disp, "_cache", None)
+            if cache is None or not getattr(cache, "cache_path", None):
+                continue
+            stamp = Path(cache.cache_path) / f"basins.{disp.__name__}.flowkernels-sha1"
+            if not stamp.is_file() or stamp.read_text() != fp:
+                cache.flush()
+                stamp.write_text(fp)
+    except OSError:  # read-only install: numba falls back to its own behaviour
+        pass
+
+
+def _known_arrays(known, n):
+    """Stack the orbit points of known attractors: (points M x n, attractor id M, next index M)."""
+    rows, ids, nxt = [], [], []
+    for aid, pts in known:
+        pts = np.atleast_2d(pts)
+        k = len(pts)
+        base = len(rows)
+        for j in range(k):
+            rows.append(pts[j])
+            ids.append(aid)
+            nxt.append(base + (j + 1) % k)
+    if not rows:
+        return np.zeros((0, n)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.array(rows, float), np.array(ids, dtype=np.int64), np.array(nxt, dtype=np.int64)
+
+
+def classify_points(tables, Z, Q, known, settings: BasinSettings):
+    """Run the batch kernel on points ``Z`` (initial modes ``Q``) against ``known`` attractors
+    (a list of (id, orbit points k x n)).  Pure numerics (no CasADi): usable in any worker.
+
+    Returns a dict of arrays: status, label, periods, z_final, q_final, k, p_last."""
+    Z = np.ascontiguousarray(np.atleast_2d(Z), dtype=float)
+    Q = np.ascontiguousarray(Q, dtype=np.int64)
+    N, n = Z.shape
+    AZ, AID, ANEXT = _known_arrays(known, n)
+    out = {"status": np.empty(N, np.int64), "label": np.empty(N, np.int64), "periods": np.empty(N, np.int64),
+           "z_final": np.empty((N, n)), "q_final": np.empty(N, np.int64), "k": np.empty(N, np.int64),
+           "p_last": np.empty((N, n))}
+    t = tables
+    s = settings
+    _classify_kernel(Z, Q, t["H"], t["PT"], t["PHI"], t["G"], t["NE"], t["DIRS"], t["TGT"], t["R"], t["POIN"],
+                     t["mask"], float(t["gtol"]), int(t["max_chain"]), int(t["zeno_n"]), float(t["zeno_window"]),
+                     AZ, AID, ANEXT, float(s.tol), int(s.settle), int(s.confirm), int(s.max_periods),
+                     float(s.steady_tol), int(s.max_period), int(s.min_periods),
+                     out["status"], out["label"], out["periods"], out["z_final"], out["q_final"], out["k"],
+                     out["p_last"])
+    return out
+
+
+def _chunk_task(payload):
+    """Worker entry point (top level, picklable): classify one chunk."""
+    import os
+    import time
+
+    t0 = time.perf_counter()
+    settings = BasinSettings(**payload["settings"])
+    res = classify_points(payload["tables"], payload["Z"], payload["Q"], payload["known"], settings)
+    res["index"] = payload["index"]
+    res["elapsed"] = time.perf_counter() - t0
+    res["worker"] = os.getpid()
+    return res
+
+
+# --------------------------------------------------------------------------
+# attractor registry: identification and merging
+# --------------------------------------------------------------------------
+def _cyclic(seq):
+    s = list(seq)
+    while len(s) > 1 and s[0] == s[-1]:
+        s.pop()
+    return s
+
+
+def _same_cycle(a, b):
+    a, b = _cyclic(a), _cyclic(b)
+    if len(a) != len(b):
+        return False
+    if not a:
+        return True
+    return any(a[r:] + a[:r] == b for r in range(len(a)))
+
+
+def _rel_dist(a, b, mask):
+    a = np.asarray(a)[..., mask]
+    b = np.asarray(b)[..., mask]
+    scale = 1.0 + np.max(np.abs(a), axis=-1)
+    return np.max(np.abs(a - b), axis=-1) / scale
+
+
+@dataclass
+class _Raw:
+    k: int
+    points: np.ndarray
+    z_seed: np.ndarray
+    mode_seed: str
+    summary: dict
+
+
+class AttractorRegistry:
+    """Attractors in discovery order (raw ids); identifies and merges candidates."""
+
+    def __init__(self, problem, pvec, settings: BasinSettings):
+        self.problem = problem
+        self.system = problem.system
+        self.pvec = np.asarray(pvec, float)
+        self.settings = settings
+        self.mask = np.asarray(self.system.periodic_mask, dtype=bool)
+        self.items: list[_Raw] = []
+
+    def known(self):
+        return [(i, a.points) for i, a in enumerate(self.items)]
+
+    def quick_match(self, k, p_last):
+        """Raw id of a registered period-k attractor with an orbit point within merge_tol of p_last."""
+        for i, a in enumerate(self.items):
+            if a.k == k and np.min(_rel_dist(a.points, p_last[None, :], self.mask)) <= max(
+                    self.settings.merge_tol, 10 * self.settings.steady_tol):
+                return i
+        return None
+
+    def steady_from(self, z, mode, k):
+        """Re-simulate from a state on (or very near) a period-k orbit to its SteadyState."""
+        from ..simulation.simulator import SimulationOptions, simulate
+
+        s = self.settings
+        opts = SimulationOptions(record=True, stop_at_steady=True, steady_tol=s.steady_tol, max_period=s.max_period,
+                                 min_periods=2 * k + 1)
+        res = simulate(self.system, self.pvec, z, periods=max(4 * k + 2, 2 * s.max_period + 4) + 40,
+                       mode0=mode, options=opts)
+        if res.steady is None:
+            return None, res
+        return res.steady, res
+
+    def match(self, cand: _Raw):
+        s = self.settings
+        for i, a in enumerate(self.items):
+            if a.k != cand.k or not _same_cycle(a.summary.get("mode_sequence", []), cand.summary.get("mode_sequence", [])):
+                continue
+            va, vc = a.summary.get("Vavg"), cand.summary.get("Vavg")
+            if va is not None and vc is not None and abs(va - vc) > 1e3 * s.merge_tol * (1.0 + abs(va)):
+                continue
+            pts_ok = any(np.max(_rel_dist(np.roll(a.points, r, axis=0), cand.points, self.mask)) <= s.merge_tol
+                         for r in range(a.k))
+            if pts_ok:
+                return i
+        return None
+
+    def register(self, z_final, q_final, k, p_last):
+        """Raw id of the attractor reached by a point that settled (status new)."""
+        i = self.quick_match(k, p_last)
+        if i is not None:
+            return i
+        names = self.system.mode_names
+        steady, res = self.steady_from(z_final, names[int(q_final)], int(k))
+        if steady is None:
+            return None
+        kk = steady.k
+        pts = res.poincare_z[-kk:].copy()
+        cand = _Raw(kk, pts, np.asarray(res.z_final, float).copy(), res.mode_final,
+                    _plain(self.problem.summarize(steady, self.pvec)))
+        i = self.match(cand)
+        if i is not None:
+            return i
+        self.items.append(cand)
+        return len(self.items) - 1
+
+
+def _plain(d):
+    return json.loads(json.dumps(d, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+
+
+# --------------------------------------------------------------------------
+# HDF5 streaming
+# --------------------------------------------------------------------------
+_GROUP = "basins"
+_FILE_VERSION = 1
+
+
+def _job_attrs(job: BasinJob):
+    prob = job.problem
+    return {
+        "problem": str(prob.path) if prob.path is not None else prob.name,
+        "problem_name": prob.name,
+        "parameters": json.dumps(job.values, sort_keys=True),
+        "settings": json.dumps(asdict(job.settings), sort_keys=True),
+        "x_name": job.x.name,
+        "y_name": job.y.name,
+        "fixed": json.dumps({k: (v if isinstance(v, str) else float(v)) for k, v in job.fixed.items()}, sort_keys=True),
+        "version": _FILE_VERSION,
+    }
+
+
+# settings that do not change the result (only how it is scheduled)
+_SCHEDULING = ("chunk", "seed_points")
+
+
+def _check_resume(g, job, path):
+    want = _job_attrs(job)
+    for key in ("parameters", "x_name", "y_name", "fixed"):
+        if str(g.attrs.get(key)) != str(want[key]):
+            raise InputError(f"{path}: cannot resume, the file was written for a different job ({key} differs); "
+                             f"use another --out or drop --resume")
+    s_old = {k: v for k, v in json.loads(g.attrs["settings"]).items() if k not in _SCHEDULING}
+    s_new = {k: v for k, v in asdict(job.settings).items() if k not in _SCHEDULING}
+    if s_old != s_new:
+        raise InputError(f"{path}: cannot resume, the file was written with other settings; use another --out "
+                         f"or drop --resume")
+    for ax, nm in ((job.x, "x"), (job.y, "y")):
+        old = g["grid"][nm][()]
+        if old.shape != ax.values.shape or not np.allclose(old, ax.values, rtol=1e-12, atol=0):
+            raise InputError(f"{path}: cannot resume, the grid differs; use another --out or drop --resume")
+
+
+def _write_raw(g, item: _Raw, kmax, n):
+    from ..io.hdf5 import append_rows
+
+    rg = g.require_group("raw")
+    pts = np.full((kmax, n), np.nan)
+    pts[: item.k] = item.points
+    append_rows(rg, "k", [item.k], flush=False)
+    append_rows(rg, "points", pts[None], flush=False)
+    append_rows(rg, "z_seed", item.z_seed[None], flush=False)
+    append_rows(rg, "mode_seed", [item.mode_seed], dtype=str, flush=False)
+    append_rows(rg, "summary", [json.dumps(item.summary)], dtype=str, flush=True)
+
+
+def _read_raw(g):
+    if "raw" not in g:
+        return []
+    rg = g["raw"]
+    out = []
+    for i in range(rg["k"].shape[0]):
+        k = int(rg["k"][i])
+        out.append(_Raw(k, rg["points"][i][:k].copy(), rg["z_seed"][i].copy(), _s(rg["mode_seed"][i]),
+                        json.loads(_s(rg["summary"][i]))))
+    return out
+
+
+def _s(b):
+    return b.decode() if isinstance(b, bytes) else str(b)
+
+
+# --------------------------------------------------------------------------
+# the driver
+# --------------------------------------------------------------------------
+def _canonical(items, counts):
+    """Order raw attractors canonically; returns list of raw ids in canonical order."""
+    def key(i):
+        a = items[i]
+        v = a.summary.get("Vavg")
+        tc = a.summary.get("Tc")
+        p = a.points[np.lexsort(a.points.T[::-1])][0] if len(a.points) else np.zeros(1)
+        return (-(round(v, 6) if v is not None else 0.0), a.k, round(tc, 6) if tc is not None else 0.0,
+                tuple(np.round(p, 6)))
+
+    return sorted([i for i in range(len(items)) if counts.get(i, 0) > 0], key=key)
+
+
+def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = False, progress: bool = True,
+                   command: str | None = None) -> BasinResult:
+    """Compute the basins of ``job`` (see the module docstring).
+
+    ``executor``: a :mod:`hybridcont.explore.parallel` executor (default: a local process pool on all
+    cores; ``"serial"`` for in-process).  ``out``: HDF5 file the results stream into; with
+    ``resume`` an existing file of the same job continues where it stopped."""
+    from . import parallel
+
+    prob = job.problem
+    system = prob.system
+    s = job.settings
+    pv = job.pvec
+    n = system.n
+    N = job.n_points
+    Z, Q = grid_states(job)
+    tables = numeric_tables(system, pv)
+    reg = AttractorRegistry(prob, pv, s)
+    raw_label = np.full(N, -99, dtype=np.int64)  # -99: not done
+    periods = np.zeros(N, dtype=np.int64)
+
+    f = g = None
+    if out is not None:
+        from ..io.hdf5 import open_output
+
+        out = Path(out)
+        if resume and out.is_file():
+            import h5py
+
+            try:
+                with h5py.File(out, "r") as fr:
+                    if _GROUP not in fr:
+                        raise InputError(f"{out}: holds no basin computation to resume; drop --resume")
+            except OSError as exc:
+                raise InputError(f"{out}: not a readable HDF5 file ({exc}); drop --resume or remove the file") from None
+            f = open_output(out, problem=prob.name, command=command, mode="a")
+            g = f[_GROUP]
+            _check_resume(g, job, out)
+            reg.items = _read_raw(g)
+            if "progress" in g:
+                idx = g["progress/index"][()]
+                raw_label[idx] = g["progress/raw"][()]
+                periods[idx] = g["progress/periods"][()]
+            for name in ("attractor_index", "periods", "attractors"):
+                if name in g:
+                    del g[name]
+            g.attrs["complete"] = False
+        else:
+            f = open_output(out, problem=prob.name, command=command, mode="w")
+            g = f.create_group(_GROUP)
+            for k, v in _job_attrs(job).items():
+                g.attrs[k] = v
+            g.attrs["complete"] = False
+            gg = g.create_group("grid")
+            for ax, nm in ((job.x, "x"), (job.y, "y")):
+                ds = gg.create_dataset(nm, data=ax.values)
+                ds.attrs["name"] = ax.name
+                ds.attrs["unit"] = ax.unit
+                ds.attrs["display_unit"] = ax.display_unit
+            f.flush()
+    n_written_raw = len(reg.items)
+
+    def persist_raw():
+        nonlocal n_written_raw
+        if g is not None:
+            while n_written_raw < len(reg.items):
+                _write_raw(g, reg.items[n_written_raw], s.max_period, n)
+                n_written_raw += 1
+
+    todo = np.nonzero(raw_label == -99)[0]
+    settings_d = asdict(s)
+
+    def payload(idx):
+        return {"tables": tables, "Z": Z[idx], "Q": Q[idx], "known": reg.known(), "settings": settings_d,
+                "index": idx}
+
+    def tasks():
+        rest = todo
+        if s.seed_points and len(todo) > 2 * s.seed_points and not reg.items:
+            # a scattered subset (a fixed pseudo-random draw: reproducible, not aligned with the rows)
+            seed = np.sort(np.random.default_rng(20200505).choice(todo, s.seed_points, replace=False))
+            yield parallel.Task(payload(seed), local=True)
+            yield parallel.BARRIER
+            rest = np.setdiff1d(todo, seed, assume_unique=True)
+        for a in range(0, len(rest), s.chunk):
+            yield parallel.Task(lambda a=a: payload(rest[a:a + s.chunk]))
+
+    def on_result(res):
+        idx = res["index"]
+        lab = np.where(res["status"] == PS_KNOWN, res["label"], UNRESOLVED)
+        lab[res["status"] == PS_ZENO] = FAILED
+        for j in np.nonzero(res["status"] == PS_NEW)[0]:
+            rid = reg.register(res["z_final"][j], res["q_final"][j], res["k"][j], res["p_last"][j])
+            lab[j] = UNRESOLVED if rid is None else rid
+        persist_raw()
+        raw_label[idx] = lab
+        periods[idx] = res["periods"]
+        if g is not None:
+            from ..io.hdf5 import append_rows
+
+            pg = g.require_group("progress")
+            append_rows(pg, "index", idx.astype(np.int64), flush=False)
+            append_rows(pg, "raw", lab.astype(np.int64), flush=False)
+            append_rows(pg, "periods", res["periods"].astype(np.int64), flush=False)
+            append_rows(pg, "status", res["status"].astype(np.int8), flush=True)
+        return len(idx)
+
+    own = executor is None or isinstance(executor, str)
+    ex = parallel.make_executor(executor if isinstance(executor, str) else "process") if own else executor
+    try:
+        if len(todo):
+            parallel.run_streaming(ex, _chunk_task, tasks(), on_result, total=len(todo), progress=progress,
+                                   desc="basins", unit="pt")
+    finally:
+        if own:
+            ex.close()
+        if f is not None and np.any(raw_label == -99):
+            f.close()
+    result = _finish(job, reg.items, raw_label, periods)
+    if f is not None:
+        _write_final(g, result)
+        f.close()
+        result.path = out
+    return result
+
+
+def _finish(job, items, raw_label, periods):
+    counts = {i: int(np.sum(raw_label == i)) for i in range(len(items))}
+    order = _canonical(items, counts)
+    remap = np.full(len(items) + 3, UNRESOLVED, dtype=np.int64)
+    atts = []
+    for new, rid in enumerate(order):
+        remap[rid] = new
+        a = items[rid]
+        atts.append(Attractor(new, a.k, a.points, a.z_seed, a.mode_seed, a.summary,
+                              counts[rid] / raw_label.size, raw_id=rid))
+    labels = np.where(raw_label >= 0, remap[np.clip(raw_label, 0, None)], raw_label)
+    ny, nx = job.shape
+    prob = job.problem
+    return BasinResult(job.x, job.y, labels.reshape(ny, nx), periods.reshape(ny, nx), atts, dict(job.values),
+                       job.settings, dict(job.fixed), str(prob.path) if prob.path is not None else prob.name)
+
+
+def _write_final(g, result: BasinResult):
+    from ..io.hdf5 import str_array
+
+    for name in ("attractor_index", "periods", "attractors"):
+        if name in g:
+            del g[name]
+    ds = g.create_dataset("attractor_index", data=result.labels.astype(np.int32))
+    ds.attrs["meaning"] = "canonical attractor number; -1 unresolved (budget, chaos), -2 failed (Zeno)"
+    g.create_dataset("periods", data=result.periods.astype(np.int32))
+    ag = g.create_group("attractors")
+    atts = result.attractors
+    n = len(atts[0].z_seed) if atts else 0
+    kmax = result.settings.max_period
+    pts = np.full((len(atts), kmax, n), np.nan)
+    for i, a in enumerate(atts):
+        pts[i, : a.k] = a.points
+    ag.create_dataset("id", data=np.array([a.id for a in atts], dtype=np.int32))
+    ag.create_dataset("raw_id", data=np.array([a.raw_id for a in atts], dtype=np.int32))
+    ag.create_dataset("k", data=np.array([a.k for a in atts], dtype=np.int32))
+    ds = ag.create_dataset("Vavg", data=np.array([a.Vavg for a in atts], dtype=float))
+    ds.attrs["unit"] = "mm/s"
+    ds = ag.create_dataset("Tc", data=np.array([a.Tc for a in atts], dtype=float))
+    ds.attrs["unit"] = "ms"
+    ag.create_dataset("share", data=np.array([a.share for a in atts], dtype=float))
+    ag.create_dataset("description", data=str_array([a.description for a in atts]))
+    ag.create_dataset("mode_sequence", data=str_array([json.dumps(a.mode_sequence) for a in atts]))
+    ag.create_dataset("z_seed", data=np.array([a.z_seed for a in atts]).reshape(len(atts), n))
+    ag.create_dataset("mode_seed", data=str_array([a.mode_seed for a in atts]))
+    ag.create_dataset("points", data=pts)
+    ag.create_dataset("summary", data=str_array([json.dumps(a.summary) for a in atts]))
+    sh = result.shares()
+    g.attrs["unresolved_share"] = sh["unresolved"]
+    g.attrs["failed_share"] = sh["failed"]
+    g.attrs["complete"] = True
+    g.file.flush()
+
+
+def read_basins(path) -> BasinResult:
+    """Read a finished basin file (``/basins``) back."""
+
+    from ..io.hdf5 import open_existing
+
+    path = Path(path)
+    with open_existing(path) as f:
+        if _GROUP not in f:
+            raise InputError(f"{path} holds no basin computation; was it written by 'hybridcont basins'?")
+        g = f[_GROUP]
+        if not g.attrs.get("complete", False) or "attractor_index" not in g:
+            raise InputError(f"{path}: the basin computation is not complete; finish it with "
+                             f"'hybridcont basins ... --out {path} --resume'")
+        axes = []
+        for nm in ("x", "y"):
+            d = g["grid"][nm]
+            axes.append(GridAxis(_s(d.attrs["name"]), d[()], _s(d.attrs["unit"]), _s(d.attrs["display_unit"])))
+        ag = g["attractors"]
+        atts = []
+        for i in range(ag["id"].shape[0]):
+            k = int(ag["k"][i])
+            atts.append(Attractor(int(ag["id"][i]), k, ag["points"][i][:k].copy(), ag["z_seed"][i].copy(),
+                                  _s(ag["mode_seed"][i]), json.loads(_s(ag["summary"][i])), float(ag["share"][i]),
+                                  int(ag["raw_id"][i])))
+        settings = BasinSettings(**json.loads(g.attrs["settings"]))
+        return BasinResult(axes[0], axes[1], g["attractor_index"][()].astype(np.int64), g["periods"][()].astype(np.int64),
+                           atts, json.loads(g.attrs["parameters"]), settings, json.loads(g.attrs["fixed"]),
+                           _s(g.attrs["problem"]), path)
+
+
+# --------------------------------------------------------------------------
+# continuation seeds
+# --------------------------------------------------------------------------
+@dataclass
+class AttractorSeed:
+    """An attractor as a continuation start: parameters, a state on the orbit at a Poincare
+    sample (``z0``, mode ``mode0``) and its :class:`SteadyState` (with segments)."""
+
+    attractor: Attractor
+    values: dict
+    pvec: np.ndarray
+    z0: np.ndarray
+    mode0: str
+    steady: object
+    problem: object
+
+
+def attractor_seed(path, attractor: int, problem=None) -> AttractorSeed:
+    """Seed for ``start = {file = PATH, attractor = K}``: attractor ``K`` of a basin file.
+
+    The orbit is re-simulated from its stored state to rebuild the SteadyState (segments of one
+    period).  ``problem`` defaults to the problem folder recorded in the file."""
+    from ..model.problem import load_problem
+
+    res = read_basins(path)
+    ids = [a.id for a in res.attractors]
+    if isinstance(attractor, bool) or not isinstance(attractor, (int, np.integer)) or int(attractor) not in ids:
+        raise InputError(f"{path}: no attractor {attractor!r}; the file holds attractors "
+                         f"{', '.join(map(str, ids)) or 'none'}")
+    a = res.attractors[ids.index(int(attractor))]
+    prob = problem if problem is not None else load_problem(res.problem_path)
+    pv = prob.pvec(res.values)
+    reg = AttractorRegistry(prob, pv, res.settings)
+    steady, sim = reg.steady_from(a.z_seed, a.mode_seed, a.k)
+    if steady is None:
+        raise InputError(f"{path}: attractor {attractor} did not re-converge to a periodic orbit "
+                         f"(was the file written with another model version?)")
+    # the state at the start of the orbit's period
+    return AttractorSeed(a, dict(res.values), pv, steady.z_start.copy(), _mode_at(sim, steady), steady, prob)
+
+
+def _mode_at(sim, steady):
+    segs = steady.segments
+    for sg in segs:
+        if sg.duration > 0:
+            return sg.mode
+    return segs[0].mode if segs else sim.mode_final
+
+
+# --------------------------------------------------------------------------
+# plots
+# --------------------------------------------------------------------------
+_COLORS = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c", "#ccb974",
+           "#64b5cd"]
+
+
+def plot_basins(result: BasinResult, path, problem=None, *, title: str | None = None, orbits: bool = True):
+    """PNG basin map (the paper's Fig. 6): each attractor's basin in its colour, unresolved points
+    black, failed points white; attractors marked by their Poincare points (and, with the problem
+    given, their orbits projected on the grid coordinates)."""
+    from matplotlib.colors import ListedColormap
+
+    from ..plot.figures import new_figure, save_figure
+    from ..model.units import from_si
+
+    x = from_si(result.x.values, result.x.display_unit)
+    y = from_si(result.y.values, result.y.display_unit)
+    na = len(result.attractors)
+    cols = ["white", "black"] + [_COLORS[i % len(_COLORS)] for i in range(na)]
+    cmap = ListedColormap(cols)
+    fig, ax = new_figure(figsize=(9, 6.5))
+    img = result.labels + 2  # -2 -> 0, -1 -> 1, id -> id + 2
+    dx = (x[1] - x[0]) / 2 if len(x) > 1 else 0.5
+    dy = (y[1] - y[0]) / 2 if len(y) > 1 else 0.5
+    ax.imshow(img, origin="lower", cmap=cmap, vmin=-0.5, vmax=len(cols) - 0.5, interpolation="nearest",
+              extent=(x[0] - dx, x[-1] + dx, y[0] - dy, y[-1] + dy), aspect="auto")
+    sh = result.shares()
+    pv = None
+    if problem is not None:
+        pv = problem.pvec(result.values)
+    from matplotlib.patches import Patch
+
+    handles = []
+    for a in result.attractors:
+        color = _COLORS[a.id % len(_COLORS)]
+        handles.append(Patch(color=color, label=f"{a.label()} ({100 * sh[a.id]:.1f}% of grid)"))
+        if problem is None:
+            continue
+        names = [result.x.name, result.y.name]
+        if orbits:
+            try:
+                reg = AttractorRegistry(problem, pv, result.settings)
+                steady, sim = reg.steady_from(a.z_seed, a.mode_seed, a.k)
+                if steady is not None:
+                    tt = np.linspace(steady.t_start, steady.t_end, 400 * a.k)
+                    Zs, _ = sim.sample(tt)
+                    cv = problem.coordinate_values(Zs, pv, names)
+                    ax.plot(from_si(cv[names[0]], result.x.display_unit), from_si(cv[names[1]], result.y.display_unit),
+                            color="k", lw=2.2)
+                    ax.plot(from_si(cv[names[0]], result.x.display_unit), from_si(cv[names[1]], result.y.display_unit),
+                            color=color, lw=1.0)
+            except Exception:  # the orbit drawing is decoration only
+                pass
+        cv = problem.coordinate_values(a.points, pv, names)
+        ax.plot(from_si(cv[names[0]], result.x.display_unit), from_si(cv[names[1]], result.y.display_unit),
+                ls="none", marker="*", ms=16, mfc=color, mec="k", mew=1.2)
+        ax.annotate(f"A{a.id}", (from_si(float(cv[names[0]][0]), result.x.display_unit),
+                                 from_si(float(cv[names[1]][0]), result.y.display_unit)),
+                    xytext=(8, 6), textcoords="offset points", fontsize=10, weight="bold")
+    if sh["unresolved"] > 0:
+        handles.append(Patch(color="black", label=f"unresolved ({100 * sh['unresolved']:.2f}%)"))
+    if sh["failed"] > 0:
+        handles.append(Patch(facecolor="white", edgecolor="k", label=f"failed ({100 * sh['failed']:.2f}%)"))
+    ax.set_xlim(x[0] - dx, x[-1] + dx)
+    ax.set_ylim(y[0] - dy, y[-1] + dy)
+    ax.set_xlabel(f"{result.x.name} [{result.x.display_unit}]" if result.x.display_unit else result.x.name)
+    ax.set_ylabel(f"{result.y.name} [{result.y.display_unit}]" if result.y.display_unit else result.y.name)
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=8, ncol=1, frameon=False)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------
+# run files
+# --------------------------------------------------------------------------
+def _problem_from_run(data, path, problem=None):
+    from ..model.problem import load_problem
+
+    if problem is not None:
+        return problem
+    pp = data.get("problem")
+    if pp is None:
+        raise InputError(f"{path}: no 'problem' key; give the problem folder, e.g. problem = \"problems/capsule\"")
+    if not isinstance(pp, str):
+        raise InputError(f"{path}: 'problem' must be a path string")
+    p = Path(pp)
+    if not p.is_absolute():
+        cand = (Path(path).parent / p) if path is not None else p
+        p = cand if cand.exists() or not p.exists() else p
+    return load_problem(p)
+
+
+def _run_values(data, prob, where, overrides=None):
+    params = data.get("parameters", {})
+    if not isinstance(params, dict):
+        raise InputError(f"{where}: [parameters] must be a table of NAME = value")
+    set_name = data.get("set", data.get(prob.set_label))
+    if set_name is not None and not isinstance(set_name, str):
+        raise InputError(f"{where}: '{prob.set_label}' must be a name")
+    ov = {}
+    for k, v in params.items():
+        if not isinstance(v, (int, float, str)) or isinstance(v, bool):
+            raise InputError(f"{where}: parameter {k} = {v!r}; give a number or a string with a unit")
+        ov[k] = v
+    ov.update(overrides or {})
+    try:
+        return prob.parameter_values(set_name, ov)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+_BASIN_KEYS = {"problem", "set", "parameters", "grid", "fixed", "settings", "output"}
+
+
+def _open_run(path, data, problem, overrides, keys):
+    """Common start of the basin and sweep run files: (where, data, problem, parameter values);
+    unknown top-level keys are refused."""
+    from ..model.problem import read_toml
+
+    where = str(path) if path is not None else "run"
+    if data is None:
+        data = read_toml(path)
+    prob = _problem_from_run(data, path, problem)
+    allowed = keys | {prob.set_label}
+    bad = [k for k in data if k not in allowed]
+    if bad:
+        raise InputError(f"{where}: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(allowed))}")
+    return where, data, prob, _run_values(data, prob, where, overrides)
+
+
+def load_basin_run(path=None, *, data=None, problem=None, overrides=None, settings_overrides=None) -> tuple:
+    """Read a basin run file (TOML).  Returns (BasinJob, output dict with 'out' and 'plot').
+
+    Layout::
+
+        problem = "../"                 # problem folder, relative to this file
+        surface = "aluminium"           # the problem's parameter-set word (or set = ...)
+        [parameters]
+        Pd = "172.4 mN"
+        T = "72.2 ms"
+        D = 0.5
+        [grid]
+        x = {name = "Xr", min = "-1 mm", max = "5 mm", n = 200}
+        y = {name = "Vr", min = "-150 mm/s", max = "150 mm/s", n = 200}
+        [fixed]                         # other initial coordinates (default 0: capsule at rest, t = 0)
+        Vc = 0
+        [settings]                      # BasinSettings fields
+        max_periods = 300
+        [output]
+        out = "basins_72p2.h5"          # relative to the current directory
+        plot = "basins_72p2.png"
+    """
+    where, data, prob, values = _open_run(path, data, problem, overrides, _BASIN_KEYS)
+    grid = data.get("grid")
+    if not isinstance(grid, dict) or "x" not in grid or "y" not in grid:
+        raise InputError(f"{where}: needs a [grid] table with x = {{name, min, max, n}} and y = {{...}}")
+    axes = []
+    for key in ("x", "y"):
+        spec = grid[key]
+        if not isinstance(spec, dict):
+            raise InputError(f"{where}: grid.{key} must be a table {{name = ..., min = ..., max = ..., n = ...}}")
+        missing = [m for m in ("name", "min", "max", "n") if m not in spec]
+        if missing:
+            raise InputError(f"{where}: grid.{key} lacks {', '.join(missing)}")
+        extra = [m for m in spec if m not in ("name", "min", "max", "n")]
+        if extra:
+            raise InputError(f"{where}: grid.{key} has unknown key(s) {', '.join(extra)}")
+        try:
+            axes.append(GridAxis.linspace(prob, spec["name"], spec["min"], spec["max"], spec["n"]))
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
+    fixed = data.get("fixed", {})
+    if not isinstance(fixed, dict):
+        raise InputError(f"{where}: [fixed] must be a table of coordinate = value")
+    for k in fixed:
+        if k not in prob.initial_coordinates:
+            raise InputError(f"{where}: fixed coordinate '{k}' is not an initial coordinate; use "
+                             f"{', '.join(prob.initial_coordinates)}")
+    sd = dict(data.get("settings", {}))
+    sd.update(settings_overrides or {})
+    try:
+        settings = BasinSettings.from_dict(sd, where=f"{where} [settings]")
+        job = BasinJob(prob, values, axes[0], axes[1], dict(fixed), settings)
+    except InputError as exc:
+        msg = str(exc)
+        raise InputError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+    output = data.get("output", {})
+    if not isinstance(output, dict):
+        raise InputError(f"{where}: [output] must be a table with out and plot")
+    return job, output
+
+
+_refresh_stale_cache()

@@ -1,0 +1,2 @@
+"""HDF5 output and readers.
+"""

@@ -1,0 +1,331 @@
+"""HDF5 input and output (h5py).
+
+Every file written by hybridcont carries root attributes ``hybridcont_version``,
+``created`` (ISO time), ``command`` (the command line) and ``problem``.  Long
+runs append rows to resizable datasets with :func:`append_rows` and flush
+after each, so an interrupted run leaves a valid file with everything so far.
+
+Simulation layout (``hybridcont simulate --out``)::
+
+    /simulation                      attrs: parameters (JSON, SI), units (JSON),
+                                            status, message, n_events, summary (JSON)
+    /simulation/modes                mode names (index -> name)
+    /simulation/exits                transition names (index -> name; -1 = none)
+    /simulation/segments/{mode, exit, t0, t1, z0, z1}   one row per mode segment
+                                            (model units; z columns = state_names attr)
+    /simulation/poincare/{t, z}      Poincare samples (start of every forcing period)
+    /simulation/history/{time, mode, <coordinate>, <output>}  sampled time history in SI
+                                            (attr unit on every dataset)
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+
+__all__ = ["open_output", "append_rows", "write_simulation", "read_simulation", "str_array"]
+
+
+def _command_line():
+    return " ".join([Path(sys.argv[0]).name] + sys.argv[1:])
+
+
+def open_output(path, *, problem: str = "", command: str | None = None, mode: str = "w") -> h5py.File:
+    """Create (or, with mode="a", reopen) an output file with the standard root attributes."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create folder {path.parent} for {path} ({exc}); choose another path") from None
+    try:
+        f = h5py.File(path, mode)
+    except OSError as exc:
+        raise InputError(f"cannot open {path} for writing ({exc}); check the path and permissions") from None
+    if mode == "w" or "hybridcont_version" not in f.attrs:
+        f.attrs["hybridcont_version"] = __version__
+        f.attrs["created"] = datetime.datetime.now().isoformat(timespec="seconds")
+        f.attrs["command"] = command if command is not None else _command_line()
+        f.attrs["problem"] = problem
+    return f
+
+
+def open_existing(path) -> h5py.File:
+    """Open an existing HDF5 file for reading; InputError (one line) if missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def str_array(items):
+    return np.array([str(s).encode("utf-8") for s in items], dtype=h5py.string_dtype("utf-8"))
+
+
+def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype=None, attrs=None):
+    """Append ``rows`` (array whose first axis is the row) to a resizable dataset, creating it."""
+    rows = np.asarray(rows) if dtype is None or dtype is not str else rows
+    if dtype is str:
+        rows = str_array(np.atleast_1d(rows))
+    else:
+        rows = np.atleast_1d(np.asarray(rows, dtype=dtype))
+    if name not in group:
+        ds = group.create_dataset(name, shape=(0,) + rows.shape[1:], maxshape=(None,) + rows.shape[1:],
+                                  dtype=rows.dtype, chunks=True)
+        for k, v in (attrs or {}).items():
+            ds.attrs[k] = v
+    ds = group[name]
+    n0 = ds.shape[0]
+    ds.resize(n0 + rows.shape[0], axis=0)
+    ds[n0:] = rows
+    if flush:
+        group.file.flush()
+    return ds
+
+
+def _json(obj):
+    def default(o):
+        if isinstance(o, (np.floating, np.integer)):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        return str(o)
+
+    return json.dumps(obj, default=default)
+
+
+def write_simulation(f: h5py.File, result, problem, *, t_history=None, summary=None, group: str = "simulation"):
+    """Write a :class:`~hybridcont.simulation.simulator.SimulationResult` into group ``group`` of ``f``."""
+    sys_ = problem.system
+    g = f.require_group(group)
+    pv = result.pvec
+    g.attrs["parameters"] = _json(sys_.param_dict(pv))
+    g.attrs["parameter_units"] = _json({q.name: q.unit for q in sys_.parameters})
+    g.attrs["status"] = int(result.status)
+    g.attrs["message"] = result.message
+    g.attrs["n_events"] = int(result.n_events)
+    g.attrs["state_names"] = _json(sys_.state_names)
+    g.attrs["seconds_per_time_unit"] = problem.seconds(pv)
+    if summary is not None:
+        g.attrs["summary"] = _json(summary)
+    modes = sys_.mode_names
+    g.create_dataset("modes", data=str_array(modes))
+    exits = sorted({e.name for m in sys_.modes.values() for e in m.exits})
+    g.create_dataset("exits", data=str_array(exits))
+    segs = result.segments
+    sg = g.create_group("segments")
+    sg.create_dataset("mode", data=np.array([modes.index(s.mode) for s in segs], dtype=np.int32))
+    sg.create_dataset("exit", data=np.array([exits.index(s.exit) if s.exit else -1 for s in segs], dtype=np.int32))
+    sg.create_dataset("t0", data=np.array([s.t0 for s in segs]))
+    sg.create_dataset("t1", data=np.array([s.t1 for s in segs]))
+    sg.create_dataset("z0", data=np.array([s.z0 for s in segs]).reshape(-1, sys_.n))
+    sg.create_dataset("z1", data=np.array([s.z1 for s in segs]).reshape(-1, sys_.n))
+    pg = g.create_group("poincare")
+    pg.create_dataset("t", data=result.poincare_t)
+    pg.create_dataset("z", data=result.poincare_z)
+    if t_history is not None and len(t_history) and segs:
+        hg = g.create_group("history")
+        Z, md = result.sample(t_history)
+        sec = problem.seconds(pv)
+        ds = hg.create_dataset("time", data=np.asarray(t_history) * sec)
+        ds.attrs["unit"] = "s"
+        hg.create_dataset("mode", data=np.array([modes.index(m) for m in md], dtype=np.int32))
+        coords = problem.coordinate_values(Z, pv)
+        for name, vals in coords.items():
+            ds = hg.create_dataset(name, data=vals)
+            ds.attrs["unit"] = problem.coordinates[name].unit
+        outs = result.outputs(t_history)
+        for name, vals in outs.items():
+            ds = hg.create_dataset(name, data=vals)
+            ds.attrs["unit"] = sys_.output_units.get(name, ("", ""))[0]
+    f.flush()
+
+
+def read_simulation(path, group: str = "simulation") -> dict:
+    """Read a simulation group back as a dict of numpy arrays and attributes."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        with h5py.File(path, "r") as f:
+            if group not in f:
+                raise InputError(f"{path} holds no '{group}' group; was it written by 'hybridcont simulate --out'?")
+            g = f[group]
+            out = {k: (json.loads(v) if k in ("parameters", "parameter_units", "summary", "state_names") else v)
+                   for k, v in g.attrs.items()}
+            out["modes"] = [s.decode() if isinstance(s, bytes) else s for s in g["modes"][()]]
+            out["exits"] = [s.decode() if isinstance(s, bytes) else s for s in g["exits"][()]]
+            out["segments"] = {k: g["segments"][k][()] for k in g["segments"]}
+            out["poincare"] = {k: g["poincare"][k][()] for k in g["poincare"]}
+            if "history" in g:
+                out["history"] = {k: g["history"][k][()] for k in g["history"]}
+            return out
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+# --------------------------------------------------------------------------
+# continuation branches
+# --------------------------------------------------------------------------
+class BranchWriter:
+    """Writes an orbit branch point by point into ``/branches/<name>`` (flushed after each).
+
+    Layout::
+
+        /branches/<name>            attrs: parameter, unit, parameters (JSON, SI), settings (JSON),
+                                           status, message, run (the run file, TOML text)
+        /branches/<name>/points/{index, param, stable, n_unstable, mu_max, signature, label,
+                                 <monitor>..., multipliers (complex, padded with NaN)}
+        /branches/<name>/special/{index, label, info, param, <monitor>...}
+        /branches/<name>/signatures   one description string per mode sequence
+        /branches/<name>/profiles/<index>   attrs label, param, signature, modes, durations,
+                                            parameters (JSON); datasets seg<i> (npts x n states)
+                                            and tau<i> (rescaled basis times)
+    """
+
+    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8):
+        self.f = f
+        g = f.require_group("branches")
+        if name in g:
+            del g[name]
+        self.g = g.create_group(name)
+        self.g.attrs["parameter"] = parameter
+        self.g.attrs["unit"] = unit
+        self.g.attrs["status"] = -1
+        self.g.attrs["message"] = "running (or interrupted)"
+        for k, v in (attrs or {}).items():
+            self.g.attrs[k] = v if isinstance(v, (str, int, float)) else _json(v)
+        self.n_mu = n_mu
+        self.n_sig = 0
+        f.flush()
+
+    def point(self, op, branch):
+        g = self.g.require_group("points")
+        while self.n_sig < len(branch.signatures):
+            append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False)
+            self.n_sig += 1
+        mu = np.full(self.n_mu, np.nan + 0j, dtype=complex)
+        m = np.asarray(op.multipliers)[: self.n_mu]
+        mu[: len(m)] = m
+        append_rows(g, "index", [op.index], dtype=np.int64, flush=False)
+        append_rows(g, "param", [op.param], dtype=float, flush=False)
+        append_rows(g, "stable", [int(op.stable)], dtype=np.int8, flush=False)
+        append_rows(g, "n_unstable", [int(np.sum(np.abs(m) > 1 + 1e-7))], dtype=np.int32, flush=False)
+        append_rows(g, "mu_max", [float(np.max(np.abs(m))) if len(m) else 0.0], dtype=float, flush=False)
+        append_rows(g, "signature", [op.signature_id], dtype=np.int32, flush=False)
+        append_rows(g, "label", [op.label or ""], dtype=str, flush=False)
+        append_rows(g, "multipliers", mu[None, :], flush=False)
+        for k, v in op.monitors.items():
+            append_rows(g, k, [float(v)], dtype=float, flush=False)
+        if op.label:
+            s = self.g.require_group("special")
+            append_rows(s, "index", [op.index], dtype=np.int64, flush=False)
+            append_rows(s, "label", [op.label], dtype=str, flush=False)
+            append_rows(s, "info", [op.info], dtype=str, flush=False)
+            append_rows(s, "param", [op.param], dtype=float, flush=False)
+            for k, v in op.monitors.items():
+                append_rows(s, k, [float(v)], dtype=float, flush=False)
+        if op.U is not None:
+            self.profile(op, branch)
+        self.f.flush()
+
+    def profile(self, op, branch):
+        bvp = branch.bvps[op.signature_id] if hasattr(branch, "bvps") else None
+        if bvp is None:
+            return
+        pg = self.g.require_group("profiles").create_group(str(op.index))
+        pg.attrs["label"] = op.label or ""
+        pg.attrs["param"] = op.param
+        pg.attrs["signature"] = op.signature_id
+        pg.attrs["modes"] = _json(bvp.signature.modes)
+        pg.attrs["exits"] = _json([s.exit for s in bvp.signature])
+        pg.attrs["vias"] = _json([list(map(list, s.via)) for s in bvp.signature])
+        parts = bvp.unpack(op.U)
+        pg.attrs["durations"] = _json([float(T) for _, T in parts])
+        pg.attrs["parameters"] = _json(op.pvec)
+        for i, ((X, T), c) in enumerate(zip(parts, bvp.colls)):
+            pg.create_dataset(f"seg{i}", data=X)
+            pg.create_dataset(f"tau{i}", data=c.basis_times())
+            pg.create_dataset(f"mesh{i}", data=c.mesh)
+
+    def close(self, status, message):
+        self.g.attrs["status"] = int(status)
+        self.g.attrs["message"] = message
+        self.f.flush()
+
+
+def _s(x):
+    return x.decode() if isinstance(x, bytes) else str(x)
+
+
+def list_branches(path) -> list:
+    """Names of the branches in a continuation file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        with h5py.File(path, "r") as f:
+            return list(f["branches"]) if "branches" in f else []
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def read_branch(path, name: str | None = None) -> dict:
+    """A branch as arrays: ``points`` (dict of arrays), ``special`` (list of dicts),
+    ``signatures``, ``attrs``, ``profiles`` (indices of stored profiles)."""
+    names = list_branches(path)
+    if not names:
+        raise InputError(f"{path} holds no branches; was it written by 'hybridcont continue'?")
+    if name is None:
+        name = names[0]
+    if name not in names:
+        raise InputError(f"{path} has no branch '{name}'; branches: {', '.join(names)}")
+    with h5py.File(path, "r") as f:
+        g = f["branches"][name]
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+        pts = {}
+        if "points" in g:
+            for k, ds in g["points"].items():
+                v = ds[()]
+                pts[k] = np.array([_s(x) for x in v]) if ds.dtype.kind in "OS" else v
+        special = []
+        if "special" in g and "index" in g["special"]:
+            s = g["special"]
+            n = s["index"].shape[0]
+            for i in range(n):
+                d = {}
+                for k, ds in s.items():
+                    v = ds[i]
+                    d[k] = _s(v) if ds.dtype.kind in "OS" else (v.item() if hasattr(v, "item") else v)
+                special.append(d)
+        sigs = [_s(x) for x in g["signatures"][()]] if "signatures" in g else []
+        profiles = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+        file_attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return {"name": name, "attrs": attrs, "points": pts, "special": special, "signatures": sigs,
+            "profiles": profiles, "file": file_attrs}
+
+
+def read_profile(path, branch: str, index: int) -> dict:
+    """The stored orbit profile of point ``index``: segments' states, modes, durations, parameters."""
+    with h5py.File(path, "r") as f:
+        g = f["branches"][branch]
+        if "profiles" not in g or str(index) not in g["profiles"]:
+            have = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+            raise InputError(f"{path}: branch {branch} stores no profile for point {index}; stored: {have[:20]}")
+        pg = g["profiles"][str(index)]
+        out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
+                   (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
+        n = len(out["modes"])
+        out["segments"] = [pg[f"seg{i}"][()] for i in range(n)]
+        out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
+        out["mesh"] = [pg[f"mesh{i}"][()] for i in range(n)] if "mesh0" in pg else None
+    return out

@@ -1,0 +1,2 @@
+"""Measured data: formats, synthetic data, model-data comparison, fitting and diagnosis.
+"""

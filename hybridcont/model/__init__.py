@@ -1,0 +1,2 @@
+"""Model definition: hybrid systems, problems with a physical reading, effects, units.
+"""

@@ -1,0 +1,313 @@
+"""Problems: a hybrid system plus its physical reading.
+
+A :class:`Problem` wraps a :class:`~hybridcont.model.system.HybridSystem` with
+everything users see: named parameter sets (e.g. the capsule's ``aluminium``
+and ``intestine``), physical *coordinates* (SI expressions of states and
+parameters, with the units users type and read), the model time unit in
+seconds, which coordinates form an initial condition, how modes are
+classified (contact, motion, drive ...), and a problem-specific summary of a
+periodic orbit (for the capsule: average velocity Vavg and contact time Tc).
+
+**Problem files.**  A problem is a folder holding ``problem.py``, which
+defines ``build_problem(**options) -> Problem``, optionally ``monitors.py``
+defining ``orbit_monitors(ctx)`` (monitor functions of periodic orbits, see
+:class:`hybridcont.orbits.bvp.MonitorContext`), and usually a
+``parameters.toml`` with parameter sets::
+
+    [sets.aluminium]
+    Mc = "82.42 g"
+    k1 = "0.04 kN/m"
+
+:func:`load_problem` imports the file and calls ``build_problem``.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import casadi as ca
+import numpy as np
+
+from ..errors import HybridContError, InputError, ProblemDefinitionError
+from .system import HybridSystem
+from .units import parse_quantity
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["Coordinate", "Problem", "load_problem", "read_parameter_file", "read_toml"]
+
+
+@dataclass(frozen=True)
+class Coordinate:
+    """A physical quantity: SI ``expr`` of the states and parameters (the
+    system's ``z`` and ``p`` symbols), its SI ``unit`` and ``display_unit``."""
+
+    name: str
+    expr: object
+    unit: str = ""
+    display_unit: str | None = None
+    description: str = ""
+
+    @property
+    def shown_unit(self):
+        return self.unit if self.display_unit is None else self.display_unit
+
+
+@dataclass
+class Problem:
+    """A hybrid system with its physical reading (see the module docstring)."""
+
+    system: HybridSystem
+    name: str = ""
+    parameter_sets: dict = field(default_factory=dict)
+    set_label: str = "params"
+    default_set: str | None = None
+    time_unit: object = 1.0  # seconds per model time unit: number or SX of p
+    coordinates: dict = field(default_factory=dict)  # name -> Coordinate
+    initial_coordinates: tuple = ()  # names that define an initial state (others default to 0)
+    initial_defaults: dict = field(default_factory=dict)
+    mode_tags: Callable | None = None  # mode name -> dict of tags
+    orbit_summary: Callable | None = None  # (problem, steady, pvec) -> dict
+    orbit_monitors: Callable | None = None  # (MonitorContext) -> {name: (expr, display unit)}
+    plot_spec: dict = field(default_factory=dict)
+    user_parameters: tuple = ()  # parameters listed first in help texts
+    path: Path | None = None
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.name:
+            self.name = self.system.name
+        sys_ = self.system
+        for nm in self.initial_coordinates:
+            if nm not in self.coordinates:
+                raise ProblemDefinitionError(f"problem {self.name}: initial coordinate '{nm}' is not a coordinate")
+        for sname, vals in self.parameter_sets.items():
+            for k in vals:
+                if k not in sys_.parameter_names:
+                    raise ProblemDefinitionError(f"problem {self.name}: parameter set '{sname}' sets unknown parameter '{k}'")
+        self._fcache = {}
+
+    # ---- parameters ----------------------------------------------------------
+    def parameter_values(self, set_name: str | None = None, overrides: Mapping[str, object] | None = None,
+                         *, parameter_file: str | Path | None = None) -> dict:
+        """SI parameter values: defaults < parameter set < parameter file < overrides.
+
+        ``overrides`` values may be numbers (SI) or strings with units
+        ("172.4mN"); an alias such as ``f`` for the period is converted.
+        Every value is range-checked (InputError on a bad value)."""
+        sys_ = self.system
+        vals = {q.name: q.default for q in sys_.parameters}
+        name = set_name if set_name is not None else self.default_set
+        if name is not None:
+            if name not in self.parameter_sets:
+                known = ", ".join(self.parameter_sets) or "none"
+                raise InputError(f"unknown {self.set_label} '{name}' for problem {self.name}; known: {known}")
+            vals.update(self.parameter_sets[name])
+        if parameter_file is not None:
+            vals.update(read_parameter_file(parameter_file, self))
+        for k, v in (overrides or {}).items():
+            pname, val = self.parse_parameter(k, v)
+            vals[pname] = val
+        for q in sys_.parameters:
+            if vals.get(q.name) is None:
+                raise InputError(f"parameter {q.name} of problem {self.name} has no value; give it with --{q.name} VALUE")
+            q.check(float(vals[q.name]))
+        return {k: float(v) for k, v in vals.items()}
+
+    def parse_parameter(self, key: str, value):
+        """Map a user-given (name, value) to (parameter name, SI value); handles aliases."""
+        sys_ = self.system
+        for q in sys_.parameters:
+            if q.name == key:
+                v = parse_quantity(value, q.unit, name=key, display_unit=q.shown_unit) if isinstance(value, str) else float(value)
+                return q.name, q.check(v)
+            if key in q.aliases:
+                unit, conv = q.aliases[key]
+                v = parse_quantity(value, unit, name=key) if isinstance(value, str) else float(value)
+                if not (math.isfinite(v) and v != 0):
+                    raise InputError(f"{key} = {value} cannot be converted to {q.name}; give a non-zero finite value")
+                return q.name, q.check(float(conv(v)), source=f"from {key}")
+        names = list(sys_.parameter_names) + [a for q in sys_.parameters for a in q.aliases]
+        raise InputError(f"unknown parameter '{key}' of problem {self.name}; known: {', '.join(names)}")
+
+    def pvec(self, values: Mapping[str, float]) -> np.ndarray:
+        return self.system.param_vector(values)
+
+    # ---- coordinates ---------------------------------------------------------
+    def _coord_fun(self, names):
+        key = tuple(names)
+        f = self._fcache.get(key)
+        if f is None:
+            sys_ = self.system
+            exprs = [ca.SX(self.coordinates[n].expr) if isinstance(self.coordinates[n].expr, (int, float))
+                     else self.coordinates[n].expr for n in names]
+            f = ca.Function("coords", [sys_.z, sys_.p], [ca.vertcat(*exprs)])
+            self._fcache[key] = f
+        return f
+
+    def coordinate_values(self, Z, pvec, names=None) -> dict:
+        """SI values of coordinates at states ``Z`` (one per row, or a single state)."""
+        names = list(self.coordinates) if names is None else list(names)
+        Z = np.atleast_2d(np.asarray(Z, float))
+        f = self._coord_fun(names).map(len(Z))
+        vals = np.array(f(Z.T, np.tile(np.asarray(pvec, float)[:, None], (1, len(Z))))).reshape(len(names), len(Z))
+        return {n: vals[i] for i, n in enumerate(names)}
+
+    def seconds(self, pvec) -> float:
+        """Seconds per model time unit."""
+        tu = self.time_unit
+        if isinstance(tu, (int, float)):
+            return float(tu)
+        return float(ca.Function("tu", [self.system.p], [tu])(pvec))
+
+    def initial_state(self, spec: Mapping[str, object], pvec) -> np.ndarray:
+        """Model state from physical initial coordinates (names of ``initial_coordinates``;
+        values SI numbers or strings with units; unspecified ones take their defaults)."""
+        sys_ = self.system
+        names = list(self.initial_coordinates)
+        if not names:
+            names = list(sys_.state_names)
+        vals = {n: float(self.initial_defaults.get(n, 0.0)) for n in names}
+        for k, v in spec.items():
+            if k not in names:
+                allowed = ", ".join(names)
+                raise InputError(f"unknown initial coordinate '{k}' for problem {self.name}; use {allowed}")
+            if isinstance(v, str):
+                c = self.coordinates.get(k)
+                unit = c.unit if c else ""
+                disp = c.shown_unit if c else ""
+                vals[k] = parse_quantity(v, unit, name=k, display_unit=disp)
+            else:
+                vals[k] = float(v)
+        if not self.initial_coordinates:
+            return np.array([vals[n] for n in sys_.state_names])
+        f = self._coord_fun(names)
+        J = np.array(ca.Function("J", [sys_.z, sys_.p], [ca.jacobian(f(sys_.z, sys_.p), sys_.z)])(np.zeros(sys_.n), pvec))
+        c0 = np.array(f(np.zeros(sys_.n), pvec)).ravel()
+        if J.shape[0] != sys_.n or abs(np.linalg.det(J)) < 1e-300:
+            raise ProblemDefinitionError(f"problem {self.name}: initial coordinates {names} do not determine the state")
+        rhs = np.array([vals[n] for n in names]) - c0
+        return np.linalg.solve(J, rhs)
+
+    def tags(self, mode: str) -> dict:
+        if self.mode_tags is None:
+            lv = self.system.modes[mode].levels
+            return dict(lv) if lv is not None else {"mode": mode}
+        return self.mode_tags(mode)
+
+    def summarize(self, steady, pvec) -> dict:
+        """Summary of a periodic steady state (generic part plus the problem's own)."""
+        sec = self.seconds(pvec)
+        out = {
+            "period_k": steady.k,
+            "steady_error": steady.error,
+            "orbit_period_s": steady.period * sec,
+            "mode_sequence": _compress(steady.mode_sequence),
+        }
+        if self.orbit_summary is not None:
+            out.update(self.orbit_summary(self, steady, pvec))
+        return out
+
+
+def _compress(seq):
+    out = []
+    for m in seq:
+        if not out or out[-1] != m:
+            out.append(m)
+    return out
+
+
+# --------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------
+def read_toml(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"file {path} does not exist; check the path")
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc}); fix the file") from None
+
+
+def read_parameter_file(path, problem: Problem) -> dict:
+    """Read a parameter file: a TOML table ``[parameters]`` (or top-level keys) of
+    values with units, e.g. ``mu = 0.31`` or ``k1 = "0.04 kN/m"``.  Returns SI values."""
+    data = read_toml(path)
+    table = data.get("parameters", data)
+    if not isinstance(table, dict):
+        raise InputError(f"{path}: [parameters] must be a table of name = value")
+    out = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            continue
+        if not isinstance(v, (int, float, str)):
+            raise InputError(f"{path}: parameter {k} has value {v!r}; give a number or a string with a unit")
+        try:
+            name, val = problem.parse_parameter(k, v if isinstance(v, str) else float(v))
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
+        out[name] = val
+    return out
+
+
+def parameter_sets_from_toml(path, system: HybridSystem) -> dict:
+    """Parameter sets from ``[sets.NAME]`` tables of a TOML file (values with units)."""
+    data = read_toml(path)
+    sets = data.get("sets", {})
+    out = {}
+    for sname, table in sets.items():
+        vals = {}
+        for k, v in table.items():
+            q = system.parameter(k)
+            vals[k] = parse_quantity(v, q.unit, name=f"{sname}.{k}", display_unit=q.shown_unit) if isinstance(v, str) else float(v)
+        out[sname] = vals
+    return out
+
+
+def load_problem(path, **options) -> Problem:
+    """Load a problem folder (or its ``problem.py``) and build it with ``options``."""
+    p = Path(path)
+    file = p / "problem.py" if p.is_dir() else p
+    if not file.is_file():
+        raise InputError(f"no problem file at {file}; give a folder holding problem.py (e.g. problems/capsule)")
+    modname = f"hybridcont_problem_{abs(hash(str(file.resolve())))}"
+    spec = importlib.util.spec_from_file_location(modname, file)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[modname] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except HybridContError:
+        raise
+    except Exception as exc:
+        raise ProblemDefinitionError(f"{file}: error while loading the problem file ({type(exc).__name__}: {exc}); fix the file") from None
+    build = getattr(mod, "build_problem", None)
+    if build is None:
+        raise ProblemDefinitionError(f"{file}: defines no build_problem(**options) function; add one returning a Problem")
+    try:
+        prob = build(**options)
+    except HybridContError:
+        raise
+    except TypeError as exc:
+        raise InputError(f"{file}: build_problem() does not accept these options ({exc})") from None
+    if not isinstance(prob, Problem):
+        raise ProblemDefinitionError(f"{file}: build_problem() returned {type(prob).__name__}, not a Problem")
+    prob.path = file.parent
+    mon_file = file.parent / "monitors.py"
+    if prob.orbit_monitors is None and mon_file.is_file():
+        mspec = importlib.util.spec_from_file_location(modname + "_monitors", mon_file)
+        mmod = importlib.util.module_from_spec(mspec)
+        try:
+            mspec.loader.exec_module(mmod)
+        except Exception as exc:
+            raise ProblemDefinitionError(f"{mon_file}: error while loading ({type(exc).__name__}: {exc}); fix the file") from None
+        prob.orbit_monitors = getattr(mmod, "orbit_monitors", None)
+    return prob

@@ -1,0 +1,2 @@
+"""Hybrid periodic orbits: collocation, BVP assembly, Floquet stability, restarts, the continuation driver.
+"""

@@ -1,0 +1,446 @@
+"""Multi-segment hybrid periodic orbits as CasADi collocation boundary-value problems.
+
+A periodic orbit of a hybrid system visits a cyclic sequence of modes: its
+*signature*.  Segment ``i`` is a solution of mode ``m_i`` of unknown duration
+``T_i``, discretised by Gauss-Legendre collocation
+(:class:`~hybridcont.orbits.collocation.SegmentCollocation`).  The boundary
+conditions are those of COCO's ``hspo`` toolbox:
+
+* the guard of the exit that ends segment ``i`` is zero at its end,
+  ``h_i(x_i(1), p) = 0``;
+* the next segment starts at the reset of this one's end,
+  ``x_{i+1}(0) = R_i(x_i(1), p)`` (``x_{S+1} = x_1``: the cycle closes);
+* drift coordinates (``State(periodic=False)``, e.g. the capsule position)
+  are not periodic: in the closing condition their equation is replaced by
+  the anchor ``x_1(0)[drift] = 0``.
+
+A zero-duration visit (the capsule stops while the force exceeds the friction
+limit and reverses at once) is not a segment: the exit's reset is composed
+with the resets of the modes passed through (``SegmentSpec.via``).
+
+Unknowns ``U = [X_1, T_1, ..., X_S, T_S]`` (``X_i`` point-major basis values,
+see :mod:`hybridcont.orbits.collocation`), parameters ``p`` (the full vector).  With
+``p`` fixed the system is square: ``S (n ntst ncol)`` collocation equations,
+``S`` event conditions and ``S n`` continuity conditions for ``S (n (ntst ncol
++ 1) + 1)`` unknowns.  :class:`HybridOrbitBVP` checks this count and refuses
+a problem whose deficit is not zero.  Residual and exact sparse Jacobians
+(with respect to ``U`` and to ``p``) come from one CasADi Function.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .collocation import SegmentCollocation, casadi_to_csc
+from ..errors import ConvergenceError, InputError, ProblemDefinitionError
+from ..core.newton import newton
+from ..model.system import HybridSystem
+
+__all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One segment: ``mode`` until its exit ``exit`` fires; ``via`` lists the
+    ``(mode, exit)`` pairs of zero-duration visits passed through afterwards."""
+
+    mode: str
+    exit: str
+    via: tuple = ()
+
+    def label(self):
+        v = "".join(f" -> [{m}] {e}" for m, e in self.via)
+        return f"{self.mode} --{self.exit}{v}"
+
+
+class Signature(tuple):
+    """A cyclic sequence of :class:`SegmentSpec`."""
+
+    def __new__(cls, items):
+        return super().__new__(cls, tuple(items))
+
+    @property
+    def modes(self):
+        return [s.mode for s in self]
+
+    def describe(self):
+        return " | ".join(s.label() for s in self)
+
+    def validate(self, system: HybridSystem):
+        if not self:
+            raise ProblemDefinitionError("a periodic orbit needs at least one segment")
+        for i, sg in enumerate(self):
+            tgt = _chain_target(system, sg)
+            nxt = self[(i + 1) % len(self)].mode
+            if tgt != nxt:
+                raise ProblemDefinitionError(f"signature of {system.name}: segment {i} ({sg.label()}) leads to mode "
+                                             f"{tgt}, but the next segment is in mode {nxt}")
+        return self
+
+
+def _exit_index(system, mode, exit_name):
+    names = [e.name for e in system.mode(mode).exits]
+    if exit_name not in names:
+        raise ProblemDefinitionError(f"mode {mode} of {system.name} has no exit '{exit_name}'; its exits: {', '.join(names)}")
+    return names.index(exit_name)
+
+
+def exit_chain(system, sg: SegmentSpec):
+    """The transitions ending a segment: [(mode, exit index)] of its exit, then of each
+    zero-duration visit; their resets compose to the segment's reset."""
+    return [(sg.mode, _exit_index(system, sg.mode, sg.exit))] + [(m, _exit_index(system, m, e)) for m, e in sg.via]
+
+
+def _chain_target(system, sg: SegmentSpec):
+    tgt = None
+    for m, k in exit_chain(system, sg):
+        if tgt is not None and m != tgt:
+            raise ProblemDefinitionError(f"segment {sg.label()}: zero-duration visit of {m} does not follow {tgt}")
+        tgt = system.mode(m).exits[k].target
+    return tgt
+
+
+def signature_from_steady(system: HybridSystem, steady) -> tuple[Signature, list]:
+    """Signature and per-segment (t0, t1) of a simulated periodic steady state.
+
+    Zero-duration segments become ``via`` entries of the preceding segment; a
+    zero-duration segment at the very start is attached to the last one."""
+    segs = [s for s in steady.segments]
+    if not segs:
+        raise InputError("the steady state has no recorded segments; simulate with record=True")
+    specs, times = [], []
+    pending_via = []
+    for s in segs:
+        if s.exit is None:
+            raise InputError("the steady state ends inside a segment; simulate whole periods")
+        if s.duration <= 0.0:
+            if specs:
+                m, e, via = specs[-1]
+                specs[-1] = (m, e, via + ((s.mode, s.exit),))
+            else:
+                pending_via.append((s.mode, s.exit))
+            continue
+        specs.append((s.mode, s.exit, ()))
+        times.append((s.t0, s.t1))
+    if pending_via:
+        m, e, via = specs[-1]
+        specs[-1] = (m, e, via + tuple(pending_via))
+    sig = Signature(SegmentSpec(m, e, via) for m, e, via in specs)
+    return sig.validate(system), times
+
+
+class MonitorContext:
+    """Symbolic access to a BVP's unknowns, for monitor functions:
+    ``param(name)``, ``start(i)``, ``end(i)``, ``T(i)``, ``total_time``,
+    ``values(i)`` (``n x npts`` basis values), ``index(state)``, ``modes``."""
+
+    def __init__(self, bvp, U, p):
+        self.bvp = bvp
+        self.system = bvp.system
+        self.U = U
+        self.p = p
+        self.modes = bvp.signature.modes
+        self.S = bvp.S
+
+    def param(self, name):
+        return self.p[self.system.parameter_names.index(name)]
+
+    def index(self, state):
+        return self.system.state_index(state)
+
+    def values(self, i):
+        return self.bvp._X(self.U, i)
+
+    def start(self, i):
+        return self.values(i)[:, 0]
+
+    def end(self, i):
+        X = self.values(i)
+        return X[:, X.shape[1] - 1]
+
+    def T(self, i):
+        return self.bvp._T(self.U, i)
+
+    @property
+    def total_time(self):
+        return sum(self.T(i) for i in range(self.S))
+
+
+class HybridOrbitBVP:
+    """The collocation BVP of a hybrid periodic orbit with a given signature.
+
+    ``ntst`` and ``ncol`` may be numbers or per-segment lists; ``meshes`` per
+    segment (default uniform).  Main methods: :meth:`residual`,
+    :meth:`jacobian` (sparse, w.r.t. U), :meth:`jacobian_p` (dense columns,
+    w.r.t. the named parameters), :meth:`solve` (Newton), :meth:`from_simulation`,
+    :meth:`unpack` / :meth:`pack`, :meth:`states_at` (dense evaluation).
+    """
+
+    def __init__(self, system: HybridSystem, signature, *, ntst=10, ncol=4, meshes=None, monitors=None):
+        self.system = system
+        self.signature = Signature(signature).validate(system)
+        S = self.S = len(self.signature)
+        n = self.n = system.n
+        nt = list(ntst) if isinstance(ntst, (list, tuple)) else [int(ntst)] * S
+        nc = list(ncol) if isinstance(ncol, (list, tuple)) else [int(ncol)] * S
+        if len(nt) != S or len(nc) != S:
+            raise InputError(f"ntst and ncol need one value per segment ({S})")
+        meshes = meshes or [None] * S
+        self.colls = []
+        for i, sg in enumerate(self.signature):
+            f = system.rhs_function(sg.mode)
+            self.colls.append(_coll_cache(system, sg.mode, f, n, nt[i], nc[i], meshes[i]))
+        self.offsets = np.cumsum([0] + [c.n_unknowns for c in self.colls])
+        self.n_unknowns = int(self.offsets[-1])
+        self.np = len(system.parameters)
+        self._monitor_fun = monitors
+        self._build(monitors)
+
+    # ---- layout ------------------------------------------------------------
+    def _X(self, U, i):
+        c = self.colls[i]
+        a = int(self.offsets[i])
+        return ca.reshape(U[a:a + c.nx], n_rows(c), c.npts)
+
+    def _T(self, U, i):
+        return U[int(self.offsets[i]) + self.colls[i].nx]
+
+    def unpack(self, U):
+        """List of (X (npts x n), T) per segment."""
+        U = np.asarray(U, float)
+        return [c.unpack(U[self.offsets[i]:self.offsets[i + 1]]) for i, c in enumerate(self.colls)]
+
+    def pack(self, parts):
+        return np.concatenate([c.pack(X, T) for c, (X, T) in zip(self.colls, parts)])
+
+    def durations(self, U):
+        U = np.asarray(U, float)
+        return np.array([U[self.offsets[i] + c.nx] for i, c in enumerate(self.colls)])
+
+    # ---- equations ---------------------------------------------------------
+    def _build(self, monitors):
+        sys_ = self.system
+        n, S = self.n, self.S
+        U = ca.MX.sym("U", self.n_unknowns)
+        p = ca.MX.sym("p", self.np)
+        eqs = []
+        eqs_anti = []  # the same equations with the wrap-around condition anti-periodic (see pd_jacobian)
+        drift = ~sys_.periodic_mask
+        self.eq_blocks = []
+        for i, sg in enumerate(self.signature):
+            c = self.colls[i]
+            X = self._X(U, i)
+            T = self._T(U, i)
+            eqs.append(c.residual(ca.vec(X), T, p))
+            xe = X[:, c.npts - 1]
+            k = _exit_index(sys_, sg.mode, sg.exit)
+            g = ca.Function("g", [sys_.z, sys_.p], [sys_.mode(sg.mode).exits[k].expr])
+            eqs.append(g(xe, p))
+            xp = xe
+            for m, kk in exit_chain(sys_, sg):
+                xp = sys_.reset_function(m, kk)(xp, p)
+            j = (i + 1) % S
+            proj = projection_function(sys_, self.signature[j].mode)
+            if proj is not None:  # entering a mode with equality constraints (sticking): project onto them
+                xp = proj(xp, p)
+            xs = self._X(U, j)[:, 0]
+            cont = xs - xp
+            anti = cont
+            if j == 0:
+                rows, rows_anti = [], []
+                for r in range(n):
+                    rows.append(xs[r] if drift[r] else cont[r])
+                    rows_anti.append(xs[r] if drift[r] else xs[r] + xp[r])
+                cont, anti = ca.vertcat(*rows), ca.vertcat(*rows_anti)
+            eqs_anti += eqs[len(eqs_anti):] + [anti]
+            eqs.append(cont)
+        r = ca.vertcat(*eqs)
+        self._r_anti = ca.vertcat(*eqs_anti)
+        self.n_equations = int(r.shape[0])
+        if self.n_equations != self.n_unknowns:
+            raise ProblemDefinitionError(
+                f"periodic-orbit BVP of {sys_.name}: {self.n_equations} equations for {self.n_unknowns} unknowns "
+                f"with the parameters fixed; the deficit must be 0 (one continuation parameter is freed by the caller)")
+        JU = ca.jacobian(r, U)
+        Jp = ca.jacobian(r, p)
+        self._F = ca.Function("bvp", [U, p], [r, JU, Jp], ["U", "p"], ["r", "JU", "Jp"])
+        self._Fr = ca.Function("bvp_r", [U, p], [r])
+        self._U, self._p, self._r = U, p, r
+        ctx = MonitorContext(self, U, p)
+        mons = dict(monitors(ctx)) if monitors is not None else {}
+        mons.setdefault("period", (ctx.total_time, ""))
+        names = list(mons)
+        exprs = [ca.MX(mons[k][0]) if not isinstance(mons[k][0], ca.MX) else mons[k][0] for k in names]
+        self.monitor_names = names
+        self.monitor_units = {k: mons[k][1] for k in names}
+        m = ca.vertcat(*exprs)
+        self._M = ca.Function("mon", [U, p], [m, ca.jacobian(m, U), ca.jacobian(m, p)])
+
+    def pd_jacobian(self, U, pvec):
+        """dF/dU with the wrap-around condition made anti-periodic (x_0(0) = -R(x_end) to first
+        order): singular exactly when the orbit has the Floquet multiplier -1 (a period
+        doubling), with the critical eigenvector, event-time shifts included, as null vector."""
+        if getattr(self, "_FA", None) is None:
+            self._FA = ca.Function("bvp_anti", [self._U, self._p], [ca.jacobian(self._r_anti, self._U)])
+        return casadi_to_csc(self._FA(U, pvec))
+
+    def pd_gradient(self, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (pd_jacobian) v (exact, as fold_gradient)."""
+        return self._jacobian_form_gradient("_PG", self._r_anti, U, pvec, v, w)
+
+    def fold_gradient(self, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (dF/dU) v: the exact second derivatives that
+        the minimally augmented fold condition needs."""
+        return self._jacobian_form_gradient("_FG", self._r, U, pvec, v, w)
+
+    def _jacobian_form_gradient(self, attr, r, U, pvec, v, w):
+        """Gradient with respect to (U, p) of w^T (dr/dU) v (one CasADi reverse sweep over a forward
+        directional derivative), its Function built once and kept in ``attr``."""
+        if getattr(self, attr, None) is None:
+            vs = ca.MX.sym("v", self.n_unknowns)
+            ws = ca.MX.sym("w", self.n_equations)
+            sval = ca.dot(ws, ca.jtimes(r, self._U, vs))
+            setattr(self, attr, ca.Function(attr.strip("_").lower(), [self._U, self._p, vs, ws],
+                                            [ca.gradient(sval, self._U), ca.gradient(sval, self._p)]))
+        gU, gp = getattr(self, attr)(U, pvec, v, w)
+        return np.array(gU).ravel(), np.array(gp).ravel()
+
+    def fold_quadratic(self, U, pvec, v, w):
+        """w^T (d^2F/dU^2)[v, v]: at a fold (v, w the right and left null vectors of dF/dU)
+        the quadratic coefficient of the normal form, which vanishes at a cusp (exact second
+        directional derivative from CasADi, forward over forward)."""
+        if getattr(self, "_FQ", None) is None:
+            vs = ca.MX.sym("v", self.n_unknowns)
+            ws = ca.MX.sym("w", self.n_equations)
+            d2 = ca.jtimes(ca.jtimes(self._r, self._U, vs), self._U, vs)
+            self._FQ = ca.Function("foldquad", [self._U, self._p, vs, ws], [ca.dot(ws, d2)])
+        return float(self._FQ(U, pvec, v, w))
+
+    def residual(self, U, pvec):
+        return np.array(self._Fr(U, pvec)).ravel()
+
+    def evaluate(self, U, pvec):
+        """(residual, sparse dF/dU, dense dF/dp)."""
+        r, JU, Jp = self._F(U, pvec)
+        return np.array(r).ravel(), casadi_to_csc(JU), np.array(ca.densify(Jp))
+
+    def monitors(self, U, pvec):
+        """(values, dM/dU dense, dM/dp dense) of the monitor functions."""
+        m, mU, mp = self._M(U, pvec)
+        return np.array(m).ravel(), np.array(ca.densify(mU)), np.array(ca.densify(mp))
+
+    def monitor_values(self, U, pvec) -> dict:
+        v = np.array(self._M(U, pvec)[0]).ravel()
+        return dict(zip(self.monitor_names, v))
+
+    def solve(self, U0, pvec, *, tol=1e-10, max_iter=25):
+        """Newton with the parameters fixed; returns U (raises ConvergenceError)."""
+        res = newton(lambda U: self.residual(U, pvec), lambda U: self.evaluate(U, pvec)[1], U0, tol=tol,
+                     max_iter=max_iter)
+        if not res.converged:
+            raise ConvergenceError(f"periodic-orbit Newton solve did not converge ({res.message}); "
+                                   f"start closer to an orbit or refine the mesh (ntst)")
+        return res.x
+
+    # ---- initial guesses -----------------------------------------------------
+    @classmethod
+    def from_simulation(cls, result, *, ntst=10, ncol=4, monitors=None):
+        """BVP and initial guess U0 from a simulated steady state (``result.steady``)."""
+        if result.steady is None:
+            raise InputError("the simulation reached no periodic steady state; simulate longer or from another state")
+        sig, times = signature_from_steady(result.system, result.steady)
+        bvp = cls(result.system, sig, ntst=ntst, ncol=ncol, monitors=monitors)
+        parts = []
+        for c, (t0, t1) in zip(bvp.colls, times):
+            tau = c.basis_times()
+            tt = t0 + tau * (t1 - t0)
+            # sample strictly inside the segment so that each piece is in its own mode
+            tt = np.clip(tt, t0, t1)
+            Z = _sample_in_segment(result, t0, t1, tt)
+            parts.append((Z, t1 - t0))
+        U0 = bvp.pack(parts)
+        drift = ~result.system.periodic_mask
+        if np.any(drift):  # anchor drift coordinates at 0
+            X0, _ = parts[0]
+            off = X0[0, drift].copy()
+            parts = [(X - np.where(drift, off, 0.0)[None, :], T) for X, T in parts]
+            U0 = bvp.pack(parts)
+        return bvp, U0
+
+    def states_at(self, U, i, tau):
+        """States of segment i at rescaled times tau (array) -> (len(tau), n)."""
+        X, _ = self.unpack(U)[i]
+        return self.colls[i].evaluate(X, np.atleast_1d(tau))
+
+    def remesh(self, U, *, ntst=None):
+        """A new BVP with meshes adapted to U (error equidistribution) and U on them."""
+        parts = self.unpack(U)
+        new_colls, new_parts = [], []
+        for c, (X, T) in zip(self.colls, parts):
+            c2, X2 = c.adapt(X, ntst=ntst)
+            new_colls.append(c2)
+            new_parts.append((X2, T))
+        bvp = HybridOrbitBVP.__new__(HybridOrbitBVP)
+        bvp.system, bvp.signature, bvp.S, bvp.n = self.system, self.signature, self.S, self.n
+        bvp.colls = new_colls
+        bvp.offsets = np.cumsum([0] + [c.n_unknowns for c in new_colls])
+        bvp.n_unknowns = int(bvp.offsets[-1])
+        bvp.np = self.np
+        bvp._monitor_fun = self._monitor_fun
+        bvp._build(self._monitor_fun)
+        return bvp, bvp.pack(new_parts)
+
+
+def n_rows(c):
+    return c.n
+
+
+def _sample_in_segment(result, t0, t1, tt):
+    """Sample the simulated trajectory on [t0, t1] using that segment only."""
+    from ..simulation.simulator import _segment_states
+
+    segs = [s for s in result.segments if s.t0 == t0 and s.t1 == t1 and s.duration > 0]
+    if not segs:
+        Z, _ = result.sample(tt)
+        return Z
+    seg = segs[-1]
+    return _segment_states(result.system, result.pvec, seg, tt, result._tables() if seg.dense is None else None)
+
+
+_COLL_CACHE = {}
+
+
+def projection_function(system: HybridSystem, mode: str):
+    """Function (z, p) -> z projected onto the mode's equality constraints h(z, p) = 0
+    (one Gauss-Newton step ``z - H^T (H H^T)^-1 h``: exact for linear constraints such
+    as the capsule's vc = 0), or None if the mode has none.  Applied at the entry of a
+    sticking segment, it removes the neutral direction off the constraint (the flow's
+    state dimension drops while stuck)."""
+    m = system.mode(mode)
+    if not m.domain_eq:
+        return None
+    key = ("proj", mode)
+    f = system._fun_cache.get(key)
+    if f is None:
+        h = ca.vertcat(*m.domain_eq)
+        H = ca.jacobian(h, system.z)
+        zp = system.z - ca.mtimes(H.T, ca.solve(ca.mtimes(H, H.T), h))
+        f = ca.Function("proj_" + "".join(ch if ch.isalnum() else "_" for ch in mode).replace("__", "_"), [system.z, system.p], [zp])
+        system._fun_cache[key] = f
+    return f
+
+
+def _coll_cache(system, mode, f, n, ntst, ncol, mesh):
+    """Share the (expensive) interval Functions between BVPs of the same system."""
+    key = (id(system), mode, ntst, ncol)
+    base = _COLL_CACHE.get(key)
+    if base is None:
+        base = SegmentCollocation(f, n, ntst=ntst, ncol=ncol)
+        if len(_COLL_CACHE) > 512:
+            _COLL_CACHE.clear()
+        _COLL_CACHE[key] = base
+    if mesh is None:
+        return base
+    return base.with_mesh(mesh)

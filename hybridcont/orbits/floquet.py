@@ -1,0 +1,151 @@
+"""Floquet stability of hybrid periodic orbits.
+
+The monodromy matrix is the product of segment transfer matrices with
+saltation matrices at the events (as in COCO's ``hspo``):
+
+    M = S_S Phi_S ... S_1 Phi_1,
+    S_i = R_x + (f+ - R_x f-) h_x / (h_x f-),
+
+``Phi_i`` the transfer matrix of segment ``i`` over its duration (the matrix
+exponential ``exp(A T_i)`` for affine modes, the variational equation
+integrated along the collocation solution otherwise), ``h`` the guard that
+ends the segment, ``R`` the (composite) reset, ``f-`` / ``f+`` the vector
+fields before and after.  When the next mode has equality constraints (the
+capsule's sticking: ``vc = 0``), the projection onto them is part of ``R``:
+the flow's state dimension drops while stuck, and multipliers 0 appear.
+
+Multipliers are the eigenvalues of ``M`` on the periodic states (drift
+coordinates excluded), with the trivial multiplier (eigenvector along the
+vector field, present for autonomous and clock-forced systems) removed.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from .bvp import HybridOrbitBVP, _exit_index, exit_chain, projection_function
+
+__all__ = ["monodromy", "floquet_multipliers", "saltation_matrix"]
+
+
+def _fn(system, key, build):
+    f = system._fun_cache.get(key)
+    if f is None:
+        f = build()
+        system._fun_cache[key] = f
+    return f
+
+
+def _jac_fun(system, mode):
+    return _fn(system, ("jac_rhs", mode), lambda: ca.Function(
+        "jf", [system.z, system.p], [ca.jacobian(system.mode(mode).rhs, system.z)]))
+
+
+def _composite_reset(system, sg, x, pvec, next_mode):
+    """(x+, dx+/dx) of segment spec sg's exit (and via visits, and projection)."""
+    chain = exit_chain(system, sg)
+    J = np.eye(system.n)
+    xc = np.asarray(x, float)
+    for m, i in chain:
+        ex = system.mode(m).exits[i]
+        Rf = _fn(system, ("reset_jac", m, i), lambda m=m, i=i, ex=ex: ca.Function(
+            "rj", [system.z, system.p],
+            [ex.reset if ex.reset is not None else system.z,
+             ca.jacobian(ex.reset if ex.reset is not None else system.z, system.z)]))
+        xn, Jr = Rf(xc, pvec)
+        J = np.array(Jr) @ J
+        xc = np.array(xn).ravel()
+    proj = projection_function(system, next_mode)
+    if proj is not None:
+        Pf = _fn(system, ("proj_jac", next_mode), lambda: ca.Function(
+            "pj", [system.z, system.p], [proj(system.z, system.p), ca.jacobian(proj(system.z, system.p), system.z)]))
+        xn, Jp = Pf(xc, pvec)
+        J = np.array(Jp) @ J
+        xc = np.array(xn).ravel()
+    return xc, J
+
+
+def saltation_matrix(system, sg, x_minus, pvec, next_mode):
+    """Saltation matrix of the event ending segment spec ``sg`` at state ``x_minus``."""
+    k = _exit_index(system, sg.mode, sg.exit)
+    gfun = _fn(system, ("guard_grad", sg.mode, k), lambda: ca.Function(
+        "hg", [system.z, system.p], [ca.jacobian(system.mode(sg.mode).exits[k].expr, system.z)]))
+    hx = np.array(gfun(x_minus, pvec)).ravel()
+    fm = np.array(system.rhs_function(sg.mode)(x_minus, pvec)).ravel()
+    xp, Rx = _composite_reset(system, sg, x_minus, pvec, next_mode)
+    fp = np.array(system.rhs_function(next_mode)(xp, pvec)).ravel()
+    denom = float(hx @ fm)
+    if abs(denom) < 1e-14 * (1 + np.linalg.norm(hx) * np.linalg.norm(fm)):
+        # grazing: the saltation matrix is unbounded; report it as such
+        return Rx + np.outer(fp - Rx @ fm, hx) * np.sign(denom or 1.0) * 1e14
+    return Rx + np.outer(fp - Rx @ fm, hx) / denom
+
+
+def _transfer(bvp: HybridOrbitBVP, U, pvec, i):
+    system = bvp.system
+    sg = bvp.signature[i]
+    X, T = bvp.unpack(U)[i]
+    if system.is_affine(sg.mode):
+        A = system.affine_numeric(sg.mode, pvec)[0]
+        return sla.expm(A * T)
+    # general mode: the linearised collocation equations (as COCO's coll): with dX = [dx0; dX_rest],
+    # R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0
+    import scipy.sparse as sp_
+    import scipy.sparse.linalg as spla
+    from .collocation import casadi_to_csc
+
+    c = bvp.colls[i]
+    n = system.n
+    key = ("coll_jac", id(c))
+    jf = system._fun_cache.get(key)
+    if jf is None:
+        Xs = ca.MX.sym("X", c.nx)
+        Ts = ca.MX.sym("T")
+        ps = ca.MX.sym("p", system.p.shape[0])
+        r = c.residual(Xs, Ts, ps)
+        jf = ca.Function("colljac", [Xs, Ts, ps], [ca.jacobian(r, Xs)])
+        system._fun_cache[key] = jf
+    Jx = casadi_to_csc(jf(X.ravel(), T, pvec))
+    A0 = Jx[:, :n]
+    Ar = Jx[:, n:]
+    sol = spla.splu(sp_.csc_matrix(Ar)).solve(-A0.toarray())
+    return sol[-n:, :]
+
+
+def monodromy(bvp: HybridOrbitBVP, U, pvec) -> np.ndarray:
+    """Monodromy matrix (n x n) of the orbit U, starting at the start of segment 1."""
+    system = bvp.system
+    M = np.eye(system.n)
+    parts = bvp.unpack(U)
+    for i, sg in enumerate(bvp.signature):
+        Phi = _transfer(bvp, U, pvec, i)
+        X, _ = parts[i]
+        nxt = bvp.signature[(i + 1) % bvp.S].mode
+        S = saltation_matrix(system, sg, X[-1], pvec, nxt)
+        M = S @ Phi @ M
+    return M
+
+
+def floquet_multipliers(bvp: HybridOrbitBVP, U, pvec, *, return_trivial=False):
+    """Non-trivial Floquet multipliers (sorted by decreasing modulus).
+
+    The trivial multiplier is the eigenvalue whose eigenvector is best aligned
+    with the vector field at the orbit's start; with ``return_trivial`` it is
+    returned as well, as ``(multipliers, trivial)``."""
+    system = bvp.system
+    M = monodromy(bvp, U, pvec)
+    per = system.periodic_mask
+    Mp = M[np.ix_(per, per)]
+    w, V = np.linalg.eig(Mp)
+    X0, _ = bvp.unpack(U)[0]
+    f0 = np.array(system.rhs_function(bvp.signature[0].mode)(X0[0], pvec)).ravel()[per]
+    f0 = f0 / (np.linalg.norm(f0) or 1.0)
+    align = np.abs(np.conj(V).T @ f0) / np.maximum(np.linalg.norm(V, axis=0), 1e-300)
+    # prefer eigenvalues near 1 among the well aligned ones
+    score = align - 10.0 * np.minimum(np.abs(w - 1.0), 1.0)
+    k = int(np.argmax(score))
+    trivial = w[k]
+    rest = np.delete(w, k)
+    rest = rest[np.argsort(-np.abs(rest))]
+    return (rest, trivial) if return_trivial else rest

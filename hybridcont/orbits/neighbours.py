@@ -1,0 +1,187 @@
+"""Neighbouring mode sequences of a signature at a codimension-one change.
+
+When continuation locates a mode-sequence change (a segment shrinking to zero
+duration, a zero-duration visit that starts to last, a guard grazing at a
+segment end), the new sequence is normally read from a short simulation just
+beyond the point.  Near a *corner* - two events that coincide, e.g. the capsule
+stopping exactly when a contact ends - the simulated order of the two events is
+decided by the transient of the simulation, not by the orbit, and the reading
+can be wrong on both sides.  This module lists the sequences that differ from
+the old one by one local operation at the change, with an initial guess built
+from the old profile, so that the caller can converge each and keep the one
+that is a valid hybrid orbit:
+
+* ``swap``: two consecutive events exchanged: ``A --eA | B --eB`` becomes
+  ``A --eB' | A' --eA'`` (eB' the exit of A on eB's guard and direction, A' its
+  target, eA' the exit of A' on eA's guard and direction, landing where eB did),
+  with A' a short segment or a zero-duration visit;
+* ``demote``: a segment of (nearly) zero duration becomes a zero-duration visit;
+* ``promote``: a zero-duration visit becomes a short segment.
+
+Nothing here knows a particular model: modes, exits, guards and resets come
+from the :class:`~hybridcont.model.system.HybridSystem`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .bvp import HybridOrbitBVP, SegmentSpec, Signature, _exit_index, exit_chain
+
+__all__ = ["neighbour_candidates"]
+
+
+def _exit_like(system, mode, template):
+    """The exit of ``mode`` on the same guard and crossing direction as exit ``template``."""
+    for ex in system.mode(mode).exits:
+        if ex.guard == template.guard and ex.direction == template.direction:
+            return ex
+    return None
+
+
+def _exit(system, mode, name):
+    return system.mode(mode).exits[_exit_index(system, mode, name)]
+
+
+def _reset(system, mode, name, x, p):
+    k = _exit_index(system, mode, name)
+    return np.array(system.reset_function(mode, k)(x, p)).ravel()
+
+
+def _constant(c, x):
+    return np.tile(np.asarray(x, float)[None, :], (c.npts, 1))
+
+
+def _swap(system, sig, i):
+    """Sequences with the events at the two ends of segment i-1's exit and segment i's exit
+    exchanged (segment i-1 must end without zero-duration visits)."""
+    n = len(sig)
+    h = (i - 1) % n
+    a, b = sig[h], sig[i]
+    if a.via or n < 2:
+        return []
+    ea, eb = _exit(system, a.mode, a.exit), _exit(system, b.mode, b.exit)
+    eb2 = _exit_like(system, a.mode, eb)
+    if eb2 is None:
+        return []
+    a2 = eb2.target
+    ea2 = _exit_like(system, a2, ea)
+    if ea2 is None or ea2.target != eb.target:
+        return []
+    out = []
+    short = list(sig)
+    short[h] = SegmentSpec(a.mode, eb2.name)
+    short[i] = SegmentSpec(a2, ea2.name, b.via)
+    out.append(("swap", Signature(short), {"kind": "swap", "h": h, "i": i, "as_segment": True}))
+    visit = list(sig)
+    visit[h] = SegmentSpec(a.mode, eb2.name, ((a2, ea2.name),) + tuple(b.via))
+    del visit[i]
+    out.append(("swap-visit", Signature(visit), {"kind": "swap", "h": h, "i": i, "as_segment": False}))
+    return out
+
+
+def _demote(sig, i):
+    n = len(sig)
+    if n < 2:
+        return []
+    h = (i - 1) % n
+    a, b = sig[h], sig[i]
+    new = list(sig)
+    new[h] = SegmentSpec(a.mode, a.exit, tuple(a.via) + ((b.mode, b.exit),) + tuple(b.via))
+    del new[i]
+    return [("demote", Signature(new), {"kind": "demote", "h": h, "i": i})]
+
+
+def _promote(sig, i):
+    out = []
+    a = sig[i]
+    for j, (m, e) in enumerate(a.via):
+        new = list(sig)
+        new[i] = SegmentSpec(a.mode, a.exit, tuple(a.via[:j]))
+        new.insert(i + 1, SegmentSpec(m, e, tuple(a.via[j + 1:])))
+        out.append((f"promote{j}", Signature(new), {"kind": "promote", "i": i, "j": j}))
+    return out
+
+
+def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
+    """Initial guess for ``bvp_new`` from the old profile: old segments are copied, a new
+    short segment is a constant state of duration ``tiny``."""
+    parts = bvp_old.unpack(U_old)
+    sig_old = bvp_old.signature
+    kind = how["kind"]
+    new_parts = []
+    if kind == "swap":
+        h, i = how["h"], how["i"]
+        for k, _ in enumerate(sig_old):
+            if k == i:
+                if how["as_segment"]:
+                    X_h, _ = parts[h]
+                    sg = bvp_new.signature[h]
+                    x = _reset(system, sg.mode, sg.exit, X_h[-1], p)
+                    new_parts.append((_constant(bvp_new.colls[len(new_parts)], x), tiny))
+                continue
+            X, T = parts[k]
+            new_parts.append((X, T))
+    elif kind == "demote":
+        i = how["i"]
+        for k, _ in enumerate(sig_old):
+            if k == i:
+                continue
+            X, T = parts[k]
+            if k == how["h"]:
+                T = T + max(parts[i][1], 0.0)
+            new_parts.append((X, T))
+    elif kind == "promote":
+        i, j = how["i"], how["j"]
+        for k, sg in enumerate(sig_old):
+            X, T = parts[k]
+            new_parts.append((X, T))
+            if k == i:
+                x = X[-1]
+                for mm, kk in exit_chain(system, sg)[:j + 1]:
+                    x = np.array(system.reset_function(mm, kk)(x, p)).ravel()
+                new_parts.append((None, x))
+        # fill the constant segment now that its position (and collocation) is known
+        filled = []
+        for idx, (X, T) in enumerate(new_parts):
+            if X is None:
+                filled.append((_constant(bvp_new.colls[idx], T), tiny))
+            else:
+                filled.append((X, T))
+        new_parts = filled
+    else:  # pragma: no cover - internal
+        raise ValueError(kind)
+    return bvp_new.pack(new_parts)
+
+
+def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, *, ntst, ncol, monitors=None):
+    """Candidate ``(name, bvp, U0)`` near a change located at segment ``index`` of the old
+    signature: swaps of the events at both ends of segments ``index`` and ``index + 1``,
+    demotion of segment ``index`` to a zero-duration visit, promotion of its visits.  The
+    short segments get a duration of the order of the shortest old one."""
+    system = problem.system
+    sig = bvp_old.signature
+    n = len(sig)
+    durs = np.abs(bvp_old.durations(U_old))
+    tiny = float(max(min(durs[index % n], 1e-6 * float(np.sum(durs))), 1e-10))
+    cands = []
+    for i in (index % n, (index + 1) % n):
+        cands += _swap(system, sig, i)
+    cands += _demote(sig, index % n)
+    cands += _promote(sig, index % n)
+    out, seen = [], set()
+    for name, new_sig, how in cands:
+        key = tuple(new_sig)
+        if key in seen or key == tuple(sig):
+            continue
+        seen.add(key)
+        try:
+            new_sig.validate(system)
+        except Exception:
+            continue
+        bvp = HybridOrbitBVP(system, new_sig, ntst=ntst, ncol=ncol, monitors=monitors)
+        try:
+            U0 = _guess(system, bvp_old, U_old, p, bvp, how, tiny)
+        except Exception:
+            continue
+        out.append((name, bvp, U0))
+    return out

@@ -1,0 +1,2 @@
+"""PNG plots (matplotlib, Agg backend).
+"""

@@ -1,0 +1,2 @@
+"""Continuation run files (TOML) and their execution.
+"""

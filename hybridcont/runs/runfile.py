@@ -1,0 +1,400 @@
+"""Run files (TOML) for continuation runs, and the run itself.
+
+A run file names the problem, the parameter set, the fixed parameters, the
+continuation parameter and its range, the start, monitors and events,
+settings and the output file (see README, "Run files").  Every value can be
+overridden from the command line with ``--set KEY=VALUE``: ``KEY`` is a
+parameter name (``--set Pd=183.3mN``: a fixed parameter), a top-level key
+(``--set out=run.h5``) or a dotted path (``--set settings.max_steps=50``,
+``--set continuation.range=50ms,80ms``).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..model.problem import load_problem, read_toml
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run"]
+
+_TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
+_SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
+_SETTINGS_CORE = {"ds", "ds_min", "ds_max", "max_steps", "newton_tol", "newton_max_iter", "step_grow",
+                  "step_shrink", "fast_iterations", "max_angle", "event_tol", "event_max_iter", "detect_folds"}
+_SETTINGS_ORBIT = {"ntst", "ncol", "adapt_mesh", "max_restarts", "restart_step", "detect_pd", "detect_ns",
+                   "profile_every", "stability_tol", "check_validity"}
+
+
+def load_run(path) -> dict:
+    """Read and check a run file; returns the dict with ``_path`` and ``_text`` added."""
+    path = Path(path)
+    data = read_toml(path)
+    unknown = set(data) - _TOP - _SECTIONS
+    if unknown:
+        raise InputError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; allowed: "
+                         f"{', '.join(sorted(_TOP | _SECTIONS))}")
+    if "problem" not in data:
+        raise InputError(f"{path}: no 'problem' key; give the problem folder, e.g. problem = \"..\"")
+    data["_path"] = str(path.resolve())
+    data["_text"] = path.read_text()
+    return data
+
+
+def _parse_literal(text):
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except Exception:
+        if "," in text:
+            return [t.strip() for t in text.split(",")]
+        return text
+
+
+def apply_overrides(run: dict, overrides, problem=None) -> dict:
+    """Apply ``KEY=VALUE`` overrides (see the module docstring)."""
+    run = copy.deepcopy(run)
+    for item in overrides or ():
+        if "=" not in item:
+            raise InputError(f"--set {item}: write KEY=VALUE, e.g. --set Pd=183.3mN")
+        key, val = item.split("=", 1)
+        key = key.strip()
+        if "." in key:
+            sec, sub = key.split(".", 1)
+            if sec not in _SECTIONS:
+                raise InputError(f"--set {key}: unknown section '{sec}'; sections: {', '.join(sorted(_SECTIONS))}")
+            run.setdefault(sec, {})[sub] = _parse_literal(val)
+        elif key in _TOP:
+            run[key] = val
+        else:
+            if problem is not None:
+                problem.parse_parameter(key, val)  # validates
+            run.setdefault("fixed", {})[key] = val
+    return run
+
+
+class ContinuationRun:
+    """Everything a continuation needs, resolved from a run file."""
+
+    def __init__(self, run, problem, values, pvec, parameter, bounds, start, settings, orbit_settings, events,
+                 extra_parameters, active, out, name, plot_y, period_k):
+        self.run = run
+        self.problem = problem
+        self.values = values
+        self.pvec = pvec
+        self.parameter = parameter
+        self.bounds = bounds
+        self.start = start
+        self.settings = settings
+        self.orbit_settings = orbit_settings
+        self.events = events
+        self.extra_parameters = extra_parameters
+        self.active = active
+        self.out = out
+        self.name = name
+        self.plot_y = plot_y
+        self.period_k = period_k
+
+
+def _resolve(base: Path, p):
+    p = Path(str(p))
+    return p if p.is_absolute() else (base / p)
+
+
+def _display_value(problem, pname, v):
+    """A range/start value: number in the display unit, or a string with a unit."""
+    from ..model.units import from_si
+
+    q = problem.system.parameter(pname)
+    if isinstance(v, str):
+        _, si = problem.parse_parameter(pname, v) if pname in problem.system.parameter_names else (None, None)
+        from ..model.units import parse_quantity
+
+        si = parse_quantity(v, q.unit, name=pname, display_unit=q.shown_unit)
+        return from_si(si, q.shown_unit)
+    return float(v)
+
+
+def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
+    """Resolve a run dict: load the problem, parameters, start (simulating if needed)."""
+    from ..core.continuation import ContinuationSettings, Event
+    from ..orbits.driver import OrbitSettings
+
+    base = Path(run.get("_path", ".")).parent
+    prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
+    set_name = run.get("set", run.get("surface"))
+    pfile = _resolve(base, run["params"]) if run.get("params") else None
+    fixed = dict(run.get("fixed", {}))
+    values = prob.parameter_values(set_name, fixed, parameter_file=pfile)
+    cont = dict(run.get("continuation", {}))
+    if "parameter" not in cont:
+        raise InputError("run file: [continuation] needs 'parameter' (the continuation parameter, e.g. \"T\")")
+    pname = cont["parameter"]
+    pname = prob.parse_parameter(pname, values[pname])[0] if pname in prob.system.parameter_names else pname
+    if pname not in prob.system.parameter_names:
+        raise InputError(f"run file: unknown continuation parameter '{pname}'; known: {', '.join(prob.system.parameter_names)}")
+    rng = cont.get("range")
+    if rng is None:
+        bounds = (-math.inf, math.inf)
+    else:
+        if not isinstance(rng, (list, tuple)) or len(rng) != 2:
+            raise InputError("run file: continuation.range must be [lo, hi] (numbers in the display unit or strings with units)")
+        bounds = tuple(sorted(_display_value(prob, pname, v) for v in rng))
+    direction = cont.get("direction", 1)
+    if isinstance(direction, str):
+        direction = {"up": 1, "down": -1, "+": 1, "-": -1}.get(direction.lower())
+    if direction not in (1, -1):
+        raise InputError("run file: continuation.direction must be \"up\", \"down\", 1 or -1")
+    extra = list(cont.get("extra_parameters", []))
+    active = {k: float(v) for k, v in dict(cont.get("active", {})).items()}
+    # the start value of the continuation parameter must lie in the range
+    from ..model.units import from_si
+
+    q = prob.system.parameter(pname)
+    st0 = dict(run.get("start", {}))
+    from_file = "file" in st0 and "attractor" not in st0
+    v0 = from_si(values[pname], q.shown_unit)
+    if not from_file and not (bounds[0] <= v0 <= bounds[1]):
+        raise InputError(f"run file: the start value {pname} = {v0:g} {q.shown_unit} lies outside the range "
+                         f"[{bounds[0]:g}, {bounds[1]:g}]; set it in [fixed] or change the range")
+    pvec = prob.pvec(values)
+    sset = dict(run.get("settings", {}))
+    unknown = set(sset) - _SETTINGS_CORE - _SETTINGS_ORBIT
+    if unknown:
+        raise InputError(f"run file: unknown setting(s) {', '.join(sorted(unknown))}; allowed: "
+                         f"{', '.join(sorted(_SETTINGS_CORE | _SETTINGS_ORBIT))}")
+    core = {k: v for k, v in sset.items() if k in _SETTINGS_CORE}
+    core.setdefault("ds", 0.05)
+    core.setdefault("ds_min", 1e-9)
+    core.setdefault("ds_max", 0.5)
+    core.setdefault("max_steps", 400)
+    core.setdefault("newton_max_iter", 15)
+    settings = ContinuationSettings(direction=direction, **core)
+    orbit_settings = OrbitSettings(**{k: v for k, v in sset.items() if k in _SETTINGS_ORBIT})
+    mons = dict(run.get("monitors", {}))
+    events = []
+    for ev in mons.get("events", []) if isinstance(mons.get("events", []), list) else [
+            {"monitor": k, "value": v} for k, v in mons.get("events", {}).items()]:
+        if not isinstance(ev, dict) or "monitor" not in ev:
+            raise InputError("run file: monitors.events entries need 'monitor' and 'value' (and optional 'label')")
+        lab = ev.get("label") or (f"{ev['monitor']}0" if float(ev.get("value", 0.0)) == 0.0 else f"{ev['monitor']}={ev['value']}")
+        events.append(Event(lab, ev["monitor"], float(ev.get("value", 0.0))))
+    free = {pname, *extra}
+    start = _start(run, prob, pvec, base, log, [k for k in fixed if prob.parse_parameter(k, fixed[k])[0] not in free])
+    if isinstance(start, tuple):
+        v_file = from_si(start[2][prob.system.parameter_names.index(pname)], q.shown_unit)
+        if not (bounds[0] <= v_file <= bounds[1]):
+            raise InputError(f"run file: the stored start point has {pname} = {v_file:g} {q.shown_unit}, outside the "
+                             f"range [{bounds[0]:g}, {bounds[1]:g}]; change the range")
+    out_path = out or run.get("out")
+    if out_path is None:
+        raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
+    out_path = _resolve(Path.cwd(), out_path) if out else _resolve(base, out_path)
+    name = run.get("name") or Path(run.get("_path", "run")).stem
+    plot_y = run.get("plot", {}).get("y", ["Tc", "Vavg"]) if isinstance(run.get("plot"), dict) else ["Tc", "Vavg"]
+    period_k = int(run.get("start", {}).get("period_k", 1))
+    return ContinuationRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
+                           active, out_path, name, plot_y, period_k)
+
+
+def _start(run, prob, pvec, base, log, fixed_names=()):
+    from ..simulation.simulator import SimulationOptions, simulate
+
+    st = dict(run.get("start", {}))
+    if "file" in st and "attractor" in st:
+        return _start_from_attractor(st, prob, pvec, base, log)
+    if "file" in st:
+        return _start_from_file(st, prob, pvec, base, fixed_names)
+    x0 = st.get("x0", {})
+    if not isinstance(x0, dict):
+        raise InputError("run file: start.x0 must be a table, e.g. x0 = {Xr = \"1mm\", Vr = \"0\"}")
+    z0 = prob.initial_state({k: (v if isinstance(v, str) else float(v)) for k, v in x0.items()}, pvec)
+    periods = int(st.get("periods", 300))
+    if log:
+        log(f"simulating {periods} periods from the start state to reach the orbit")
+    res = simulate(prob.system, pvec, z0, periods=periods,
+                   options=SimulationOptions(max_period=int(st.get("max_period", 8))))
+    if res.steady is None:
+        raise InputError(f"start: the simulation from x0 reached no periodic steady state in {periods} periods "
+                         f"({res.message}); change start.x0 or start.periods")
+    if log:
+        sm = prob.summarize(res.steady, pvec)
+        log(f"start orbit: period {res.steady.k}; " + sm.get("description", "") +
+            f"; {len(sm['mode_sequence'])} modes")
+    return res
+
+
+def _start_from_attractor(st, prob, pvec, base, log):
+    """Start from attractor k of a basin file (``hybridcont basins --out``): re-simulated to its
+    periodic orbit at the run's parameters (which may differ slightly from the file's)."""
+    from ..explore.basins import attractor_seed
+    from ..simulation.simulator import SimulationOptions, simulate
+
+    seed = attractor_seed(_resolve(base, st["file"]), st["attractor"], problem=prob)
+    periods = int(st.get("periods", 300))
+    res = simulate(prob.system, pvec, seed.z0, periods=periods, mode0=seed.mode0,
+                   options=SimulationOptions(max_period=int(st.get("max_period", 8))))
+    if res.steady is None:
+        raise InputError(f"start: attractor {st['attractor']} of {st['file']} reached no periodic steady state at "
+                         f"the run's parameters in {periods} periods; check [fixed] against the basin file")
+    if log:
+        log(f"start orbit: attractor {st['attractor']} of {st['file']} ({seed.attractor.description})")
+    return res
+
+
+def _start_from_file(st, prob, pvec, base, fixed_names=()):
+    """Start from a labelled point of an earlier continuation file (its stored profile)."""
+    from ..io.hdf5 import read_branch, read_profile
+    from ..orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
+
+    path = _resolve(base, st["file"])
+    br = read_branch(path, st.get("branch"))
+    label = st.get("label")
+    idx = st.get("index")
+    if idx is None:
+        if label is None:
+            raise InputError("start from a file needs 'label' (e.g. \"GR\") or 'index'")
+        hits = [s for s in br["special"] if s["label"] == label]
+        if not hits:
+            have = sorted({s["label"] for s in br["special"]})
+            raise InputError(f"{path}: branch {br['name']} has no special point '{label}'; it has {', '.join(have) or 'none'}")
+        n = int(st.get("occurrence", 1))
+        if not 1 <= n <= len(hits):
+            raise InputError(f"{path}: only {len(hits)} point(s) labelled {label}; occurrence must be 1..{len(hits)}")
+        idx = int(hits[n - 1]["index"])
+    prof = read_profile(path, br["name"], int(idx))
+    sig = Signature(SegmentSpec(m, e, tuple(tuple(v) for v in via)) for m, e, via in
+                    zip(prof["modes"], prof["exits"], prof["vias"]))
+    ntst = [len(m) - 1 for m in prof["mesh"]] if prof["mesh"] is not None else 10
+    ncol = [int(round((len(X) - 1) / (len(m) - 1))) for X, m in zip(prof["segments"], prof["mesh"])]
+    bvp = HybridOrbitBVP(prob.system, sig, ntst=ntst, ncol=ncol, meshes=prof["mesh"],
+                         monitors=getattr(prob, "orbit_monitors", None))
+    U = bvp.pack(list(zip(prof["segments"], prof["durations"])))
+    p_file = np.array(prof["parameters"], float)
+    # parameters: the file's values, except those the run fixes explicitly
+    names = prob.system.parameter_names
+    pv = p_file.copy()
+    for nm in fixed_names:
+        key = prob.parse_parameter(nm, 1.0)[0] if nm not in names else nm
+        pv[names.index(key)] = pvec[names.index(key)]
+    switch = st.get("switch")
+    if switch is not None:
+        if switch not in ("period_doubling", "pd", "PD"):
+            raise InputError(f"start.switch = {switch!r}: only \"period_doubling\" is known")
+        from ..orbits.driver import OrbitSettings, period_doubling_start
+
+        U = bvp.solve(U, pv)
+        k = int(st.get("period_k", 1))
+        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, orbit_settings=OrbitSettings(ntst=max(ntst) if isinstance(ntst, list) else ntst,
+                                                                          ncol=max(ncol)), k=k)
+        return (bvp2, U2, pv, t0, 2 * k)
+    return (bvp, U, pv)
+
+
+def _merge(base, over):
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def expand_branches(run: dict) -> list:
+    """A run file with ``[[branches]]`` tables is several runs into one file: each table
+    overrides the top-level values (name, start, continuation.direction, ...)."""
+    items = run.get("branches")
+    if not items:
+        return [run]
+    if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
+        raise InputError("run file: [[branches]] must be a list of tables")
+    base = {k: v for k, v in run.items() if k != "branches"}
+    out = []
+    for i, it in enumerate(items):
+        r = _merge(base, it)
+        r.setdefault("name", f"{base.get('name', 'branch')}_{i}")
+        out.append(r)
+    return out
+
+
+def switch_run(run: dict, out) -> dict | None:
+    """The follow-up run of a run file's ``[switch]`` section: branch switching at a special
+    point of the first run (``at = "PD"``, ``occurrence``), continued as branch ``name`` in the
+    same file, with its own ``direction`` and ``range`` (default: the first run's)."""
+    sw = run.get("switch")
+    if not sw:
+        return None
+    if sw.get("at", "PD") != "PD":
+        raise InputError("[switch] at = ...: only \"PD\" (period doubling) is supported")
+    new = copy.deepcopy(run)
+    new.pop("switch")
+    new["start"] = {"file": str(Path(out).resolve()), "label": "PD", "occurrence": int(sw.get("occurrence", 1)),
+                    "switch": "period_doubling", "period_k": int(run.get("start", {}).get("period_k", 1))}
+    new["name"] = sw.get("name", f"{run.get('name', 'branch')}_period2")
+    cont = dict(new.get("continuation", {}))
+    for key in ("direction", "range"):
+        if key in sw:
+            cont[key] = sw[key]
+    new["continuation"] = cont
+    if "settings" in sw:
+        st = dict(new.get("settings", {}))
+        st.update(sw["settings"])
+        new["settings"] = st
+    return new
+
+
+def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
+    """Run the continuation, writing the branch to HDF5 point by point; returns the OrbitBranch."""
+    from ..io.hdf5 import BranchWriter, open_output
+    from ..orbits.driver import continue_orbits
+
+    start = cr.start
+    pvec = cr.pvec
+    tangent0 = None
+    period_k = cr.period_k
+    if isinstance(start, tuple):
+        if len(start) == 5:  # branch switching: (bvp, U, p, tangent, period)
+            bvp, U, pv_file, tangent0, period_k = start
+        else:
+            bvp, U, pv_file = start
+        pvec = pv_file
+        start = (bvp, U)
+    q = cr.problem.system.parameter(cr.parameter)
+    settings_json = {"core": {k: getattr(cr.settings, k) for k in ("ds", "ds_min", "ds_max", "max_steps", "newton_tol",
+                                                                     "event_tol", "direction")},
+                     "orbit": {k: getattr(cr.orbit_settings, k) for k in sorted(_SETTINGS_ORBIT)}}
+    f = open_output(cr.out, problem=cr.problem.name, command=command, mode="a" if append else "w")
+    try:
+        writer = BranchWriter(f, cr.name, parameter=cr.parameter, unit=q.shown_unit, attrs={
+            "parameters": cr.problem.system.param_dict(pvec),
+            "parameter_names": cr.problem.system.parameter_names,
+            "settings": settings_json, "run": cr.run.get("_text", ""),
+            "problem_path": str(cr.problem.path) if cr.problem.path else "",
+            "bounds": list(cr.bounds), "extra_parameters": cr.extra_parameters, "active": cr.active,
+            "monitor_units": {n: cr.problem.system.parameter(n).shown_unit
+                              for n in [cr.parameter, *cr.extra_parameters]}})
+        branch = None
+        try:
+            branch = continue_orbits(cr.problem, pvec, start, parameter=cr.parameter, settings=cr.settings,
+                                     orbit_settings=cr.orbit_settings, bounds=cr.bounds,
+                                     callback=lambda op, br: writer.point(op, br), log=log,
+                                     extra_parameters=cr.extra_parameters, active=cr.active, events=cr.events,
+                                     period_k=period_k, tangent0=tangent0)
+            writer.close(branch.status, branch.message)
+        except KeyboardInterrupt:
+            writer.close(3, "interrupted by the user; the points so far are stored")
+            raise
+        except Exception as exc:
+            writer.close(2, f"failed: {type(exc).__name__}: {exc}")
+            raise
+    finally:
+        f.close()
+    return branch

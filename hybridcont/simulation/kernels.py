@@ -1,0 +1,459 @@
+"""Compiled kernels of the exact-flow simulator (numba).
+
+Mode data are stacked arrays indexed by mode number ``q``:
+
+- ``H[q]``: grid step of the mode (model time units);
+- ``PT[q, j]``: Taylor matrices ``(M h)^j / j!`` of the augmented matrix
+  ``M = [[A, b], [0, 0]]`` (``j = 0..m``), so that ``w(t_k + tau h) = sum_j
+  tau^j PT[q, j] w(t_k)`` to rounding for ``0 <= tau <= 1``;
+- ``PHI[q] = exp(M h)`` (one grid step);
+- ``G[q, i, j] = c_i^T PT[q, j]``: Taylor coefficients of exit guard ``i``;
+- ``NE[q]``, ``DIRS[q, i]``, ``TGT[q, i]``: number of exits, crossing directions
+  and target modes; ``R[q, i]``: augmented affine reset; ``POIN[q, i]``: 1 if the
+  exit is the Poincare transition.
+
+See :mod:`hybridcont.simulation.simulator` for the algorithm.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+NSUB = 16
+
+# status codes of run_kernel
+ST_TIME, ST_PERIODS, ST_STEADY, ST_FULL, ST_CHAIN, ST_WINDOW, ST_EVENTS = 0, 1, 2, 3, 4, 5, 6
+
+
+@njit(cache=True)
+def horner2(c, nc, x):
+    f = 0.0
+    d = 0.0
+    for j in range(nc - 1, -1, -1):
+        d = d * x + f
+        f = f * x + c[j]
+    return f, d
+
+
+@njit(cache=True)
+def first_root_on(c, nc, a, b):
+    """Root of the polynomial c[:nc] in [a, b] with c(a) < 0 <= c(b): safeguarded Newton."""
+    fa, _ = horner2(c, nc, a)
+    fb, _ = horner2(c, nc, b)
+    scale = 0.0
+    for j in range(nc):
+        scale = max(scale, abs(c[j]))
+    x = a + (b - a) * (-fa) / (fb - fa) if fb > fa else 0.5 * (a + b)
+    for _ in range(100):
+        fx, dx = horner2(c, nc, x)
+        if fx >= 0.0:
+            b = x
+        else:
+            a = x
+        if abs(fx) <= 1e-17 * scale or b - a <= 1e-16:
+            break
+        xn = x - fx / dx if dx != 0.0 else 0.5 * (a + b)
+        if not (a < xn < b):
+            xn = 0.5 * (a + b)
+        if abs(xn - x) <= 1e-17:
+            x = xn
+            break
+        x = xn
+    fx, _ = horner2(c, nc, x)
+    # converged to rounding: x is the root; otherwise b (phi(b) >= 0) is within the bracket width
+    return x if fx >= -1e-15 * scale else b
+
+
+@njit(cache=True)
+def scan_poly(c, nc, tmax, gtol):
+    """Smallest tau in (0, tmax] where phi (ascending coefficients c[:nc], phi(0) < 0 or
+    deflated) reaches zero; -1 if none.  Sub-intervals of width 1/NSUB are excluded by
+    max(phi_a, phi_b) + max|phi''| w^2 / 8 < 0; a maximum touching zero is a root."""
+    cmax = 0.0
+    for j in range(nc):
+        cmax = max(cmax, abs(c[j]))
+    while nc > 1 and abs(c[nc - 1]) <= 1e-19 * cmax:
+        nc -= 1
+    m2 = 0.0
+    for j in range(2, nc):
+        m2 += j * (j - 1) * abs(c[j])
+    w = 1.0 / NSUB
+    slack = m2 * w * w / 8.0
+    fa, _ = horner2(c, nc, 0.0)
+    for l in range(NSUB):
+        a = l * w
+        if a >= tmax:
+            return -1.0
+        b = min((l + 1) * w, tmax)
+        fb, _ = horner2(c, nc, b)
+        if max(fa, fb) + slack < -gtol:
+            fa = fb
+            continue
+        if fa >= -gtol and a > 0.0:
+            return a
+        if a == 0.0 and fa >= 0.0:
+            # starting exactly at zero (a deflated guard): if phi turns negative first,
+            # the root is the next one, possibly very close to 0: scan geometrically
+            _, da0 = horner2(c, nc, 0.0)
+            if da0 < 0.0 or fa == 0.0:
+                t_neg = -1.0
+                for kk in range(60, -1, -1):
+                    tk = b * 2.0 ** (-kk)
+                    fk_, _ = horner2(c, nc, tk)
+                    if fk_ < 0.0:
+                        t_neg = tk
+                    elif t_neg > 0.0:
+                        return first_root_on(c, nc, t_neg, tk)
+                    elif kk == 60 and fk_ > gtol:
+                        return 0.0
+                if t_neg > 0.0:
+                    fa = fb
+                    continue
+            if fb >= 0.0:
+                return 0.0
+        if fb >= 0.0:
+            if fa < 0.0:
+                return first_root_on(c, nc, a, b)
+            return a
+        _, da = horner2(c, nc, a)
+        _, db = horner2(c, nc, b)
+        if da > 0.0 and db < 0.0:
+            lo = a
+            hi = b
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                _, dm = horner2(c, nc, mid)
+                if dm > 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+                if hi - lo < 1e-15:
+                    break
+            tm = 0.5 * (lo + hi)
+            fm, _ = horner2(c, nc, tm)
+            if fm >= -gtol:
+                if fm >= 0.0:
+                    return first_root_on(c, nc, a, tm)
+                return tm
+        fa = fb
+    return -1.0
+
+
+@njit(cache=True)
+def taylor_eval(PTq, w, tau, out):
+    m1 = PTq.shape[0]
+    n1 = w.shape[0]
+    for r in range(n1):
+        out[r] = 0.0
+    tj = 1.0
+    for j in range(m1):
+        for r in range(n1):
+            s = 0.0
+            for k in range(n1):
+                s += PTq[j, r, k] * w[k]
+            out[r] += tj * s
+        tj *= tau
+
+
+@njit(cache=True)
+def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
+    """Advance mode q from augmented state w0 by at most t_rem.
+
+    Returns (dt, exit index or -1); the end state is written to w_out."""
+    h = H[q]
+    ne = NE[q]
+    m1 = PT.shape[1]
+    n1 = w0.shape[0]
+    w = w0.copy()
+    wn = np.empty(n1)
+    c = np.empty(m1)
+    t_done = 0.0
+    first = True
+    while True:
+        tmax = 1.0
+        if t_rem - t_done < h:
+            tmax = (t_rem - t_done) / h
+        best_tau = -1.0
+        best_i = -1
+        for i in range(ne):
+            # signed coefficients
+            for j in range(m1):
+                s = 0.0
+                for k in range(n1):
+                    s += G[q, i, j, k] * w[k]
+                c[j] = s
+            d = DIRS[q, i]
+            if first and deflate[i]:
+                # divide out the root at tau = 0 of the guard just crossed
+                sg = float(d)
+                if d == 0:
+                    sg = 1.0
+                    for j in range(1, m1):
+                        if c[j] != 0.0:
+                            sg = -1.0 if c[j] > 0 else 1.0
+                            break
+                for j in range(m1 - 1):
+                    c[j] = sg * c[j + 1]
+                c[m1 - 1] = 0.0
+                # the immediate-firing check said this guard does not fire now: a
+                # slope towards the firing side below its tolerance must not make a
+                # root at tau = 0 (it would chatter with the reverse transition)
+                if c[0] > 0.0:
+                    c[0] = 0.0
+            else:
+                sg = float(d)
+                if d == 0:
+                    sg = -1.0 if c[0] > 0 else 1.0
+                for j in range(m1):
+                    c[j] *= sg
+            bound = c[0]
+            for j in range(1, m1):
+                bound += abs(c[j])
+            if bound < -gtol:
+                continue
+            lim = tmax if best_tau < 0 else min(tmax, best_tau)
+            tau = scan_poly(c, m1, lim, gtol)
+            if tau >= 0.0 and (best_tau < 0.0 or tau < best_tau):
+                best_tau = tau
+                best_i = i
+        if best_i >= 0:
+            taylor_eval(PT[q], w, best_tau, w_out)
+            return t_done + best_tau * h, best_i
+        if tmax < 1.0 or t_done + h >= t_rem:
+            taylor_eval(PT[q], w, min(tmax, 1.0), w_out)
+            return t_rem, -1
+        for r in range(n1):
+            s = 0.0
+            for k in range(n1):
+                s += PHI[q, r, k] * w[k]
+            wn[r] = s
+        w[:] = wn
+        t_done += h
+        first = False
+
+
+@njit(cache=True)
+def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
+    """Exit of mode q that fires at once at augmented state w (-1 if none); also marks in
+    deflate_out the guards that are zero to rounding (to be deflated)."""
+    ne = NE[q]
+    n1 = w.shape[0]
+    h = H[q]
+    scale = 1.0
+    for k in range(n1 - 1):
+        scale = max(scale, 1.0 + abs(w[k]))
+    tol = gtol_rel * scale
+    best = -1
+    best_v = 0.0
+    for i in range(ne):
+        g = 0.0
+        g1 = 0.0
+        g2 = 0.0
+        for k in range(n1):
+            g += G[q, i, 0, k] * w[k]
+            g1 += G[q, i, 1, k] * w[k]
+            g2 += G[q, i, 2, k] * w[k]
+        dg = g1 / h
+        ddg = 2.0 * g2 / (h * h)
+        # a guard zero to rounding (e.g. the one just crossed) is deflated by advance(); its
+        # firing must then be decided as if it were exactly zero - by its derivatives - or a
+        # residue of 1e-9 on either side makes two reverse transitions chatter at one instant
+        zero = abs(g) <= 1e3 * tol
+        deflate_out[i] = zero
+        d = DIRS[q, i]
+        for sidx in range(2):
+            if d != 0 and sidx == 1:
+                break
+            s = float(d) if d != 0 else (1.0 if sidx == 0 else -1.0)
+            v = s * g
+            score = -1.0
+            if v > tol and not (zero and s * dg < -tol):
+                score = v
+            elif v >= -tol or zero:
+                d1 = s * dg
+                d2 = s * ddg
+                if d1 > tol or (abs(d1) <= tol and d2 > tol):
+                    score = 0.0
+            if score >= 0.0 and (best < 0 or score > best_v):
+                best = i
+                best_v = score
+    return best
+
+
+@njit(cache=True)
+def _steady_check(PZ, npz, mask, kmax, tol):
+    for k in range(1, kmax + 1):
+        if npz < 2 * k + 1:
+            return -1, 0.0
+        err = 0.0
+        for cidx in range(2):
+            a = npz - 1 - cidx * k
+            b = a - k
+            scale = 1.0
+            for r in range(mask.shape[0]):
+                if mask[r]:
+                    scale = max(scale, 1.0 + abs(PZ[a, r]))
+            e = 0.0
+            for r in range(mask.shape[0]):
+                if mask[r]:
+                    e = max(e, abs(PZ[a, r] - PZ[b, r]))
+            err = max(err, e / scale)
+        if err <= tol:
+            return k, err
+    return -1, 0.0
+
+
+@njit(cache=True, inline="always")
+def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN, deflate, wr, record,
+               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
+    """Transitions that fire at once at time t (recorded as zero-duration segments); w is
+    updated in place.  Returns (ok, q, nseg, npz, nev); ok is False after more than
+    max_chain of them (Zeno)."""
+    n1 = w.shape[0]
+    chain = 0
+    while True:
+        i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
+        if i < 0:
+            return True, q, nseg, npz, nev
+        chain += 1
+        if chain > max_chain:
+            return False, q, nseg, npz, nev
+        if record:
+            SEG_Q[nseg] = q
+            SEG_T[nseg, 0] = t
+            SEG_T[nseg, 1] = t
+            SEG_Z0[nseg, :] = w[: n1 - 1]
+            SEG_Z1[nseg, :] = w[: n1 - 1]
+            SEG_X[nseg] = i
+            nseg += 1
+        for r in range(n1):
+            acc = 0.0
+            for k in range(n1):
+                acc += R[q, i, r, k] * w[k]
+            wr[r] = acc
+        w[:] = wr
+        w[n1 - 1] = 1.0
+        nev += 1
+        if POIN[q, i]:
+            PZ[npz, :] = w[: n1 - 1]
+            PT_T[npz] = t
+            PT_SEG[npz] = nseg
+            npz += 1
+        q = TGT[q, i]
+
+
+@njit(cache=True)
+def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
+               H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
+               gtol_rel, max_chain, zeno_n, zeno_window,
+               stop_steady, steady_tol, kmax, min_periods, mask,
+               record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
+    """Event loop over affine modes with affine resets.
+
+    Returns (status, q, t, n_segments, n_poincare, n_events); the final augmented
+    state is left in ``w``.  Stops at t_stop, after max_periods Poincare samples
+    (counting from n_poin0), at a confirmed steady state, when a buffer is full
+    (ST_FULL: call again), or on Zeno behaviour."""
+    n1 = w.shape[0]
+    ne_max = G.shape[1]
+    cap_seg = SEG_Q.shape[0]
+    cap_p = PZ.shape[0]
+    nseg = 0
+    npz = n_poin0
+    nev = n_events0
+    ring = np.empty(zeno_n)
+    nring = 0
+    deflate = np.zeros(ne_max, dtype=np.bool_)
+    w_end = np.empty(n1)
+    wr = np.empty(n1)
+    margin = max_chain + 2
+    if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
+        return ST_FULL, q, t, nseg, npz, nev
+    # immediate transitions at the initial state
+    ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN,
+                                       deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+    if not ok:
+        return ST_CHAIN, q, t, nseg, npz, nev
+    while True:
+        if max_periods >= 0 and npz - n_poin0 >= max_periods:
+            return ST_PERIODS, q, t, nseg, npz, nev
+        if t >= t_stop:
+            return ST_TIME, q, t, nseg, npz, nev
+        if nev >= max_events:
+            return ST_EVENTS, q, t, nseg, npz, nev
+        if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
+            return ST_FULL, q, t, nseg, npz, nev
+        scale = 1.0
+        for k in range(n1 - 1):
+            scale = max(scale, 1.0 + abs(w[k]))
+        dt, i = advance(q, w, t_stop - t, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end)
+        t1 = t + dt if i >= 0 else t_stop
+        if record:
+            SEG_Q[nseg] = q
+            SEG_T[nseg, 0] = t
+            SEG_T[nseg, 1] = t1
+            SEG_Z0[nseg, :] = w[: n1 - 1]
+            SEG_Z1[nseg, :] = w_end[: n1 - 1]
+            SEG_X[nseg] = i
+            nseg += 1
+        t = t1
+        if i < 0:
+            w[:] = w_end
+            return ST_TIME, q, t, nseg, npz, nev
+        for r in range(n1):
+            s = 0.0
+            for k in range(n1):
+                s += R[q, i, r, k] * w_end[k]
+            wr[r] = s
+        w[:] = wr
+        w[n1 - 1] = 1.0
+        nev += 1
+        ring[nring % zeno_n] = t
+        nring += 1
+        if nring >= zeno_n:
+            oldest = ring[nring % zeno_n]
+            if t - oldest < zeno_window:
+                return ST_WINDOW, TGT[q, i], t, nseg, npz, nev
+        poin = POIN[q, i]
+        q = TGT[q, i]
+        if poin:
+            PZ[npz, :] = w[: n1 - 1]
+            PT_T[npz] = t
+            PT_SEG[npz] = nseg
+            npz += 1
+            if stop_steady and npz - n_poin0 >= min_periods:
+                k, err = _steady_check(PZ, npz, mask, kmax, steady_tol)
+                if k > 0:
+                    return ST_STEADY, q, t, nseg, npz, nev
+        # immediate transitions
+        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
+                                           POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
+                                           PT_SEG)
+        if not ok:
+            return ST_CHAIN, q, t, nseg, npz, nev
+
+
+@njit(cache=True)
+def sample_segment(q, w0, dts, H, PT, PHI, out):
+    """States at local times dts (sorted, >= 0) of affine mode q from augmented w0 -> out rows."""
+    h = H[q]
+    n1 = w0.shape[0]
+    w = w0.copy()
+    wn = np.empty(n1)
+    tmp = np.empty(n1)
+    k = 0
+    for idx in range(dts.shape[0]):
+        dt = dts[idx]
+        while dt - k * h > h:
+            for r in range(n1):
+                s = 0.0
+                for c in range(n1):
+                    s += PHI[q, r, c] * w[c]
+                wn[r] = s
+            w[:] = wn
+            k += 1
+        tau = (dt - k * h) / h
+        if tau < 0.0:
+            tau = 0.0
+        taylor_eval(PT[q], w, tau, tmp)
+        out[idx, :] = tmp[: n1 - 1]

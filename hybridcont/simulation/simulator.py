@@ -1,0 +1,676 @@
+"""Event-driven simulation of hybrid systems.
+
+The simulator integrates mode by mode and locates every event (a guard
+crossing zero in its direction) before switching mode.
+
+**Exact flows.**  When a mode's vector field is affine, ``z' = A z + b``, and
+its guards are linear, ``g = C z + d`` (all the capsule's modes), the flow is
+the matrix exponential of the augmented matrix ``M = [[A, b], [0, 0]]`` acting
+on ``w = (z, 1)``.  The mode is stepped on a grid of spacing ``h`` chosen so
+that the degree-``m`` Taylor polynomial of ``exp(M tau h)`` is exact to
+rounding (``||(M h)^(m+1)|| / (m+1)! <= 1e-17``, m = 20).  On every grid interval each
+guard is therefore *a polynomial in the local time* whose coefficients are one
+matrix product away from the state at the interval start.  An interval is
+excluded rigorously when ``phi(0) + sum_j>=1 |q_j| < 0`` (``phi`` the guard
+signed so that it fires on reaching zero from below); otherwise it is split into
+16 sub-intervals, each excluded by the curvature bound ``max(phi_a, phi_b) +
+max|phi''| w^2 / 8 < 0`` or searched (a sign change: safeguarded Newton; an
+interior maximum: bisection on ``phi'``, a root if the maximum reaches zero).  Tangencies between grid points (grazing) are therefore
+found like any other root: a touching double root is a root.  The whole event
+loop of systems whose modes and resets are all affine runs in compiled numba
+kernels (:mod:`hybridcont.simulation.kernels`); mixed systems use a Python loop that
+calls the same kernels for their affine modes.
+
+**General flows.**  Other modes are integrated with scipy's DOP853 (rtol and
+atol 1e-12 by default), stepping manually; each step's dense output is
+sampled for sign changes of the guards and of their time derivatives
+(tangencies) and roots are refined with Brent's method.
+
+After an event the reset is applied and the target mode entered; if one of
+its exits fires at once (the capsule stops with a force above the friction
+limit and reverses) the chain continues without time passing.  Chains longer
+than ``max_chain`` or more than ``zeno_events`` events in a window of
+``zeno_window`` time units raise :class:`ZenoError`, with an estimate of the
+accumulation time.  Poincare samples are taken each time the system's
+Poincare transition fires (the start of a forcing period).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from ..errors import InputError, ZenoError
+from ..model.system import HybridSystem, firing_index
+
+__all__ = ["SimulationOptions", "Segment", "SimulationResult", "SteadyState", "simulate", "detect_period",
+           "flow_exact"]
+
+_TAYLOR_DEGREE = 20
+_TAYLOR_TOL = 1e-17
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulationOptions:
+    """Settings of :func:`simulate` (keyword-only, validated).
+
+    ``steady_tol`` is the max-norm tolerance on the periodic states at
+    Poincare samples for declaring a period-``k`` steady state (``k <=
+    max_period``); with ``stop_at_steady`` the run stops once it has been
+    confirmed (two repetitions) after at least ``min_periods`` periods.
+    """
+
+    max_events: int = 10_000_000
+    max_chain: int = 50
+    zeno_events: int = 50
+    zeno_window: float = 1e-9
+    rtol: float = 1e-12
+    atol: float = 1e-12
+    record: bool = True
+    stop_at_steady: bool = False
+    steady_tol: float = 1e-9
+    max_period: int = 8
+    min_periods: int = 10
+    guard_tol: float = 1e-12
+    max_step: float = math.inf
+
+    def __post_init__(self):
+        for name in ("max_events", "max_chain", "zeno_events", "max_period", "min_periods"):
+            if getattr(self, name) < 1:
+                raise InputError(f"simulation option {name} must be at least 1")
+        for name in ("zeno_window", "rtol", "atol", "steady_tol", "guard_tol", "max_step"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"simulation option {name} must be positive")
+
+
+@dataclass
+class Segment:
+    """A piece of trajectory in one mode: from ``t0`` (state ``z0``) to ``t1``
+    (state ``z1``, before the reset of ``exit``).  ``dense`` holds the dense
+    output of a general (non-affine) segment."""
+
+    mode: str
+    t0: float
+    t1: float
+    z0: np.ndarray
+    z1: np.ndarray
+    exit: str | None
+    dense: object = None
+
+    @property
+    def duration(self):
+        return self.t1 - self.t0
+
+
+@dataclass
+class SteadyState:
+    """A periodic steady state found at the Poincare section: period ``k``
+    (in forcing periods or section returns), max-norm mismatch ``error``,
+    and the segments of one orbit period ``segments`` (start ``t_start``)."""
+
+    k: int
+    error: float
+    t_start: float
+    t_end: float
+    segments: list
+    z_start: np.ndarray
+    z_end: np.ndarray
+
+    @property
+    def mode_sequence(self):
+        return [s.mode for s in self.segments if s.duration > 0]
+
+    @property
+    def period(self):
+        return self.t_end - self.t_start
+
+
+@dataclass
+class SimulationResult:
+    system: HybridSystem
+    pvec: np.ndarray
+    segments: list
+    events: list  # (t, from_mode, exit_name, to_mode)
+    poincare_t: np.ndarray
+    poincare_z: np.ndarray
+    poincare_seg: np.ndarray  # index of the first segment after each sample
+    t_final: float
+    z_final: np.ndarray
+    mode_final: str
+    status: int
+    message: str
+    n_events: int
+    steady: SteadyState | None = None
+    options: SimulationOptions = field(default_factory=SimulationOptions)
+
+    # ---- dense evaluation --------------------------------------------------
+    def sample(self, t):
+        """States (len(t) x n) and mode names at times ``t`` (within the recorded run)."""
+        if not self.segments:
+            raise InputError("this simulation was run with record=False; rerun with record=True to sample it")
+        t = np.atleast_1d(np.asarray(t, float))
+        starts = np.array([s.t0 for s in self.segments])
+        idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.segments) - 1)
+        Z = np.empty((t.size, self.system.n))
+        modes = np.empty(t.size, dtype=object)
+        tab = self._tables()
+        for k in np.unique(idx):
+            sel = np.nonzero(idx == k)[0]
+            seg = self.segments[k]
+            Z[sel] = _segment_states(self.system, self.pvec, seg, t[sel], tab if seg.dense is None else None)
+            modes[sel] = seg.mode
+        return Z, modes
+
+    def _tables(self):
+        pf = self.system.period_function()
+        h_cap = min(self.options.max_step, 0.5 * float(pf(self.pvec)) if pf is not None else 1.0)
+        return _mode_tables(self.system, self.pvec, h_cap)
+
+    def outputs(self, t):
+        """Named outputs of the system at times ``t``: dict name -> array."""
+        Z, modes = self.sample(t)
+        names = self.system.output_names
+        out = {nm: np.empty(len(Z)) for nm in names}
+        for md in set(modes):
+            sel = np.nonzero(modes == md)[0]
+            F = self.system.output_function(md).map(len(sel))
+            vals = np.array(F(Z[sel].T, np.tile(self.pvec[:, None], (1, len(sel))))).reshape(len(names), -1)
+            for i, nm in enumerate(names):
+                out[nm][sel] = vals[i]
+        return out
+
+
+# --------------------------------------------------------------------------
+# exact flow of affine modes: tables for the compiled kernels
+# --------------------------------------------------------------------------
+def flow_exact(A, b, z0, t):
+    """Exact solution of z' = A z + b at time(s) ``t`` from z(0) = z0 (matrix exponential)."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A
+    M[:n, n] = b
+    w0 = np.append(z0, 1.0)
+    t = np.atleast_1d(np.asarray(t, float))
+    E = sla.expm(M[None, :, :] * t[:, None, None])
+    return (E @ w0)[:, :n]
+
+
+def _taylor_step(M, h_cap):
+    """Largest step h <= h_cap with ||(M h)^(m+1)|| / (m+1)! <= _TAYLOR_TOL."""
+    m = _TAYLOR_DEGREE
+    Mp = np.linalg.matrix_power(M, m + 1)
+    nu = float(np.max(np.sum(np.abs(Mp), axis=0)))
+    h = (_TAYLOR_TOL * math.factorial(m + 1) / nu) ** (1.0 / (m + 1)) if nu > 0 else math.inf
+    return min(h, h_cap)
+
+
+class ModeTables:
+    """Stacked numeric data of every mode at one parameter vector (see :mod:`._flowkernels`).
+
+    ``affine[q]`` tells whether mode q has an exact flow; ``reset_affine[q, i]``
+    whether the reset of exit i is affine (then ``R[q, i]`` holds it)."""
+
+    def __init__(self, system: HybridSystem, pvec, h_cap):
+        import casadi as ca
+
+        self.names = system.mode_names
+        self.index = {nm: k for k, nm in enumerate(self.names)}
+        nq = len(self.names)
+        n = system.n
+        n1 = n + 1
+        m1 = _TAYLOR_DEGREE + 1
+        ne_max = max(1, max(len(system.modes[nm].exits) for nm in self.names))
+        self.H = np.ones(nq)
+        self.PT = np.zeros((nq, m1, n1, n1))
+        self.PHI = np.zeros((nq, n1, n1))
+        self.G = np.zeros((nq, ne_max, m1, n1))
+        self.NE = np.zeros(nq, dtype=np.int64)
+        self.DIRS = np.zeros((nq, ne_max), dtype=np.int64)
+        self.TGT = np.zeros((nq, ne_max), dtype=np.int64)
+        self.R = np.zeros((nq, ne_max, n1, n1))
+        self.POIN = np.zeros((nq, ne_max), dtype=np.bool_)
+        self.affine = np.zeros(nq, dtype=bool)
+        self.reset_affine = np.zeros((nq, ne_max), dtype=bool)
+        for q, nm in enumerate(self.names):
+            md = system.modes[nm]
+            ne = len(md.exits)
+            self.NE[q] = ne
+            for i, e in enumerate(md.exits):
+                self.DIRS[q, i] = e.direction
+                self.TGT[q, i] = self.index[e.target]
+                self.POIN[q, i] = e.name == system.poincare
+                if e.reset is None:
+                    self.R[q, i] = np.eye(n1)
+                    self.reset_affine[q, i] = True
+                elif not ca.depends_on(ca.jacobian(e.reset, system.z), system.z):
+                    Rf = ca.Function("R", [system.z, system.p], [ca.jacobian(e.reset, system.z), e.reset])
+                    J, r0 = Rf(np.zeros(n), pvec)
+                    self.R[q, i, :n, :n] = np.array(J)
+                    self.R[q, i, :n, n] = np.array(r0).ravel()
+                    self.R[q, i, n, n] = 1.0
+                    self.reset_affine[q, i] = True
+            if not system.is_affine(nm):
+                continue
+            self.affine[q] = True
+            A, b, C, d = system.affine_numeric(nm, pvec)
+            M = np.zeros((n1, n1))
+            M[:n, :n] = A
+            M[:n, n] = b
+            h = _taylor_step(M, h_cap)
+            self.H[q] = h
+            Mh = M * h
+            self.PT[q, 0] = np.eye(n1)
+            for j in range(1, m1):
+                self.PT[q, j] = self.PT[q, j - 1] @ Mh / j
+            self.PHI[q] = sla.expm(Mh)
+            if ne:
+                Cg = np.hstack([C, d[:, None]])
+                self.G[q, :ne] = np.einsum("ik,jkl->ijl", Cg, self.PT[q])
+        self.all_affine = bool(np.all(self.affine) and np.all(self.reset_affine[np.arange(ne_max)[None, :] < self.NE[:, None]]))
+
+    def kernel_args(self):
+        return (self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS)
+
+
+def _mode_tables(system, pvec, h_cap):
+    cache = system._fun_cache.setdefault("_tables", {})
+    key = (pvec.tobytes(), h_cap)
+    tab = cache.get(key)
+    if tab is None:
+        if len(cache) > 256:
+            cache.clear()
+        tab = ModeTables(system, pvec, h_cap)
+        cache[key] = tab
+    return tab
+
+
+# --------------------------------------------------------------------------
+# general flows
+# --------------------------------------------------------------------------
+def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts):
+    from scipy.integrate import DOP853
+    from scipy.optimize import brentq
+
+    f = system.rhs_function(mode)
+    gf = system.guard_function(mode)
+    ne = len(dirs)
+
+    def rhs(t, z):
+        return np.array(f(z, pvec)).ravel()
+
+    t_bound = t0 + t_rem if math.isfinite(t_rem) else t0 + 1e12
+    solver = DOP853(rhs, t0, np.asarray(z0, float), t_bound, rtol=opts.rtol, atol=opts.atol,
+                    max_step=opts.max_step if math.isfinite(opts.max_step) else np.inf)
+    sgn = np.where(dirs == 0, 1.0, dirs).astype(float)
+
+    def gvals(z):
+        g, dg, _ = gf(z, pvec)
+        return np.array(g).ravel(), np.array(dg).ravel()
+
+    pieces = []
+    nsub = 8
+    while True:
+        t_old = solver.t
+        msg = solver.step()
+        if solver.status == "failed":
+            raise InputError(f"integration failed in mode {mode} at t={solver.t:.6g} ({msg}); check the model")
+        dense = solver.dense_output()
+        pieces.append(dense)
+        if ne:
+            ts = np.linspace(t_old, solver.t, nsub + 1)
+            zs = dense(ts)
+            G = np.empty((nsub + 1, ne))
+            D = np.empty((nsub + 1, ne))
+            for j in range(nsub + 1):
+                G[j], D[j] = gvals(zs[:, j])
+            best = None
+            for i in range(ne):
+                for j in range(nsub):
+                    ta, tb = ts[j], ts[j + 1]
+                    ga, gb = G[j, i], G[j + 1, i]
+                    if deflate[i] and ta == t0:
+                        ga = 0.0
+                    s_list = (sgn[i],) if dirs[i] != 0 else ((-np.sign(gb) if ga == 0 else -np.sign(ga)) or 1.0,)
+                    s = s_list[0]
+                    pa, pb = s * ga, s * gb
+                    root = None
+                    if deflate[i] and ta == t0 and pb >= 0:
+                        # the guard just crossed is zero at t0 and moved to its non-firing side
+                        # (else it would have fired at once): a re-crossing lies after phi's minimum
+                        from scipy.optimize import minimize_scalar
+
+                        fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
+                        mn = minimize_scalar(fn, bounds=(ta, tb), method="bounded", options={"xatol": 1e-14})
+                        if mn.fun < 0:
+                            root = brentq(fn, mn.x, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
+                    elif pa < 0 <= pb or (pa == 0 and pb >= 0 and not (deflate[i] and ta == t0)):
+                        fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
+                        root = ta if pa == 0 else brentq(fn, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
+                    elif pa < 0 and pb < 0 and s * D[j, i] > 0 > s * D[j + 1, i]:
+                        # a maximum of phi inside: tangency check
+                        fd = lambda tt, i=i, s=s: s * gvals(dense(tt))[1][i]
+                        tm = brentq(fd, ta, tb, xtol=1e-14, rtol=4 * np.finfo(float).eps)
+                        if s * gvals(dense(tm))[0][i] >= -opts.guard_tol:
+                            fn = lambda tt, i=i, s=s: s * gvals(dense(tt))[0][i]
+                            root = brentq(fn, ta, tm, xtol=1e-14, rtol=4 * np.finfo(float).eps) if fn(ta) < 0 <= fn(tm) else tm
+                    if root is not None:
+                        if best is None or root < best[0]:
+                            best = (root, i)
+                        break
+            if best is not None:
+                tr, i = best
+                return tr - t0, i, dense(tr), _Dense(pieces, t0, tr)
+        if solver.status == "finished":
+            return solver.t - t0, None, solver.y.copy(), _Dense(pieces, t0, solver.t)
+
+
+class _Dense:
+    """Piecewise dense output of a general segment."""
+
+    def __init__(self, pieces, t0, t1):
+        self.pieces = pieces
+        self.t0, self.t1 = t0, t1
+        self.ends = np.array([p.t_max for p in pieces])
+
+    def __call__(self, t):
+        t = np.atleast_1d(t)
+        out = np.empty((len(t), self.pieces[0].n if hasattr(self.pieces[0], "n") else len(self.pieces[0](self.t0))))
+        idx = np.clip(np.searchsorted(self.ends, t), 0, len(self.pieces) - 1)
+        for k in np.unique(idx):
+            sel = idx == k
+            out[sel] = self.pieces[k](t[sel]).T
+        return out
+
+
+def _segment_states(system, pvec, seg: Segment, t, tab=None):
+    t = np.clip(t, seg.t0, seg.t1)
+    if seg.dense is not None:
+        return seg.dense(t)
+    if tab is not None:
+        from . import kernels as fk
+
+        order = np.argsort(t)
+        out = np.empty((t.size, system.n))
+        fk.sample_segment(tab.index[seg.mode], np.append(seg.z0, 1.0), np.ascontiguousarray(t[order] - seg.t0),
+                          tab.H, tab.PT, tab.PHI, out)
+        res = np.empty_like(out)
+        res[order] = out
+        return res
+    A, b, _, _ = system.affine_numeric(seg.mode, pvec)
+    return flow_exact(A, b, seg.z0, t - seg.t0)
+
+
+# --------------------------------------------------------------------------
+# period detection
+# --------------------------------------------------------------------------
+def detect_period(P, *, tol, max_period=8, confirm=2):
+    """Smallest k <= max_period with |P[-1] - P[-1-k]| <= tol (and ``confirm``-1 earlier repeats).
+
+    ``P`` holds Poincare samples of the periodic states, one per row.
+    Returns (k, error) or (None, smallest mismatch found)."""
+    P = np.asarray(P, float)
+    N = len(P)
+    best = math.inf
+    for k in range(1, max_period + 1):
+        if N < confirm * k + 1:
+            break
+        err = 0.0
+        for c in range(confirm):
+            a = P[N - 1 - c * k]
+            b = P[N - 1 - (c + 1) * k]
+            scale = 1.0 + float(np.max(np.abs(a)))
+            err = max(err, float(np.max(np.abs(a - b))) / scale)
+        best = min(best, err)
+        if err <= tol:
+            return k, err
+    return None, best
+
+
+# --------------------------------------------------------------------------
+# the driver
+# --------------------------------------------------------------------------
+def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods: int | None = None,
+             mode0: str | None = None, t0: float = 0.0, options: SimulationOptions | None = None,
+             progress=None) -> SimulationResult:
+    """Simulate ``system`` at parameter vector ``pvec`` from state ``z0``.
+
+    ``progress``, if given, is called now and then with the number of Poincare
+    samples (forcing periods) done so far.  Stops after ``t_end`` time units or ``periods`` Poincare samples (whichever
+    comes first), at a confirmed steady state when ``options.stop_at_steady``,
+    or after ``options.max_events`` events.  ``mode0`` defaults to the mode
+    inferred from ``z0`` (:meth:`HybridSystem.infer_mode`).  Raises
+    :class:`ZenoError` on infinitely many events in finite time.
+    """
+    opts = options or SimulationOptions()
+    pvec = np.asarray(pvec, float)
+    z = np.array(z0, dtype=float).ravel()
+    if z.size != system.n:
+        raise InputError(f"initial state has {z.size} entries, system {system.name} has {system.n} states "
+                         f"({', '.join(system.state_names)})")
+    if not np.all(np.isfinite(z)):
+        raise InputError("initial state is not finite; give finite values")
+    if periods is None and not math.isfinite(t_end):
+        raise InputError("give a final time or a number of periods to simulate")
+    if periods is not None and system.poincare is None:
+        raise InputError(f"system {system.name} has no Poincare section, so 'periods' has no meaning; give t_end instead")
+    mode = mode0 if mode0 is not None else system.infer_mode(z, pvec)
+    system.mode(mode)
+    pf = system.period_function()
+    h_cap = min(opts.max_step, 0.5 * float(pf(pvec)) if pf is not None else 1.0)
+    tab = _mode_tables(system, pvec, h_cap)
+    t_stop = t0 + t_end if math.isfinite(t_end) else math.inf
+    if tab.all_affine:
+        run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts, progress)
+    else:
+        run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts, progress)
+    segments, pt, pz, pseg, t, z, mode, status, message, n_events = run
+    res = SimulationResult(system, pvec, segments, [], np.array(pt), np.array(pz).reshape(-1, system.n),
+                           np.array(pseg, dtype=int), t, z, mode, status, message, n_events, None, opts)
+    res.events = [(sg.t1, sg.mode, sg.exit, segments[k + 1].mode if k + 1 < len(segments) else mode)
+                  for k, sg in enumerate(segments) if sg.exit is not None]
+    mask = system.periodic_mask
+    if len(pt) >= 2:
+        k, err = detect_period(res.poincare_z[:, mask], tol=opts.steady_tol, max_period=opts.max_period)
+        if k is not None:
+            i1 = len(pt) - 1
+            i0 = i1 - k
+            segs = segments[pseg[i0]:pseg[i1]] if opts.record else []
+            res.steady = SteadyState(k, err, pt[i0], pt[i1], segs, res.poincare_z[i0].copy(), res.poincare_z[i1].copy())
+        else:
+            res.message += (f"; no periodic steady state of period <= {opts.max_period} to "
+                            f"{opts.steady_tol:g} (mismatch {err:.3g})")
+    return res
+
+
+def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=None):
+    from . import kernels as fk
+
+    n = system.n
+    w = np.append(z, 1.0)
+    names = tab.names
+    mask = system.periodic_mask
+    cap_seg = 4096 if opts.record else 1
+    cap_p = 1024
+    SEG_Q = np.empty(cap_seg, dtype=np.int64)
+    SEG_T = np.empty((cap_seg, 2))
+    SEG_Z0 = np.empty((cap_seg, n))
+    SEG_Z1 = np.empty((cap_seg, n))
+    SEG_X = np.empty(cap_seg, dtype=np.int64)
+    PZ = np.empty((cap_p, n))
+    PT_T = np.empty(cap_p)
+    PT_SEG = np.empty(cap_p, dtype=np.int64)
+    segments, pt, pz, pseg = [], [], [], []
+    n_events = 0
+    max_periods = -1 if periods is None else int(periods)
+    seg_offset = 0
+    while True:
+        # keep the Poincare history needed for steady-state checks at the start of the buffer
+        keep = min(len(pz), 2 * opts.max_period + 2)
+        if keep:
+            PZ[:keep] = np.array(pz[-keep:])
+        npz0 = keep
+        done_periods = len(pt)
+        mp = -1 if max_periods < 0 else max(0, max_periods - done_periods)
+        st, q, t, nseg, npz, n_events = fk.run_kernel(
+            q, w, t, t_stop, mp, npz0, opts.max_events, n_events, tab.H, tab.PT, tab.PHI, tab.G, tab.NE,
+            tab.DIRS, tab.TGT, tab.R, tab.POIN, opts.guard_tol, opts.max_chain, opts.zeno_events,
+            opts.zeno_window, opts.stop_at_steady, opts.steady_tol, opts.max_period,
+            max(0, opts.min_periods - done_periods), mask, opts.record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X,
+            PZ, PT_T, PT_SEG)
+        if opts.record:
+            exits = system.modes
+            for k in range(nseg):
+                nm = names[SEG_Q[k]]
+                xi = SEG_X[k]
+                segments.append(Segment(nm, SEG_T[k, 0], SEG_T[k, 1], SEG_Z0[k].copy(), SEG_Z1[k].copy(),
+                                        exits[nm].exits[xi].name if xi >= 0 else None))
+        for k in range(npz0, npz):
+            pt.append(PT_T[k])
+            pz.append(PZ[k].copy())
+            pseg.append(seg_offset + PT_SEG[k])
+        seg_offset += nseg
+        if progress is not None:
+            progress(len(pt))
+        if st == fk.ST_FULL:
+            continue
+        break
+    mode = names[q]
+    z = w[:n].copy()
+    if st == fk.ST_CHAIN:
+        raise ZenoError(f"more than {opts.max_chain} transitions at t={t:.12g} without time passing (around mode "
+                        f"{mode}); the model chatters between modes (Zeno). Check the guards and domains of these modes",
+                        t_accumulation=t)
+    if st == fk.ST_WINDOW:
+        ev = [sg.t1 for sg in segments[-opts.zeno_events:]] if segments else [t]
+        raise ZenoError(*_zeno_message(deque(ev), mode, "?"))
+    status, message = {fk.ST_TIME: (0, "reached the final time"),
+                       fk.ST_PERIODS: (0, f"simulated {periods} periods"),
+                       fk.ST_STEADY: (1, "periodic steady state reached"),
+                       fk.ST_EVENTS: (2, f"stopped after {n_events} events (max_events)")}[st]
+    return segments, pt, pz, pseg, t, z, mode, status, message, n_events
+
+
+def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=None):
+    """Event loop for systems with non-affine modes or resets (affine modes still use the exact flow)."""
+    from . import kernels as fk
+
+    segments, pt, pz, pseg = [], [], [], []
+    recent = deque(maxlen=opts.zeno_events)
+    n_events = 0
+    status, message = 0, "reached the final time"
+    mask = system.periodic_mask
+    dirs_of = {md: np.array([e.direction for e in m.exits], dtype=np.int64) for md, m in system.modes.items()}
+    gt = opts.guard_tol
+
+    def firing_and_deflate(md, zz):
+        q = tab.index[md]
+        ne = len(dirs_of[md])
+        dfl = np.zeros(max(ne, 1), dtype=np.bool_)
+        if tab.affine[q]:
+            i = fk.firing(q, np.append(zz, 1.0), gt, tab.H, tab.G, tab.NE, tab.DIRS, dfl)
+            return (None if i < 0 else int(i)), dfl
+        if not ne:
+            return None, dfl
+        g, dg, ddg = system.guard_function(md)(zz, pvec)
+        g = np.array(g).ravel()
+        scale = 1.0 + float(np.max(np.abs(zz)))
+        dfl[:ne] = np.abs(g) <= 1e3 * gt * scale
+        return firing_index(g, np.array(dg).ravel(), np.array(ddg).ravel(), dirs_of[md], gt, scale), dfl
+
+    def fire_chain(md, zz, tt):
+        nonlocal n_events
+        chain = 0
+        while True:
+            i, dfl = firing_and_deflate(md, zz)
+            if i is None:
+                return md, zz, dfl
+            chain += 1
+            if chain > opts.max_chain:
+                raise ZenoError(f"more than {opts.max_chain} transitions at t={tt:.12g} without time passing (around "
+                                f"mode {md}); the model chatters between modes (Zeno). Check the guards and domains "
+                                f"of these modes", t_accumulation=tt)
+            ex = system.modes[md].exits[i]
+            zn = _apply_reset(system, md, i, zz, pvec)
+            if opts.record:
+                segments.append(Segment(md, tt, tt, zz.copy(), zz.copy(), ex.name))
+            n_events += 1
+            if ex.name == system.poincare:
+                pt.append(tt)
+                pz.append(zn.copy())
+                pseg.append(len(segments))
+            md, zz = ex.target, zn
+
+    mode, z, deflate = fire_chain(mode, z, t)
+    while True:
+        if periods is not None and len(pt) >= periods:
+            status, message = 0, f"simulated {periods} periods"
+            break
+        if t >= t_stop:
+            break
+        if n_events >= opts.max_events:
+            status, message = 2, f"stopped after {n_events} events (max_events)"
+            break
+        q = tab.index[mode]
+        dirs = dirs_of[mode]
+        dense = None
+        if tab.affine[q]:
+            w_end = np.empty(system.n + 1)
+            scale = 1.0 + float(np.max(np.abs(z)))
+            dt, ei = fk.advance(q, np.append(z, 1.0), t_stop - t, deflate, gt * scale, *tab.kernel_args(), w_end)
+            z1 = w_end[:-1]
+            ei = None if ei < 0 else int(ei)
+        else:
+            dt, ei, z1, dense = _advance_general(system, mode, pvec, z, t, t_stop - t, dirs, deflate[:len(dirs)], opts)
+        t1 = t + dt if ei is not None else (t_stop if math.isfinite(t_stop) else t + dt)
+        if opts.record:
+            segments.append(Segment(mode, t, t1, z.copy(), np.asarray(z1, float).copy(),
+                                    system.modes[mode].exits[ei].name if ei is not None else None, dense))
+        t = t1
+        if ei is None:
+            z = np.asarray(z1, float)
+            break
+        ex = system.modes[mode].exits[ei]
+        zn = _apply_reset(system, mode, ei, np.asarray(z1, float), pvec)
+        n_events += 1
+        recent.append(t)
+        if len(recent) == recent.maxlen and recent[-1] - recent[0] < opts.zeno_window:
+            raise ZenoError(*_zeno_message(recent, mode, ex.name))
+        mode, z = ex.target, zn
+        if ex.name == system.poincare:
+            pt.append(t)
+            pz.append(z.copy())
+            pseg.append(len(segments))
+            if progress is not None:
+                progress(len(pt))
+            if opts.stop_at_steady and len(pt) >= opts.min_periods:
+                k, _ = detect_period(np.array(pz)[:, mask], tol=opts.steady_tol, max_period=opts.max_period)
+                if k is not None:
+                    status, message = 1, "periodic steady state reached"
+                    break
+        mode, z, deflate = fire_chain(mode, z, t)
+    return segments, pt, pz, pseg, t, z, mode, status, message, n_events
+
+
+def _apply_reset(system, mode, i, z, pvec):
+    ex = system.modes[mode].exits[i]
+    if ex.reset is None:
+        return z.copy()
+    return np.array(system.reset_function(mode, i)(z, pvec)).ravel()
+
+
+def _zeno_message(recent, mode, name):
+    tt = np.array(recent)
+    d = np.diff(tt)
+    d = d[d > 0]
+    est, t_acc = "", None
+    if d.size >= 3:
+        r = d[-1] / d[-2] if d[-2] > 0 else 0
+        if 0 < r < 1:
+            t_acc = tt[-1] + d[-1] * r / (1 - r)
+            est = f"; events accumulate at t = {t_acc:.12g}"
+    return (f"Zeno behaviour: {len(tt)} events within {tt[-1] - tt[0]:.3g} time units up to t = {tt[-1]:.12g} "
+            f"(mode {mode}, transition {name}){est}; the model has infinitely many events in finite time - "
+            f"add a sticking mode or a restitution threshold"), t_acc
