@@ -19,8 +19,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
 from .errors import ConvergenceError, HybridContError, InputError, ProblemDefinitionError, ZenoError
-from .model.system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
 from .model.problem import Coordinate, Problem, load_problem
+from .model.system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
 from .simulation.simulator import SimulationOptions, SimulationResult, SteadyState, detect_period, simulate
 
 __all__ = [

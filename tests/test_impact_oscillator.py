@@ -438,7 +438,7 @@ def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
     """The non-impacting orbit held at tangency with the stop (largest value of the impact guard
     over the orbit = 0, exact gradient by the envelope theorem) and continued in (w, A) lies on
     the closed-form grazing curve A = d sqrt((k - w^2)^2 + (c w)^2)."""
-    from hybridcont.orbits.driver import _SignatureProblem
+    from hybridcont.orbits.signature import SignatureProblem
     from hybridcont.model.units import si_factor
 
     pv = P.pvec(P.parameter_values("recipes", {"A": 0.05, "w": 1.2}))
@@ -450,7 +450,7 @@ def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
     # the exact gradient of the condition against central differences
     params = ["w", "A"]
     fac = [si_factor(P.system.parameter(q).shown_unit) for q in params]
-    sp = _SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
+    sp = SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
     u = sp.join(U, pv)
     val, grad = sp._graze(u, "impact")
     amp = 0.05 / math.sqrt(_D(1.0, 0.1, 1.2))

@@ -11,7 +11,8 @@ import pytest
 from hybridcont import load_problem, simulate
 from hybridcont.core.continuation import ContinuationSettings
 from hybridcont.orbits.floquet import floquet_multipliers
-from hybridcont.orbits.driver import OrbitSettings, _SignatureProblem, continue_orbits
+from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+from hybridcont.orbits.signature import SignatureProblem
 from hybridcont.orbits.bvp import HybridOrbitBVP
 from hybridcont.model.units import si_factor
 
@@ -35,7 +36,7 @@ def test_pd_condition_locates_the_multiplier_minus_one(orbit):
     iD = P.system.parameter_names.index("D")
     params = ["D", "T"]
     fac = [si_factor(P.system.parameter(q).shown_unit) for q in params]
-    sp = _SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
+    sp = SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
     state = {"U": U}
 
     def g_at(D):
@@ -64,7 +65,7 @@ def test_pd_condition_gradient_against_finite_differences(orbit):
     P, pv, bvp, U = orbit
     params = ["D", "T"]
     fac = [si_factor(P.system.parameter(q).shown_unit) for q in params]
-    sp = _SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
+    sp = SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
     sp.pd_condition = True
     u = sp.join(U, pv)
     g, grad = sp._pd(u)

@@ -192,8 +192,8 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
 
       hybridcont simulate problems/capsule --surface aluminium --Pd 172.4mN --T 72.2ms --D 0.5 --x0 Xr=1mm,Vr=0
     """
-    from ..simulation.simulator import SimulationOptions, simulate
     from ..model.units import parse_quantity
+    from ..simulation.simulator import SimulationOptions, simulate
 
     prob = load_problem_arg(problem)
     set_name, overrides = parse_extra_args(ctx.args, prob)

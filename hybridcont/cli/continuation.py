@@ -6,8 +6,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .app import emit_json, guarded
 from ..errors import InputError
+from .app import emit_json, guarded
 
 
 def register(main):
@@ -251,9 +251,9 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
     outs = []
     result = {}
     if regions:
+        from ..explore.sweep import SweepSettings
         from .app import info, parse_assignments
         from .explore import _make_executor, _settings_overrides
-        from ..explore.sweep import SweepSettings
 
         if len(ys) > 1:
             raise InputError("with --regions give at most one --y (the plane's second parameter)")

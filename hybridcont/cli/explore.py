@@ -6,8 +6,8 @@ import math
 import click
 import numpy as np
 
-from .app import _EXTRA, emit_json, guarded, info, parse_assignments, parse_extra_args
 from ..errors import InputError
+from .app import _EXTRA, emit_json, guarded, info, parse_assignments, parse_extra_args
 
 
 def _executor_options(f):

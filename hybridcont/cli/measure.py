@@ -61,8 +61,8 @@ def register(main):
     def synth_cmd(problem, out, effects, assignments, surface, run_spec, duration, sampling_hz, noise_xc, noise_am,
                   seed, settle, as_json, quiet):
         """Write measurement-like runs of PROBLEM (plus effects) into --out."""
-        from ..model.problem import load_problem
         from ..measure.synth import SynthNoise, synthesize_dataset
+        from ..model.problem import load_problem
 
         prob = load_problem(problem, effects=tuple(effects)) if effects else load_problem(problem)
         params = {}
@@ -154,9 +154,9 @@ def register(main):
     def compare_sweep_cmd(sweep_path, branch_files, labels, plot, as_json):
         """A measured sweep (Vavg against T, f, D or Pd) against continuation branches: the
         discrepancy per measured point to the nearest stable branch value."""
+        from ..io.hdf5 import list_branches, read_branch
         from ..measure.compare import plot_sweep_discrepancy, sweep_discrepancy
         from ..measure.data import read_sweep
-        from ..io.hdf5 import list_branches, read_branch
 
         sw = read_sweep(sweep_path)
         default = ["model", "refit"] + [f"model{i}" for i in range(3, 10)]

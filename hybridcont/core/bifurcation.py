@@ -32,8 +32,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .continuation import ContinuationPoint, TestFunction
 from ..errors import InputError
+from .continuation import ContinuationPoint, TestFunction
 
 __all__ = [
     "nontrivial",

@@ -714,8 +714,9 @@ def lu_solve_det(M, rhs):
     full partial pivoting a dense border row (the tangent) tends to be chosen
     as pivot after it has accumulated updates, which fills ``U`` densely.
     """
-    from .newton import LINALG_STATS
     import time as _time
+
+    from .newton import LINALG_STATS
 
     _t0 = _time.perf_counter()
     try:

@@ -58,8 +58,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ..simulation import kernels as fk
 from ..errors import InputError
+from ..simulation import kernels as fk
 
 __all__ = ["BasinSettings", "GridAxis", "BasinJob", "Attractor", "BasinResult", "AttractorSeed",
            "grid_states", "infer_modes", "numeric_tables", "classify_points", "AttractorRegistry",
@@ -970,8 +970,8 @@ def plot_basins(result: BasinResult, path, problem=None, *, title: str | None = 
     given, their orbits projected on the grid coordinates)."""
     from matplotlib.colors import ListedColormap
 
-    from ..plot.figures import new_figure, save_figure
     from ..model.units import from_si
+    from ..plot.figures import new_figure, save_figure
 
     x = from_si(result.x.values, result.x.display_unit)
     y = from_si(result.y.values, result.y.display_unit)

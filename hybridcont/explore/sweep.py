@@ -818,8 +818,8 @@ def plot_overlay(result: SweepResult, branches, path, *, monitor="Vavg", title=N
     colour.  Returns (path, matches)."""
     from matplotlib.lines import Line2D
 
-    from ..plot.figures import new_figure, save_figure
     from ..model.units import from_si
+    from ..plot.figures import new_figure, save_figure
 
     brs = _as_branches(branches)
     fig, ax = new_figure(figsize=(9, 5.5))
@@ -876,8 +876,8 @@ def load_sweep_run(path=None, *, data=None, problem=None, overrides=None, settin
         out = "sweep_183mN.h5"
         plot = "sweep_183mN.png"
     """
-    from .basins import _open_run
     from ..model.units import parse_quantity
+    from .basins import _open_run
 
     where, data, prob, values = _open_run(path, data, problem, overrides, _SWEEP_KEYS)
     sw = data.get("sweep")

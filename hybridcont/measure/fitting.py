@@ -51,8 +51,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .compare import limit_blas_threads, model_prediction, prepare_run
 from ..errors import HybridContError, InputError
+from .compare import limit_blas_threads, model_prediction, prepare_run
 
 __all__ = ["FitResult", "fit_model", "diagnose", "evaluate_error", "BASE_FIT_PARAMETERS"]
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .data import Run
 from ..errors import InputError
+from .data import Run
 
 __all__ = ["SynthNoise", "synthesize_run", "synthesize_dataset"]
 
@@ -105,8 +105,8 @@ def synthesize_dataset(problem_path, folder, conditions, *, effects=(), paramete
 
     ``parameters``: SI overrides of base and effect parameters (the hidden truth).
     Returns the list of written runs."""
-    from .data import write_run
     from ..model.problem import load_problem
+    from .data import write_run
 
     prob = load_problem(problem_path, effects=tuple(effects)) if effects else load_problem(problem_path)
     rng = np.random.default_rng(seed)

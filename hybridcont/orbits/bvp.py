@@ -33,10 +33,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .collocation import SegmentCollocation, casadi_to_csc
-from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..core.newton import newton
+from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
+from .collocation import SegmentCollocation, casadi_to_csc
 
 __all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
 

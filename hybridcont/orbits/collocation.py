@@ -98,8 +98,8 @@ import numpy as np
 import numpy.polynomial.polynomial as npoly
 import scipy.sparse as sp
 
-from ..errors import ConvergenceError, InputError
 from ..core.newton import NewtonResult, newton
+from ..errors import ConvergenceError, InputError
 
 __all__ = [
     "CollocationScheme",

@@ -93,6 +93,7 @@ def _transfer(bvp: HybridOrbitBVP, U, pvec, i):
     # R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0
     import scipy.sparse as sp_
     import scipy.sparse.linalg as spla
+
     from .collocation import casadi_to_csc
 
     c = bvp.colls[i]
