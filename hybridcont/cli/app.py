@@ -251,8 +251,6 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         "final_mode": res.mode_final,
         "steady_state": None,
         "k": None,
-        "Vavg": None,
-        "Tc": None,
         "mode_sequence": None,
     }
     if res.steady is not None:
@@ -260,9 +258,7 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         summary["steady_state"] = st
         summary["k"] = st["period_k"]
         summary["mode_sequence"] = st["mode_sequence"]
-        for key in ("Vavg", "Tc"):
-            if key in st:
-                summary[key] = st[key]
+        summary.update(prob.headline(st))  # the problem's headline quantities (capsule: Vavg, Tc)
         summary["units"] = st.get("units", {})
     if out:
         from ..io.hdf5 import open_output, write_simulation
@@ -290,8 +286,9 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         if summary["steady_state"]:
             st = summary["steady_state"]
             units = st.get("units", {})
-            extras = ", ".join(f"{k} = {st[k]:.6g} {units.get(k, '')}".strip() for k in ("Vavg", "Tc") if k in st)
-            click.echo(f"steady state: period {st['period_k']} (mismatch {st['steady_error']:.2g}); {extras}")
+            extras = ", ".join(f"{k} = {v:.6g} {units.get(k, '')}".strip() for k, v in prob.headline(st).items())
+            click.echo(f"steady state: period {st['period_k']} (mismatch {st['steady_error']:.2g})"
+                       + (f"; {extras}" if extras else ""))
             if "description" in st:
                 click.echo(f"  {st['description']}")
             click.echo("  mode sequence: " + " -> ".join(st["mode_sequence"]))
@@ -326,10 +323,11 @@ def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end
         label = f"{name} = {v}"
         if res.steady is not None:
             st = prob.summarize(res.steady, pv)
-            row.update(k=st["period_k"], Vavg=st.get("Vavg"), Tc=st.get("Tc"), description=st.get("description", ""),
-                       units=st.get("units", {}))
-            if st.get("Vavg") is not None:
-                label += f": Vavg = {st['Vavg']:.4g} {row['units'].get('Vavg', '')}".rstrip()
+            head = prob.headline(st)
+            row.update(k=st["period_k"], **head, description=st.get("description", ""), units=st.get("units", {}))
+            if head:
+                first, val = next(iter(head.items()))
+                label += f": {first} = {val:.4g} {row['units'].get(first, '')}".rstrip()
         runs.append((label, res))
         rows.append(row)
     summary = {"problem": prob.name, "parameter": pname, "runs": rows}
@@ -349,8 +347,9 @@ def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end
         emit_json(summary)
         return
     for row in rows:
-        extra = "" if row["k"] is None else f"period {row['k']}" + (
-            f", Vavg = {row['Vavg']:.6g} {row['units'].get('Vavg', '')}" if row.get("Vavg") is not None else "") + (
+        head = {k: row[k] for k in prob.summary_keys if row.get(k) is not None}
+        extra = "" if row["k"] is None else f"period {row['k']}" + "".join(
+            f", {k} = {v:.6g} {row['units'].get(k, '')}".rstrip() for k, v in head.items()) + (
             f" - {row['description']}" if row.get("description") else "")
         click.echo(f"{name} = {row['value']}: {extra or row['message']}")
         if "displacement_per_period" in row:

@@ -64,9 +64,8 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
         png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")
         from ..plot.figures import plot_branch_file
 
-        ys = [y for y in cr.plot_y if y in branch.points[0].monitors] if branch.points else []
-        plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or [list(branch.points[0].monitors)[1]],
-                         branch=None if len(branches) > 1 else cr.name)
+        ys = [y for y in (cr.plot_y or ()) if y in branch.points[0].monitors] if branch.points else []
+        plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or None, branch=None if len(branches) > 1 else cr.name)
     regions = None
     if not no_plot:
         regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
@@ -272,7 +271,7 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
         result["regions"] = summ
         outs.append(str(png))
     else:
-        plot_branch_file(file, png, x=x, ys=list(ys) or ["Tc"], branch=branch)
+        plot_branch_file(file, png, x=x, ys=list(ys) or None, branch=branch)
         outs.append(str(png))
     if phase:
         pp = png.with_name(png.stem + "_phase.png")

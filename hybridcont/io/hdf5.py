@@ -212,6 +212,8 @@ class BranchWriter:
         g = self.g.require_group("points")
         while self.n_sig < len(branch.signatures):
             append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False)
+            bvps = getattr(branch, "bvps", ())
+            self._monitor_units(getattr(bvps[self.n_sig], "monitor_units", None) if self.n_sig < len(bvps) else None)
             self.n_sig += 1
         mu = np.full(self.n_mu, np.nan + 0j, dtype=complex)
         m = np.asarray(op.multipliers)[: self.n_mu]
@@ -237,6 +239,19 @@ class BranchWriter:
         if op.U is not None:
             self.profile(op, branch)
         self.f.flush()
+
+    def _monitor_units(self, units):
+        """Merge the display units of a signature's monitors into the branch's ``monitor_units``."""
+        if not units:
+            return
+        have = self.g.attrs.get("monitor_units")
+        try:
+            known = json.loads(have) if isinstance(have, (str, bytes)) else {}
+        except ValueError:
+            known = {}
+        merged = {**{k: v for k, v in units.items() if v is not None}, **known}
+        if merged != known:
+            self.g.attrs["monitor_units"] = _json(merged)
 
     def profile(self, op, branch):
         bvp = branch.bvps[op.signature_id] if hasattr(branch, "bvps") else None

@@ -19,6 +19,32 @@ defining ``orbit_monitors(ctx)`` (monitor functions of periodic orbits, see
     k1 = "0.04 kN/m"
 
 :func:`load_problem` imports the file and calls ``build_problem``.
+
+**What plots and summaries show** is declared by the problem, never assumed by
+the package.  ``summary_keys`` names the headline scalars of ``orbit_summary``
+(the capsule: ``("Vavg", "Tc")``): ``simulate`` prints them, sweeps, basins and
+regions store them as columns.  ``plot_spec`` (every key optional; unknown keys
+are refused) says what the figures draw:
+
+* ``panels``: time-history panels, ``[("coord", NAME) | ("output", NAME), ...]``
+  (default: the first three coordinates);
+* ``shade``: mode-tag levels shaded in time histories and coloured in phase
+  portraits, ``{factor: {level: (label, colour)}}``;
+* ``phase``: the two coordinates of the phase portrait (default: the first two);
+* ``phase_lines``: reference lines of the phase portrait,
+  ``[(axis, value, label, colour), ...]`` with ``axis`` ``"x"`` or ``"y"`` and
+  ``value`` the SI value of that coordinate as a CasADi expression of the
+  parameters (or a number), e.g. the capsule's constraints ``G2`` and ``-G3``;
+* ``histories``: the coordinates of displacement histories and orbit profiles
+  (default: the first two coordinates);
+* ``relative``: those of them drawn from their value at the window's start
+  (default: the coordinates that depend on a drift state, e.g. a position that
+  grows from period to period);
+* ``diagram``: the monitors drawn against the continuation parameter when the
+  user names none (default: the first monitors of the branch);
+* ``time_unit``: the unit time axes are labelled in (``"ms"``, ``"s"``; ``""``
+  for the model's own time).  Default: model time when ``time_unit`` is the
+  number 1, else ms or s by the forcing period.
 """
 from __future__ import annotations
 
@@ -76,7 +102,8 @@ class Problem:
     mode_tags: Callable | None = None  # mode name -> dict of tags
     orbit_summary: Callable | None = None  # (problem, steady, pvec) -> dict
     orbit_monitors: Callable | None = None  # (MonitorContext) -> {name: (expr, display unit)}
-    plot_spec: dict = field(default_factory=dict)
+    plot_spec: dict = field(default_factory=dict)  # see the module docstring
+    summary_keys: tuple = ()  # headline scalars of orbit_summary (printed, stored by sweeps and basins)
     user_parameters: tuple = ()  # parameters listed first in help texts
     path: Path | None = None
     options: dict = field(default_factory=dict)
@@ -92,6 +119,20 @@ class Problem:
             for k in vals:
                 if k not in sys_.parameter_names:
                     raise ProblemDefinitionError(f"problem {self.name}: parameter set '{sname}' sets unknown parameter '{k}'")
+        unknown = set(self.plot_spec) - _PLOT_KEYS
+        if unknown:
+            raise ProblemDefinitionError(f"problem {self.name}: unknown plot_spec key(s) {', '.join(sorted(unknown))}; "
+                                         f"allowed: {', '.join(sorted(_PLOT_KEYS))}")
+        for key in ("phase", "histories", "relative"):
+            for nm in self.plot_spec.get(key, ()):
+                if nm not in self.coordinates:
+                    raise ProblemDefinitionError(f"problem {self.name}: plot_spec['{key}'] names '{nm}', which is not "
+                                                 f"a coordinate; coordinates: {', '.join(self.coordinates)}")
+        for kind, nm in self.plot_spec.get("panels", ()):
+            known = self.coordinates if kind == "coord" else sys_.output_names if kind == "output" else None
+            if known is None or nm not in known:
+                raise ProblemDefinitionError(f"problem {self.name}: plot_spec panel ({kind!r}, {nm!r}) is neither a "
+                                             f"coordinate ('coord') nor an output ('output') of the problem")
         self._fcache = {}
 
     # ---- parameters ----------------------------------------------------------
@@ -196,6 +237,73 @@ class Problem:
         rhs = np.array([vals[n] for n in names]) - c0
         return np.linalg.solve(J, rhs)
 
+    # ---- what figures and summaries show (see the module docstring) ----------
+    def _coordinate_names(self):
+        return list(self.coordinates) or list(self.system.state_names)
+
+    def phase_coordinates(self) -> list:
+        """The two coordinates of phase portraits (fewer if the problem has fewer)."""
+        return list(self.plot_spec.get("phase") or [c for c in self.coordinates][:2])
+
+    def history_coordinates(self) -> list:
+        """Coordinates of displacement histories and orbit profiles."""
+        return list(self.plot_spec.get("histories") or list(self.coordinates)[:2])
+
+    def relative_coordinates(self) -> list:
+        """Coordinates drawn from their value at a window's start: declared, or those that
+        depend on a drift state (a state that is not periodic over an orbit)."""
+        if "relative" in self.plot_spec:
+            return list(self.plot_spec["relative"])
+        sys_ = self.system
+        drift = [i for i, per in enumerate(sys_.periodic_mask) if not per]
+        out = []
+        for nm, c in self.coordinates.items():
+            expr = ca.SX(c.expr) if isinstance(c.expr, (int, float)) else c.expr
+            if drift and any(ca.depends_on(expr, sys_.z[i]) for i in drift):
+                out.append(nm)
+        return out
+
+    def phase_lines(self, pvec) -> list:
+        """Reference lines of phase portraits: (axis, SI value, label, colour)."""
+        out = []
+        for axis, value, label, colour in self.plot_spec.get("phase_lines", ()):
+            if isinstance(value, (int, float)):
+                v = float(value)
+            else:
+                v = float(ca.Function("line", [self.system.p], [value])(pvec))
+            out.append((axis, v, label, colour))
+        return out
+
+    def diagram_monitors(self, available) -> list:
+        """Monitors drawn against the continuation parameter when none is named."""
+        avail = list(available)
+        chosen = [m for m in self.plot_spec.get("diagram", ()) if m in avail]
+        return chosen or avail[:1]
+
+    def time_axis(self, pvec) -> tuple:
+        """(factor, unit): model time times ``factor`` is time in ``unit`` ('' = model time)."""
+        unit = self.plot_spec.get("time_unit")
+        tu = self.time_unit
+        if unit is None:
+            if isinstance(tu, (int, float)) and float(tu) == 1.0:
+                return 1.0, ""
+            pf = self.system.period_function()
+            period_s = float(pf(pvec)) * self.seconds(pvec) if pf is not None else 1.0
+            unit = "ms" if period_s < 1.0 else "s"
+        if unit == "":
+            return 1.0, ""
+        from .units import si_factor
+
+        return self.seconds(pvec) / si_factor(unit), unit
+
+    def headline(self, summary: Mapping) -> dict:
+        """The headline scalars of an orbit summary: ``summary_keys``, or (none declared) every
+        finite number the summary holds."""
+        keys = self.summary_keys or [k for k, v in summary.items()
+                                     if isinstance(v, (int, float)) and not isinstance(v, bool)
+                                     and k not in _GENERIC_SUMMARY]
+        return {k: summary[k] for k in keys if k in summary}
+
     def tags(self, mode: str) -> dict:
         if self.mode_tags is None:
             lv = self.system.modes[mode].levels
@@ -214,6 +322,10 @@ class Problem:
         if self.orbit_summary is not None:
             out.update(self.orbit_summary(self, steady, pvec))
         return out
+
+
+_PLOT_KEYS = {"panels", "shade", "phase", "phase_lines", "histories", "relative", "diagram", "time_unit"}
+_GENERIC_SUMMARY = {"period_k", "steady_error", "orbit_period_s"}
 
 
 def _compress(seq):

@@ -54,20 +54,65 @@ def _shade(ax, t_ms, modes, problem, spec):
                 first = False
 
 
+def _axis_label(name, unit):
+    return f"{name} [{unit}]" if unit else name
+
+
+def _time_label(unit, what="time"):
+    return f"{what} [{unit}]" if unit else f"{what} (model time)"
+
+
+def _broken_at(t, values, jumps):
+    """``values`` (dict of arrays over ``t``) with NaN inserted after every time in ``jumps``,
+    so that lines are not drawn across resets (impacts, phase wraps)."""
+    if not len(jumps):
+        return t, values
+    # the sample at an event time may belong to either side: cut before and after it
+    k = np.concatenate([np.searchsorted(t, jumps, side="left"), np.searchsorted(t, jumps, side="right")])
+    k = np.unique(k[(k > 0) & (k < len(t))])
+    t2 = np.insert(t, k, np.nan)
+    return t2, {n: np.insert(np.asarray(v, float), k, np.nan) for n, v in values.items()}
+
+
+def _phase_portrait(ax, problem, pvec, series, *, names=None, legend=True, fontsize=None):
+    """Draw a phase portrait of ``names`` (default the problem's phase coordinates): ``series``
+    is a list of (dict coordinate -> SI values, colour) pieces; reference lines from the
+    problem's ``phase_lines`` when ``names`` are its phase coordinates."""
+    declared = problem.phase_coordinates()
+    names = list(names or declared)
+    if len(names) < 2:
+        ax.axis("off")
+        return
+    cx, cy = (problem.coordinates[n] for n in names)
+    for vals, col in series:
+        ax.plot(from_si(vals[names[0]], cx.shown_unit), from_si(vals[names[1]], cy.shown_unit), lw=0.9,
+                color=col or "k")
+    labelled = False
+    for axis, value, label, colour in (problem.phase_lines(pvec) if names == declared else ()):
+        c = cx if axis == "x" else cy
+        (ax.axvline if axis == "x" else ax.axhline)(from_si(value, c.shown_unit), color=colour, ls="--", lw=1,
+                                                    label=label)
+        labelled = labelled or bool(label)
+    if legend and labelled:
+        ax.legend(fontsize=8, loc="lower right")
+    ax.set_xlabel(_axis_label(names[0], cx.shown_unit), fontsize=fontsize)
+    ax.set_ylabel(_axis_label(names[1], cy.shown_unit), fontsize=fontsize)
+    ax.grid(alpha=0.3)
+
+
 def plot_time_history(result, problem, path, *, periods: int | None = 5, samples_per_period: int = 400,
                       title: str | None = None):
-    """Time histories of the problem's plot panels (capsule: displacement, shaft acceleration,
-    drive) over the last ``periods`` forcing periods, contact phases shaded, and the phase
-    portrait of the first two coordinates with the contact boundaries."""
+    """Time histories of the problem's plot panels (``plot_spec['panels']``, default its first
+    coordinates) over the last ``periods`` forcing periods, shaded by the mode tags the problem
+    declares, and its phase portrait with the reference lines it declares."""
     sys_ = problem.system
     pv = result.pvec
-    sec = problem.seconds(pv)
     if not result.segments:
         raise InputError("nothing to plot: the simulation recorded no segments")
     t_end = result.t_final
     pt = result.poincare_t
     if periods is not None and len(pt) > periods:
-        t_start = pt[-periods - 1] if len(pt) > periods else result.segments[0].t0
+        t_start = pt[-periods - 1]
     else:
         t_start = result.segments[0].t0
     nper = max(1, (len(pt[pt >= t_start]) if len(pt) else 1))
@@ -78,50 +123,45 @@ def plot_time_history(result, problem, path, *, periods: int | None = 5, samples
     t = np.unique(np.concatenate([t, ev, np.nextafter(ev, np.inf)]))
     t = t[(t >= t_start) & (t <= t_end)]
     Z, modes = result.sample(t)
-    coords = problem.coordinate_values(Z, pv)
+    coords = problem.coordinate_values(Z, pv) if problem.coordinates else {}
     outs = result.outputs(t)
     panels = problem.plot_spec.get("panels") or [("coord", c) for c in list(problem.coordinates)[:3]]
+    if not panels:  # a problem with no coordinates: its states
+        coords = {n: Z[:, i] for i, n in enumerate(sys_.state_names)}
+        panels = [("state", n) for n in sys_.state_names[:3]]
     shade = problem.plot_spec.get("shade", {})
+    factor, tunit = problem.time_axis(pv)
+    tt = t * factor
     plt = _mpl()
     fig = plt.figure(figsize=(12, 7.5))
     gs = fig.add_gridspec(len(panels), 2, width_ratios=[2.3, 1])
-    t_ms = t * sec * 1e3
     axes = []
     for k, (kind, name) in enumerate(panels):
         ax = fig.add_subplot(gs[k, 0], sharex=axes[0] if axes else None)
         if kind == "coord":
             c = problem.coordinates[name]
-            y = from_si(coords[name], c.shown_unit)
-            label = f"{name} [{c.shown_unit}]" if c.shown_unit else name
-        else:
+            y, label = from_si(coords[name], c.shown_unit), _axis_label(name, c.shown_unit)
+        elif kind == "output":
             unit, disp = sys_.output_units.get(name, ("", ""))
-            y = from_si(outs[name], disp)
-            label = f"{name} [{disp}]" if disp else name
-        ax.plot(t_ms, y, lw=1.0, color="k")
-        _shade(ax, t_ms, modes, problem, shade)
+            y, label = from_si(outs[name], disp), _axis_label(name, disp)
+        else:
+            y, label = coords[name], name
+        ax.plot(tt, y, lw=1.0, color="k")
+        _shade(ax, tt, modes, problem, shade)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         axes.append(ax)
-    axes[-1].set_xlabel("time [ms]")
-    if shade:
+    axes[-1].set_xlabel(_time_label(tunit))
+    if shade and any(ax.get_legend_handles_labels()[0] for ax in axes[:1]):
         axes[0].legend(loc="upper left", fontsize=8)
-    # phase portrait of Xr, Vr (or the first two coordinates)
     ax = fig.add_subplot(gs[:, 1])
-    names = [n for n in ("Xr", "Vr") if n in coords] or list(coords)[:2]
-    if len(names) == 2:
-        cx, cy = (problem.coordinates[n] for n in names)
-        x = from_si(coords[names[0]], cx.shown_unit)
-        y = from_si(coords[names[1]], cy.shown_unit)
-        ax.plot(x, y, lw=0.9, color="k")
-        pvd = sys_.param_dict(pv)
-        if "G2" in pvd and "G3" in pvd and cx.shown_unit:
-            ax.axvline(from_si(pvd["G2"], cx.shown_unit), color="tab:red", ls="--", lw=1, label="front constraint G2")
-            ax.axvline(-from_si(pvd["G3"], cx.shown_unit), color="tab:blue", ls="--", lw=1, label="back constraint -G3")
-            ax.legend(fontsize=8, loc="lower right")
-        ax.set_xlabel(f"{names[0]} [{cx.shown_unit}]")
-        ax.set_ylabel(f"{names[1]} [{cy.shown_unit}]")
+    if problem.coordinates:
+        names = problem.phase_coordinates()
+        tb, vals = _broken_at(t, {n: coords[n] for n in names}, ev)
+        _phase_portrait(ax, problem, pv, [(vals, "k")])
         ax.set_title("phase portrait", fontsize=10)
-        ax.grid(alpha=0.3)
+    else:
+        ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -147,91 +187,332 @@ def _segments_by_stability(x, y, stable):
     return runs
 
 
-def draw_branch(ax, br, xname, yname, *, color="k", label_points=True, name=None):
-    """Draw one branch (dict from :func:`hybridcont.io.hdf5.read_branch`) on ``ax``."""
+def point_names(br, *, numbering=None, names=None, named=None, end_points=False) -> list:
+    """(index into the branch's points, label, name) of its special points (end points only with ``end_points``;
+    name None for the labels not in ``named``, a list of labels or ``"all"``: those are marked,
+    not named).
+
+    Points of one label are numbered ``label1, label2, ...`` in the order ``numbering`` says:
+    ``"arclength"`` (along the branch, the default), ``"ascending"`` or ``"descending"`` (in
+    the continuation parameter).  ``names`` maps a label to another prefix (``{"SN": "F"}``)
+    or to the list of names in that order (``{"PD": ["PD2", "PD1"]}``, a publication's names).
+    Without arguments these come from the ``[plot]`` table of the run file stored with the branch."""
+    opts = _run_plot_options(br)
+    numbering = numbering or opts.get("numbering") or "arclength"
+    names = names if names is not None else opts.get("names") or {}
+    named = named if named is not None else opts.get("named")
+    if numbering not in ("arclength", "ascending", "descending"):
+        raise InputError(f"numbering '{numbering}': use arclength, ascending or descending")
+    pts = br["points"]
+    idx = np.asarray(pts.get("index", np.arange(len(pts.get("param", ())))))
+    pos = {int(i): j for j, i in enumerate(idx)}
+    by_label = {}
+    for sp in br["special"]:
+        if (sp["label"] == "EP" and not end_points) or int(sp["index"]) not in pos:
+            continue
+        by_label.setdefault(sp["label"], []).append((pos[int(sp["index"])], float(sp["param"])))
+    out = []
+    for lab, items in by_label.items():
+        if numbering != "arclength":
+            items = sorted(items, key=lambda it: it[1], reverse=numbering == "descending")
+        given = names.get(lab)
+        for n, (j, _) in enumerate(items, start=1):
+            if isinstance(given, (list, tuple)) and n <= len(given):
+                nm = str(given[n - 1])
+            else:
+                prefix = given if isinstance(given, str) else lab
+                nm = f"{prefix}{'_' if prefix[-1:].isdigit() else ''}{n}"
+            out.append((j, lab, nm if named in (None, "all") or lab in named else None))
+    return sorted(out)
+
+
+def _run_plot_options(br) -> dict:
+    """The ``[plot]`` table of the run file stored with a branch ({} if none)."""
+    text = br["attrs"].get("run")
+    if not text:
+        return {}
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover
+        import tomli as tomllib
+    try:
+        plot = tomllib.loads(text).get("plot", {})
+    except (tomllib.TOMLDecodeError, TypeError):
+        return {}
+    return plot if isinstance(plot, dict) else {}
+
+
+def _branch_xy(br, xname, yname):
     pts = br["points"]
     par = br["attrs"].get("parameter")
     xk = "param" if xname in (None, par) else xname
     if xk not in pts or yname not in pts:
-        known = [k for k in pts if k not in ("index", "stable", "n_unstable", "signature", "label", "multipliers")]
+        known = [par, *branch_monitors(br)]
         raise InputError(f"branch {br['name']} has no monitor '{xname if xk != 'param' else par}' or '{yname}'; "
-                         f"monitors: {', '.join(known)}")
-    x = np.asarray(pts[xk], float)
-    y = np.asarray(pts[yname], float)
-    st = np.asarray(pts["stable"]).astype(bool)
+                         f"monitors: {', '.join(str(k) for k in known)}")
+    return np.asarray(pts[xk], float), np.asarray(pts[yname], float), np.asarray(pts["stable"]).astype(bool)
+
+
+def _place_labels(ax, items, fontsize=7):
+    """Write ``items`` (x, y, text, colour) next to their points without overlaps: each label
+    takes the first of a ring of offsets whose box meets no earlier label (display space)."""
+    fig = ax.figure
+    trans = ax.transData
+    px = fig.dpi / 72.0
+    placed = []
+    offsets = [(4, 4), (4, -11), (-6, 8), (-6, -14), (4, 16), (4, -23), (-6, 20), (-6, -26), (4, 28), (4, -35)]
+    for x, y, text, colour in sorted(items, key=lambda it: (it[0], it[1])):
+        X, Y = trans.transform((x, y))
+        w, h = 0.62 * fontsize * len(text) * px, 1.1 * fontsize * px
+        choice = offsets[0]
+        for dx, dy in offsets:
+            x0 = X + dx * px - (w if dx < 0 else 0)
+            y0 = Y + dy * px
+            box = (x0, y0, x0 + w, y0 + h)
+            if not any(b[0] < box[2] and box[0] < b[2] and b[1] < box[3] and box[1] < b[3] for b in placed):
+                choice = (dx, dy)
+                placed.append(box)
+                break
+        else:
+            placed.append((X, Y, X + w, Y + h))
+        far = abs(choice[1]) > 12
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=choice, fontsize=fontsize, color=colour,
+                    ha="right" if choice[0] < 0 else "left", va="bottom" if choice[1] >= 0 else "top",
+                    arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.5, "shrinkA": 0, "shrinkB": 3}
+                    if far else None)
+
+
+def draw_branch(ax, br, xname, yname, *, color="k", label_points=True, name=None, numbering=None, names=None,
+                named=None, window=None):
+    """Draw one branch (dict from :func:`hybridcont.io.hdf5.read_branch`) on ``ax``: stable
+    solid, unstable dashed, special points marked and named (see :func:`point_names`); with
+    ``window`` = (xmin, xmax) only the points inside it are named.  Returns the (x, y, label,
+    name) of the special points drawn."""
+    x, y, st = _branch_xy(br, xname, yname)
     first = True
     for xs, ys, s in _segments_by_stability(x, y, st):
         ax.plot(xs, ys, "-" if s else "--", color=color, lw=1.3 if s else 1.0,
-                label=(name or br["name"]) if first else None)
+                label=name if first and name else None)
         first = False
-    if label_points:
-        counts = {}
-        for sp in br["special"]:
-            lab = sp["label"]
-            if lab == "EP":
-                continue
-            counts[lab] = counts.get(lab, 0) + 1
-            mk, col = _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))
-            i = int(sp["index"])
-            if i >= len(x):
-                continue
-            ax.plot(x[i], y[i], mk, color=col, ms=6, mfc="none" if lab in ("GR", "MS") else col)
-            ax.annotate(f"{lab}{counts[lab]}", (x[i], y[i]), textcoords="offset points", xytext=(4, 4), fontsize=7,
-                        color=col)
+    drawn, texts = [], []
+    for j, lab, nm in point_names(br, numbering=numbering, names=names, named=named):
+        mk, col = _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))
+        ax.plot(x[j], y[j], mk, color=col, ms=6, mfc="none" if lab in ("GR", "MS") else col)
+        drawn.append((x[j], y[j], lab, nm))
+        if nm and label_points and (window is None or window[0] <= x[j] <= window[1]):
+            texts.append((x[j], y[j], nm, col))
+    if texts:
+        _place_labels(ax, texts)
+    return drawn
 
 
-def plot_branch_file(path, png, *, x=None, ys=("Tc",), branch=None, title=None):
-    """Bifurcation diagram(s) of a continuation file: one panel per monitor in ``ys``."""
+def _crowded_windows(pts, xspan, yspan, *, gap=0.02, near=0.05, most=2):
+    """x windows (lo, hi) where the names of special points would pile up: groups of points
+    closer than ``gap`` x span to each other along x, ranked by how many of their points have a
+    neighbour closer than ``near`` (in axis fractions of both spans), at most ``most``."""
+    if len(pts) < 2 or not xspan > 0:
+        return []
+    pts = sorted(pts)
+    groups, cur = [], [pts[0]]
+    for q in pts[1:]:
+        if q[0] - cur[-1][0] <= gap * xspan:
+            cur.append(q)
+        else:
+            groups.append(cur)
+            cur = [q]
+    groups.append(cur)
+    ys = yspan or 1.0
+    scored = []
+    for g in groups:
+        crowded = sum(1 for i, a in enumerate(g) if any(
+            j != i and abs(a[0] - b[0]) / xspan < near and abs(a[1] - b[1]) / ys < near for j, b in enumerate(g)))
+        if crowded:
+            scored.append((-crowded, -len(g), g[0][0], (g[0][0], g[-1][0])))
+    return [w for *_, w in sorted(scored)[:most]]
+
+
+def _draw_row(fig, cell, brs, x, yname, colors, *, numbering=None, names=None, named=None, zoom=True):
+    """One row of a diagram: the main axes with every branch and, where special points cluster
+    too closely to be named on the full axis, zoom panels beside it (the paper's insets).
+    Returns the main axes."""
+    many = len(brs) > 1
+    xy = [_branch_xy(br, x, yname)[:2] for br in brs]
+    xs_all = np.concatenate([a for a, _ in xy])
+    ys_all = np.concatenate([b for _, b in xy])
+    fin = np.isfinite(xs_all) & np.isfinite(ys_all)
+    xspan = float(np.ptp(xs_all[fin])) if fin.any() else 0.0
+    yspan = float(np.ptp(ys_all[fin])) if fin.any() else 0.0
+    specials = [(xv[j], yv[j]) for br, (xv, yv) in zip(brs, xy)
+                for j, _, nm in point_names(br, numbering=numbering, names=names, named=named) if nm]
+    windows = []
+    if zoom and len(specials) >= 2:
+        # everything happens in a small part of the range (e.g. a period-doubling window): zoom on it
+        lo, hi = min(s[0] for s in specials), max(s[0] for s in specials)
+        if 0 < hi - lo < 0.15 * xspan:
+            windows.append((lo, hi))
+        windows += [w for w in _crowded_windows(specials, xspan, yspan) if w not in windows]
+        windows = windows[:2]
+    if windows:
+        sub = cell.subgridspec(len(windows), 2, width_ratios=[2.7, 1.25], wspace=0.18, hspace=0.35)
+        ax = fig.add_subplot(sub[:, 0])
+        zooms = [fig.add_subplot(sub[i, 1]) for i in range(len(windows))]
+    else:
+        ax, zooms = fig.add_subplot(cell), []
+    drawn = [draw_branch(ax, br, x, yname, color=colors[k % len(colors)], name=br["name"] if many else None,
+                         numbering=numbering, names=names, named=named, label_points=False) for k, br in enumerate(brs)]
+    tags = "abcdefgh"
+    lims = ax.get_xlim(), ax.get_ylim()
+    outside = [(px_, py_, nm, _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))[1]) for pts in drawn
+               for px_, py_, lab, nm in pts if nm and not any(lo <= px_ <= hi for lo, hi in windows)]
+    for n, ((lo, hi), axz) in enumerate(zip(windows, zooms)):
+        pad = max(0.3 * (hi - lo), 0.004 * xspan)
+        a, b = lo - pad, hi + pad
+        inside = fin & (xs_all >= a) & (xs_all <= b)
+        ya, yb = float(np.min(ys_all[inside])), float(np.max(ys_all[inside]))
+        ypad = 0.15 * (yb - ya) or 0.05 * (abs(ya) or 1.0)
+        for k, br in enumerate(brs):
+            draw_branch(axz, br, x, yname, color=colors[k % len(colors)], numbering=numbering, names=names, named=named,
+                        label_points=False)
+        axz.set_xlim(a, b)
+        axz.set_ylim(ya - ypad, yb + ypad)
+        axz.tick_params(labelsize=6)
+        axz.grid(alpha=0.3)
+        axz.set_title(f"({tags[n]}) {a:.6g} - {b:.6g}", fontsize=7, loc="left")
+        ax.add_patch(_mpl().Rectangle((a, ya - ypad), b - a, yb - ya + 2 * ypad, fill=False, ec="0.45", lw=0.8))
+        ax.annotate(f"({tags[n]})", (b, yb + ypad), fontsize=7, color="0.35")
+        fig.canvas.draw()
+        _place_labels(axz, [(px_, py_, nm, _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))[1]) for pts in drawn
+                            for px_, py_, lab, nm in pts if nm and a <= px_ <= b])
+    ax.set_xlim(*lims[0])
+    ax.set_ylim(*lims[1])
+    ax.grid(alpha=0.3)
+    fig.canvas.draw()
+    _place_labels(ax, outside)
+    return ax
+
+
+_BOOKKEEPING = ("index", "param", "stable", "n_unstable", "mu_max", "signature", "label", "multipliers")
+
+
+def branch_monitors(br) -> list:
+    """Names of the monitors a branch (from :func:`hybridcont.io.hdf5.read_branch`) records."""
+    par = br["attrs"].get("parameter")
+    return [k for k in br["points"] if k not in _BOOKKEEPING and k != par]
+
+
+def default_monitors(br) -> list:
+    """The monitors a diagram of ``br`` shows when the user names none: the run file's
+    ``[plot] y``, else what the branch's problem declares (``plot_spec['diagram']``), else its
+    first monitor that varies along the branch."""
+    avail = branch_monitors(br)
+    run_y = [m for m in (_run_plot_options(br).get("y") or []) if m in avail]
+    if run_y:
+        return run_y
+    prob_path = br["attrs"].get("problem_path")
+    if prob_path:
+        from ..errors import HybridContError
+        from ..model.problem import load_problem
+
+        try:
+            declared = [m for m in load_problem(prob_path).plot_spec.get("diagram", ()) if m in avail]
+        except HybridContError:
+            declared = []
+        if declared:
+            return declared
+    for m in avail:
+        v = np.asarray(br["points"][m], float)
+        v = v[np.isfinite(v)]
+        if len(v) and np.ptp(v) > 1e-9 * (1.0 + np.max(np.abs(v))):
+            return [m]
+    return avail[:1]
+
+
+_MEANING = {"SN": "fold (SN)", "GR": "grazing (GR)", "MS": "mode-sequence change (MS)", "PD": "period doubling (PD)",
+            "NS": "Neimark-Sacker (NS)", "BP": "branch point (BP)", "CP": "cusp (CP)"}
+
+
+def plot_branch_file(path, png, *, x=None, ys=None, branch=None, title=None, numbering=None, names=None,
+                     named=None, insets=True):
+    """Bifurcation diagram(s) of a continuation file: one panel per monitor in ``ys`` (default:
+    see :func:`default_monitors`), axes labelled with units, stable branches solid and unstable
+    dashed, special points named (see :func:`point_names`), and an inset wherever special points
+    cluster too closely to be named on the full axis."""
     from ..io.hdf5 import list_branches, read_branch
 
-    names = list_branches(path)
-    if not names:
+    all_names = list_branches(path)
+    if not all_names:
         raise InputError(f"{path} holds no branches")
-    if branch is not None and branch not in names:
-        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(names)}")
-    sel = [branch] if branch else names
-    brs = [read_branch(path, nm) for nm in sel]
-    ys = list(ys)
+    if branch is not None and branch not in all_names:
+        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(all_names)}")
+    sel = [branch] if branch else all_names
+    brs = [b for b in (read_branch(path, nm) for nm in sel) if len(b["points"].get("param", ()))]
+    if not brs:
+        raise InputError(f"{path}: no points in {'branch ' + branch if branch else 'its branches'}; nothing to plot")
+    ys = list(ys) if ys else default_monitors(brs[0])
+    if not ys:
+        raise InputError(f"{path}: branch {brs[0]['name']} records no monitors to plot")
     plt = _mpl()
-    fig, axes = plt.subplots(len(ys), 1, figsize=(9, 3.6 * len(ys)), sharex=True, squeeze=False)
+    fig = plt.figure(figsize=(12, 4.2 * len(ys)))
+    gs = fig.add_gridspec(len(ys), 1, hspace=0.3)
     colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple"]
-    for j, yname in enumerate(ys):
-        ax = axes[j, 0]
-        for k, br in enumerate(brs):
-            draw_branch(ax, br, x, yname, color=colors[k % len(colors)], name=br["name"])
-        unit = _unit_of(brs[0], yname)
-        ax.set_ylabel(f"{yname} [{unit}]" if unit else yname)
-        ax.grid(alpha=0.3)
     par = brs[0]["attrs"].get("parameter")
     xl = x or par
     xunit = brs[0]["attrs"].get("unit", "") if xl == par else _unit_of(brs[0], xl)
-    axes[-1, 0].set_xlabel(f"{xl} [{xunit}]" if xunit else xl)
-    axes[0, 0].plot([], [], "k-", label="stable")
-    axes[0, 0].plot([], [], "k--", label="unstable")
-    axes[0, 0].legend(fontsize=8, loc="best")
+    axes = np.empty((len(ys), 1), dtype=object)
+    for j, yname in enumerate(ys):
+        ax = _draw_row(fig, gs[j, 0], brs, x, yname, colors, numbering=numbering, names=names, named=named, zoom=insets)
+        unit = _unit_of(brs[0], yname)
+        ax.set_ylabel(f"{yname} [{unit}]" if unit else yname)
+        ax.set_xlabel(f"{xl} [{xunit}]" if xunit else xl)
+        axes[j, 0] = ax
+    ax0 = axes[0, 0]
+    ax0.plot([], [], "k-", lw=1.3, label="stable (solid)")
+    ax0.plot([], [], "k--", lw=1.0, label="unstable (dashed)")
+    seen = {lab for br in brs for _, lab, _ in point_names(br, numbering=numbering, names=names, named=named)}
+    for lab in sorted(seen):
+        mk, col = _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))
+        ax0.plot([], [], mk, color=col, ms=6, ls="none", mfc="none" if lab in ("GR", "MS") else col,
+                 label=_MEANING.get(lab, lab))
+    handles, labels = ax0.get_legend_handles_labels()
+    height = 4.2 * len(ys)
+    rows = 1 + (len(labels) - 1) // 4
+    title_h = 0.3 if title else 0.0
+    top = 1.0 - (0.1 + 0.17 * rows + title_h) / height
+    fig.legend(handles, labels, loc="upper center", ncol=min(4, len(labels)), fontsize=7, frameon=False,
+               bbox_to_anchor=(0.5, 1.0 - title_h / height))
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        fig.suptitle(title, fontsize=10, y=1.0)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.45 / height + 0.03, top=top)
     return save_figure(fig, png)
 
 
-_MON_UNITS = {"Vavg": "mm/s", "Tc": "ms", "Tc_k2": "ms", "Tc_k3": "ms", "T_stick": "ms", "Xr_max": "mm", "period": "ms"}
-
-
 def _unit_of(br, name):
+    """Display unit of monitor ``name`` as the branch file records it ('' if it does not)."""
     units = br["attrs"].get("monitor_units")
     if isinstance(units, str):
         import json
 
         try:
-            return json.loads(units).get(name, "")
+            return json.loads(units).get(name, "") or ""
         except ValueError:
             pass
-    return _MON_UNITS.get(name, "")
+    return ""
 
 
-def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=("Xr", "Vr")):
-    """Phase portraits of the stored profiles of labelled points, contact boundaries drawn."""
+def _mode_colour(problem, mode, default="k"):
+    """The colour the problem's ``shade`` declaration gives a mode (``default`` if none)."""
+    tags = problem.tags(mode)
+    for factor, levels in problem.plot_spec.get("shade", {}).items():
+        hit = levels.get(tags.get(factor))
+        if hit:
+            return hit[1]
+    return default
+
+
+def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=None):
+    """Phase portraits of the stored profiles of labelled points: the problem's phase
+    coordinates (or ``coords``), segments coloured by the mode tags it shades, its reference
+    lines drawn."""
     items = [(prob, prof, pname, par, br["attrs"].get("unit", ""))
              for _, br, prob, pname, par, prof in _stored_profiles(path, branch, labels, "phase portraits")]
     if not items:
@@ -243,20 +524,15 @@ def plot_phase_portraits(path, png, *, labels=("GR",), branch=None, coords=("Xr"
     for k, (prob, prof, lab, par, unit) in enumerate(items):
         ax = axes[k // ncol, k % ncol]
         pv = np.array(prof["parameters"], float)
-        cx, cy = (prob.coordinates[c] for c in coords)
-        for Z, mode in zip(prof["segments"], prof["modes"]):
-            vals = prob.coordinate_values(Z, pv, list(coords))
-            contact = prob.tags(mode).get("contact", "")
-            col = {"Ck2": "tab:red", "Ck3": "tab:blue"}.get(contact, "k")
-            ax.plot(from_si(vals[coords[0]], cx.shown_unit), from_si(vals[coords[1]], cy.shown_unit), color=col, lw=1)
-        pd = prob.system.param_dict(pv)
-        if "G2" in pd and "G3" in pd:
-            ax.axvline(from_si(pd["G2"], cx.shown_unit), color="tab:red", ls="--", lw=0.8)
-            ax.axvline(-from_si(pd["G3"], cx.shown_unit), color="tab:blue", ls="--", lw=0.8)
-        ax.set_title(f"{lab}: {par:.6g} {unit}", fontsize=9)
-        ax.set_xlabel(f"{coords[0]} [{cx.shown_unit}]", fontsize=8)
-        ax.set_ylabel(f"{coords[1]} [{cy.shown_unit}]", fontsize=8)
-        ax.grid(alpha=0.3)
+        names = list(coords) if coords is not None else prob.phase_coordinates()
+        missing = [c for c in names if c not in prob.coordinates]
+        if missing or len(names) != 2:
+            raise InputError(f"phase portraits need two coordinates of problem {prob.name} (got "
+                             f"{', '.join(names) or 'none'}); coordinates: {', '.join(prob.coordinates)}")
+        series = [(prob.coordinate_values(Z, pv, names), _mode_colour(prob, mode))
+                  for Z, mode in zip(prof["segments"], prof["modes"])]
+        _phase_portrait(ax, prob, pv, series, names=names, legend=False, fontsize=8)
+        ax.set_title(f"{lab}: {par:.6g} {unit}".rstrip(), fontsize=9)
     for k in range(len(items), nrow * ncol):
         axes[k // ncol, k % ncol].axis("off")
     fig.tight_layout()
@@ -272,11 +548,23 @@ def _per_period(t, y, marks):
     return np.diff(ym)
 
 
-def _draw_history_row(axes, t_ms, cols, units, marks_ms, modes, problem, label, relative=("Xc",), shade=True,
+def _history_coordinates(problem, coords, relative):
+    """The coordinates of a history plot and those drawn relative to the window's start, from
+    the arguments or the problem's declarations; InputError if none of them is a coordinate."""
+    names = list(coords) if coords is not None else problem.history_coordinates()
+    missing = [c for c in names if c not in problem.coordinates]
+    if missing or not names:
+        raise InputError(f"problem {problem.name} has no coordinate {', '.join(missing) or 'to plot'}; "
+                         f"coordinates: {', '.join(problem.coordinates) or 'none'}")
+    rel = list(relative) if relative is not None else problem.relative_coordinates()
+    return names, [c for c in rel if c in names]
+
+
+def _draw_history_row(axes, t_ms, cols, units, marks_ms, modes, problem, label, relative=(), shade=True,
                       legend=False):
     """One row of panels: the coordinates ``cols`` (dict name -> display values) against time,
     forcing periods marked and numbered; written in per period: the change for the coordinates
-    in ``relative`` (drift: the capsule's displacement), the maximum for the others."""
+    in ``relative`` (drift coordinates, e.g. a displacement), the maximum for the others."""
     spec = problem.plot_spec.get("shade", {}) if shade else {}
     for ax, (name, y) in zip(axes, cols.items()):
         ax.plot(t_ms, y, color="k", lw=1.0)
@@ -301,19 +589,18 @@ def _draw_history_row(axes, t_ms, cols, units, marks_ms, modes, problem, label, 
     axes[0].set_title(label, fontsize=9, loc="left", pad=12)
 
 
-def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords=("Xc", "Xr"), relative=("Xc",),
+def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords=None, relative=None,
                                 samples_per_period: int = 400, title: str | None = None):
     """Time histories of the last ``periods`` forcing periods of several simulations, one row per
-    run (the paper's Fig. 9b-d): ``coords`` (default capsule displacement Xc and Xr; those in
-    ``relative`` are drawn from their value at the window's start) with every forcing period marked and the change of each coordinate
-    over each period written in (a period-2 orbit alternates).
+    run (the paper's Fig. 9b-d): ``coords`` (default the problem's history coordinates; those in
+    ``relative``, default its drift coordinates, are drawn from their value at the window's
+    start) with every forcing period marked and the change of each coordinate over each period
+    written in (a period-2 orbit alternates).
 
     ``runs``: list of (label, SimulationResult recorded with segments).  Returns (path, data):
     per run its label, steady period k, and ``displacement_per_period`` of the first coordinate."""
-    coords = [c for c in coords if c in problem.coordinates]
-    if not coords:
-        raise InputError(f"problem {problem.name} has none of the coordinates to plot; "
-                         f"known: {', '.join(problem.coordinates)}")
+    coords, relative = _history_coordinates(problem, coords, relative)
+    tunit = ""
     plt = _mpl()
     fig, axes = plt.subplots(len(runs), len(coords), figsize=(6.2 * len(coords), 2.6 * len(runs) + 0.6),
                              squeeze=False)
@@ -336,9 +623,9 @@ def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords
         for c in coords:
             if c in relative:
                 cols[c] = cols[c] - np.interp(marks[0], t, cols[c])
-        sec = problem.seconds(res.pvec) * 1e3
-        t_ms = (t - marks[0]) * sec
-        marks_ms = (marks - marks[0]) * sec
+        factor, tunit = problem.time_axis(res.pvec)
+        t_ms = (t - marks[0]) * factor
+        marks_ms = (marks - marks[0]) * factor
         k = res.steady.k if res.steady is not None else None
         _draw_history_row(axes[r], t_ms, cols, units, marks_ms, modes, problem,
                           f"{label}" + (f" (period {k})" if k else " (no periodic steady state)"), relative=relative,
@@ -346,7 +633,7 @@ def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords
         data.append({"label": label, "k": k, "coordinate": coords[0], "unit": units[coords[0]],
                      "displacement_per_period": [float(v) for v in _per_period(t_ms, cols[coords[0]], marks_ms)]})
     for ax in axes[-1]:
-        ax.set_xlabel("time in the window [ms] (dotted: forcing periods)")
+        ax.set_xlabel(_time_label(tunit, "time in the window") + " (dotted: forcing periods)")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -354,23 +641,21 @@ def plot_displacement_histories(runs, problem, path, *, periods: int = 4, coords
 
 
 def _match_points(br, labels):
-    """Indices and names (label + number on the branch, e.g. PD2) of special points matching
-    ``labels`` (a bare label matches all of its points; ``#12`` is the point of index 12)."""
-    counts = {}
+    """Indices and names (as the diagram names them, e.g. PD2; see :func:`point_names`) of the
+    special points matching ``labels`` (a bare label matches all of its points; ``#12`` is the
+    point of index 12)."""
     out = []
     pts = br["points"]
+    idx = np.asarray(pts.get("index", ()))
     for lab in labels:
         t = str(lab).lstrip("#")
-        if t.isdigit() and "index" in pts:
-            j = np.nonzero(np.asarray(pts["index"]) == int(t))[0]
+        if t.isdigit() and len(idx):
+            j = np.nonzero(idx == int(t))[0]
             if j.size:
                 out.append((int(t), f"#{t}", float(pts["param"][j[0]])))
-    for sp in br["special"]:
-        lab = sp["label"]
-        counts[lab] = counts.get(lab, 0) + 1
-        nm = f"{lab}{counts[lab]}"
+    for j, lab, nm in point_names(br, named="all", end_points=True):
         if lab in labels or nm in labels:
-            out.append((int(sp["index"]), nm, float(sp["param"])))
+            out.append((int(idx[j]), nm, float(pts["param"][j])))
     return out
 
 
@@ -393,7 +678,7 @@ def _stored_profiles(path, branch, labels, what):
                 yield nm, br, prob, pname, par, read_profile(path, nm, idx)
 
 
-def profile_history(problem, prof, coords=("Xc", "Xr"), repeat: int = 1):
+def profile_history(problem, prof, coords=None, repeat: int = 1):
     """Time history of a stored orbit profile (see :func:`hybridcont.io.hdf5.read_profile`) over
     ``repeat`` orbit periods: dict with ``t`` (model time from the orbit's start), SI coordinate
     values, ``modes``, the forcing-period marks ``marks`` (model time; the starts of forcing
@@ -426,21 +711,23 @@ def profile_history(problem, prof, coords=("Xc", "Xr"), repeat: int = 1):
     Z = np.vstack(Zs)
     if not marks and Tf:
         marks = list(np.arange(0.0, repeat * P + 1e-12, Tf))
-    vals = problem.coordinate_values(Z, pv, [c for c in coords if c in problem.coordinates])
+    names = problem.history_coordinates() if coords is None else coords
+    vals = problem.coordinate_values(Z, pv, [c for c in names if c in problem.coordinates])
     return {"t": t, "values": vals, "modes": np.array(ms, dtype=object), "marks": np.array(sorted(marks)), "k": k,
             "period": P, "forcing_period": Tf, "pvec": pv}
 
 
-def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=("Xc", "Xr"), relative=("Xc",), repeat: int = 2):
+def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=None, relative=None, repeat: int = 2):
     """Time histories of the stored orbit profiles of labelled points of a continuation file
-    over ``repeat`` orbit periods, one row per point: capsule displacement Xc (from the orbit's
-    start) and Xr, every forcing period marked, the displacement over each forcing period written
-    in (a period-2 orbit alternates).  Returns (path, data per point)."""
+    over ``repeat`` orbit periods, one row per point: the problem's history coordinates (or
+    ``coords``; drift coordinates from the orbit's start), every forcing period marked, the
+    change of each drift coordinate over each forcing period written in (a period-2 orbit
+    alternates).  Returns (path, data per point)."""
     items = [(nm, pname, par, br["attrs"].get("parameter"), br["attrs"].get("unit", ""), prob, prof, br)
              for nm, br, prob, pname, par, prof in _stored_profiles(path, branch, labels, "profiles")]
     if not items:
         raise InputError(f"{path}: no stored profiles for points {', '.join(labels)}")
-    coords0 = [c for c in coords if c in items[0][5].coordinates]
+    coords0, relative = _history_coordinates(items[0][5], coords, relative)
     plt = _mpl()
     fig, axes = plt.subplots(len(items), len(coords0), figsize=(6.2 * len(coords0), 2.6 * len(items) + 0.6),
                              squeeze=False)
@@ -449,9 +736,9 @@ def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=("Xc", "Xr")
         h = profile_history(prob, prof, coords0, repeat=repeat)
         units = {c: prob.coordinates[c].shown_unit for c in coords0}
         cols = {c: from_si(h["values"][c], units[c]) for c in coords0}
-        sec = prob.seconds(h["pvec"]) * 1e3
-        t_ms = h["t"] * sec
-        marks_ms = h["marks"] * sec
+        factor, tunit = prob.time_axis(h["pvec"])
+        t_ms = h["t"] * factor
+        marks_ms = h["marks"] * factor
         if len(marks_ms) and marks_ms[0] > t_ms[0] + 1e-9:
             marks_ms = np.concatenate([[t_ms[0]], marks_ms])
         if len(marks_ms) and marks_ms[-1] < t_ms[-1] - 1e-9:
@@ -464,6 +751,7 @@ def plot_profiles(path, png, *, labels=("PD",), branch=None, coords=("Xc", "Xr")
                      "unit": units[first], "displacement_per_period":
                          [float(v) for v in _per_period(t_ms, cols[first], marks_ms)]})
     for ax in axes[-1]:
-        ax.set_xlabel(f"time from the orbit's start [ms], {repeat} orbit period(s) (dotted: forcing periods)")
+        ax.set_xlabel(_time_label(tunit, "time from the orbit's start") +
+                      f", {repeat} orbit period(s) (dotted: forcing periods)")
     fig.tight_layout()
     return save_figure(fig, png), data

@@ -198,7 +198,7 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
     out_path = _resolve(Path.cwd(), out_path) if out else _resolve(base, out_path)
     name = run.get("name") or Path(run.get("_path", "run")).stem
-    plot_y = run.get("plot", {}).get("y", ["Tc", "Vavg"]) if isinstance(run.get("plot"), dict) else ["Tc", "Vavg"]
+    plot_y = run.get("plot", {}).get("y") if isinstance(run.get("plot"), dict) else None  # None: the problem's
     period_k = int(run.get("start", {}).get("period_k", 1))
     return ContinuationRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
                            active, out_path, name, plot_y, period_k)

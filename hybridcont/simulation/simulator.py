@@ -171,8 +171,10 @@ class SimulationResult:
 
     def outputs(self, t):
         """Named outputs of the system at times ``t``: dict name -> array."""
-        Z, modes = self.sample(t)
         names = self.system.output_names
+        if not names:
+            return {}
+        Z, modes = self.sample(t)
         out = {nm: np.empty(len(Z)) for nm in names}
         for md in set(modes):
             sel = np.nonzero(modes == md)[0]

@@ -84,6 +84,8 @@ def build_problem(**options):
         initial_defaults={"x3": -3.141592653589793},
         mode_tags=lambda mode: {"mode": mode},
         orbit_summary=_summary,
+        summary_keys=("impacts", "x1_max_segment_ends"),
+        plot_spec={"phase_lines": [("x", d, "stop x1 = d", "tab:red")]},
         user_parameters=("A", "w"),
     )
 
