@@ -13,8 +13,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hybridcont.measure.data import read_dataset  # noqa: E402
-from hybridcont.measure.fitting import diagnose  # noqa: E402
+from hybridcont.measure.diagnose import diagnose  # noqa: E402
 from hybridcont.measure.synth import synthesize_dataset  # noqa: E402
+from hybridcont.model.problem import load_problem  # noqa: E402
 
 CAPSULE = str(ROOT / "problems" / "capsule")
 CONDS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),
@@ -29,7 +30,7 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         synthesize_dataset(CAPSULE, d, CONDS, effects=["speed_friction"], parameters={"alpha_v": 9.0}, duration=3.0,
                            seed=1)
-        runs = read_dataset(d)
+        runs = read_dataset(d, load_problem(CAPSULE))
         t0 = time.time()
         res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr),
                        workers=workers)

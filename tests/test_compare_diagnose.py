@@ -18,12 +18,14 @@ from click.testing import CliRunner
 
 from hybridcont.cli.app import main
 from hybridcont.measure.data import read_dataset
-from hybridcont.measure.fitting import BASE_FIT_PARAMETERS, diagnose
-from hybridcont.model.problem import load_problem
+from hybridcont.measure.diagnose import diagnose
 from hybridcont.measure.synth import synthesize_dataset
+from hybridcont.model.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = str(ROOT / "problems" / "capsule")
+PROBLEM = load_problem(CAPSULE)
+BASE_FIT_PARAMETERS = PROBLEM.measurement.fit_parameters
 CONDS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),
                                                        (0.10, 0.3), (0.07, 0.6))]
 CANDIDATES = ["speed_friction", "viscous_drag", "friction_asymmetry", "contact_damping", "actuator_lag",
@@ -33,12 +35,12 @@ CANDIDATES = ["speed_friction", "viscous_drag", "friction_asymmetry", "contact_d
 def _truth(effect, seed, spread=0.10):
     """Hidden truth: the effect's parameters drawn within its physical range, base parameters
     up to ``spread`` off Table 1 (all seeded)."""
-    prob = load_problem(CAPSULE)
+    prob = PROBLEM
     nominal = prob.parameter_values("aluminium", {})
     rng = np.random.default_rng(seed)
     p = {}
     if effect:
-        eff = prob.options["effects_library"][effect]
+        eff = prob.measurement.effects[effect]
         for q in eff.parameter_names:
             a, b = eff.range_of(q)
             if a < 0 < b:
@@ -80,7 +82,7 @@ FAST_SPREAD = 0.03
 
 def test_null_verdict(tmp_path):
     folder = _data(tmp_path, None, 11, duration=1.5, conds=FAST_CONDS, spread=FAST_SPREAD)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=["speed_friction", "friction_asymmetry"])
+    d = diagnose(CAPSULE, read_dataset(folder, PROBLEM), candidates=["speed_friction", "friction_asymmetry"])
     assert d["verdict"] is None, d["message"]
 
 
@@ -89,10 +91,10 @@ def test_null_verdict(tmp_path):
 ])
 def test_hidden_effect_fast(tmp_path, effect, seed, cands):
     folder = _data(tmp_path, effect, seed, duration=1.5, conds=FAST_CONDS, spread=FAST_SPREAD)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=cands)
+    d = diagnose(CAPSULE, read_dataset(folder, PROBLEM), candidates=cands)
     _check(d, effect)
-    if effect == "speed_friction":
-        assert "viscous_drag" in d["equivalent"]
+    if effect == "speed_friction":  # one group: either may represent it
+        assert {d["verdict"], *d["equivalent"]} >= {"speed_friction", "viscous_drag"}
 
 
 @pytest.mark.slow
@@ -102,14 +104,14 @@ def test_hidden_effect_fast(tmp_path, effect, seed, cands):
 ])
 def test_hidden_effect_library(tmp_path, effect, seed):
     folder = _data(tmp_path, effect, seed)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=CANDIDATES)
+    d = diagnose(CAPSULE, read_dataset(folder, PROBLEM), candidates=CANDIDATES)
     _check(d, effect)
 
 
 @pytest.mark.slow
 def test_null_verdict_library(tmp_path):
     folder = _data(tmp_path, None, 12)
-    d = diagnose(CAPSULE, read_dataset(folder), candidates=CANDIDATES)
+    d = diagnose(CAPSULE, read_dataset(folder, PROBLEM), candidates=CANDIDATES)
     print(f"null: verdict {d['verdict']}, E fitted {d['baseline_error_fitted']:.3g}, {d['message']}")
     assert d["verdict"] is None, d["message"]
 
@@ -156,7 +158,10 @@ def test_hint_logic():
     """The hint compares each group's share of the local residual with its share of time; contact
     phases point to the contact model only when they stand out clearly (impacts amplify errors
     made earlier in the cycle)."""
-    from hybridcont.measure.compare import _hint
+    from hybridcont.measure.compare import location_hint
+
+    def _hint(shares, E):
+        return location_hint(shares, E, PROBLEM.measurement)
 
     def shares(local, time, timing=0.0):
         out = {c: {"residual_share": local.get(c, 0.0), "local_share": local.get(c, 0.0),

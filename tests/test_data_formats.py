@@ -7,14 +7,17 @@ import pytest
 
 from hybridcont.measure.data import read_dataset, read_run, read_sweep, write_dataset_h5, write_run, Run
 from hybridcont.errors import InputError
+from hybridcont.model.problem import load_problem
 
-SURF = ["aluminium", "intestine"]
+ROOT = Path(__file__).resolve().parents[1]
+SURF = load_problem(ROOT / "problems" / "capsule")  # the capsule's record format (its measurement model)
 
 
 def _run(tmp_path, name="r1", n=600, fs=1000.0, **meta):
     t = np.arange(n) / fs
     fe = ((t % 0.05) < 0.025).astype(float)
-    r = Run(name, t, 1e-3 * np.sin(t), np.cos(t), fe, "aluminium", 0.18, 0.05, 0.5, fs)
+    r = Run(name, t, {"xc": 1e-3 * np.sin(t), "am": np.cos(t), "fe": fe}, {"Pd": 0.18, "T": 0.05, "D": 0.5},
+            "aluminium", fs, set_key="surface")
     write_run(tmp_path, r)
     if meta:
         p = tmp_path / f"{name}.json"
@@ -33,7 +36,7 @@ def _edit_line(path, line, text):
 
 def test_roundtrip_and_units(tmp_path):
     p = _run(tmp_path)
-    r = read_run(p, surfaces=SURF)
+    r = read_run(p, SURF)
     assert r.T == 0.05 and r.Pd == 0.18 and len(r.t) == 600
     # f instead of T, xc in mm
     m = json.loads((tmp_path / "r1.json").read_text())
@@ -41,7 +44,7 @@ def test_roundtrip_and_units(tmp_path):
     m["f"] = 20.0
     m["units"] = {"xc": "mm"}
     (tmp_path / "r1.json").write_text(json.dumps(m))
-    r2 = read_run(p, surfaces=SURF)
+    r2 = read_run(p, SURF)
     assert abs(r2.T - 0.05) < 1e-12
     assert np.allclose(r2.xc, r.xc * 1e-3)
 
@@ -49,10 +52,10 @@ def test_roundtrip_and_units(tmp_path):
 def test_dataset_folder_and_h5(tmp_path):
     _run(tmp_path, "a")
     _run(tmp_path, "b")
-    runs = read_dataset(tmp_path, surfaces=SURF)
+    runs = read_dataset(tmp_path, SURF)
     assert [r.name for r in runs] == ["a", "b"]
     h5 = write_dataset_h5(tmp_path / "d.h5", runs)
-    runs2 = read_dataset(h5, surfaces=SURF)
+    runs2 = read_dataset(h5, SURF)
     assert [r.name for r in runs2] == ["a", "b"] and np.allclose(runs2[0].am, runs[0].am)
 
 
@@ -60,28 +63,28 @@ def test_dataset_folder_and_h5(tmp_path):
     (lambda p: _edit_line(p, 1, "t,xc,fe"), "line 1: missing column 'am'"),
     (lambda p: _edit_line(p, 7, "0.005,nan,0.1,1"), "line 7: column 'xc' is nan"),
     (lambda p: _edit_line(p, 9, "0.001,0,0,1"), "line 9: time is not increasing"),
-    (lambda p: _edit_line(p, 5, "0.003,0,0,0.5"), "line 5: column 'fe' is 0.5"),
+    (lambda p: _edit_line(p, 5, "0.003,0,0,0.5"), "line 5: column 'fe' is 0.5; it must be one of 0, 1"),
     (lambda p: _edit_line(p, 5, "0.003,abc,0,1"), "line 5: column 'xc' value 'abc' is not a number"),
 ])
 def test_bad_csv(tmp_path, edit, needle):
     p = _run(tmp_path)
     edit(p)
     with pytest.raises(InputError) as ei:
-        read_run(p, surfaces=SURF)
+        read_run(p, SURF)
     assert needle in str(ei.value) and str(p) in str(ei.value)
 
 
 @pytest.mark.parametrize("meta, needle", [
     ({"sampling_hz": 500}, "sampling_hz = 500"),
     ({"surface": "glass"}, "unknown surface 'glass'"),
-    ({"D": 1.5}, "\"D\" must lie in (0, 1)"),
+    ({"D": 1.5}, "\"D\": parameter D = 1.5 is out of range (0, 1)"),
     ({"Pd": None}, "missing \"Pd\""),
     ({"f": 20.0}, "either \"T\" or \"f\""),
 ])
 def test_bad_sidecar(tmp_path, meta, needle):
     p = _run(tmp_path, **meta)
     with pytest.raises(InputError) as ei:
-        read_run(p, surfaces=SURF)
+        read_run(p, SURF)
     assert needle in str(ei.value) and "r1.json" in str(ei.value)
 
 
@@ -90,24 +93,24 @@ def test_nothing_half_loaded(tmp_path):
     p = _run(tmp_path, "b")
     _edit_line(p, 3, "0.001,nan,0,1")
     with pytest.raises(InputError, match="b.csv, line 3"):
-        read_dataset(tmp_path, surfaces=SURF)
+        read_dataset(tmp_path, SURF)
     (tmp_path / "a.json").unlink()
     with pytest.raises(InputError, match="sidecar"):
-        read_run(tmp_path / "a.csv")
+        read_run(tmp_path / "a.csv", SURF)
 
 
 def test_sweep(tmp_path):
     (tmp_path / "s.csv").write_text("f,vavg\n10,0.001\n12,0.002\n")
     (tmp_path / "s.json").write_text(json.dumps({"surface": "intestine", "Pd": 0.2758, "D": 0.5}))
-    s = read_sweep(tmp_path / "s.csv", surfaces=SURF)
+    s = read_sweep(tmp_path / "s.csv", SURF)
     assert s.parameter == "T" and np.allclose(s.values, [0.1, 1 / 12])
     (tmp_path / "s.csv").write_text("f,D,vavg\n10,0.5,0.001\n11,0.5,0.001\n")
     with pytest.raises(InputError, match="exactly one parameter column"):
-        read_sweep(tmp_path / "s.csv", surfaces=SURF)
+        read_sweep(tmp_path / "s.csv", SURF)
     # a folder with a sweep and runs: the dataset reader skips the sweep
     (tmp_path / "s.csv").write_text("T,vavg\n0.1,0.001\n0.2,0.002\n")
     _run(tmp_path, "a")
-    assert [r.name for r in read_dataset(tmp_path, surfaces=SURF)] == ["a"]
+    assert [r.name for r in read_dataset(tmp_path, SURF)] == ["a"]
 
 
 def _branch_file(path, T_ms, vavg_mm_s, stable, label_at=None):
@@ -136,7 +139,7 @@ def test_sweep_against_branches(tmp_path):
     from click.testing import CliRunner
 
     from hybridcont.cli.app import main
-    from hybridcont.measure.compare import sweep_discrepancy
+    from hybridcont.measure.sweeps import sweep_discrepancy
     from hybridcont.io.hdf5 import read_branch
 
     (tmp_path / "sw.csv").write_text("T,vavg\n0.06,0.0100\n0.08,0.0120\n0.105,0.0150\n0.13,0.0100\n")
@@ -144,8 +147,8 @@ def test_sweep_against_branches(tmp_path):
     T = [50, 70, 90, 110, 120]
     model = _branch_file(tmp_path / "model.h5", T, [8, 10, 12, 14, 16], [1, 1, 1, 0, 0], label_at=3)
     refit = _branch_file(tmp_path / "refit.h5", T, [9.5, 10.5, 12.5, 14.5, 15], [1, 1, 1, 1, 1])
-    sw = read_sweep(tmp_path / "sw.csv", surfaces=SURF)
-    rep = sweep_discrepancy(sw, {"model": [read_branch(model)], "refit": [read_branch(refit)]})
+    sw = read_sweep(tmp_path / "sw.csv", SURF)
+    rep = sweep_discrepancy(sw, {"model": [read_branch(model)], "refit": [read_branch(refit)]}, SURF)
     p0, p2, p3 = rep["points"][0], rep["points"][2], rep["points"][3]
     assert p0["model"]["model"] == pytest.approx(9e-3) and p0["model"]["discrepancy"] == pytest.approx(1e-3)
     assert p2["model"]["stable"] is False  # 105 ms: only the unstable part of the model branch
@@ -153,15 +156,20 @@ def test_sweep_against_branches(tmp_path):
     assert p3["model"]["model"] is None  # 130 ms: outside every branch
     assert rep["totals"]["model"]["covered"] == 2 and rep["totals"]["refit"]["covered"] == 3
     assert rep["totals"]["refit"]["rms"] < rep["totals"]["model"]["rms"]
+    capsule = str(ROOT / "problems" / "capsule")
     r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model),
-                                  "--branches", str(refit), "--plot", str(tmp_path / "sw.png"), "--json"])
+                                  "--branches", str(refit), "--plot", str(tmp_path / "sw.png"), "--json",
+                                  "--problem", capsule])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["totals"]["refit"]["covered"] == 3
     assert (tmp_path / "sw.png").is_file()
-    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model)])
+    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model),
+                                  "--problem", capsule])
     assert r.exit_code == 0 and "rms discrepancy" in r.output, r.output
+    r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches", str(model)])
+    assert r.exit_code == 2 and "--problem" in r.stderr, r.output  # the hand-made file records no problem
     r = CliRunner().invoke(main, ["compare-sweep", "--sweep", str(tmp_path / "sw.csv"), "--branches",
-                                  str(tmp_path / "none.h5")])
+                                  str(tmp_path / "none.h5"), "--problem", capsule])
     assert r.exit_code == 2 and "does not exist" in r.stderr
 
 

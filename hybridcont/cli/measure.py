@@ -1,4 +1,7 @@
-"""CLI commands for measured data: ``compare``, ``compare-sweep``, ``diagnose``, ``fit``, ``synth``."""
+"""CLI commands for measured data: ``compare``, ``compare-sweep``, ``diagnose``, ``fit``, ``synth``.
+
+Everything rig-specific (channels, conditions, drive, effects) comes from the problem's
+measurement model (:class:`hybridcont.model.measurement.Measurement`)."""
 from __future__ import annotations
 
 import math
@@ -21,8 +24,10 @@ def _load_runs(problem_path, data):
     from ..model.problem import load_problem
 
     prob = load_problem(problem_path)
-    runs = read_dataset(data, surfaces=list(prob.parameter_sets) or None)
-    return prob, runs
+    if prob.measurement is None:
+        raise InputError(f"problem {prob.name} declares no measurement model; add measurement=Measurement(...) to "
+                         f"its Problem (see the README, 'Measurement model')")
+    return prob, read_dataset(data, prob)
 
 
 def _clean(obj):
@@ -35,6 +40,39 @@ def _clean(obj):
     return obj
 
 
+def _shown(value, unit):
+    from ..model.units import from_si
+
+    return from_si(value, unit) if unit else value
+
+
+def _fmt_param(prob, name, value):
+    try:
+        u = prob.system.parameter(name).shown_unit
+    except Exception:  # noqa: BLE001 - an effect parameter of another variant
+        u = ""
+    return f"{_shown(value, u):.4g}{(' ' + u) if u else ''}"
+
+
+def _parse_noise(prob, items):
+    from ..model.units import parse_quantity
+
+    m = prob.measurement
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise InputError(f"--noise: '{it}' is not CHANNEL=SIGMA; write e.g. --noise "
+                             f"{m.error_channels[0].name}=0.01")
+        k, v = (x.strip() for x in it.split("=", 1))
+        if k not in m.channel_names:
+            raise InputError(f"--noise: unknown channel '{k}'; channels: {', '.join(m.channel_names)}")
+        c = m.channel(k)
+        out[k] = parse_quantity(v, c.unit, name=f"noise of {k}", display_unit=c.unit)
+        if not out[k] >= 0:
+            raise InputError(f"--noise: the noise of {k} must not be negative")
+    return out
+
+
 def register(main):
     from .app import emit_json, guarded, parse_assignments
 
@@ -42,46 +80,47 @@ def register(main):
     @click.argument("problem", type=click.Path())
     @click.option("--out", "out", type=click.Path(), required=True, help="folder to write the runs into")
     @click.option("--effect", "effects", multiple=True, help="effect of the problem's library (repeatable)")
-    @click.option("--set", "assignments", default="", help="parameter values, e.g. alpha_v=8,mu=0.3 (SI or with units)")
-    @click.option("--surface", default="aluminium", show_default=True)
-    @click.option("--runs", "run_spec", default="Pd=183.3mN,T=60ms,D=0.5;Pd=183.3mN,T=90ms,D=0.5;Pd=183.3mN,T=120ms,D=0.5;"
-                  "Pd=183.3mN,T=80ms,D=0.4;Pd=183.3mN,T=100ms,D=0.3;Pd=183.3mN,T=70ms,D=0.6", show_default=True,
-                  help="run conditions separated by ';'")
-    @click.option("--duration", default=3.0, show_default=True, help="record length (s)")
-    @click.option("--sampling-hz", default=1000.0, show_default=True)
-    @click.option("--noise-xc", default=1e-5, show_default=True, help="LVDT noise (m)")
-    @click.option("--noise-am", default=0.3, show_default=True, help="accelerometer noise (m/s^2)")
+    @click.option("--set", "assignments", default="", help="parameter values NAME=VALUE,... (the hidden truth; SI or with units)")
+    @click.option("--parameter-set", "set_name", default=None, help="parameter set (default: the problem's)")
+    @click.option("--runs", "run_spec", default=None,
+                  help="run conditions separated by ';', e.g. 'T=60ms,D=0.5;T=90ms,D=0.5' (default: the problem's)")
+    @click.option("--duration", default=None, type=float, help="record length (s; default: the problem's)")
+    @click.option("--sampling-hz", default=None, type=float, help="sampling rate (default: the problem's)")
+    @click.option("--noise", "noise", multiple=True, help="sensor noise CHANNEL=SIGMA (repeatable; default: declared)")
     @click.option("--seed", default=0, show_default=True)
     @click.option("--settle", default="0", show_default=True,
                   help="simulated time (s) before the record starts, or 'steady': once the response is periodic "
-                       "(0: the record holds the start-up transient)")
+                       "(0: the record starts with the rig at rest)")
     @click.option("--json", "as_json", is_flag=True)
     @click.option("--quiet", is_flag=True)
     @guarded
-    def synth_cmd(problem, out, effects, assignments, surface, run_spec, duration, sampling_hz, noise_xc, noise_am,
-                  seed, settle, as_json, quiet):
+    def synth_cmd(problem, out, effects, assignments, set_name, run_spec, duration, sampling_hz, noise, seed, settle,
+                  as_json, quiet):
         """Write measurement-like runs of PROBLEM (plus effects) into --out."""
-        from ..measure.synth import SynthNoise, synthesize_dataset
+        from ..measure.synth import synthesize_dataset
         from ..model.problem import load_problem
 
         prob = load_problem(problem, effects=tuple(effects)) if effects else load_problem(problem)
+        if prob.measurement is None:
+            raise InputError(f"problem {prob.name} declares no measurement model; synth needs its channels")
         params = {}
         for k, v in parse_assignments(assignments, "--set").items():
             name, val = prob.parse_parameter(k, v)
             params[name] = val
-        conds = []
-        for part in [p for p in run_spec.split(";") if p.strip()]:
-            c = {}
-            for k, v in parse_assignments(part, "--runs").items():
-                name, val = prob.parse_parameter(k, v)
-                c[name] = val
-            conds.append(c)
-        if not duration > 0:
+        conds = None
+        if run_spec is not None:
+            conds = []
+            for part in [p for p in run_spec.split(";") if p.strip()]:
+                c = {}
+                for k, v in parse_assignments(part, "--runs").items():
+                    name, val = prob.parse_parameter(k, v)
+                    c[name] = val
+                conds.append(c)
+        if duration is not None and not duration > 0:
             raise InputError("--duration must be positive")
-        runs = synthesize_dataset(problem, out, conds, effects=effects, parameters=params, surface=surface,
-                                  duration=duration, sampling_hz=sampling_hz,
-                                  noise=SynthNoise(sigma_xc=noise_xc, sigma_am=noise_am), seed=seed,
-                                  progress=_progress(quiet), settle=settle)
+        runs = synthesize_dataset(problem, out, conds, effects=effects, parameters=params, set_name=set_name,
+                                  duration=duration, sampling_hz=sampling_hz, noise=_parse_noise(prob, noise),
+                                  seed=seed, progress=_progress(quiet), settle=settle)
         summary = {"out": str(out), "runs": [r.name for r in runs], "effects": list(effects), "parameters": params}
         if as_json:
             emit_json(summary)
@@ -99,22 +138,22 @@ def register(main):
     @click.option("--quiet", is_flag=True)
     @guarded
     def compare_cmd(problem, data, param_file, skip, plot, no_scan, as_json, quiet):
-        """Compare PROBLEM with the runs in --data (errors, residual share per mode, noise floor)."""
+        """Compare PROBLEM with the runs in --data (errors, attractors, residual share per class, noise floor)."""
         from ..measure.compare import compare_runs, limit_blas_threads, plot_comparison
-        from ..measure.fitting import _problem_with_file
+        from ..measure.fitting import problem_with_file
 
         limit_blas_threads(1)
         prob, runs = _load_runs(problem, data)
-        prob, extra = _problem_with_file(problem, prob, param_file)
-        rep = compare_runs(prob, runs, lambda r: prob.parameter_values(r.surface, {**r.conditions, **extra}), skip=skip,
-                           progress=_progress(quiet))
+        prob, extra = problem_with_file(problem, prob, param_file)
+        m = prob.measurement
+        rep = compare_runs(prob, runs, extra, skip=skip, progress=_progress(quiet))
         tot = rep["total"]
-        if not no_scan and tot["E"] >= 1.5 and prob.options.get("effects_library"):
-            from ..measure.fitting import effect_scan, scan_hint
+        if not no_scan and tot["E"] >= 1.5 and m.effects:
+            from ..measure.diagnose import effect_scan, scan_hint
 
             _progress(quiet)("compare: scanning the effects library for the hint")
             tot["effect_scan"] = effect_scan(problem, prob, rep["_preps"], extra)
-            h = scan_hint(tot["effect_scan"])
+            h = scan_hint(tot["effect_scan"], m)
             tot["hint_location"] = tot["hint"]
             tot["hint"] = h or ("no family of the effects library stands out; by location: " + tot["hint"])
         if plot:
@@ -123,17 +162,39 @@ def register(main):
         if as_json:
             emit_json(_clean(rep))
             return
-        click.echo(f"{'run':8s} {'Pd mN':>7s} {'T ms':>7s} {'D':>5s} {'E':>7s} {'Xc um':>8s} {'am m/s2':>8s} "
-                   f"{'Vavg data':>10s} {'model':>8s} {'imp ms':>7s}")
+        chans = [m.channel(c) for c in rep["_preps"][0].channels]
+        rates = list(rep["runs"][0]["rates"])
+        head = f"{'run':8s} " + " ".join(f"{k:>9s}" for k in m.conditions) + f" {'E':>7s}"
+        head += "".join(f" {c.name + (' ' + c.shown_unit if c.shown_unit else ''):>11s}" for c in chans)
+        for nm in rates:
+            ru = m.channel(rep["runs"][0]["rates"][nm]["channel"]).rate_unit or ""
+            head += f" {nm + ' data':>11s} {'model':>8s}" + (f" [{ru}]" if ru else "")
+        head += f" {'imp ms':>7s}  attractor"
+        click.echo(head)
         for e in rep["runs"]:
+            line = f"{e['run']:8s} " + " ".join(f"{_fmt_param(prob, k, v):>9s}" for k, v in e["conditions"].items())
+            line += f" {e['E']:7.2f}"
+            for c in chans:
+                line += f" {_shown(e['rms'][c.name], c.shown_unit):11.4g}"
+            for nm in rates:
+                rv = e["rates"][nm]
+                ru = m.channel(rv["channel"]).rate_unit or ""
+                line += f" {_shown(rv['data'], ru):11.4g} {_shown(rv['model'], ru):8.4g}"
             it = "-" if e["impact_timing"] is None else f"{e['impact_timing'] * 1e3:.3f}"
-            click.echo(f"{e['run']:8s} {e['Pd'] * 1e3:7.1f} {e['T'] * 1e3:7.1f} {e['D']:5.2f} {e['E']:7.2f} "
-                       f"{e['xc_rms'] * 1e6:8.1f} {e['am_rms']:8.2f} {e['vavg_data'] * 1e3:10.3f} "
-                       f"{e['vavg_model'] * 1e3:8.3f} {it:>7s}")
-        tot = rep["total"]
-        click.echo(f"total: E = {tot['E']:.3g} x noise floor (sigma_xc = {tot['noise_floor']['sigma_xc'] * 1e6:.2g} um, "
-                   f"sigma_am = {tot['noise_floor']['sigma_am']:.2g} m/s^2); {tot['hint']}")
-        click.echo(f"{'class':24s} {'residual':>9s} {'local am':>9s} {'time':>7s}")
+            a = e["attractor"]
+            mark = "ok" if a["matched"] == a["from_record_start"] else "other start"
+            if a["attractors"][a["matched"]]["E"] > 3.0:
+                mark = "none matches"
+            line += f" {it:>7s}  {mark} ({a['n_found']} found)"
+            click.echo(line)
+        sig = ", ".join(f"sigma_{c.name} = {_shown(tot['noise_floor']['sigma'][c.name], c.shown_unit):.2g} "
+                        f"{c.shown_unit}".rstrip() for c in chans)
+        click.echo(f"total: E = {tot['E']:.3g} x noise floor ({sig}); {tot['hint']}")
+        for e in rep["runs"]:
+            if e["attractor"]["matched"] != e["attractor"]["from_record_start"] or \
+                    e["attractor"]["attractors"][e["attractor"]["matched"]]["E"] > 3.0:
+                click.echo(f"  {e['run']}: {e['attractor']['note']}")
+        click.echo(f"{'class':24s} {'residual':>9s} {'local':>9s} {'time':>7s}")
         for c, v in tot["shares"].items():
             loc = "" if c == "impact_timing" else f"{v['local_share'] * 100:8.1f}%"
             click.echo(f"  {c:22s} {v['residual_share'] * 100:8.1f}% {loc:>9s} {v['time_share'] * 100:6.1f}%")
@@ -148,17 +209,19 @@ def register(main):
     @click.option("--branches", "branch_files", multiple=True, required=True, type=click.Path(),
                   help="continuation file (HDF5) of the model; give it again for the refitted model")
     @click.option("--label", "labels", multiple=True, help="label of each --branches file (default: model, refit, ...)")
+    @click.option("--problem", "problem_path", type=click.Path(), default=None,
+                  help="problem folder (default: the one recorded in the first branch file)")
     @click.option("--plot", type=click.Path(), default=None, help="PNG of the sweep over the branches")
     @click.option("--json", "as_json", is_flag=True)
     @guarded
-    def compare_sweep_cmd(sweep_path, branch_files, labels, plot, as_json):
-        """A measured sweep (Vavg against T, f, D or Pd) against continuation branches: the
-        discrepancy per measured point to the nearest stable branch value."""
+    def compare_sweep_cmd(sweep_path, branch_files, labels, problem_path, plot, as_json):
+        """A measured sweep (a summary quantity against one condition) against continuation branches:
+        the discrepancy per measured point to the nearest stable branch value."""
         from ..io.hdf5 import list_branches, read_branch
-        from ..measure.compare import plot_sweep_discrepancy, sweep_discrepancy
         from ..measure.data import read_sweep
+        from ..measure.sweeps import plot_sweep_discrepancy, sweep_discrepancy
+        from ..model.problem import load_problem
 
-        sw = read_sweep(sweep_path)
         default = ["model", "refit"] + [f"model{i}" for i in range(3, 10)]
         labels = list(labels) + default[len(labels):len(branch_files)]
         if len(labels) != len(branch_files) or len(set(labels)) != len(labels):
@@ -167,32 +230,43 @@ def register(main):
         for lab, fn in zip(labels, branch_files):
             if not sets[lab]:
                 raise InputError(f"{fn} holds no branches; was it written by 'hybridcont continue'?")
-        rep = sweep_discrepancy(sw, sets)
+        if problem_path is None:
+            problem_path = next((b["attrs"].get("problem_path") for brs in sets.values() for b in brs
+                                 if b["attrs"].get("problem_path")), None)
+            if not problem_path:
+                raise InputError(f"{branch_files[0]} does not record its problem; give --problem FOLDER")
+        prob = load_problem(problem_path)
+        if prob.measurement is None or prob.measurement.sweep is None:
+            raise InputError(f"problem {prob.name} declares no sweep quantity (Measurement.sweep)")
+        sw = read_sweep(sweep_path, prob)
+        rep = sweep_discrepancy(sw, sets, prob)
         if plot:
-            plot_sweep_discrepancy(sw, rep, sets, plot)
+            plot_sweep_discrepancy(sw, rep, sets, plot, prob)
         if as_json:
             emit_json(_clean(rep))
             return
+        sq = prob.measurement.sweep
         par = sw.parameter
-        fac, unit = {"T": (1e3, "ms"), "Pd": (1e3, "mN")}.get(par, (1.0, ""))
-        head = f"{par + (' ' + unit if unit else ''):>9s} {'Vavg meas':>10s}"
+        pu = prob.system.parameter(par).shown_unit
+        qu = sq.monitor_unit
+        head = f"{par + (' ' + pu if pu else ''):>9s} {sq.monitor + ' meas':>10s}"
         for lab in labels:
-            head += f" {lab + ' mm/s':>12s} {'diff':>8s}"
+            head += f" {lab + (' ' + qu if qu else ''):>12s} {'diff':>8s}"
         click.echo(head)
         for p in rep["points"]:
-            line = f"{p[par] * fac:9.4g} {p['measured'] * 1e3:10.3f}"
+            line = f"{_shown(p[par], pu):9.4g} {_shown(p['measured'], qu):10.4g}"
             for lab in labels:
                 q = p[lab]
                 if q["model"] is None:
                     line += f" {'-':>12s} {'-':>8s}"
                 else:
                     flag = "" if q["stable"] else "u"
-                    line += f" {q['model'] * 1e3:11.3f}{flag or ' '} {q['discrepancy'] * 1e3:8.3f}"
+                    line += f" {_shown(q['model'], qu):11.4g}{flag or ' '} {_shown(q['discrepancy'], qu):8.3g}"
             click.echo(line)
         for lab in labels:
             t = rep["totals"][lab]
-            rms = "-" if t["rms"] is None else f"{t['rms'] * 1e3:.3g} mm/s"
-            mx = "-" if t["max_abs"] is None else f"{t['max_abs'] * 1e3:.3g} mm/s"
+            rms = "-" if t["rms"] is None else f"{_shown(t['rms'], qu):.3g} {qu}"
+            mx = "-" if t["max_abs"] is None else f"{_shown(t['max_abs'], qu):.3g} {qu}"
             click.echo(f"{lab}: rms discrepancy {rms}, max {mx} over {t['covered']} of {t['n_points']} points "
                        f"covered by a stable branch (u: only an unstable branch)")
 
@@ -201,29 +275,39 @@ def register(main):
     @click.option("--data", required=True, type=click.Path())
     @click.option("--candidate", "candidates", multiple=True, help="restrict to these effects (default: whole library)")
     @click.option("--skip", default=0.4, show_default=True)
-    @click.option("--max-nfev", default=8, show_default=True, help="optimizer iterations per candidate")
+    @click.option("--max-nfev", default=8, show_default=True, help="optimizer iterations per refinement")
+    @click.option("--candidate-evaluations", default=None, type=int,
+                  help="budget of each candidate's fit: evaluations of the training runs")
+    @click.option("--candidate-seconds", default=None, type=float,
+                  help="budget of each candidate's fit: seconds (a candidate that spends it is reported as cut short)")
     @click.option("--json", "as_json", is_flag=True)
     @click.option("--quiet", is_flag=True)
     @guarded
-    def diagnose_cmd(problem, data, candidates, skip, max_nfev, as_json, quiet):
+    def diagnose_cmd(problem, data, candidates, skip, max_nfev, candidate_evaluations, candidate_seconds, as_json,
+                     quiet):
         """Which effect of the library explains the discrepancy between PROBLEM and --data?"""
-        from ..measure.fitting import diagnose
+        from ..measure.diagnose import diagnose
 
+        if max_nfev < 1:
+            raise InputError(f"--max-nfev must be at least 1 (got {max_nfev})")
         prob, runs = _load_runs(problem, data)
         d = diagnose(problem, runs, candidates=list(candidates) or None, skip=skip, max_nfev=max_nfev,
-                     progress=_progress(quiet))
+                     progress=_progress(quiet), candidate_evaluations=candidate_evaluations,
+                     candidate_seconds=candidate_seconds)
         if as_json:
             emit_json(_clean(d))
             return
         click.echo(f"baseline error: {d['baseline_error']:.3g} (nominal), {d['baseline_error_fitted']:.3g} (fitted), "
                    f"{d['baseline_error_validated']:.3g} (held-out runs {', '.join(d['held_out_runs']) or '-'}) "
                    f"x noise floor")
-        click.echo(f"{'rank':>4s} {'effect':20s} {'E fit':>7s} {'E held-out':>10s} {'dBIC':>9s}  parameters")
+        click.echo(f"{'rank':>4s} {'effect':20s} {'E fit':>7s} {'E held-out':>10s} {'dBIC':>9s} {'time':>7s}  parameters")
         for r in d["ranked"]:
             ps = ", ".join(f"{k}={v:.4g}+-{(r['uncertainty'].get(k) or 0):.2g}" for k, v in r["parameters"].items())
             eq = f"  (equivalent: {', '.join(r['equivalent'])})" if r["equivalent"] else ""
+            tags = "".join(f"  [{t}]" for t, on in (("cut short", r["cut_short"]), ("effect absent", r["absent"]))
+                           if on)
             click.echo(f"{r['rank']:4d} {r['name']:20s} {r['error_after']:7.3g} {r['error_validated']:10.3g} "
-                       f"{r['delta_bic']:9.1f}  {ps}{eq}")
+                       f"{r['delta_bic']:9.1f} {r['seconds']:6.1f}s  {ps}{eq}{tags}")
         click.echo(f"verdict: {d['verdict']}: {d['message']}")
 
     @main.command("fit")
@@ -242,6 +326,8 @@ def register(main):
         """Fit PROBLEM (base parameters, then each --effect added in turn) to --data."""
         from ..measure.fitting import fit_sequence, write_parameter_file
 
+        if max_nfev < 1:
+            raise InputError(f"--max-nfev must be at least 1 (got {max_nfev})")
         prob, runs = _load_runs(problem, data)
         steps = fit_sequence(problem, runs, list(effects), skip=skip, max_nfev=max_nfev, progress=_progress(quiet))
         write_parameter_file(out, steps[-1], prob)
@@ -262,5 +348,6 @@ def register(main):
             emit_json(_clean(summary))
             return
         for s in steps:
-            click.echo(f"{s['label']:40s} E = {s['E']:8.3g} x noise floor")
+            note = "  (cut short)" if s.get("fit") is not None and s["fit"].cut_short else ""
+            click.echo(f"{s['label']:40s} E = {s['E']:8.3g} x noise floor{note}")
         click.echo(f"wrote {out}" + (f" and {plot}" if plot else ""))

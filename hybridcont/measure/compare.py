@@ -1,88 +1,188 @@
 """Model against measurement (``hybridcont compare``).
 
-For each run the model is simulated at the run's Pd, T, D from rest to its
-periodic steady state; the steady orbit is phase-aligned to the measured
-drive signal (the drive's rising and falling edges give the phase origin to a
-fraction of a sample) and evaluated at every sample of the measured steady
-window (the last ``1 - skip`` of the record, whole drive periods).  Errors:
+Everything rig-specific comes from the problem's measurement model
+(:class:`hybridcont.model.measurement.Measurement`): the channels, the drive channel, the
+operating classes, the impacts and the hint groups.
 
-* ``xc_rms``: capsule displacement after removing the best constant offset
-  (the LVDT zero); it includes the drift, so a wrong Vavg shows here too;
-* ``vavg``: measured (slope over the steady window) minus model average velocity;
-* ``am_rms``: shaft acceleration after removing the accelerometer offset;
-* ``impact_timing``: mean absolute shift between model and measured impacts;
-* ``E``: the combined error in units of the noise floor,
-  ``sqrt((xc_rms / sigma_xc)^2 / 2 + (am_rms / sigma_am)^2 / 2)``; a model
-  that explains the data to the noise gives E = 1.
+**Data side** (:func:`prepare_run`): the phase origin of the record (the time of a Poincare
+section of the model) comes from the drive channel: a discrete drive is aligned by its
+edges (the interval of origins consistent with every sampled edge), a continuous one by
+least squares; without a drive channel the model's phase is searched over a whole period.
+The steady window is the last ``1 - skip`` of the record in whole (an even number of)
+forcing periods.  The noise floor of each channel is the robust spread of its samples
+about the mean cycle (the window folded on k forcing periods, k = 1 or 2 chosen from the
+data; channels that drift are detrended first).
 
-**Noise floor**: the measured steady window is folded on the drive period
-(k periods for a period-k response, k chosen from the data) and the robust
-spread of the samples about the folded mean cycle gives sigma_xc, sigma_am.
+**Model side** (:func:`predict`): a steady orbit of the model is evaluated at every sample
+of the window, at the best phase within the drive's uncertainty.  Where attractors
+coexist the model is simulated from several starts (:mod:`hybridcont.measure.attractors`)
+and every distinct attractor is compared; the one closest to the record is the one the
+rig is on, and the report says whether the model reaches it from the record's own start.
 
-**Where it fails**: the normalized squared residual of each sample is
-attributed to the model's operation mode at that sample (stick, slide
-forward/backward, no contact/contact k2/contact k3, drive on/off, the 5 ms
-after a drive switch) and to model capsule-speed bins; the table gives the
-residual share against the time share of each class.
+**Errors**: per channel the rms residual (after removing the sensor's offset and drift as
+declared), per rate channel the measured and modelled average rate, the impact timing, and
+``E = sqrt(mean_samples(sum_channels (r_c / sigma_c)^2) / n_channels)``, the combined error
+in units of the noise floor (1 when the model explains the data to the noise).
+
+**Where it fails**: the normalised squared residual of each sample is attributed to the
+model's operating classes at that sample (declared from the mode tags), to bins of a
+declared coordinate and to the window after a drive edge; the table gives the residual
+share against the time share of each class.  Around declared impacts the model is shifted
+in time (:func:`timing_split`); what the shift removes is a timing error made before the
+contact.
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..errors import InputError
+from .attractors import DEFAULT_TOLERANCES, carry_seed, find_attractors, record_starts, steady_orbit
+from .readout import DenseOrbit, readout
 
-__all__ = ["PreparedRun", "prepare_run", "model_prediction", "run_errors", "compare_runs", "plot_comparison",
-           "residual_table", "MODE_CLASSES", "limit_blas_threads", "sweep_discrepancy", "plot_sweep_discrepancy"]
+__all__ = ["PreparedRun", "prepare_run", "predict", "run_errors", "compare_runs", "plot_comparison",
+           "residual_table", "limit_blas_threads", "drive_edges", "run_values", "forcing_period_s",
+           "match_record", "hint_concentrations"]
 
-MODE_CLASSES = ("stick", "slide_fwd", "slide_bwd", "no_contact", "contact_k2", "contact_k3", "drive_on", "drive_off",
-                "after_switch")
-SPEED_BINS_MM_S = (0.0, 1e-6, 5.0, 20.0, 50.0, math.inf)
+
+# --------------------------------------------------------------------------
+# run values and periods
+# --------------------------------------------------------------------------
+def run_values(problem, run, overrides=None) -> dict:
+    """SI parameter values of ``run``: the run's parameter set, the ``overrides`` (e.g. fitted
+    values) and the run's conditions (which always win)."""
+    return problem.parameter_values(run.set_name, {**(overrides or {}), **run.conditions})
+
+
+def forcing_period_s(problem, pv) -> float:
+    """The forcing period of the model at ``pv`` in seconds."""
+    return float(problem.system.period_function()(pv)) * problem.seconds(pv)
 
 
 @dataclass
 class PreparedRun:
+    """Data-side preparation of a run: the steady window ``t`` (record time) and its channel
+    samples ``data``, the phase origin ``t_on`` (record time of a Poincare section of the model,
+    uncertain by +-``half``), the forcing ``period`` (s), the number of periods ``n_periods``
+    in the window, the data's period ``k``, the noise floor ``sigma`` per channel, the average
+    ``rates`` of rate channels, and ``u0``, the drive phase (s) at the record's first sample."""
+
     run: object
-    t: np.ndarray  # steady-window sample times (record time, s)
-    xc: np.ndarray
-    am: np.ndarray
-    fe: np.ndarray
-    t_on: float  # a drive rising edge (record time), phase origin
+    period: float
+    t: np.ndarray
+    data: dict
+    t_on: float
+    half: float
     n_periods: int
-    k: int  # period of the measured response (in drive periods)
-    sigma_xc: float
-    sigma_am: float
-    vavg: float
+    k: int
+    sigma: dict
+    rates: dict
+    u0: float | None
+    channels: list
     extra: dict = field(default_factory=dict)
 
+    @property
+    def n(self) -> int:
+        return len(self.t)
 
-def _edge_phase(t, fe, T, D, fs):
-    """Phase origin (time of a rising edge): the interval of origins consistent with every
-    sampled drive edge, and its midpoint.  Returns (t_on, half_width)."""
-    d = np.diff(fe)
-    ir = np.nonzero(d > 0)[0]
-    if_ = np.nonzero(d < 0)[0]
-    if ir.size == 0:
-        raise InputError("the drive signal has no rising edge in the record")
-    ref = t[ir[0] + 1]
-    lo, hi = -math.inf, math.inf
-    for idx, shift in ((ir, 0.0), (if_, D * T)):
-        if idx.size == 0:
+
+def drive_edges(signal, params, period, n=4096):
+    """Edges of a discrete drive signal over one period: [(phase s, +1 rising / -1 falling)]."""
+    u = np.arange(n) * (period / n)
+    v = np.asarray(signal(u, params), float)
+    out = []
+    for i in range(n):
+        a, b = v[i - 1], v[i]  # i = 0: the wrap-around from the period's end
+        if a == b:
             continue
-        a = t[idx] - shift  # the edge lies in (t[i], t[i+1]]
-        b = t[idx + 1] - shift
-        j = np.round((b - ref) / T)
-        lo = max(lo, float(np.max(a - j * T)))
-        hi = min(hi, float(np.min(b - j * T)))
-    if lo <= hi:
+        lo = u[i - 1] - (period if i == 0 else 0.0)
+        hi = u[i]
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            vm = float(np.asarray(signal(np.array([mid % period]), params), float)[0])
+            if vm == a:
+                lo = mid
+            else:
+                hi = mid
+        out.append((hi % period, 1.0 if b > a else -1.0))
+    return out
+
+
+def _edge_phase(t, x, edges, period, fs):
+    """Phase origin from a discrete drive channel: the interval of origins consistent with every
+    sampled edge (an edge lies between its two samples).  Returns (t_on, half_width)."""
+    d = np.diff(x)
+    idx = np.nonzero(d != 0)[0]
+    if idx.size == 0 or not edges:
+        raise InputError("the drive signal has no edge in the record")
+    dirs = np.sign(d[idx])
+    best = None
+    i0 = idx[0]
+    for ue, se in edges:
+        if se != dirs[0]:
+            continue
+        ref = t[i0 + 1] - ue
+        lo, hi = -math.inf, math.inf
+        for i, s in zip(idx, dirs):
+            a, b = t[i], t[i + 1]
+            cand = None
+            for ue2, se2 in edges:
+                if se2 != s:
+                    continue
+                j = np.round((b - ue2 - ref) / period)
+                ca, cb = a - ue2 - j * period, b - ue2 - j * period
+                dist = abs(0.5 * (ca + cb) - ref)
+                if cand is None or dist < cand[0]:
+                    cand = (dist, ca, cb)
+            lo, hi = max(lo, cand[1]), min(hi, cand[2])
+        gap = lo - hi
+        if best is None or gap < best[0]:
+            best = (gap, lo, hi, ref)
+    gap, lo, hi, ref = best
+    if gap <= 0:
         return 0.5 * (lo + hi), 0.5 * (hi - lo)
-    # inconsistent edges (jitter, T slightly off): mean of the edge estimates
-    e = np.concatenate([t[ir + 1] - 0.5 / fs, t[if_ + 1] - 0.5 / fs - D * T])
-    dev = (e - ref + 0.5 * T) % T - 0.5 * T
-    return ref + float(np.mean(dev)), 0.5 / fs
+    # inconsistent edges (jitter, a period slightly off): the mean of the edge estimates
+    est = []
+    for i, s in zip(idx, dirs):
+        for ue2, se2 in edges:
+            if se2 == s:
+                e = t[i + 1] - 0.5 / fs - ue2
+                est.append((e - ref + 0.5 * period) % period - 0.5 * period)
+                break
+    return ref + float(np.mean(est)), 0.5 / fs
+
+
+def _lsq_phase(t, x, signal, params, period, fs):
+    """Phase origin from a continuous drive channel: least squares of x ~ a + b signal(t - t_on)."""
+    def cost(t_on):
+        s = np.asarray(signal(np.mod(t - t_on, period), params), float)
+        A = np.column_stack([np.ones_like(s), s])
+        c, *_ = np.linalg.lstsq(A, x, rcond=None)
+        r = x - A @ c
+        return float(r @ r), c[1]
+
+    grid = t[0] + np.arange(64) * period / 64
+    costs = [cost(g) for g in grid]
+    i = int(np.argmin(costs))
+    a, b = grid[i] - period / 64, grid[i] + period / 64
+    gr = (math.sqrt(5) - 1) / 2
+    c1, c2 = b - gr * (b - a), a + gr * (b - a)
+    f1, f2 = cost(c1)[0], cost(c2)[0]
+    for _ in range(60):
+        if f1 < f2:
+            b, c2, f2 = c2, c1, f1
+            c1 = b - gr * (b - a)
+            f1 = cost(c1)[0]
+        else:
+            a, c1, f1 = c1, c2, f2
+            c2 = a + gr * (b - a)
+            f2 = cost(c2)[0]
+    t_on = 0.5 * (a + b)
+    if cost(t_on)[1] < 0:
+        raise InputError("the drive channel is inverted against the model's drive signal; check its sign")
+    return t_on, 0.5 / fs
 
 
 def _fold_sigma(t, x, t0, P, fs):
@@ -95,280 +195,297 @@ def _fold_sigma(t, x, t0, P, fs):
     s = np.bincount(b, weights=x, minlength=nb)
     ok = cnt[b] >= 2
     if ok.sum() < 10:
-        return float(np.std(x)), np.zeros_like(x)
+        return float(np.std(x))
     mean = s[b] / np.maximum(cnt[b], 1)
     res = (x - mean)[ok] * np.sqrt(cnt[b][ok] / (cnt[b][ok] - 1.0))
-    return float(1.4826 * np.median(np.abs(res))), mean
+    return float(1.4826 * np.median(np.abs(res)))
 
 
-def prepare_run(run, *, skip: float = 0.4) -> PreparedRun:
-    """Data-side preparation: steady window (whole periods), phase origin, noise floor, Vavg."""
+def prepare_run(run, problem, *, skip: float = 0.4) -> PreparedRun:
+    """Data-side preparation (see the module docstring)."""
     if not 0 <= skip < 0.9:
         raise InputError(f"skip must lie in [0, 0.9) (got {skip})")
-    T, D, fs = run.T, run.D, run.sampling_hz
-    t_on, half = _edge_phase(run.t, run.fe, T, D, fs)
+    m = problem.measurement
+    vals = run_values(problem, run)
+    pv = problem.pvec(vals)
+    P = forcing_period_s(problem, pv)
+    fs = run.sampling_hz
+    drv = m.drive
+    if drv is not None:
+        x = run.channels[drv.channel]
+        if m.channel(drv.channel).levels is not None:
+            t_on, half = _edge_phase(run.t, x, drive_edges(drv.signal, vals, P), P, fs)
+        else:
+            t_on, half = _lsq_phase(run.t, x, drv.signal, vals, P, fs)
+        u0 = float((run.t[0] - t_on) % P)
+    else:
+        t_on, half, u0 = float(run.t[0]), 0.5 * P, None
     t_a = run.t[0] + skip * run.duration
-    n0 = math.ceil((t_a - t_on) / T)
-    n_tot = math.floor((run.t[-1] - t_on) / T) - n0
+    n0 = math.ceil((t_a - t_on) / P)
+    n_tot = math.floor((run.t[-1] - t_on) / P) - n0
     n_tot -= n_tot % 2  # an even number of periods (period-2 responses)
     if n_tot < 4:
-        raise InputError(f"{run.source}: the steady part of the record holds {max(n_tot, 0)} drive periods; "
-                         f"record at least {int(math.ceil(4 / (1 - skip)))} periods (T = {T * 1e3:.4g} ms)")
-    w0 = t_on + n0 * T
-    w1 = w0 + n_tot * T
+        raise InputError(f"{run.source}: the steady part of the record holds {max(n_tot, 0)} forcing periods; "
+                         f"record at least {int(math.ceil(4 / (1 - skip)))} periods (period {P:.4g} s)")
+    w0 = t_on + n0 * P
+    w1 = w0 + n_tot * P
     sel = (run.t >= w0) & (run.t < w1)
-    t, xc, am, fe = run.t[sel], run.xc[sel], run.am[sel], run.fe[sel]
+    t = run.t[sel]
+    chans = m.error_channels
+    data = {c.name: run.channels[c.name][sel] for c in chans}
     A = np.column_stack([np.ones_like(t), t - w0])
-    coef = np.linalg.lstsq(A, xc, rcond=None)[0]
-    vavg = float(coef[1])
-    xd = xc - A @ coef
+    rates, detr = {}, {}
+    for c in chans:
+        x = data[c.name]
+        if c.rate or c.removes_trend:
+            coef = np.linalg.lstsq(A, x, rcond=None)[0]
+            if c.rate:
+                rates[c.name] = float(coef[1])
+            detr[c.name] = x - A @ coef
+        else:
+            detr[c.name] = x
     best = None
     for k in (1, 2):
-        sx, _ = _fold_sigma(t, xd, w0, k * T, fs)
-        sa, _ = _fold_sigma(t, am, w0, k * T, fs)
+        sig = {c.name: _fold_sigma(t, detr[c.name], w0, k * P, fs) for c in chans}
         if best is None:
-            best = (k, sx, sa)
-        elif sx / best[1] + sa / best[2] < 0.8 * 2:
-            best = (k, sx, sa)
-    k, sx, sa = best
-    sx = max(sx, 1e-9)
-    sa = max(sa, 1e-6)
-    return PreparedRun(run, t, xc, am, fe, w0, n_tot, k, sx, sa, vavg, extra={"phase_halfwidth": half})
+            best = (k, sig)
+        elif sum(sig[c] / max(best[1][c], 1e-300) for c in sig) < 0.8 * len(sig):
+            best = (k, sig)
+    k, sig = best
+    sig = {c: max(s, 1e-12 * max(1.0, float(np.max(np.abs(data[c]))))) for c, s in sig.items()}
+    return PreparedRun(run, P, t, data, w0, half, n_tot, k, sig, rates, u0, [c.name for c in chans],
+                       extra={"values": vals})
 
 
-# integration tolerances of the steady-state simulation: (rtol, atol, steady_tol); affine
-# modes use exact flows (the tolerances hardly matter), non-affine ones the general integrator,
-# for which fits use the looser FIT_TOLERANCES_NONAFFINE (see fitting.py)
-DEFAULT_TOLERANCES = (1e-8, 1e-10, 1e-7)
+# --------------------------------------------------------------------------
+# model side: a steady orbit at the record's samples
+# --------------------------------------------------------------------------
+def _remove(r, c, A):
+    if c.removes_trend:
+        return r - A @ np.linalg.lstsq(A, r, rcond=None)[0]
+    if c.removes_offset:
+        return r - r.mean()
+    return r
 
 
-def _all_affine(problem):
-    cache = problem.__dict__.setdefault("_hc_readout", {})
-    if "all_affine" not in cache:
-        sysm = problem.system
-        cache["all_affine"] = all(sysm.is_affine(m) for m in sysm.modes)
-    return cache["all_affine"]
+def dense_orbit(problem, pv, orbit, fs):
+    """The orbit's :class:`DenseOrbit` for records sampled at ``fs`` (nodes 4 per sample interval
+    or finer; cached on the orbit)."""
+    h = 0.25 / fs / orbit.sec
+    d = getattr(orbit, "_dense", None)
+    if d is None or d[0] != h:
+        orbit._dense = (h, DenseOrbit(problem, pv, orbit.sub, orbit.steady.segments, h))
+    return orbit._dense[1]
 
 
-def _steady(problem, pv, *, max_periods=400, tolerances=None):
-    from ..simulation.simulator import SimulationOptions, simulate
+class _Evaluator:
+    """Model channels of one orbit at the samples of one prepared run, for phase shifts."""
 
-    z0 = problem.initial_state({}, pv)
-    rtol, atol, stol = tolerances or DEFAULT_TOLERANCES
-    # max_events: parameter sets that chatter (millions of events) end early with the last period as
-    # the reference cycle (a large, finite error) instead of stalling a fit for minutes
-    opts = SimulationOptions(stop_at_steady=True, steady_tol=stol, max_period=4, min_periods=8, rtol=rtol, atol=atol,
-                             max_events=200 * max_periods)
-    res = simulate(problem.system, pv, z0, periods=max_periods, options=opts)
-    steady = res.steady
-    if steady is None:  # no periodic state reached: use the last period as the reference cycle
-        from ..simulation.simulator import SteadyState
+    def __init__(self, problem, pv, prep, orbit, extra_sources=()):
+        self.problem, self.pv, self.prep, self.orbit = problem, pv, prep, orbit
+        m = problem.measurement
+        self.chans = [m.channel(c) for c in prep.channels]
+        self.sources = [c.model_source for c in self.chans]
+        self.ro = readout(problem, self.sources + list(extra_sources))
+        self.w = np.array([1.0 / prep.sigma[c.name] for c in self.chans])
+        self.A = np.column_stack([np.ones(prep.n), prep.t - prep.t[0]])
+        mask = np.asarray(problem.system.periodic_mask, bool)
+        dz = orbit.z_end - orbit.z_start
+        dz[mask] = 0.0
+        self.dz = dz if np.any(dz != 0) else None
+        self.T = prep.period
+        self.P = orbit.k * prep.period
+        self.sec = orbit.sec
+        self.dense = dense_orbit(problem, pv, orbit, prep.run.sampling_hz)
 
-        pt = res.poincare_t
-        if len(pt) < 2:
-            raise InputError("the model did not complete two drive periods; check the parameters")
-        i0 = res.poincare_seg[-2]
-        i1 = res.poincare_seg[-1]
-        steady = SteadyState(1, math.inf, pt[-2], pt[-1], res.segments[i0:i1], res.poincare_z[-2], res.poincare_z[-1])
-    return res, steady
+    def taus(self, j, delta):
+        u = self.prep.t - self.prep.t_on - delta - j * self.T
+        cyc = np.floor(u / self.P)
+        return self.orbit.t_start + (u - cyc * self.P) / self.sec, cyc
 
+    def signals(self, tau, cyc, names=None):
+        Z, j = self.dense.states_index(tau)
+        if self.dz is not None:
+            Z = Z + cyc[:, None] * self.dz[None, :]
+        return self.ro.at_index(self.pv, Z, j, self.dense.modes, names or self.sources), self.dense.modes[j], Z
 
-def _linear_readout(problem, pv):
-    """Per-mode affine coefficients of the output am and of the coordinates Xc, Vc at ``pv``
-    (None where they are not affine in the state): a fast replacement for CasADi maps."""
-    import casadi as ca
+    def residuals(self, vals, sl=slice(None)):
+        """Residual per channel (offset/trend removed as declared) of model values ``vals``."""
+        A = self.A
+        out = []
+        for c, src in zip(self.chans, self.sources):
+            r = vals[src][sl] - self.prep.data[c.name]
+            out.append(_remove(r, c, A))
+        return out
 
-    sysm = problem.system
-    cache = problem.__dict__.setdefault("_hc_readout", {})
-    fun = cache.get("fun")
-    if fun is None:
-        z, p = sysm.z, sysm.p
-        outs, aff = [], {}
-        for md, m in sysm.modes.items():
-            e = m.outputs["am"]
-            J = ca.jacobian(e, z)
-            aff[md] = not ca.depends_on(J, z)
-            if aff[md]:
-                outs += [ca.densify(J), ca.densify(ca.substitute(e, z, ca.DM.zeros(sysm.n)))]
-        cexpr = ca.vertcat(problem.coordinates["Xc"].expr, problem.coordinates["Vc"].expr)
-        cJ = ca.jacobian(cexpr, z)
-        caff = not ca.depends_on(cJ, z)
-        if caff:
-            outs += [ca.densify(cJ), ca.densify(ca.substitute(cexpr, z, ca.DM.zeros(sysm.n)))]
-        fun = (ca.Function("readout", [p], outs), aff, caff)
-        cache["fun"] = fun
-    key = pv.tobytes()
-    hit = cache.get(key)
-    if hit is not None:
-        return hit
-    f, aff, caff = fun
-    vals = [np.array(v) for v in f(pv)]
-    res = {"am": {}, "coords": None}
-    i = 0
-    for md in sysm.modes:
-        if aff[md]:
-            res["am"][md] = (vals[i].ravel(), float(vals[i + 1].ravel()[0]))
-            i += 2
-        else:
-            res["am"][md] = None
-    if caff:
-        res["coords"] = (vals[i].reshape(2, -1), vals[i + 1].ravel())
-    if len(cache) > 64:
-        f0 = cache["fun"]
-        cache.clear()
-        cache["fun"] = f0
-    cache[key] = res
-    return res
+    def _q(self, rs):
+        return float(sum(np.sum((r * w) ** 2) for r, w in zip(rs, self.w)))
 
+    def cost_many(self, shifts):
+        """(q, residuals) for each (j, delta) of ``shifts``, from one sampling."""
+        n = self.prep.n
+        taus, cycs = zip(*(self.taus(j, d) for j, d in shifts))
+        vals, _, _ = self.signals(np.concatenate(taus), np.concatenate(cycs))
+        out = []
+        for i in range(len(shifts)):
+            rs = self.residuals(vals, slice(i * n, (i + 1) * n))
+            out.append((self._q(rs), rs))
+        return out
 
-def model_prediction(problem, pv, prep: PreparedRun, *, with_modes=True, tolerances=None) -> dict:
-    """Model steady orbit evaluated at the prepared run's samples (best of the k phase alignments).
-
-    ``tolerances``: (rtol, atol, steady_tol) of the steady-state simulation (default
-    ``DEFAULT_TOLERANCES``; the problem attribute ``_hc_tolerances`` overrides it)."""
-    res, st = _steady(problem, pv, tolerances=tolerances or getattr(problem, "_hc_tolerances", None))
-    sec = problem.seconds(pv)
-    sub = copy.copy(res)
-    sub.segments = st.segments
-    k = st.k
-    T = prep.run.T
-    P = k * T
-    pvd = problem.system.param_dict(pv)
-    cz = problem.coordinate_values(np.vstack([st.z_start, st.z_end]), pv, ["Xc"])["Xc"]
-    dX = float(cz[1] - cz[0])
-    sysm = problem.system
-    names = sysm.output_names
-    iam = names.index("am")
-
-    lin = _linear_readout(problem, pv)
-
-    def signals(tau):
-        Z, modes = sub.sample(tau)
-        am = np.empty(len(tau))
-        for md in set(modes):
-            sel = np.nonzero(modes == md)[0]
-            cd = lin["am"].get(md)
-            if cd is not None:
-                am[sel] = Z[sel] @ cd[0] + cd[1]
-            else:
-                F = sysm.output_function(md).map(len(sel))
-                am[sel] = np.array(F(Z[sel].T, np.tile(pv[:, None], (1, len(sel))))).reshape(len(names), -1)[iam]
-        if lin["coords"] is not None:
-            C, d = lin["coords"]
-            X = Z @ C.T + d
-            cv = {"Xc": X[:, 0], "Vc": X[:, 1]}
-        else:
-            cv = problem.coordinate_values(Z, pv, ["Xc", "Vc"])
-        return Z, modes, cv, am
-
-    def taus(j, delta):
-        u = prep.t - prep.t_on - delta - j * T
-        cyc = np.floor(u / P)
-        return st.t_start + (u - cyc * P) / sec, cyc
-
-    wx, wa = 1.0 / prep.sigma_xc, 1.0 / prep.sigma_am
-
-    def evaluate(j, delta, eps=None):
-        tau, cyc = taus(j, delta)
-        n = len(tau)
-        if eps is not None:
-            tau = np.concatenate([tau, taus(j, delta + eps)[0]])
-            cyc2 = np.concatenate([cyc, taus(j, delta + eps)[1]])
-        else:
-            cyc2 = cyc
-        Z, modes, cv, am = signals(tau)
-        xc = cv["Xc"] + cyc2 * dX
-        rx = xc[:n] - prep.xc
-        ra = am[:n] - prep.am
-        rx = rx - rx.mean()
-        ra = ra - ra.mean()
-        q = float(np.sum((rx * wx) ** 2 + (ra * wa) ** 2))
-        out = dict(xc=xc[:n], am=am[:n], modes=modes[:n], vc=cv["Vc"][:n], rx=rx, ra=ra, shift=j, tau=tau[:n],
-                   delta=delta)
-        if eps is not None:
-            dx = (xc[n:] - xc[:n]) / eps
-            da = (am[n:] - am[:n]) / eps
-            out["_d"] = (dx - dx.mean(), da - da.mean())
-        return q, out
-
-    def refine(j, delta, half, iters=3):
+    def refine(self, j, delta, half, iters=3, eps=1e-6):
+        """Gauss-Newton on the phase within [-half, half] (finite-difference derivative);
+        returns (q, delta, residuals) of the best phase met."""
+        n = self.prep.n
         best = None
-        step_scale = 1.0
-        last = delta
         for _ in range(iters + 2):
-            q, o = evaluate(j, delta, eps=1e-6)
+            ta, ca = self.taus(j, delta)
+            tb, cb = self.taus(j, delta + eps)
+            vals, _, _ = self.signals(np.concatenate([ta, tb]), np.concatenate([ca, cb]))
+            r0 = self.residuals(vals, slice(0, n))
+            r1 = self.residuals(vals, slice(n, 2 * n))
+            q = self._q(r0)
             if best is not None and q >= best[0]:
-                step_scale *= 0.3
-                if step_scale < 0.05:
+                delta = 0.5 * (delta + best[1])
+                if abs(delta - best[1]) < 1e-9:
                     break
-                delta = last + step_scale * (delta - last)
                 continue
-            last = delta
-            best = (q, o)
-            dx, da = o.pop("_d")
-            num = np.sum(o["rx"] * dx) * wx ** 2 + np.sum(o["ra"] * da) * wa ** 2
-            den = np.sum(dx * dx) * wx ** 2 + np.sum(da * da) * wa ** 2
+            best = (q, delta, r0)
+            num = sum(np.sum(a * (b - a) / eps) * w * w for a, b, w in zip(r0, r1, self.w))
+            den = sum(np.sum(((b - a) / eps) ** 2) * w * w for a, b, w in zip(r0, r1, self.w))
             if den <= 0:
                 break
-            step = -num / den
-            new = float(np.clip(delta + step, -half, half)) if half > 0 else delta
-            if abs(new - delta) < 1e-8:
+            new = float(np.clip(delta - num / den, -half, half)) if half > 0 else delta
+            if abs(new - delta) < 1e-9:
                 break
             delta = new
-        best[1].pop("_d", None)
         return best
 
-    half = prep.extra.get("phase_halfwidth", 0.0)
-    prev = prep.extra.get("delta")
-    best = None
-    for j in range(k):
+    def align(self):
+        """Best (q, j, delta, residuals): a grid over the phase uncertainty, then Gauss-Newton."""
+        half = self.prep.half
+        k = self.orbit.k
         if half > 1e-7:
-            # the drive edges fix the phase only within +-half: best phase in that interval
-            # always scan the interval (a start from the previous evaluation's phase alone makes
-            # the error depend on the evaluation history and traps fits at the am jumps of impacts)
-            grid = np.linspace(-half, half, 9)
-            qs = [evaluate(j, d)[0] for d in grid]
-            starts = [grid[i] for i in np.argsort(qs)[:2]]
-            if prev is not None and prev[0] == j and all(abs(prev[1] - s0) > 1e-9 for s0 in starts):
-                starts.append(prev[1])
-            e = min((refine(j, s0, half) for s0 in starts), key=lambda c: c[0])
+            ng = 9 if half < 0.05 * self.T else max(9, int(math.ceil(4 * half * self.prep.run.sampling_hz)))
+            grid = np.linspace(-half, half, ng)
+            shifts = [(j, d) for j in range(k) for d in grid]
+            qs = [c[0] for c in self.cost_many(shifts)]
+            order = np.argsort(qs)[:2]
+            cands = [self.refine(shifts[i][0], shifts[i][1], half) + (shifts[i][0],) for i in order]
+            q, d, rs, j = min(cands, key=lambda c: c[0])
         else:
-            e = evaluate(j, 0.0)
-        if best is None or e[0] < best[0]:
-            best = e
-    prep.extra["delta"] = (best[1]["shift"], best[1]["delta"])
-    out = best[1]
-    impacts = [((sg.t1 - st.t_start) * sec, sg.exit) for sg in st.segments if sg.exit in ("k2_on", "k3_on")]
-    out.update(k=k, vavg=dX / (st.period * sec), steady_error=st.error, impacts=impacts, period_s=st.period * sec,
-               sub=sub, t_start=st.t_start, sec=sec, params=pvd)
+            cs = self.cost_many([(j, 0.0) for j in range(k)])
+            j = int(np.argmin([c[0] for c in cs]))
+            (q, rs), d = cs[j], 0.0
+        return q, j, d, rs
+
+    def detail(self, j, delta, extra=()):
+        tau, cyc = self.taus(j, delta)
+        vals, modes, Z = self.signals(tau, cyc, self.sources + list(extra))
+        rs = self.residuals(vals)
+        return vals, rs, modes, tau
+
+
+def predict(problem, pv, prep, orbit, *, detail=False, vector=False) -> dict:
+    """The steady ``orbit`` of the model at ``pv`` evaluated at the prepared run's samples, at the
+    best phase: ``q`` (sum of squared normalised residuals), ``E``; with ``vector`` the residual
+    vector (each channel divided by its noise floor and by sqrt(number of channels)); with
+    ``detail`` the model channels, residuals, modes and coordinates at the samples."""
+    m = problem.measurement
+    extra = list(m.bins) if detail else []
+    ev = _Evaluator(problem, pv, prep, orbit, extra)
+    q, j, d, rs = ev.align()
+    nc = len(ev.chans)
+    E = math.sqrt(q / (prep.n * nc))
+    out = {"q": q, "E": E, "shift": j, "delta": d, "k": orbit.k, "orbit": orbit}
+    rc = [c for c in ev.chans if c.rate]
+    if rc:
+        ends = ev.ro.at(pv, np.vstack([orbit.z_start, orbit.z_end]), [orbit.seed[1]] * 2,
+                        [c.model_source for c in rc])
+        out["rates"] = {c.name: float(ends[c.model_source][1] - ends[c.model_source][0]) / orbit.period_s
+                        for c in rc}
+    else:
+        out["rates"] = {}
+    if vector:
+        out["vector"] = np.concatenate([r * (w / math.sqrt(nc)) for r, w in zip(rs, ev.w)])
+    if detail:
+        vals, rs, modes, tau = ev.detail(j, d, extra)
+        out.update(model={c.name: vals[c.model_source] for c in ev.chans}, res={c.name: r for c, r in zip(ev.chans, rs)},
+                   modes=modes, tau=tau, coords={b: vals[b] for b in extra}, evaluator=ev)
+        events = set(m.impacts.events) if m.impacts is not None else set()
+        out["impacts"] = [((sg.t1 - orbit.t_start) * orbit.sec, sg.exit) for sg in orbit.steady.segments
+                          if sg.exit in events]
     return out
 
 
-def _impact_timing(prep, pred):
-    """Mean |shift| (s) between model impacts and the measured acceleration extremes near them."""
-    if not pred["impacts"]:
+def match_record(problem, pv, prep, *, phases=0, seed=None, seed_problem=None, tolerances=None, detail=False,
+                 vector=False):
+    """The model's attractors reached from the record's starts (:func:`attractors.record_starts`),
+    each compared with the record; returns (best prediction, info) where info lists the
+    attractors, the one the record is closest to (``matched``) and the one reached from the
+    record's own start (``from_record_start``)."""
+    sd = carry_seed(problem, seed, seed_problem or problem) if seed is not None else None
+    starts = record_starts(problem, pv, prep, phases=phases, seed=sd)
+    atts = find_attractors(problem, pv, starts, tolerances=tolerances)
+    if not atts:
+        raise InputError(f"{prep.run.source}: the model reached no steady state from any start; check the parameters")
+    preds = [predict(problem, pv, prep, a, detail=detail, vector=vector) for a in atts]
+    i = int(np.argmin([p["q"] for p in preds]))
+    i_rec = next((j for j, a in enumerate(atts) if any(lb in ("record start",) for lb in a.reached_from)), None)
+    if i_rec is None:
+        i_rec = next((j for j, a in enumerate(atts) if "default start" in a.reached_from), i)
+    info = {"n_found": len(atts), "matched": i, "from_record_start": i_rec,
+            "attractors": [{"k": a.k, "E": p["E"], "reached_from": list(a.reached_from), "steady": bool(a.reached),
+                            "rates": p["rates"]} for a, p in zip(atts, preds)]}
+    return preds[i], info
+
+
+def attractor_note(info, E_floor=1.5) -> str:
+    """The report's sentence on the attractor the record is on."""
+    a = info["attractors"]
+    i, ir = info["matched"], info["from_record_start"]
+    best = a[i]
+    lab = (best["reached_from"] or ["?"])[0]
+    if i == ir:
+        s = f"the model reaches the attractor closest to the record from the record's start ({len(a)} found)"
+    else:
+        s = (f"the model has the attractor closest to the record (E = {best['E']:.3g}, reached from the {lab}) but "
+             f"reaches another from the record's start (E = {a[ir]['E']:.3g}); {len(a)} attractors found")
+    if best["E"] > E_floor * 2:
+        s = (f"the model has no attractor that matches the record: the closest of {len(a)} found has "
+             f"E = {best['E']:.3g}" + ("" if i == ir else f" (reached from the {lab}, not from the record's start)"))
+    return s
+
+
+# --------------------------------------------------------------------------
+# errors, classes, impacts
+# --------------------------------------------------------------------------
+def _impact_timing(prep, pred, problem):
+    """Mean |shift| (s) between model impacts and the measured extremes of the impact channel."""
+    im = problem.measurement.impacts
+    if im is None or not pred["impacts"] or im.channel not in prep.data:
         return None
-    T, fs = prep.run.T, prep.run.sampling_hz
+    T, fs = prep.period, prep.run.sampling_hz
     P = pred["k"] * T
-    win = 0.006
+    win = im.window[1]
     shifts = []
-    sub = pred["sub"]
+    orbit = pred["orbit"]
+    ev = pred["evaluator"]
+    src = problem.measurement.channel(im.channel).model_source
+    data = prep.data[im.channel]
     for ph, kind in pred["impacts"]:
-        # model extreme time near the impact, on a fine grid
-        tt = ph + np.linspace(0, 0.005, 101)
-        amf = sub.outputs(pred["t_start"] + tt / pred["sec"])["am"]
-        sgn = -1.0 if kind == "k2_on" else 1.0
+        tt = ph + np.linspace(0, im.max_shift, 101)
+        Z, modes = ev.dense.states(orbit.t_start + tt / orbit.sec)
+        amf = ev.ro.at(ev.pv, Z, modes, [src])[src]
+        sgn = float(im.sign.get(kind, 1.0))
         t_model = tt[int(np.argmax(sgn * amf))]
         base = prep.t_on + pred.get("delta", 0.0) + pred["shift"] * T
-        ncyc = int(prep.n_periods // pred["k"])
-        for c in range(ncyc):
+        for c in range(int(prep.n_periods // pred["k"])):
             tc = base + c * P + t_model
             sel = np.abs(prep.t - tc) <= win
             if sel.sum() < 3:
                 continue
-            a = sgn * prep.am[sel]
+            a = sgn * data[sel]
             i = int(np.argmax(a))
-            # parabolic refinement of the sampled extreme
             tm = prep.t[sel][i]
             if 0 < i < len(a) - 1:
                 den = a[i - 1] - 2 * a[i] + a[i + 1]
@@ -380,75 +497,62 @@ def _impact_timing(prep, pred):
     return float(np.mean(np.abs(shifts)))
 
 
-def run_errors(prep: PreparedRun, pred: dict, problem=None) -> dict:
-    rx, ra = pred["rx"], pred["ra"]
-    xrms = float(np.sqrt(np.mean(rx ** 2)))
-    arms = float(np.sqrt(np.mean(ra ** 2)))
-    q = 0.5 * ((rx / prep.sigma_xc) ** 2 + (ra / prep.sigma_am) ** 2)
-    out = {
-        "run": prep.run.name,
-        "Pd": prep.run.Pd, "T": prep.run.T, "D": prep.run.D,
-        "xc_rms": xrms, "am_rms": arms,
-        "vavg_data": prep.vavg, "vavg_model": pred["vavg"], "vavg_error": pred["vavg"] - prep.vavg,
-        "sigma_xc": prep.sigma_xc, "sigma_am": prep.sigma_am,
-        "E": float(np.sqrt(np.mean(q))),
-        "k_data": prep.k, "k_model": pred["k"],
-        "impact_timing": _impact_timing(prep, pred),
-        "impacts_per_period_model": len(pred["impacts"]) / pred["k"],
-        "n_samples": int(len(rx)),
-    }
-    if problem is not None:
-        out["shares"] = residual_table(prep, pred, problem, q)
-    return out
-
-
 def _classes(prep, pred, problem):
-    tags = {}
+    """Boolean sample masks of the operating classes (declared from mode tags), and
+    ``after_switch`` (the window after each edge of a discrete drive)."""
+    m = problem.measurement
+    defs = m.class_definitions(problem)
     modes = pred["modes"]
-    uniq = {m: problem.tags(m) for m in set(modes)}
-    cls = {c: np.zeros(len(modes), bool) for c in MODE_CLASSES}
-    for m, tg in uniq.items():
-        sel = modes == m
-        mot = tg.get("motion")
-        con = tg.get("contact")
-        drv = tg.get("drive")
-        cls["stick"] |= sel & (mot == "Vc0")
-        cls["slide_fwd"] |= sel & (mot == "Vcp")
-        cls["slide_bwd"] |= sel & (mot == "Vcn")
-        cls["no_contact"] |= sel & (con == "NC")
-        cls["contact_k2"] |= sel & (con == "Ck2")
-        cls["contact_k3"] |= sel & (con == "Ck3")
-        cls["drive_on"] |= sel & (drv == "ON")
-        cls["drive_off"] |= sel & (drv == "OFF")
-    T, D = prep.run.T, prep.run.D
-    ph = (prep.t - prep.t_on) % T
-    cls["after_switch"] = (ph < 0.005) | ((ph - D * T >= 0) & (ph - D * T < 0.005))
-    del tags
+    uniq = {md: problem.tags(md) for md in set(modes.tolist())}
+    cls = {c: np.zeros(len(modes), bool) for c in defs}
+    for md, tg in uniq.items():
+        sel = modes == md
+        for c, req in defs.items():
+            if all(tg.get(k) == v for k, v in req.items()):
+                cls[c] |= sel
+    drv = m.drive
+    if drv is not None and drv.switch_window > 0 and m.channel(drv.channel).levels is not None:
+        vals = prep.extra["values"]
+        ph = (prep.t - prep.t_on) % prep.period
+        after = np.zeros(len(ph), bool)
+        for ue, _ in drive_edges(drv.signal, vals, prep.period):
+            after |= ((ph - ue) % prep.period) < drv.switch_window
+        cls["after_switch"] = after
     return cls
 
 
-# impact timing: the model's signals around each contact event are shifted in time by the best
-# shift within +-IMPACT_SHIFT_MAX_S; the residual this removes is a timing error (made before the
-# contact), the rest is local.  The window runs from IMPACT_WINDOW_S[0] before the contact to
-# IMPACT_WINDOW_S[1] after it (the rebound).
-IMPACT_WINDOW_S = (0.002, 0.006)
-IMPACT_SHIFT_MAX_S = 0.005
-IMPACT_SHIFT_STEP_S = 2.5e-4
-IMPACT_SHIFT_EXPLAINS = 0.25
+def _norm_q(prep, pred, channels=None):
+    """Per-sample squared normalised residual averaged over ``channels`` (default: all)."""
+    names = channels or prep.channels
+    return sum((pred["res"][c] / prep.sigma[c]) ** 2 for c in names) / len(prep.channels)
 
 
-def timing_split(prep, pred, cls, q):
-    """Split the per-sample residual ``q`` into a local part and the part explained by shifting
-    the model in time around each contact event (a mistimed impact: the error that made it
-    arrives early or late is made before the contact, e.g. in the sliding phase).
+def timing_split(prep, pred, cls, q, problem):
+    """Split the per-sample residual ``q`` of the impact channel into a local part and the part
+    explained by shifting the model in time around each impact (a mistimed impact: the error
+    that made it arrive early or late was made before the contact).
 
     Returns (q_local, window mask, per-event shifts in s)."""
-    contact = cls["contact_k2"] | cls["contact_k3"]
+    im = problem.measurement.impacts
     n = len(q)
+    if im is None:
+        return q.copy(), np.zeros(n, bool), []
+    contact = np.zeros(n, bool)
+    for c in im.classes:
+        contact |= cls[c]
+    if not im.classes:  # instantaneous impacts: the samples nearest to each impact
+        fs = prep.run.sampling_hz
+        base = prep.t_on + pred["delta"] + pred["shift"] * prep.period
+        P = pred["k"] * prep.period
+        for ph, _ in pred["impacts"]:
+            tc = base + ph + P * np.arange(-1, int(prep.n_periods // pred["k"]) + 1)
+            idx = np.round((tc - prep.t[0]) * fs).astype(int)
+            idx = idx[(idx >= 0) & (idx < n)]
+            contact[idx] = True
     if not contact.any():
         return q.copy(), np.zeros(n, bool), []
     fs = prep.run.sampling_hz
-    nb, na = int(round(IMPACT_WINDOW_S[0] * fs)), int(round(IMPACT_WINDOW_S[1] * fs))
+    nb, na = int(round(im.window[0] * fs)), int(round(im.window[1] * fs))
     d = np.diff(contact.astype(int))
     s0 = list(np.nonzero(d > 0)[0] + 1)
     s1 = list(np.nonzero(d < 0)[0] + 1)
@@ -463,103 +567,138 @@ def timing_split(prep, pred, cls, q):
             wins[-1][1] = b
         else:
             wins.append([a, b])
-    shifts = np.arange(-IMPACT_SHIFT_MAX_S, IMPACT_SHIFT_MAX_S + 1e-12, IMPACT_SHIFT_STEP_S)
+    shifts = np.arange(-im.max_shift, im.max_shift + 1e-12, im.step)
     idx = np.concatenate([np.arange(a, b) for a, b in wins])
-    sub, sec, ts = pred["sub"], pred["sec"], pred["t_start"]
-    per = pred["period_s"] / sec
-    tz = pred["tau"][idx][None, :] + shifts[:, None] / sec
-    tz = ts + np.mod(tz - ts, per)
-    am_s = sub.outputs(tz.ravel())["am"].reshape(len(shifts), len(idx))
-    ra = pred["ra"][idx][None, :] + am_s - pred["am"][idx][None, :]
-    qs = 0.5 * (ra / prep.sigma_am) ** 2
+    orbit, ev = pred["orbit"], pred["evaluator"]
+    src = problem.measurement.channel(im.channel).model_source
+    per = orbit.period_model
+    tz = pred["tau"][idx][None, :] + shifts[:, None] / orbit.sec
+    tz = orbit.t_start + np.mod(tz - orbit.t_start, per)
+    Z, modes = ev.dense.states(tz.ravel())
+    am_s = ev.ro.at(ev.pv, Z, modes, [src])[src].reshape(len(shifts), len(idx))
+    ra = pred["res"][im.channel][idx][None, :] + am_s - pred["model"][im.channel][idx][None, :]
+    qs = (ra / prep.sigma[im.channel]) ** 2 / len(prep.channels)
     q_local = q.copy()
     mask = np.zeros(n, bool)
     out_shifts = []
     pos = 0
+    explains = 0.25
     for a, b in wins:
-        m = b - a
-        tot = qs[:, pos:pos + m].sum(axis=1)
+        mm = b - a
+        tot = qs[:, pos:pos + mm].sum(axis=1)
         j = int(np.argmin(tot))
         # a timing error only when the shifted model explains most of the window's residual
         # (a shape error - other contact physics - is reduced by a shift too, but not removed)
-        if tot[j] <= IMPACT_SHIFT_EXPLAINS * q[a:b].sum() and 0 < j < len(shifts) - 1:
-            q_local[a:b] = qs[j, pos:pos + m]
+        if tot[j] <= explains * q[a:b].sum() and 0 < j < len(shifts) - 1:
+            q_local[a:b] = qs[j, pos:pos + mm]
             out_shifts.append(float(shifts[j]))
         mask[a:b] = True
-        pos += m
+        pos += mm
     return q_local, mask, out_shifts
 
 
-def residual_table(prep, pred, problem, q=None) -> dict:
-    """Residual share and time share of each operation-mode class and capsule-speed bin.
+def _bin_name(coord, lo, hi, problem):
+    from ..model.units import from_si
 
-    ``residual_share``: share of the residual; ``local_share``: share of the acceleration
-    residual left after the impact-timing part is removed (see :func:`timing_split`); the
-    entry ``impact_timing`` holds the share of the acceleration residual explained by mistimed
-    impacts (its time share: the samples around contacts) and the mean |shift|."""
-    if q is None:
-        q = 0.5 * ((pred["rx"] / prep.sigma_xc) ** 2 + (pred["ra"] / prep.sigma_am) ** 2)
+    u = problem.coordinates[coord].shown_unit
+
+    def f(x):
+        return f"{from_si(x, u):g}" if u else f"{x:g}"
+    if lo <= 0:
+        return f"|{coord}|<{f(hi)}{u}"
+    if math.isinf(hi):
+        return f"|{coord}|>{f(lo)}{u}"
+    return f"|{coord}| {f(lo)}-{f(hi)}{u}"
+
+
+def residual_table(prep, pred, problem) -> dict:
+    """Residual share and time share of each operating class and coordinate bin.
+
+    ``residual_share``: share of the residual; ``local_share``: share of the impact channel's
+    residual left after the impact-timing part is removed (:func:`timing_split`; all channels
+    when no impacts are declared); the entry ``impact_timing`` holds the share of that residual
+    explained by mistimed impacts (its time share: the samples around contacts) and the mean
+    |shift|."""
+    m = problem.measurement
+    q = _norm_q(prep, pred)
     tot = float(np.sum(q)) or 1.0
     n = len(q)
     cls = _classes(prep, pred, problem)
-    # the location of the error: the acceleration residual (the force balance at that moment;
-    # the displacement residual accumulates the drift of every earlier phase)
-    qa = 0.5 * (pred["ra"] / prep.sigma_am) ** 2
-    q_local, win, shifts = timing_split(prep, pred, cls, qa)
+    im = m.impacts
+    qa = _norm_q(prep, pred, [im.channel]) if im is not None and im.channel in prep.data else q
+    q_local, win, shifts = timing_split(prep, pred, cls, qa, problem)
     ltot = float(np.sum(q_local)) or 1.0
     out = {}
     for c, sel in cls.items():
         out[c] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n),
                   "local_share": float(np.sum(q_local[sel]) / ltot)}
-    sp = np.abs(pred["vc"]) * 1e3
-    for lo, hi in zip(SPEED_BINS_MM_S[:-1], SPEED_BINS_MM_S[1:]):
-        sel = (sp >= lo) & (sp < hi)
-        key = "speed_0" if hi <= 1e-6 else f"speed_{lo:g}-{hi:g}mm/s"
-        out[key] = {"residual_share": float(np.sum(q[sel]) / tot), "time_share": float(np.sum(sel) / n),
-                    "local_share": float(np.sum(q_local[sel]) / ltot)}
-    atot = float(np.sum(qa))
-    out["impact_timing"] = {"residual_share": float(1.0 - float(np.sum(q_local)) / atot) if atot > 0 else 0.0,
-                            "time_share": float(np.sum(win) / n), "local_share": 0.0,
-                            "mean_abs_shift_s": float(np.mean(np.abs(shifts))) if shifts else 0.0,
-                            "local_total": float(np.sum(q_local)), "am_total": atot}
+    for coord, edges in m.bins.items():
+        v = np.abs(pred["coords"][coord])
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (v >= lo) & (v < hi)
+            out[_bin_name(coord, lo, hi, problem)] = {"residual_share": float(np.sum(q[sel]) / tot),
+                                                      "time_share": float(np.sum(sel) / n),
+                                                      "local_share": float(np.sum(q_local[sel]) / ltot)}
+    if im is not None:
+        atot = float(np.sum(qa))
+        out["impact_timing"] = {"residual_share": float(1.0 - float(np.sum(q_local)) / atot) if atot > 0 else 0.0,
+                                "time_share": float(np.sum(win) / n), "local_share": 0.0,
+                                "mean_abs_shift_s": float(np.mean(np.abs(shifts))) if shifts else 0.0,
+                                "local_total": float(np.sum(q_local)), "am_total": atot}
     return out
 
 
-# classes the hint compares (unions of MODE_CLASSES) and what each points to
-HINT_GROUPS = {"sliding": (("slide_fwd", "slide_bwd"), "sliding phases: look at the friction law"),
-               "contact": (("contact_k2", "contact_k3"), "contact phases: look at the contact model"),
-               "after_switch": (("after_switch",), "right after the drive switches: look at the actuator")}
-HINT_MIN_CONCENTRATION = 1.5
-HINT_CONTACT_DOMINANCE = 4.0
+def run_errors(prep: PreparedRun, pred: dict, problem) -> dict:
+    m = problem.measurement
+    out = {
+        "run": prep.run.name,
+        "conditions": dict(prep.run.conditions),
+        "set": prep.run.set_name,
+        "E": pred["E"],
+        "rms": {c: float(np.sqrt(np.mean(pred["res"][c] ** 2))) for c in prep.channels},
+        "sigma": dict(prep.sigma),
+        "rates": {m.channel(c).rate: {"data": prep.rates[c], "model": pred["rates"][c],
+                                      "error": pred["rates"][c] - prep.rates[c], "channel": c}
+                  for c in prep.rates},
+        "k_data": prep.k, "k_model": pred["k"],
+        "impact_timing": _impact_timing(prep, pred, problem),
+        "impacts_per_period_model": len(pred["impacts"]) / pred["k"],
+        "n_samples": int(prep.n),
+        "steady_model": bool(pred["orbit"].reached),
+    }
+    out["shares"] = residual_table(prep, pred, problem)
+    return out
 
 
-def hint_concentrations(shares) -> dict:
+def hint_concentrations(shares, measurement) -> dict:
     """Concentration (share of the local residual / share of time) of each hint group."""
     out = {}
-    for g, (members, _) in HINT_GROUPS.items():
-        ls = sum(shares[c]["local_share"] for c in members)
-        ts = sum(shares[c]["time_share"] for c in members)
+    for g, spec in measurement.groups.items():
+        members = spec[0]
+        ls = sum(shares[c]["local_share"] for c in members if c in shares)
+        ts = sum(shares[c]["time_share"] for c in members if c in shares)
         if ts > 0.005:
             out[g] = ls / ts
     return out
 
 
-def _hint(shares, E):
-    """Where the model fails: the hint group whose share of the local acceleration residual most
-    exceeds its share of time (concentration).  Mistimed impacts are not counted for the contact
-    phases they fall in (a wrong friction law or actuator makes the impacts early or late).
-    Even so, impacts amplify any earlier error of the shaft's motion into a large acceleration
-    error (on synthetic data with a hidden friction, actuator or contact effect the contact
-    phases show 1.5 to 3 times the concentration of the sliding phases), so contact phases
-    point to the contact model only when their concentration exceeds every other group's
-    ``HINT_CONTACT_DOMINANCE`` times; otherwise the hint says it is not conclusive."""
+HINT_MIN_CONCENTRATION = 1.5
+HINT_AMPLIFIER_DOMINANCE = 4.0
+
+
+def location_hint(shares, E, measurement) -> str:
+    """Where the model fails: the hint group (declared by the measurement model) whose share of
+    the local residual most exceeds its share of time.  Mistimed impacts are not counted for
+    the contact phases they fall in.  Impacts amplify any earlier error of the motion, so the
+    ``amplifying_group`` counts only when its concentration exceeds every other group's
+    ``HINT_AMPLIFIER_DOMINANCE`` times; otherwise the hint says it is not conclusive."""
     if E < 1.5:
         return "the model explains this run to the noise floor"
-    conc = hint_concentrations(shares)
+    conc = hint_concentrations(shares, measurement)
     tim = shares.get("impact_timing", {})
     tail = ""
     if tim.get("residual_share", 0.0) > 0.3:
-        tail = (f"; {tim['residual_share'] * 100:.0f} % of the acceleration residual is mistimed impacts "
+        tail = (f"; {tim['residual_share'] * 100:.0f} % of the residual at impacts is mistimed impacts "
                 f"(by {tim.get('mean_abs_shift_s', 0.0) * 1e3:.2g} ms on average)")
     if not conc:
         return "residual spread over the cycle" + tail
@@ -568,100 +707,114 @@ def _hint(shares, E):
     table = ", ".join(f"{g} {v:.2g}" for g, v in conc.items())
     if conc[top] < HINT_MIN_CONCENTRATION:
         return f"residual spread over the cycle (concentration: {table})" + tail
-    if top == "contact" and others and conc[top] < HINT_CONTACT_DOMINANCE * max(others):
-        return (f"residual largest in contact phases, where impacts amplify earlier errors (concentration: {table}); "
+    if top == measurement.amplifying_group and others and conc[top] < HINT_AMPLIFIER_DOMINANCE * max(others):
+        return (f"residual largest in {top} phases, where impacts amplify earlier errors (concentration: {table}); "
                 f"not conclusive: run diagnose" + tail)
-    return f"residual concentrated in {HINT_GROUPS[top][1]} (concentration: {table})" + tail
+    return f"residual concentrated in {measurement.groups[top][1]} (concentration: {table})" + tail
 
 
-def compare_runs(problem, runs, values_for_run, *, skip=0.4, progress=None) -> dict:
-    """Compare ``problem`` with ``runs``; ``values_for_run(run) -> SI parameter dict``."""
-    per = []
-    preds = []
-    preps = []
-    qsum = 0.0
-    nsum = 0
+def compare_runs(problem, runs, overrides=None, *, skip=0.4, progress=None, phases=7) -> dict:
+    """Compare ``problem`` at ``overrides`` (SI values, e.g. a fit) with ``runs``: per run the
+    attractors reached from the record's starts (``phases`` rest phases besides the record's
+    and the default start), the closest one's errors and where it fails."""
+    if problem.measurement is None:
+        raise InputError(f"problem {problem.name} declares no measurement model; add measurement=Measurement(...)")
+    m = problem.measurement
+    per, preds, preps = [], [], []
+    qsum, nsum = 0.0, 0
     for r in runs:
-        prep = prepare_run(r, skip=skip)
-        pv = problem.pvec(values_for_run(r))
-        pred = model_prediction(problem, pv, prep)
+        prep = prepare_run(r, problem, skip=skip)
+        pv = problem.pvec(run_values(problem, r, overrides))
+        pred, info = match_record(problem, pv, prep, phases=phases, detail=True)
         e = run_errors(prep, pred, problem)
-        e["hint"] = _hint(e["shares"], e["E"])
+        e["hint"] = location_hint(e["shares"], e["E"], m)
+        e["attractor"] = {**info, "note": attractor_note(info)}
         per.append(e)
         preds.append(pred)
         preps.append(prep)
         qsum += e["E"] ** 2 * e["n_samples"]
         nsum += e["n_samples"]
         if progress:
-            progress(f"compare: {r.name}: E = {e['E']:.3g} x noise floor, Vavg data {prep.vavg * 1e3:.3g} mm/s, "
-                     f"model {pred['vavg'] * 1e3:.3g} mm/s")
+            rates = ", ".join(f"{nm} data {v['data']:.4g}, model {v['model']:.4g}" for nm, v in e["rates"].items())
+            progress(f"compare: {r.name}: E = {e['E']:.3g} x noise floor" + (f", {rates}" if rates else "")
+                     + f"; {e['attractor']['note']}")
     shares = {}
-    qloc = [p["shares"]["impact_timing"]["local_total"] for p in per]
+    im = m.impacts
+    qloc = [p["shares"]["impact_timing"]["local_total"] if im else p["E"] ** 2 * p["n_samples"] for p in per]
     for c in per[0]["shares"]:
         w = [p["shares"][c]["residual_share"] * p["E"] ** 2 * p["n_samples"] for p in per]
         wl = [p["shares"][c]["local_share"] * ql for p, ql in zip(per, qloc)]
         ts = [p["shares"][c]["time_share"] * p["n_samples"] for p in per]
         shares[c] = {"residual_share": float(sum(w) / max(qsum, 1e-300)), "time_share": float(sum(ts) / nsum),
                      "local_share": float(sum(wl) / max(sum(qloc), 1e-300))}
-    sh = [p["shares"]["impact_timing"]["mean_abs_shift_s"] for p in per]
-    shares["impact_timing"]["mean_abs_shift_s"] = float(np.mean(sh))
-    shares["impact_timing"]["local_total"] = float(sum(qloc))
-    shares["impact_timing"]["am_total"] = float(sum(p["shares"]["impact_timing"]["am_total"] for p in per))
-    shares["impact_timing"]["residual_share"] = 1.0 - shares["impact_timing"]["local_total"] / max(
-        shares["impact_timing"]["am_total"], 1e-300)
+    if im is not None:
+        sh = [p["shares"]["impact_timing"]["mean_abs_shift_s"] for p in per]
+        it = shares["impact_timing"]
+        it["mean_abs_shift_s"] = float(np.mean(sh))
+        it["local_total"] = float(sum(qloc))
+        it["am_total"] = float(sum(p["shares"]["impact_timing"]["am_total"] for p in per))
+        it["residual_share"] = 1.0 - it["local_total"] / max(it["am_total"], 1e-300)
     E = math.sqrt(qsum / nsum)
+    rate_names = list(per[0]["rates"])
     total = {
         "E": E,
-        "xc_rms": float(np.sqrt(np.mean(np.concatenate([p["rx"] ** 2 for p in preds])))),
-        "am_rms": float(np.sqrt(np.mean(np.concatenate([p["ra"] ** 2 for p in preds])))),
-        "vavg_rms_error": float(np.sqrt(np.mean([e["vavg_error"] ** 2 for e in per]))),
-        "noise_floor": {"sigma_xc": float(np.median([e["sigma_xc"] for e in per])),
-                        "sigma_am": float(np.median([e["sigma_am"] for e in per])), "E": 1.0},
+        "rms": {c: float(np.sqrt(np.mean(np.concatenate([p["res"][c] ** 2 for p in preds]))))
+                for c in preps[0].channels},
+        "rate_rms_error": {nm: float(np.sqrt(np.mean([e["rates"][nm]["error"] ** 2 for e in per]))) for nm in rate_names},
+        "noise_floor": {"sigma": {c: float(np.median([e["sigma"][c] for e in per])) for c in preps[0].channels},
+                        "E": 1.0},
         "shares": shares,
-        "hint": _hint(shares, E),
+        "hint": location_hint(shares, E, m),
+        "attractor_mismatch": [e["run"] for e in per
+                               if e["attractor"]["matched"] != e["attractor"]["from_record_start"]],
     }
     return {"runs": per, "total": total, "_preds": preds, "_preps": preps}
 
 
 def plot_comparison(prep, pred, problem, path, *, periods=4, title=None):
-    """Data against model (xc, am) over the last periods, residual coloured by mode and drive phase."""
+    """Data against model for each channel over the last periods; the residual coloured by the
+    operating classes of each mode tag."""
+    from ..model.units import from_si
     from ..plot.figures import new_figure, save_figure
 
-    T = prep.run.T
-    t_end = prep.t[-1]
-    sel = prep.t >= t_end - periods * T
-    t = (prep.t[sel] - prep.t[sel][0]) * 1e3
-    fig, ax = new_figure(4, 1, figsize=(10, 10), sharex=True)
-    off = np.mean(pred["xc"] - prep.xc)
-    ax[0].plot(t, (prep.xc[sel]) * 1e3, ".", ms=2, color="0.4", label="data")
-    ax[0].plot(t, (pred["xc"][sel] - off) * 1e3, "-", color="tab:red", lw=1, label="model")
-    ax[0].set_ylabel("Xc (mm)")
-    ax[0].legend(loc="upper left", fontsize=8)
-    aoff = np.mean(pred["am"] - prep.am)
-    ax[1].plot(t, prep.am[sel], ".", ms=2, color="0.4", label="data")
-    ax[1].plot(t, pred["am"][sel] - aoff, "-", color="tab:red", lw=1, label="model")
-    ax[1].set_ylabel("am (m/s$^2$)")
-    q = 0.5 * ((pred["rx"] / prep.sigma_xc) ** 2 + (pred["ra"] / prep.sigma_am) ** 2)
-    r = np.sqrt(q[sel])
+    m = problem.measurement
+    T = prep.period
+    sel = prep.t >= prep.t[-1] - periods * T
+    t = prep.t[sel] - prep.t[sel][0]
+    chans = [m.channel(c) for c in prep.channels]
+    defs = m.class_definitions(problem)
+    by_tag = {}
+    for c, req in defs.items():
+        if len(req) == 1:
+            by_tag.setdefault(next(iter(req)), []).append(c)
     cls = _classes(prep, pred, problem)
-    colors = {"stick": "tab:gray", "slide_fwd": "tab:green", "slide_bwd": "tab:purple"}
-    for c, col in colors.items():
-        m = cls[c][sel]
-        ax[2].plot(t[m], r[m], ".", ms=3, color=col, label=c)
-    for c, col in (("contact_k2", "tab:red"), ("contact_k3", "tab:blue")):
-        m = cls[c][sel]
-        ax[2].plot(t[m], r[m], "x", ms=4, color=col, label=c)
-    ax[2].axhline(1.0, color="k", lw=0.5, ls="--")
-    ax[2].set_ylabel("|residual| / noise")
-    ax[2].legend(loc="upper left", fontsize=7, ncol=5)
-    for c, col in (("drive_on", "tab:orange"), ("drive_off", "tab:cyan")):
-        m = cls[c][sel]
-        ax[3].plot(t[m], r[m], ".", ms=3, color=col, label=c)
-    ax[3].axhline(1.0, color="k", lw=0.5, ls="--")
-    ax[3].set_ylabel("|residual| / noise")
-    ax[3].set_xlabel("time in the last periods (ms)")
-    ax[3].legend(loc="upper left", fontsize=7)
-    fig.suptitle(title or f"{prep.run.name}: Pd={prep.run.Pd * 1e3:.4g} mN, T={T * 1e3:.4g} ms, D={prep.run.D:.3g}")
+    npan = len(chans) + max(1, len(by_tag))
+    fig, ax = new_figure(npan, 1, figsize=(10, 2.5 * npan), sharex=True)
+    ax = np.atleast_1d(ax)
+    for i, c in enumerate(chans):
+        u = c.shown_unit
+        off = np.mean(pred["model"][c.name] - prep.data[c.name]) if c.removes_offset else 0.0
+        ax[i].plot(t, from_si(prep.data[c.name][sel], u), ".", ms=2, color="0.4", label="data")
+        ax[i].plot(t, from_si(pred["model"][c.name][sel] - off, u), "-", color="tab:red", lw=1, label="model")
+        ax[i].set_ylabel(f"{c.name} ({u})" if u else c.name)
+        ax[i].legend(loc="upper left", fontsize=8)
+    r = np.sqrt(_norm_q(prep, pred)[sel])
+    palette = ["tab:gray", "tab:green", "tab:purple", "tab:red", "tab:blue", "tab:orange", "tab:cyan", "tab:brown"]
+    groups = list(by_tag.items()) or [("all", [])]
+    for k, (tag, names) in enumerate(groups):
+        a = ax[len(chans) + k]
+        if not names:
+            a.plot(t, r, ".", ms=3, color="tab:gray")
+        for name, col in zip(names, palette):
+            mk = cls[name][sel]
+            a.plot(t[mk], r[mk], ".", ms=3, color=col, label=name)
+        a.axhline(1.0, color="k", lw=0.5, ls="--")
+        a.set_ylabel("|residual| / noise")
+        if names:
+            a.legend(loc="upper left", fontsize=7, ncol=5, title=tag, title_fontsize=7)
+    ax[-1].set_xlabel("time in the last periods (s)")
+    cond = ", ".join(f"{k}={v:.4g}" for k, v in prep.run.conditions.items())
+    fig.suptitle(title or f"{prep.run.name}: {cond}")
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -675,8 +828,7 @@ def limit_blas_threads(n: int = 1):
 
     try:
         with open("/proc/self/maps") as fh:
-            libs = {line.split()[-1] for line in fh if "openblas" in line.lower() and line.strip().endswith(".so")
-                    or ("openblas" in line.lower() and ".so" in line)}
+            libs = {line.split()[-1] for line in fh if "openblas" in line.lower() and ".so" in line}
     except OSError:
         return False
     done = False
@@ -696,122 +848,4 @@ def limit_blas_threads(n: int = 1):
     return done
 
 
-# --------------------------------------------------------------------------
-# measured sweep against continuation branches (issue 5, point 7)
-# --------------------------------------------------------------------------
-def _branch_curves(br, parameter, monitor):
-    """(param in SI, monitor in SI, stable) arrays of a branch read by ``io.read_branch``, or None
-    when the branch is continued in another parameter or lacks the monitor."""
-    from ..model.units import to_si
-
-    name = br["attrs"].get("parameter")
-    pts = br["points"]
-    if monitor not in pts or "param" not in pts:
-        return None
-    x = to_si(np.asarray(pts["param"], float), br["attrs"].get("unit", "") or "")
-    if name == "f" and parameter == "T":
-        x = 1.0 / x
-    elif name != parameter:
-        return None
-    y = to_si(np.asarray(pts[monitor], float), _MONITOR_UNITS.get(monitor, ""))
-    st = np.asarray(pts.get("stable", np.ones(len(x))), bool)
-    return x, y, st
-
-
-_MONITOR_UNITS = {"Vavg": "mm/s"}
-
-
-def _values_at(x0, x, y, st, want_stable):
-    """Monitor values of the branch at parameter x0 (linear interpolation on every segment that
-    brackets x0 and has the wanted stability there: that of the segment end nearer to x0)."""
-    out = []
-    for i in range(len(x) - 1):
-        a, b = x[i], x[i + 1]
-        if not (min(a, b) <= x0 <= max(a, b)) or a == b:
-            continue
-        s_here = st[i] if abs(x0 - a) <= abs(x0 - b) else st[i + 1]
-        if bool(s_here) != want_stable:
-            continue
-        out.append(float(y[i] + (x0 - a) / (b - a) * (y[i + 1] - y[i])))
-    return out
-
-
-def sweep_discrepancy(sweep, branch_sets, *, monitor="Vavg") -> dict:
-    """Measured sweep (``data.Sweep``) against continuation branches.
-
-    ``branch_sets``: {label: [branch dicts from ``io.read_branch``]} (e.g. "model" and "refit").
-    Per measured point and label: the branch value nearest to the measurement among the stable
-    branches at that parameter value (``model``), the discrepancy measured - model (SI), and
-    ``stable=False`` when only unstable branches cover the point (None when none does).
-    Totals: rms and max |discrepancy| over the covered points, and the number of points covered."""
-    out = {"sweep": sweep.name, "parameter": sweep.parameter, "monitor": monitor, "points": [], "totals": {}}
-    curves = {}
-    for label, brs in branch_sets.items():
-        cs = [c for c in (_branch_curves(b, sweep.parameter, monitor) for b in brs) if c is not None]
-        if not cs:
-            raise InputError(f"{label}: no branch continued in {sweep.parameter} (or f) with monitor {monitor}; "
-                             f"continue the model in {sweep.parameter} first")
-        curves[label] = cs
-    for x0, v in zip(sweep.values, sweep.vavg):
-        row = {sweep.parameter: float(x0), "measured": float(v)}
-        for label, cs in curves.items():
-            vals = [y for c in cs for y in _values_at(x0, *c, True)]
-            stable = True
-            if not vals:
-                vals = [y for c in cs for y in _values_at(x0, *c, False)]
-                stable = False if vals else None
-            if vals:
-                m = min(vals, key=lambda y: abs(y - v))
-                row[label] = {"model": m, "discrepancy": float(v - m), "stable": stable, "n_branch_values": len(vals)}
-            else:
-                row[label] = {"model": None, "discrepancy": None, "stable": None, "n_branch_values": 0}
-        out["points"].append(row)
-    for label in curves:
-        d = np.array([p[label]["discrepancy"] for p in out["points"] if p[label]["discrepancy"] is not None
-                      and p[label]["stable"]])
-        out["totals"][label] = {"rms": float(np.sqrt(np.mean(d ** 2))) if d.size else None,
-                                "max_abs": float(np.max(np.abs(d))) if d.size else None,
-                                "covered": int(d.size), "n_points": len(out["points"])}
-    out["_curves"] = curves
-    return out
-
-
-def plot_sweep_discrepancy(sweep, rep, branch_sets, path, *, monitor="Vavg"):
-    """Measured sweep over the branches of every label (stable solid, unstable dashed, special
-    points marked), with the per-point discrepancy in a lower panel."""
-    from ..plot.figures import new_figure, save_figure
-
-    par = sweep.parameter
-    xs = {"T": (1e3, "T (ms)"), "D": (1.0, "D"), "Pd": (1e3, "Pd (mN)")}.get(par, (1.0, par))
-    colors = ["tab:blue", "tab:red", "tab:green", "tab:purple"]
-    fig, ax = new_figure(2, 1, figsize=(7, 7), sharex=True)
-    for (label, brs), col in zip(branch_sets.items(), colors):
-        first = True
-        for x, y, st in rep["_curves"][label]:
-            for i in range(len(x) - 1):
-                ls = "-" if st[i] and st[i + 1] else "--"
-                ax[0].plot(x[i:i + 2] * xs[0], y[i:i + 2] * 1e3, ls, color=col, lw=1.3,
-                           label=label if first else None)
-                first = False
-        for b in brs:
-            for sp in b.get("special", []):
-                if sp.get("label") and monitor in sp and b["attrs"].get("parameter") == par:
-                    from ..model.units import to_si
-
-                    xv = to_si(float(sp["param"]), b["attrs"].get("unit", "") or "")
-                    ax[0].plot(xv * xs[0], sp[monitor], "o", mfc="none", color=col, ms=7)
-                    ax[0].annotate(sp["label"], (xv * xs[0], sp[monitor]), fontsize=7, color=col)
-        d = [(p[par], p[label]["discrepancy"]) for p in rep["points"] if p[label]["discrepancy"] is not None]
-        if d:
-            dx, dy = np.array(d).T
-            ax[1].plot(dx * xs[0], dy * 1e3, "o-", color=col, ms=4, label=label)
-    ax[0].plot(sweep.values * xs[0], sweep.vavg * 1e3, "ks", ms=5, label="measured")
-    ax[0].set_ylabel("Vavg (mm/s)")
-    ax[0].legend(fontsize=8)
-    ax[1].axhline(0, color="k", lw=0.5)
-    ax[1].set_ylabel("measured - model (mm/s)")
-    ax[1].set_xlabel(xs[1])
-    ax[1].legend(fontsize=8)
-    fig.suptitle(f"sweep {sweep.name} against the continuation branches")
-    fig.tight_layout()
-    return save_figure(fig, path)
+__all__ += ["steady_orbit", "DEFAULT_TOLERANCES", "attractor_note", "location_hint"]

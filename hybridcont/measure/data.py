@@ -1,20 +1,22 @@
 """Measured data: runs, datasets and sweeps (readers, validators, writers).
 
-**Run**: ``NAME.csv`` with a header line and columns ``t`` [s], ``xc`` [m]
-(capsule displacement, LVDT), ``am`` [m/s^2] (shaft acceleration), ``fe``
-[0/1] (drive signal), sampled at about 1 kHz, plus ``NAME.json``::
+What a record holds is declared by the problem's measurement model
+(:class:`hybridcont.model.measurement.Measurement`); :class:`RecordFormat` is its reading.
 
-    {"surface": "aluminium", "Pd": 0.1724, "T": 0.0722, "D": 0.5, "sampling_hz": 1000}
+**Run**: ``NAME.csv`` with a header line and the columns ``t`` [s] plus one column per
+declared channel (SI units unless the sidecar says otherwise), plus ``NAME.json``::
 
-(SI; ``"f"`` in Hz may replace ``"T"``; ``"units": {"xc": "mm"}`` overrides a
-column's unit).  **Dataset**: a folder of runs, or one HDF5 file with a group
-``runs/NAME`` per run holding datasets ``t, xc, am, fe`` and the sidecar JSON
-as the attribute ``meta``.  **Sweep**: ``NAME.csv`` with one parameter column
-(``T``, ``f``, ``D`` or ``Pd``) and ``vavg`` [m/s] plus ``NAME.json`` with the
-fixed parameters and the surface.
+    {"<set key>": "<parameter set>", "<condition>": <SI value>, ..., "sampling_hz": 1000}
 
-Every error names the file and line; a dataset is returned only when every
-file in it is valid (nothing half-loaded).
+(a condition may be given by an alias of its parameter, e.g. a frequency for a period;
+``"units": {"<channel>": "mm"}`` overrides a column's unit).  **Dataset**: a folder of
+runs, or one HDF5 file with a group ``runs/NAME`` per run holding the datasets ``t`` and
+one per channel, and the sidecar JSON as the attribute ``meta``.  **Sweep**: ``NAME.csv``
+with one condition column and the declared sweep quantity's column, plus ``NAME.json``
+with the fixed conditions and the parameter set.
+
+Every error names the file and line; a dataset is returned only when every file in it is
+valid (nothing half-loaded).
 """
 from __future__ import annotations
 
@@ -28,49 +30,65 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Run", "Sweep", "read_run", "read_dataset", "read_sweep", "write_run", "write_dataset_h5",
-           "RUN_COLUMNS", "SWEEP_PARAMETERS"]
-
-RUN_COLUMNS = ("t", "xc", "am", "fe")
-_SI_UNITS = {"t": "s", "xc": "m", "am": "m/s^2", "fe": "", "vavg": "m/s", "T": "s", "f": "Hz", "D": "", "Pd": "N"}
-SWEEP_PARAMETERS = ("T", "f", "D", "Pd")
+__all__ = ["Run", "Sweep", "RecordFormat", "record_format", "read_run", "read_dataset", "read_sweep",
+           "read_sweeps", "write_run", "write_dataset_h5"]
 
 
 @dataclass
 class Run:
-    """One measured run (SI arrays) and its conditions."""
+    """One measured run: sample times ``t`` [s], SI ``channels`` (name -> array), the
+    ``conditions`` its sidecar sets (parameter -> SI value) and the parameter set
+    ``set_name``.  Channels and conditions can also be read as attributes
+    (``run.<channel>``, ``run.<parameter>``)."""
 
     name: str
     t: np.ndarray
-    xc: np.ndarray
-    am: np.ndarray
-    fe: np.ndarray
-    surface: str
-    Pd: float
-    T: float
-    D: float
+    channels: dict
+    conditions: dict
+    set_name: str | None
     sampling_hz: float
     source: str = ""
     meta: dict = field(default_factory=dict)
+    set_key: str | None = None
 
-    @property
-    def conditions(self) -> dict:
-        return {"Pd": self.Pd, "T": self.T, "D": self.D}
+    def __getattr__(self, key):
+        if key.startswith("_"):
+            raise AttributeError(key)
+        d = self.__dict__
+        if key in d.get("channels", {}):
+            return d["channels"][key]
+        if key in d.get("conditions", {}):
+            return d["conditions"][key]
+        raise AttributeError(f"run {d.get('name', '?')} has no channel or condition '{key}'")
 
     @property
     def duration(self) -> float:
         return float(self.t[-1] - self.t[0])
 
+    def sidecar(self) -> dict:
+        """The sidecar JSON of this run (SI)."""
+        meta = {}
+        if self.set_key and self.set_name is not None:
+            meta[self.set_key] = self.set_name
+        meta.update({k: float(v) for k, v in self.conditions.items()})
+        meta["sampling_hz"] = self.sampling_hz
+        meta.update({k: v for k, v in self.meta.items() if k not in meta and k != "units"})
+        return meta
+
 
 @dataclass
 class Sweep:
+    """A measured sweep: ``values`` (SI) of the condition ``parameter`` against the
+    measured ``quantity`` (SI), at the ``fixed`` conditions and the parameter set."""
+
     name: str
-    parameter: str  # T, D or Pd (f converted to T)
-    values: np.ndarray  # SI
-    vavg: np.ndarray  # m/s
-    surface: str
+    parameter: str
+    values: np.ndarray
+    quantity: np.ndarray
+    set_name: str | None
     fixed: dict
     source: str = ""
+    column: str = ""
 
 
 def _unit_factor(unit, si_unit, where):
@@ -79,12 +97,128 @@ def _unit_factor(unit, si_unit, where):
     from ..model.units import to_si
 
     try:
-        return float(to_si(1.0, unit)) if si_unit else float(to_si(1.0, unit))
+        return float(to_si(1.0, unit))
     except Exception as exc:  # noqa: BLE001 - report any unit problem in one line
         raise InputError(f"{where}: cannot read unit '{unit}' ({exc}); give e.g. \"mm\"") from None
 
 
-def _read_csv(path: Path, required, *, numeric=True):
+class RecordFormat:
+    """The file format of a problem's records, from its measurement model."""
+
+    def __init__(self, problem):
+        m = problem.measurement
+        if m is None:
+            raise InputError(f"problem {problem.name} declares no measurement model; add measurement=Measurement(...) "
+                             f"to its Problem (see the README, 'Measurement model')")
+        self.problem = problem
+        self.measurement = m
+        self.channels = list(m.channels)
+        self.columns = ("t",) + tuple(c.name for c in self.channels)
+        self.units = {"t": "s", **{c.name: c.unit for c in self.channels}}
+        self.set_key = m.set_key_for(problem)
+        self.sets = list(problem.parameter_sets)
+        self.conditions = list(m.conditions)
+        self.drive = m.drive
+
+    # ---- conditions --------------------------------------------------------------
+    def aliases(self, name):
+        return list(self.problem.system.parameter(name).aliases)
+
+    def _number(self, meta, key, where):
+        v = meta.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+            raise InputError(f"{where}: \"{key}\" must be a number in SI units (got {v!r})")
+        return float(v)
+
+    def read_conditions(self, meta, where, *, required=True) -> dict:
+        """SI condition values of a sidecar (aliases converted, ranges checked)."""
+        out = {}
+        for name in self.conditions:
+            keys = [k for k in [name] + self.aliases(name) if k in meta]
+            if len(keys) > 1:
+                raise InputError(f"{where}: give either " + " or ".join(f"\"{k}\"" for k in keys) + ", not both")
+            if not keys:
+                if required:
+                    al = self.aliases(name)
+                    alt = (" (or " + ", ".join(f"\"{a}\"" for a in al) + ")") if al else ""
+                    raise InputError(f"{where}: missing \"{name}\"{alt}; the sidecar gives the run conditions "
+                                     f"({', '.join(self.conditions)}) in SI units")
+                continue
+            k = keys[0]
+            v = self._number(meta, k, where)
+            try:
+                pname, val = self.problem.parse_parameter(k, v)
+            except InputError as exc:
+                raise InputError(f"{where}: \"{k}\": {exc}") from None
+            out[pname] = val
+        return out
+
+    def read_set(self, meta, where):
+        key = self.set_key
+        if key not in meta:
+            if self.measurement.set_required:
+                raise InputError(f"{where}: missing \"{key}\"; name the {key} (known: {', '.join(self.sets)})")
+            return self.problem.default_set
+        s = meta[key]
+        if not isinstance(s, str) or not s:
+            raise InputError(f"{where}: \"{key}\" must be a name such as \"{self.sets[0] if self.sets else 'name'}\" "
+                             f"(got {s!r})")
+        if self.sets and s not in self.sets:
+            raise InputError(f"{where}: unknown {key} '{s}'; known: {', '.join(self.sets)}")
+        return s
+
+    def units_of(self, meta, where, columns):
+        units = meta.get("units", {}) or {}
+        if not isinstance(units, dict):
+            raise InputError(f"{where}: \"units\" must be an object such as {{\"{columns[-1]}\": \"mm\"}}")
+        for k in units:
+            if k not in columns:
+                raise InputError(f"{where}: \"units\" names unknown column '{k}'; columns: {', '.join(columns)}")
+        return units
+
+    # ---- runs --------------------------------------------------------------------
+    def run_from_arrays(self, name, cols, meta, where_csv, where_json, lines=None) -> Run:
+        """Validate and build a Run from SI-converted columns; ``lines`` maps row -> file line."""
+        t = cols["t"]
+        lines = lines if lines is not None else np.arange(len(t)) + 2
+        set_name = self.read_set(meta, where_json)
+        cond = self.read_conditions(meta, where_json)
+        fs = self._number(meta, "sampling_hz", where_json)
+        if not fs > 0:
+            raise InputError(f"{where_json}: \"sampling_hz\" must be positive (got {fs})")
+        dt = np.diff(t)
+        bad = np.nonzero(dt <= 0)[0]
+        if bad.size:
+            i = bad[0] + 1
+            raise InputError(f"{where_csv}, line {lines[i]}: time is not increasing (t = {t[i]:.6g} s after "
+                             f"{t[i - 1]:.6g} s); sort the samples or remove duplicates")
+        med = float(np.median(dt))
+        if abs(med * fs - 1.0) > 0.05:
+            raise InputError(f"{where_csv}: the samples are {1 / med:.6g} Hz apart but {where_json} says sampling_hz = "
+                             f"{fs:g}; fix the sidecar or the time column")
+        for c in self.channels:
+            if c.levels is None:
+                continue
+            x = cols[c.name]
+            badv = np.nonzero(~np.isin(x, np.asarray(c.levels, float)))[0]
+            if badv.size:
+                i = badv[0]
+                raise InputError(f"{where_csv}, line {lines[i]}: column '{c.name}' is {x[i]:g}; it must be one of "
+                                 f"{', '.join(f'{v:g}' for v in c.levels)}")
+        if self.drive is not None:
+            x = cols[self.drive.channel]
+            if np.ptp(x) == 0:
+                raise InputError(f"{where_csv}: the drive signal {self.drive.channel} never changes; a run needs "
+                                 f"the drive running")
+        chans = {c.name: np.asarray(cols[c.name], float) for c in self.channels}
+        return Run(name, t, chans, cond, set_name, fs, source=where_csv, meta=dict(meta), set_key=self.set_key)
+
+
+def record_format(problem) -> RecordFormat:
+    return RecordFormat(problem)
+
+
+def _read_csv(path: Path, required):
     if not path.is_file():
         raise InputError(f"{path}: file does not exist; check the path")
     try:
@@ -109,7 +243,8 @@ def _read_csv(path: Path, required, *, numeric=True):
             try:
                 v = float(cell)
             except ValueError:
-                raise InputError(f"{path}, line {line}: column '{header[j]}' value '{cell.strip()}' is not a number") from None
+                raise InputError(f"{path}, line {line}: column '{header[j]}' value '{cell.strip()}' is not a "
+                                 f"number") from None
             if not math.isfinite(v):
                 raise InputError(f"{path}, line {line}: column '{header[j]}' is {cell.strip()} (NaN or infinite); "
                                  f"remove or repair the sample")
@@ -128,130 +263,64 @@ def _read_json(path: Path):
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}, line {exc.lineno}: not valid JSON ({exc.msg})") from None
     if not isinstance(meta, dict):
-        raise InputError(f"{path}, line 1: the sidecar must be a JSON object {{\"surface\": ..., \"Pd\": ...}}")
+        raise InputError(f"{path}, line 1: the sidecar must be a JSON object of the run's conditions")
     return meta
 
 
-def _meta_number(meta, key, where, *, positive=True):
-    v = meta.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise InputError(f"{where}: \"{key}\" must be a number in SI units (got {v!r})")
-    if positive and not v > 0:
-        raise InputError(f"{where}: \"{key}\" must be positive (got {v})")
-    return float(v)
+def _format(problem_or_format):
+    return problem_or_format if isinstance(problem_or_format, RecordFormat) else RecordFormat(problem_or_format)
 
 
-def _check_surface(surface, where, surfaces):
-    if not isinstance(surface, str) or not surface:
-        raise InputError(f"{where}: \"surface\" must be a name such as \"aluminium\" (got {surface!r})")
-    if surfaces is not None and surface not in surfaces:
-        raise InputError(f"{where}: unknown surface '{surface}'; known: {', '.join(surfaces)}")
-
-
-def _conditions(meta, where, *, need_D=True):
-    out = {}
-    if "T" in meta and "f" in meta:
-        raise InputError(f"{where}: give either \"T\" or \"f\", not both")
-    if "T" in meta:
-        out["T"] = _meta_number(meta, "T", where)
-    elif "f" in meta:
-        out["T"] = 1.0 / _meta_number(meta, "f", where)
-    if "Pd" in meta:
-        out["Pd"] = _meta_number(meta, "Pd", where)
-    if "D" in meta:
-        out["D"] = _meta_number(meta, "D", where)
-        if not out["D"] < 1:
-            raise InputError(f"{where}: \"D\" must lie in (0, 1) (got {out['D']})")
-    return out
-
-
-def _run_from_arrays(name, cols, meta, where_csv, where_json, surfaces, lines=None):
-    """Validate and build a Run from SI-converted columns; ``lines`` maps row -> file line."""
-    lines = lines if lines is not None else np.arange(len(cols["t"])) + 2
-    _check_surface(meta.get("surface"), where_json, surfaces)
-    cond = _conditions(meta, where_json)
-    for k in ("T", "Pd", "D"):
-        if k not in cond:
-            raise InputError(f"{where_json}: missing \"{k}\"" + (" (or \"f\")" if k == "T" else "") +
-                             "; the sidecar gives the run conditions in SI units")
-    fs = _meta_number(meta, "sampling_hz", where_json)
-    t = cols["t"]
-    dt = np.diff(t)
-    bad = np.nonzero(dt <= 0)[0]
-    if bad.size:
-        i = bad[0] + 1
-        raise InputError(f"{where_csv}, line {lines[i]}: time is not increasing (t = {t[i]:.6g} s after {t[i - 1]:.6g} s); "
-                         f"sort the samples or remove duplicates")
-    med = float(np.median(dt))
-    if abs(med * fs - 1.0) > 0.05:
-        raise InputError(f"{where_csv}: the samples are {1 / med:.6g} Hz apart but {where_json} says sampling_hz = "
-                         f"{fs:g}; fix the sidecar or the time column")
-    fe = cols["fe"]
-    badfe = np.nonzero((fe != 0) & (fe != 1))[0]
-    if badfe.size:
-        i = badfe[0]
-        raise InputError(f"{where_csv}, line {lines[i]}: column 'fe' is {fe[i]:g}; the drive signal must be 0 or 1")
-    if not (np.any(fe == 1) and np.any(fe == 0)):
-        raise InputError(f"{where_csv}: the drive signal fe never switches; a run needs the drive on and off")
-    return Run(name, t, cols["xc"], cols["am"], fe.astype(float), meta["surface"], cond["Pd"], cond["T"], cond["D"],
-               fs, source=where_csv, meta=dict(meta))
-
-
-def _units_of(meta, where_json, columns):
-    units = meta.get("units", {}) or {}
-    if not isinstance(units, dict):
-        raise InputError(f"{where_json}: \"units\" must be an object such as {{\"xc\": \"mm\"}}")
-    for k in units:
-        if k not in columns:
-            raise InputError(f"{where_json}: \"units\" names unknown column '{k}'; columns: {', '.join(columns)}")
-    return units
-
-
-def read_run(csv_path, *, surfaces=None) -> Run:
-    """Read and validate one run (``NAME.csv`` + ``NAME.json``)."""
+def read_run(csv_path, problem) -> Run:
+    """Read and validate one run (``NAME.csv`` + ``NAME.json``) of ``problem`` (or a RecordFormat)."""
+    fmt = _format(problem)
     p = Path(csv_path)
     if p.suffix != ".csv":
         p = p.with_suffix(".csv")
     jp = p.with_suffix(".json")
     meta = _read_json(jp)
-    header, data = _read_csv(p, RUN_COLUMNS)
-    units = _units_of(meta, jp, RUN_COLUMNS)
-    cols = {}
-    for c in RUN_COLUMNS:
-        cols[c] = data[:, header.index(c)] * _unit_factor(units.get(c), _SI_UNITS[c], f"{jp} (units.{c})")
-    return _run_from_arrays(p.stem, cols, meta, str(p), str(jp), surfaces)
+    header, data = _read_csv(p, fmt.columns)
+    units = fmt.units_of(meta, jp, fmt.columns)
+    cols = {c: data[:, header.index(c)] * _unit_factor(units.get(c), fmt.units[c], f"{jp} (units.{c})")
+            for c in fmt.columns}
+    return fmt.run_from_arrays(p.stem, cols, meta, str(p), str(jp))
 
 
-def _is_sweep_csv(path: Path) -> bool:
+def _is_sweep_csv(path: Path, fmt) -> bool:
+    sw = fmt.measurement.sweep
+    if sw is None:
+        return False
     try:
         with open(path, newline="") as fh:
             head = next(csv.reader(fh), [])
     except OSError:
         return False
-    return "vavg" in [h.strip() for h in head]
+    return sw.column in [h.strip() for h in head]
 
 
-def read_dataset(path, *, surfaces=None) -> list:
+def read_dataset(path, problem) -> list:
     """All runs of a dataset folder (every ``*.csv`` that is not a sweep) or HDF5 file."""
+    fmt = _format(problem)
     p = Path(path)
     if p.is_file() and p.suffix.lower() in (".h5", ".hdf5"):
-        return _read_h5(p, surfaces)
+        return _read_h5(p, fmt)
     if not p.is_dir():
         raise InputError(f"{p}: no such dataset; give a folder of runs (NAME.csv + NAME.json) or an HDF5 file")
-    files = sorted(f for f in p.glob("*.csv") if not _is_sweep_csv(f))
+    files = sorted(f for f in p.glob("*.csv") if not _is_sweep_csv(f, fmt))
     if not files:
         raise InputError(f"{p}: the folder holds no runs (NAME.csv + NAME.json)")
-    return [read_run(f, surfaces=surfaces) for f in files]  # any error aborts the whole load
+    return [read_run(f, fmt) for f in files]  # any error aborts the whole load
 
 
-def read_sweeps(path, *, surfaces=None) -> list:
+def read_sweeps(path, problem) -> list:
+    fmt = _format(problem)
     p = Path(path)
     if not p.is_dir():
         return []
-    return [read_sweep(f, surfaces=surfaces) for f in sorted(p.glob("*.csv")) if _is_sweep_csv(f)]
+    return [read_sweep(f, fmt) for f in sorted(p.glob("*.csv")) if _is_sweep_csv(f, fmt)]
 
 
-def _read_h5(p, surfaces):
+def _read_h5(p, fmt):
     import h5py
 
     try:
@@ -269,72 +338,93 @@ def _read_h5(p, surfaces):
                 meta = json.loads(g.attrs.get("meta", "{}"))
             except json.JSONDecodeError as exc:
                 raise InputError(f"{where}: attribute 'meta' is not valid JSON ({exc.msg})") from None
-            units = _units_of(meta, where + " (meta)", RUN_COLUMNS)
+            if not isinstance(meta, dict):
+                raise InputError(f"{where}: attribute 'meta' must be a JSON object")
+            units = fmt.units_of(meta, where + " (meta)", fmt.columns)
             cols = {}
-            for c in RUN_COLUMNS:
+            for c in fmt.columns:
                 if c not in g:
-                    raise InputError(f"{where}: missing dataset '{c}'; a run needs {', '.join(RUN_COLUMNS)}")
-                cols[c] = np.asarray(g[c][...], float).ravel() * _unit_factor(units.get(c), _SI_UNITS[c], where)
+                    raise InputError(f"{where}: missing dataset '{c}'; a run needs {', '.join(fmt.columns)}")
+                cols[c] = np.asarray(g[c][...], float).ravel() * _unit_factor(units.get(c), fmt.units[c], where)
             n = len(cols["t"])
-            for c in RUN_COLUMNS:
+            for c in fmt.columns:
                 if len(cols[c]) != n:
                     raise InputError(f"{where}: dataset '{c}' has {len(cols[c])} samples, 't' has {n}")
                 bad = np.nonzero(~np.isfinite(cols[c]))[0]
                 if bad.size:
                     raise InputError(f"{where}: dataset '{c}' sample {bad[0]} is NaN or infinite; repair the record")
-            runs.append(_run_from_arrays(name, cols, meta, where, where + " (meta)", surfaces, lines=np.arange(n)))
+            runs.append(fmt.run_from_arrays(name, cols, meta, where, where + " (meta)", lines=np.arange(n)))
     return runs
 
 
-def read_sweep(csv_path, *, surfaces=None) -> Sweep:
+def read_sweep(csv_path, problem) -> Sweep:
+    """A measured sweep ``NAME.csv`` (+ ``NAME.json``) of ``problem``'s sweep quantity."""
+    fmt = _format(problem)
+    sq = fmt.measurement.sweep
     p = Path(csv_path)
+    if sq is None:
+        raise InputError(f"problem {fmt.problem.name} declares no sweep quantity (Measurement.sweep); "
+                         f"it cannot read sweeps")
     jp = p.with_suffix(".json")
     meta = _read_json(jp)
-    header, data = _read_csv(p, ("vavg",))
-    params = [c for c in header if c in SWEEP_PARAMETERS]
+    header, data = _read_csv(p, (sq.column,))
+    allowed = [k for c in fmt.conditions for k in [c] + fmt.aliases(c)]
+    params = [c for c in header if c in allowed]
     if len(params) != 1:
-        raise InputError(f"{p}, line 1: a sweep needs exactly one parameter column out of {', '.join(SWEEP_PARAMETERS)} "
+        raise InputError(f"{p}, line 1: a sweep needs exactly one parameter column out of {', '.join(allowed)} "
                          f"(found {', '.join(params) or 'none'})")
-    par = params[0]
-    _check_surface(meta.get("surface"), str(jp), surfaces)
-    fixed = _conditions(meta, str(jp))
-    units = _units_of(meta, str(jp), header)
-    vals = data[:, header.index(par)] * _unit_factor(units.get(par), _SI_UNITS[par], str(jp))
-    vavg = data[:, header.index("vavg")] * _unit_factor(units.get("vavg"), "m/s", str(jp))
-    if par == "f":
-        if np.any(vals <= 0):
-            i = int(np.nonzero(vals <= 0)[0][0])
-            raise InputError(f"{p}, line {i + 2}: frequency must be positive")
-        vals, par = 1.0 / vals, "T"
-    return Sweep(p.stem, par, vals, vavg, meta["surface"], fixed, str(p))
+    col = params[0]
+    set_name = fmt.read_set(meta, str(jp))
+    fixed = fmt.read_conditions(meta, str(jp), required=False)
+    units = fmt.units_of(meta, str(jp), header)
+    pname = fmt.problem.system.parameter(col).name if col in fmt.problem.system.parameter_names else None
+    if pname is None:
+        pname = next(c for c in fmt.conditions if col in fmt.aliases(c))
+        si_col = fmt.problem.system.parameter(pname).aliases[col][0]
+    else:
+        si_col = fmt.problem.system.parameter(pname).unit
+    raw = data[:, header.index(col)] * _unit_factor(units.get(col), si_col, str(jp))
+    vals = np.empty(len(raw))
+    for i, v in enumerate(raw):
+        try:
+            vals[i] = fmt.problem.parse_parameter(col, float(v))[1]
+        except InputError as exc:
+            raise InputError(f"{p}, line {i + 2}: {exc}") from None
+    q = data[:, header.index(sq.column)] * _unit_factor(units.get(sq.column), sq.unit, str(jp))
+    return Sweep(p.stem, pname, vals, q, set_name, fixed, str(p), sq.column)
 
 
 # --------------------------------------------------------------------------
 # writers
 # --------------------------------------------------------------------------
+def _fmt_of(values):
+    v = np.asarray(values)
+    return "%d" if v.size and np.all(v == np.round(v)) and np.all(np.abs(v) < 2 ** 31) else "%.9e"
+
+
 def write_run(folder, run: Run):
     """Write ``run`` as ``folder/NAME.csv`` + ``NAME.json`` (SI)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    arr = np.column_stack([run.t, run.xc, run.am, run.fe])
-    np.savetxt(folder / f"{run.name}.csv", arr, delimiter=",", header="t,xc,am,fe", comments="",
-               fmt=["%.6f", "%.9e", "%.6e", "%d"])
-    meta = {"surface": run.surface, "Pd": run.Pd, "T": run.T, "D": run.D, "sampling_hz": run.sampling_hz}
-    meta.update({k: v for k, v in run.meta.items() if k not in meta and k != "units"})
+    names = list(run.channels)
+    arr = np.column_stack([run.t] + [run.channels[c] for c in names])
+    np.savetxt(folder / f"{run.name}.csv", arr, delimiter=",", header=",".join(["t"] + names), comments="",
+               fmt=["%.6f"] + [_fmt_of(run.channels[c]) for c in names])
     with open(folder / f"{run.name}.json", "w") as fh:
-        json.dump(meta, fh, indent=2)
+        json.dump(run.sidecar(), fh, indent=2)
     return folder / f"{run.name}.csv"
 
 
 def write_dataset_h5(path, runs):
+    """Write ``runs`` into one HDF5 dataset file (``/runs/NAME/{t, channels}``, attribute ``meta``)."""
     import h5py
 
     with h5py.File(path, "w") as f:
         g = f.create_group("runs")
         for r in runs:
             h = g.create_group(r.name)
-            for c in RUN_COLUMNS:
-                h.create_dataset(c, data=getattr(r, c))
-            meta = {"surface": r.surface, "Pd": r.Pd, "T": r.T, "D": r.D, "sampling_hz": r.sampling_hz}
-            h.attrs["meta"] = json.dumps(meta)
+            h.create_dataset("t", data=r.t)
+            for c, v in r.channels.items():
+                h.create_dataset(c, data=v)
+            h.attrs["meta"] = json.dumps(r.sidecar())
     return Path(path)

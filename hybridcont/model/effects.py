@@ -5,16 +5,15 @@ parameters (:class:`~hybridcont.model.system.Parameter`, SI defaults that give b
 the base model exactly), a physical range used for fitting and for random
 draws in tests, and an ``apply(terms)`` function that modifies the *terms*
 object of the base problem before its system is built.  What the terms object
-offers is defined by the problem (the capsule's is
-``problems/capsule/problem.py:CapsuleTerms``: drive force, spring force,
-damping, contact forces, friction law, capsule drag, extra states, resets);
-an effect only wraps the functions it changes, so effects compose.
+offers is defined by the problem (its force terms, extra states, resets; see the
+problems' ``*Terms`` classes); an effect only wraps the functions it changes, so
+effects compose.
 
 A problem that supports effects takes ``build_problem(effects=(...))`` with
 names from its library or :class:`Effect` objects, and publishes its library
-as ``problem.options["effects_library"]`` (name -> Effect) and the applied
-effects as ``problem.options["effects"]``; ``diagnose`` and ``fit`` use
-these.  See the README ("Adding an effect") for a worked example.
+in its measurement model (``Measurement.effects``, name -> Effect) and the
+applied effects as ``problem.options["effects"]``; ``diagnose`` and ``fit`` use
+these.  See the README ("Adding a physical effect") for a worked example.
 """
 from __future__ import annotations
 
@@ -44,9 +43,16 @@ class Effect:
     on the order the user lists them).  ``affine``: the effect keeps every
     mode's vector field affine (fast exact flows).  ``equivalent``: names of
     effects that give the same model on any data (reported as equivalent).
-    ``family``: the part of the model the effect changes, for ``compare``'s hint:
-    ``"friction"`` (sliding), ``"contact"``, ``"actuator"`` (the drive force), or None
-    (e.g. a spring acting in every phase).
+    ``family``: the part of the model the effect changes, for ``compare``'s hint (the
+    problem's measurement model, ``Measurement.families``, says what each family points
+    to), or None (e.g. a spring acting in every phase).  ``null``: name -> the value at which the effect vanishes (default: the
+    parameter's default; for ``uses`` the low end of its range).
+
+    **Physical ranges.**  ``ranges`` are where the effect is physical *and* resolvable: a fit
+    never leaves them.  Where the null value lies outside a range (a time constant below what
+    the records resolve is no lag at all, and a tiny one only costs simulation time), the fit
+    searches the range and reports the effect as absent when it ends at the end nearest the
+    null value.
     """
 
     name: str
@@ -60,6 +66,7 @@ class Effect:
     affine: bool = True
     equivalent: Sequence[str] = ()
     family: str | None = None
+    null: Mapping[str, float] = field(default_factory=dict)
 
     @property
     def parameter_names(self) -> list:
@@ -69,6 +76,23 @@ class Effect:
         if name in self.ranges:
             return tuple(self.ranges[name])
         raise ProblemDefinitionError(f"effect {self.name}: no range given for parameter {name}; add it to ranges")
+
+    def null_value(self, name: str) -> float:
+        if name in self.null:
+            return float(self.null[name])
+        for q in self.parameters:
+            if q.name == name:
+                return float(q.default)
+        return float(self.range_of(name)[0])
+
+    def null_ends(self) -> dict:
+        """name -> the point of its range nearest the null value (the range's end when the null
+        value lies outside, the null value itself when inside)."""
+        out = {}
+        for q in self.parameter_names:
+            a, b = self.range_of(q)
+            out[q] = min(max(self.null_value(q), a), b)
+        return out
 
     def scale_of(self, name: str) -> float:
         if name in self.scale:

@@ -6,7 +6,10 @@ and ``intestine``), physical *coordinates* (SI expressions of states and
 parameters, with the units users type and read), the model time unit in
 seconds, which coordinates form an initial condition, how modes are
 classified (contact, motion, drive ...), and a problem-specific summary of a
-periodic orbit (for the capsule: average velocity Vavg and contact time Tc).
+periodic orbit (for the capsule: average velocity Vavg and contact time Tc),
+and optionally its measurement model (:class:`~hybridcont.model.measurement.Measurement`:
+the recorded channels, the conditions a record sets, the drive channel and the
+effects library that ``synth``, ``compare``, ``fit`` and ``diagnose`` read).
 
 **Problem files.**  A problem is a folder holding ``problem.py``, which
 defines ``build_problem(**options) -> Problem``, optionally ``monitors.py``
@@ -107,6 +110,7 @@ class Problem:
     user_parameters: tuple = ()  # parameters listed first in help texts
     path: Path | None = None
     options: dict = field(default_factory=dict)
+    measurement: object = None  # a hybridcont.model.measurement.Measurement (what the rig records)
 
     def __post_init__(self):
         if not self.name:
@@ -134,6 +138,13 @@ class Problem:
                 raise ProblemDefinitionError(f"problem {self.name}: plot_spec panel ({kind!r}, {nm!r}) is neither a "
                                              f"coordinate ('coord') nor an output ('output') of the problem")
         self._fcache = {}
+        if self.measurement is not None:
+            from .measurement import Measurement
+
+            if not isinstance(self.measurement, Measurement):
+                raise ProblemDefinitionError(f"problem {self.name}: measurement must be a Measurement "
+                                             f"(hybridcont.model.measurement), got {type(self.measurement).__name__}")
+            self.measurement.validate(self)
 
     # ---- parameters ----------------------------------------------------------
     def parameter_values(self, set_name: str | None = None, overrides: Mapping[str, object] | None = None,

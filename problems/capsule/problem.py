@@ -278,7 +278,71 @@ def build_problem(effects=(), **options):
         summary_keys=("Vavg", "Tc"),
         user_parameters=("Pd", "T", "D"),
         options={"effects": [e.name for e in chosen], "effects_library": library,
-                 "effect_objects": chosen, "fit_parameters": ("mu", "k1", "k2", "k3", "c")},
+                 "effect_objects": chosen},
+        measurement=_measurement(library),
+    )
+
+
+# synth's default runs: six drive periods and duty cycles at Pd = 183.3 mN
+DEFAULT_RUNS = [{"Pd": 0.1833, "T": T, "D": D} for T, D in ((0.06, 0.5), (0.09, 0.5), (0.12, 0.5), (0.08, 0.4),
+                                                               (0.10, 0.3), (0.07, 0.6))]
+
+
+def _drive_signal(u, p):
+    """The solenoid drive fe at u seconds after switch-on (the Poincare section): on for D T."""
+    import numpy as np
+
+    return (np.mod(u, p["T"]) < p["D"] * p["T"]).astype(float)
+
+
+def _rest(u, p):
+    """The rig at rest at drive phase u (s): capsule still, shaft at Xr = 0 (the spring's rest
+    length).  With the drive off and no gap G3 that is exactly on the back constraint, an
+    equilibrium on a guard; the shaft then starts 1 um in front of it."""
+    u = float(u % p["T"])
+    if u < p["D"] * p["T"] or p["G3"] > 0:
+        return {"t": u}
+    return {"t": u, "Xr": 1e-6}
+
+
+def _measurement(library):
+    """What the rig records: the capsule displacement xc (LVDT), the shaft acceleration am
+    (accelerometer) and the drive signal fe, at 1 kHz; each record's sidecar gives the surface
+    and the conditions Pd, T (or f) and D."""
+    from hybridcont.model.measurement import Channel, Drive, Impacts, Measurement, SweepQuantity
+
+    inf = float("inf")
+    return Measurement(
+        channels=[
+            Channel("xc", source="Xc", unit="m", display_unit="um", description="capsule displacement (LVDT)",
+                    noise=1e-5, offset=2e-3, rate="Vavg", rate_unit="mm/s"),
+            Channel("am", source="am", unit="m/s^2", description="shaft acceleration (accelerometer)",
+                    noise=0.3, offset=0.2),
+            Channel("fe", source="fe", unit="", description="drive signal", levels=(0, 1), in_error=False),
+        ],
+        conditions=("Pd", "T", "D"),
+        set_key="surface",
+        set_required=True,
+        drive=Drive("fe", _drive_signal, rest=_rest, switch_window=0.005),
+        sampling_hz=1000.0,
+        duration=3.0,
+        default_runs=DEFAULT_RUNS,
+        fit_parameters=("mu", "k1", "k2", "k3", "c"),
+        fit_bounds=0.25,
+        effects=library,
+        classes={"stick": {"motion": "Vc0"}, "slide_fwd": {"motion": "Vcp"}, "slide_bwd": {"motion": "Vcn"},
+                 "no_contact": {"contact": "NC"}, "contact_k2": {"contact": "Ck2"}, "contact_k3": {"contact": "Ck3"},
+                 "drive_on": {"drive": "ON"}, "drive_off": {"drive": "OFF"}},
+        bins={"Vc": (0.0, 1e-9, 5e-3, 20e-3, 50e-3, inf)},
+        groups={"sliding": (("slide_fwd", "slide_bwd"), "sliding phases: look at the friction law"),
+                "contact": (("contact_k2", "contact_k3"), "contact phases: look at the contact model"),
+                "after_switch": (("after_switch",), "right after the drive switches: look at the actuator")},
+        amplifying_group="contact",
+        families={"friction": "the friction law (sliding phases)", "contact": "the contact model",
+                  "actuator": "the actuator (drive force)"},
+        impacts=Impacts(events=("k2_on", "k3_on"), channel="am", sign={"k2_on": -1.0, "k3_on": 1.0},
+                        classes=("contact_k2", "contact_k3"), window=(0.002, 0.006), max_shift=0.005),
+        sweep=SweepQuantity(column="vavg", unit="m/s", monitor="Vavg", monitor_unit="mm/s"),
     )
 
 
