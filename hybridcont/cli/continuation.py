@@ -32,33 +32,13 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     writes the branch point by point to HDF5 (an interrupted run keeps what it
     computed) and a PNG of the branch.
     """
-    from ..model.problem import load_problem
-    from ..runs.runfile import apply_overrides, execute_run, expand_branches, load_run, prepare_run, switch_run
+    from ..runs.runfile import load_run, run_continuation
 
     run = load_run(runfile)
-    base = Path(run["_path"]).parent
-    prob_path = Path(run["problem"]) if Path(run["problem"]).is_absolute() else base / run["problem"]
-    prob = load_problem(prob_path, **dict(run.get("options", {})))
-    run = apply_overrides(run, overrides, prob)
     log = None if quiet else (lambda m: click.echo(m, err=True))
     cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
-    branches = []
-    for i, sub in enumerate(expand_branches(run)):
-        if log and "branches" in run:
-            log(f"branch {sub.get('name')}")
-        cr = prepare_run(sub, out=out, log=log)
-        branch = execute_run(cr, log=log, command=" ".join(cmd), append=i > 0)
-        branches.append((cr, branch))
+    branches = run_continuation(run, overrides=overrides, out=out, log=log, command=" ".join(cmd))
     cr, branch = branches[0]
-    follow = switch_run(run, cr.out)
-    if follow is not None:
-        if not any(s.label == "PD" for s in branch.special):
-            raise InputError(f"[switch]: the branch {cr.name} has no period-doubling point to switch at")
-        if log:
-            log(f"switching to the period-doubled branch at PD {follow['start']['occurrence']}")
-        cr2 = prepare_run(follow, out=str(cr.out), log=log)
-        branch2 = execute_run(cr2, log=log, command=" ".join(cmd), append=True)
-        branches.append((cr2, branch2))
     png = None
     if not no_plot:
         png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")

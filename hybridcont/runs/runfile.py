@@ -24,7 +24,7 @@ try:
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run"]
+__all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run", "run_continuation"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
 _SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
@@ -349,6 +349,36 @@ def switch_run(run: dict, out) -> dict | None:
         st.update(sw["settings"])
         new["settings"] = st
     return new
+
+
+def run_continuation(run, *, overrides=(), out=None, log=None, command=None) -> list:
+    """Everything a run file asks for, in order: its branch (or each of its ``[[branches]]``),
+    then the branch of its ``[switch]``, all written into one HDF5 file.  ``run``: a run-file
+    path or a dict as :func:`load_run` returns; ``overrides``: ``KEY=VALUE`` strings as for
+    ``--set``.  Returns a list of (:class:`ContinuationRun`, OrbitBranch).  The CLI's
+    ``continue`` and the Python API (:func:`hybridcont.continue_run`) both call this."""
+    if not isinstance(run, dict):
+        run = load_run(run)
+    base = Path(run.get("_path", ".")).parent
+    prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
+    run = apply_overrides(run, overrides, prob)
+    branches = []
+    for i, sub in enumerate(expand_branches(run)):
+        if log and "branches" in run:
+            log(f"branch {sub.get('name')}")
+        cr = prepare_run(sub, out=out, log=log)
+        branch = execute_run(cr, log=log, command=command, append=i > 0)
+        branches.append((cr, branch))
+    cr, branch = branches[0]
+    follow = switch_run(run, cr.out)
+    if follow is not None:
+        if not any(s.label == "PD" for s in branch.special):
+            raise InputError(f"[switch]: the branch {cr.name} has no period-doubling point to switch at")
+        if log:
+            log(f"switching to the period-doubled branch at PD {follow['start']['occurrence']}")
+        cr2 = prepare_run(follow, out=str(cr.out), log=log)
+        branches.append((cr2, execute_run(cr2, log=log, command=command, append=True)))
+    return branches
 
 
 def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
