@@ -32,3 +32,9 @@ class ZenoError(HybridContError):
     def __init__(self, message, t_accumulation=None):
         super().__init__(message)
         self.t_accumulation = t_accumulation
+
+
+class SimulationLimitError(HybridContError):
+    """A simulation needs more work than its bounds allow: more integration steps or events
+    within one forcing period than ``SimulationOptions.max_steps_per_period`` /
+    ``max_events_per_period`` (e.g. a forcing period far longer than the model's time scales)."""

@@ -71,7 +71,8 @@ FAILED = -2
 
 # point status codes (kernel output)
 PS_KNOWN, PS_NEW, PS_BUDGET, PS_ZENO = 0, 1, 2, 3
-_STATUS_NAMES = {PS_KNOWN: "recognised", PS_NEW: "new attractor", PS_BUDGET: "unresolved", PS_ZENO: "failed (Zeno)"}
+_STATUS_NAMES = {PS_KNOWN: "recognised", PS_NEW: "new attractor", PS_BUDGET: "unresolved",
+                 PS_ZENO: "failed (Zeno, or more steps/events in a period than the bound)"}
 
 
 # --------------------------------------------------------------------------
@@ -340,7 +341,8 @@ def numeric_tables(system, pvec, options=None):
     return {"H": tab.H, "PT": tab.PT, "PHI": tab.PHI, "G": tab.G, "NE": tab.NE, "DIRS": tab.DIRS,
             "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
             "gtol": opts.guard_tol, "max_chain": opts.max_chain, "zeno_n": opts.zeno_events,
-            "zeno_window": opts.zeno_window}
+            "zeno_window": opts.zeno_window, "max_steps_per_period": opts.max_steps_per_period,
+            "max_events_per_period": opts.max_events_per_period}
 
 
 # --------------------------------------------------------------------------
@@ -349,7 +351,11 @@ def numeric_tables(system, pvec, options=None):
 @njit(cache=True)
 def _classify_kernel(Z0, Q0, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, max_chain, zeno_n, zeno_window,
                      AZ, AID, ANEXT, tol, settle, confirm, max_periods, steady_tol, kmax, min_periods,
-                     STATUS, LABEL, NPER, ZF, QF, KOUT, PLAST):
+                     STATUS, LABEL, NPER, ZF, QF, KOUT, PLAST, i_first, max_steps_call, steps_period, events_period):
+    """Classify points i_first, i_first + 1, ... until all are done or max_steps_call grid steps
+    were spent (the point in progress is finished first); returns the index of the next point.
+    A point exceeding steps_period grid steps or events_period events in one forcing period
+    is marked PS_ZENO (failed)."""
     N, n = Z0.shape
     n1 = n + 1
     cap = max_periods + max_chain + 8
@@ -364,7 +370,12 @@ def _classify_kernel(Z0, Q0, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, 
     w = np.empty(n1)
     M = AZ.shape[0]
     big = 1 << 62
-    for i in range(N):
+    WORK = np.zeros(4, dtype=np.int64)
+    PEND = np.empty(n1)
+    steps_done = 0
+    for i in range(i_first, N):
+        if steps_done >= max_steps_call:
+            return i
         for r in range(n):
             w[r] = Z0[i, r]
         w[n] = 1.0
@@ -377,11 +388,17 @@ def _classify_kernel(Z0, Q0, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, 
         kf = 0
         prev = -1
         count = 0
+        WORK[:] = 0
         while npz < max_periods:
-            st, q, t, nseg, npz_new, nev = fk.run_kernel(
-                q, w, t, np.inf, 1, npz, big, nev, H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
-                gtol, max_chain, zeno_n, zeno_window, False, steady_tol, kmax, 0, mask,
-                False, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+            while True:
+                st, q, t, nseg, npz_new, nev = fk.run_kernel(
+                    q, w, t, np.inf, 1, npz, big, nev, H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
+                    gtol, max_chain, zeno_n, zeno_window, False, steady_tol, kmax, 0, mask,
+                    False, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG,
+                    big, steps_period, events_period, WORK, PEND)
+                steps_done += WORK[fk.WK_CALL]
+                if st != fk.ST_BUDGET:
+                    break
             if st != fk.ST_PERIODS:
                 status = PS_ZENO
                 break
@@ -428,6 +445,7 @@ def _classify_kernel(Z0, Q0, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, 
             PLAST[i, r] = PZ[npz - 1, r] if npz > 0 else w[r]
         QF[i] = q
         KOUT[i] = kf
+    return N
 
 
 def _refresh_stale_cache():
@@ -480,12 +498,17 @@ def classify_points(tables, Z, Q, known, settings: BasinSettings):
            "p_last": np.empty((N, n))}
     t = tables
     s = settings
-    _classify_kernel(Z, Q, t["H"], t["PT"], t["PHI"], t["G"], t["NE"], t["DIRS"], t["TGT"], t["R"], t["POIN"],
-                     t["mask"], float(t["gtol"]), int(t["max_chain"]), int(t["zeno_n"]), float(t["zeno_window"]),
-                     AZ, AID, ANEXT, float(s.tol), int(s.settle), int(s.confirm), int(s.max_periods),
-                     float(s.steady_tol), int(s.max_period), int(s.min_periods),
-                     out["status"], out["label"], out["periods"], out["z_final"], out["q_final"], out["k"],
-                     out["p_last"])
+    from ..simulation.simulator import CHUNK_STEPS
+
+    i = 0
+    while i < N:  # the kernel returns every CHUNK_STEPS grid steps (signals are handled in between)
+        i = _classify_kernel(Z, Q, t["H"], t["PT"], t["PHI"], t["G"], t["NE"], t["DIRS"], t["TGT"], t["R"], t["POIN"],
+                             t["mask"], float(t["gtol"]), int(t["max_chain"]), int(t["zeno_n"]),
+                             float(t["zeno_window"]), AZ, AID, ANEXT, float(s.tol), int(s.settle), int(s.confirm),
+                             int(s.max_periods), float(s.steady_tol), int(s.max_period), int(s.min_periods),
+                             out["status"], out["label"], out["periods"], out["z_final"], out["q_final"], out["k"],
+                             out["p_last"], i, CHUNK_STEPS, int(t["max_steps_per_period"]),
+                             int(t["max_events_per_period"]))
     return out
 
 

@@ -21,8 +21,15 @@ from numba import njit
 
 NSUB = 16
 
-# status codes of run_kernel
+# status codes of run_kernel.  ST_FULL and ST_BUDGET: call again (a buffer is full, or the
+# call's step budget is spent: the kernel returns to Python in bounded chunks so that
+# signals - Ctrl-C, SIGTERM - are handled); ST_STEPS / ST_PEREVENTS: more grid steps /
+# events within one forcing period than the bound allows (the caller raises).
 ST_TIME, ST_PERIODS, ST_STEADY, ST_FULL, ST_CHAIN, ST_WINDOW, ST_EVENTS = 0, 1, 2, 3, 4, 5, 6
+ST_BUDGET, ST_STEPS, ST_PEREVENTS = 7, 8, 9
+
+# layout of the int64 work array of run_kernel (kept across calls)
+WK_STEPS, WK_EVENTS, WK_RESUME, WK_CALL = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -156,10 +163,12 @@ def taylor_eval(PTq, w, tau, out):
 
 
 @njit(cache=True)
-def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
-    """Advance mode q from augmented state w0 by at most t_rem.
+def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps):
+    """Advance mode q from augmented state w0 by at most t_rem, taking at most max_steps grid steps.
 
-    Returns (dt, exit index or -1); the end state is written to w_out."""
+    Returns (dt, exit index, grid steps taken); the end state is written to w_out.  The exit
+    index is -1 when t_rem is reached without an event, -2 when max_steps grid steps were
+    taken first (continue from w_out with deflate all False)."""
     h = H[q]
     ne = NE[q]
     m1 = PT.shape[1]
@@ -169,6 +178,7 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
     c = np.empty(m1)
     t_done = 0.0
     first = True
+    steps = 0
     while True:
         tmax = 1.0
         if t_rem - t_done < h:
@@ -218,10 +228,10 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
                 best_i = i
         if best_i >= 0:
             taylor_eval(PT[q], w, best_tau, w_out)
-            return t_done + best_tau * h, best_i
+            return t_done + best_tau * h, best_i, steps
         if tmax < 1.0 or t_done + h >= t_rem:
             taylor_eval(PT[q], w, min(tmax, 1.0), w_out)
-            return t_rem, -1
+            return t_rem, -1, steps
         for r in range(n1):
             s = 0.0
             for k in range(n1):
@@ -230,6 +240,10 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out):
         w[:] = wn
         t_done += h
         first = False
+        steps += 1
+        if steps >= max_steps:
+            w_out[:] = w
+            return t_done, -2, steps
 
 
 @njit(cache=True)
@@ -347,13 +361,21 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
                gtol_rel, max_chain, zeno_n, zeno_window,
                stop_steady, steady_tol, kmax, min_periods, mask,
-               record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
+               record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG,
+               max_steps_call, max_steps_period, max_events_period, WORK, PEND):
     """Event loop over affine modes with affine resets.
 
     Returns (status, q, t, n_segments, n_poincare, n_events); the final augmented
     state is left in ``w``.  Stops at t_stop, after max_periods Poincare samples
     (counting from n_poin0), at a confirmed steady state, when a buffer is full
-    (ST_FULL: call again), or on Zeno behaviour."""
+    (ST_FULL: call again), after max_steps_call grid steps (ST_BUDGET: call again; the
+    segment in progress is continued), on more than max_steps_period grid steps or
+    max_events_period events since the last Poincare sample (ST_STEPS, ST_PEREVENTS),
+    or on Zeno behaviour.
+
+    ``WORK`` (int64, kept across calls): [WK_STEPS] grid steps and [WK_EVENTS] events
+    since the last Poincare sample, [WK_RESUME] 1 if a segment is in progress (started at
+    time PEND[0] from state PEND[1:]), [WK_CALL] grid steps of this call (output)."""
     n1 = w.shape[0]
     ne_max = G.shape[1]
     cap_seg = SEG_Q.shape[0]
@@ -366,33 +388,65 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
     deflate = np.zeros(ne_max, dtype=np.bool_)
     w_end = np.empty(n1)
     wr = np.empty(n1)
+    seg_z0 = np.empty(n1 - 1)
     margin = max_chain + 2
+    steps_call = 0
+    WORK[WK_CALL] = 0
     if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
         return ST_FULL, q, t, nseg, npz, nev
-    # immediate transitions at the initial state
-    ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN,
-                                       deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
-    if not ok:
-        return ST_CHAIN, q, t, nseg, npz, nev
+    resume = WORK[WK_RESUME] == 1
+    if resume:
+        seg_t0 = PEND[0]
+        seg_z0[:] = PEND[1:]
+    else:
+        # immediate transitions at the initial state
+        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
+                                           POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
+                                           PT_SEG)
+        if not ok:
+            return ST_CHAIN, q, t, nseg, npz, nev
+        seg_t0 = t
     while True:
-        if max_periods >= 0 and npz - n_poin0 >= max_periods:
-            return ST_PERIODS, q, t, nseg, npz, nev
-        if t >= t_stop:
-            return ST_TIME, q, t, nseg, npz, nev
-        if nev >= max_events:
-            return ST_EVENTS, q, t, nseg, npz, nev
-        if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
-            return ST_FULL, q, t, nseg, npz, nev
+        if not resume:
+            if max_periods >= 0 and npz - n_poin0 >= max_periods:
+                return ST_PERIODS, q, t, nseg, npz, nev
+            if t >= t_stop:
+                return ST_TIME, q, t, nseg, npz, nev
+            if nev >= max_events:
+                return ST_EVENTS, q, t, nseg, npz, nev
+            if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
+                return ST_FULL, q, t, nseg, npz, nev
+            seg_t0 = t
+            seg_z0[:] = w[: n1 - 1]
+        resume = False
         scale = 1.0
         for k in range(n1 - 1):
             scale = max(scale, 1.0 + abs(w[k]))
-        dt, i = advance(q, w, t_stop - t, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end)
+        budget = min(max_steps_call - steps_call, max_steps_period + 1 - WORK[WK_STEPS])
+        dt, i, ns = advance(q, w, t_stop - t, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end,
+                            max(budget, 1))
+        steps_call += ns
+        WORK[WK_CALL] = steps_call
+        WORK[WK_STEPS] += ns
+        if i == -2:
+            # step budget spent inside the segment: keep its start, continue on the next call
+            t = t + dt
+            w[:] = w_end
+            PEND[0] = seg_t0
+            PEND[1:] = seg_z0
+            WORK[WK_RESUME] = 1
+            for k in range(ne_max):
+                deflate[k] = False
+            if WORK[WK_STEPS] > max_steps_period:
+                return ST_STEPS, q, t, nseg, npz, nev
+            return ST_BUDGET, q, t, nseg, npz, nev
+        WORK[WK_RESUME] = 0
         t1 = t + dt if i >= 0 else t_stop
         if record:
             SEG_Q[nseg] = q
-            SEG_T[nseg, 0] = t
+            SEG_T[nseg, 0] = seg_t0
             SEG_T[nseg, 1] = t1
-            SEG_Z0[nseg, :] = w[: n1 - 1]
+            SEG_Z0[nseg, :] = seg_z0
             SEG_Z1[nseg, :] = w_end[: n1 - 1]
             SEG_X[nseg] = i
             nseg += 1
@@ -416,21 +470,33 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                 return ST_WINDOW, TGT[q, i], t, nseg, npz, nev
         poin = POIN[q, i]
         q = TGT[q, i]
+        npz_before = npz
         if poin:
             PZ[npz, :] = w[: n1 - 1]
             PT_T[npz] = t
             PT_SEG[npz] = nseg
             npz += 1
+            WORK[WK_STEPS] = 0
+            WORK[WK_EVENTS] = 0
             if stop_steady and npz - n_poin0 >= min_periods:
                 k, err = _steady_check(PZ, npz, mask, kmax, steady_tol)
                 if k > 0:
                     return ST_STEADY, q, t, nseg, npz, nev
         # immediate transitions
+        nev_before = nev
         ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
                                            POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
                                            PT_SEG)
+        if npz > npz_before + (1 if poin else 0):
+            WORK[WK_STEPS] = 0
+            WORK[WK_EVENTS] = 0
+        WORK[WK_EVENTS] += 1 + nev - nev_before
         if not ok:
             return ST_CHAIN, q, t, nseg, npz, nev
+        if WORK[WK_EVENTS] > max_events_period:
+            return ST_PEREVENTS, q, t, nseg, npz, nev
+        if steps_call >= max_steps_call:
+            return ST_BUDGET, q, t, nseg, npz, nev
 
 
 @njit(cache=True)

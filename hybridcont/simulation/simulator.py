@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from ..errors import InputError, ZenoError
+from ..errors import InputError, SimulationLimitError, ZenoError
 from ..model.system import HybridSystem, firing_index
 
 __all__ = ["SimulationOptions", "Segment", "SimulationResult", "SteadyState", "simulate", "detect_period",
@@ -61,6 +61,11 @@ class SimulationOptions:
     Poincare samples for declaring a period-``k`` steady state (``k <=
     max_period``); with ``stop_at_steady`` the run stops once it has been
     confirmed (two repetitions) after at least ``min_periods`` periods.
+
+    ``max_steps_per_period`` and ``max_events_per_period`` bound the work between two
+    Poincare samples (for a system without a section: in the whole run); beyond them
+    :func:`simulate` raises :class:`~hybridcont.errors.SimulationLimitError` (a forcing
+    period far longer than the model's time scales, a motion needing ever smaller steps).
     """
 
     max_events: int = 10_000_000
@@ -76,9 +81,12 @@ class SimulationOptions:
     min_periods: int = 10
     guard_tol: float = 1e-12
     max_step: float = math.inf
+    max_steps_per_period: int = 5_000_000
+    max_events_per_period: int = 1_000_000
 
     def __post_init__(self):
-        for name in ("max_events", "max_chain", "zeno_events", "max_period", "min_periods"):
+        for name in ("max_events", "max_chain", "zeno_events", "max_period", "min_periods", "max_steps_per_period",
+                     "max_events_per_period"):
             if getattr(self, name) < 1:
                 raise InputError(f"simulation option {name} must be at least 1")
         for name in ("zeno_window", "rtol", "atol", "steady_tol", "guard_tol", "max_step"):
@@ -292,7 +300,7 @@ def _mode_tables(system, pvec, h_cap):
 # --------------------------------------------------------------------------
 # general flows
 # --------------------------------------------------------------------------
-def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts):
+def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts, work=None, on_limit=None):
     from scipy.integrate import DOP853
     from scipy.optimize import brentq
 
@@ -317,6 +325,10 @@ def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts):
     while True:
         t_old = solver.t
         msg = solver.step()
+        if work is not None:
+            work[0] += 1
+            if work[0] > opts.max_steps_per_period:
+                raise on_limit(solver.t)
         if solver.status == "failed":
             raise InputError(f"integration failed in mode {mode} at t={solver.t:.6g} ({msg}); check the model")
         dense = solver.dense_output()
@@ -508,6 +520,9 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
     n_events = 0
     max_periods = -1 if periods is None else int(periods)
     seg_offset = 0
+    WORK = np.zeros(4, dtype=np.int64)
+    PEND = np.empty(n + 1)
+    steps_period, events_period = _work_bounds(system, opts)
     while True:
         # keep the Poincare history needed for steady-state checks at the start of the buffer
         keep = min(len(pz), 2 * opts.max_period + 2)
@@ -521,7 +536,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
             tab.DIRS, tab.TGT, tab.R, tab.POIN, opts.guard_tol, opts.max_chain, opts.zeno_events,
             opts.zeno_window, opts.stop_at_steady, opts.steady_tol, opts.max_period,
             max(0, opts.min_periods - done_periods), mask, opts.record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X,
-            PZ, PT_T, PT_SEG)
+            PZ, PT_T, PT_SEG, CHUNK_STEPS, steps_period, events_period, WORK, PEND)
         if opts.record:
             exits = system.modes
             for k in range(nseg):
@@ -536,7 +551,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
         seg_offset += nseg
         if progress is not None:
             progress(len(pt))
-        if st == fk.ST_FULL:
+        if st == fk.ST_FULL or st == fk.ST_BUDGET:
             continue
         break
     mode = names[q]
@@ -548,6 +563,8 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
     if st == fk.ST_WINDOW:
         ev = [sg.t1 for sg in segments[-opts.zeno_events:]] if segments else [t]
         raise ZenoError(*_zeno_message(deque(ev), mode, "?"))
+    if st in (fk.ST_STEPS, fk.ST_PEREVENTS):
+        raise _limit_error(system, pvec, opts, st == fk.ST_STEPS, mode, t)
     status, message = {fk.ST_TIME: (0, "reached the final time"),
                        fk.ST_PERIODS: (0, f"simulated {periods} periods"),
                        fk.ST_STEADY: (1, "periodic steady state reached"),
@@ -566,6 +583,8 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
     mask = system.periodic_mask
     dirs_of = {md: np.array([e.direction for e in m.exits], dtype=np.int64) for md, m in system.modes.items()}
     gt = opts.guard_tol
+    steps_period, events_period = _work_bounds(system, opts)
+    work = [0, 0]  # grid steps and events since the last Poincare sample
 
     def firing_and_deflate(md, zz):
         q = tab.index[md]
@@ -621,11 +640,23 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         if tab.affine[q]:
             w_end = np.empty(system.n + 1)
             scale = 1.0 + float(np.max(np.abs(z)))
-            dt, ei = fk.advance(q, np.append(z, 1.0), t_stop - t, deflate, gt * scale, *tab.kernel_args(), w_end)
+            w_cur, dfl, dt = np.append(z, 1.0), deflate, 0.0
+            while True:
+                budget = max(1, min(CHUNK_STEPS, steps_period + 1 - work[0]))
+                dt_k, ei, ns = fk.advance(q, w_cur, t_stop - t - dt, dfl, gt * scale, *tab.kernel_args(), w_end,
+                                          budget)
+                dt += dt_k
+                work[0] += ns
+                if ei != -2:
+                    break
+                if work[0] > steps_period:
+                    raise _limit_error(system, pvec, opts, True, mode, t + dt)
+                w_cur, dfl = w_end.copy(), np.zeros_like(deflate)
             z1 = w_end[:-1]
             ei = None if ei < 0 else int(ei)
         else:
-            dt, ei, z1, dense = _advance_general(system, mode, pvec, z, t, t_stop - t, dirs, deflate[:len(dirs)], opts)
+            dt, ei, z1, dense = _advance_general(system, mode, pvec, z, t, t_stop - t, dirs, deflate[:len(dirs)], opts,
+                                                 work, lambda tt: _limit_error(system, pvec, opts, True, mode, tt))
         t1 = t + dt if ei is not None else (t_stop if math.isfinite(t_stop) else t + dt)
         if opts.record:
             segments.append(Segment(mode, t, t1, z.copy(), np.asarray(z1, float).copy(),
@@ -637,11 +668,15 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         ex = system.modes[mode].exits[ei]
         zn = _apply_reset(system, mode, ei, np.asarray(z1, float), pvec)
         n_events += 1
+        work[1] += 1
         recent.append(t)
         if len(recent) == recent.maxlen and recent[-1] - recent[0] < opts.zeno_window:
             raise ZenoError(*_zeno_message(recent, mode, ex.name))
+        if work[1] > events_period:
+            raise _limit_error(system, pvec, opts, False, mode, t)
         mode, z = ex.target, zn
         if ex.name == system.poincare:
+            work[0] = work[1] = 0
             pt.append(t)
             pz.append(z.copy())
             pseg.append(len(segments))
@@ -654,6 +689,30 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
                     break
         mode, z, deflate = fire_chain(mode, z, t)
     return segments, pt, pz, pseg, t, z, mode, status, message, n_events
+
+
+CHUNK_STEPS = 200_000  # grid steps per kernel call: the kernels return to Python this often (signals)
+
+
+def _work_bounds(system, opts):
+    """(grid steps, events) allowed between two Poincare samples (in the whole run without a section)."""
+    return int(opts.max_steps_per_period), int(opts.max_events_per_period)
+
+
+def _limit_error(system, pvec, opts, steps, mode, t):
+    pf = system.period_function()
+    per = f" (forcing period {float(pf(pvec)):.6g} time units)" if pf is not None and system.poincare else ""
+    within = "within one forcing period" if system.poincare else "in this run"
+    if steps:
+        what = f"more than {opts.max_steps_per_period} integration steps {within}"
+        cause = (f"the period is far longer than the model's time scales{per}" if system.poincare
+                 else "the final time is far longer than the model's time scales")
+        fix = "shorten it, or raise SimulationOptions.max_steps_per_period"
+    else:
+        what = f"more than {opts.max_events_per_period} events {within}"
+        cause = f"the motion switches modes ever faster{per}"
+        fix = "check the guards and resets, or raise SimulationOptions.max_events_per_period"
+    return SimulationLimitError(f"simulation stopped at t = {t:.6g} in mode {mode}: {what}; {cause}; {fix}")
 
 
 def _apply_reset(system, mode, i, z, pvec):
