@@ -159,7 +159,7 @@ def test_attractor_seed_for_continuation(prob, small, tmp_path):
 
 
 @pytest.mark.parametrize("patch, needle", [
-    ({"bogus": 1}, "unknown key(s) bogus"),
+    ({"bogus": 1}, "unknown key 'bogus'"),
     ({"grid": {"x": {"name": "Xr", "min": "-1mm", "max": "5mm", "n": 4}}}, "needs a [grid] table"),
     ({"grid": {"x": {"name": "Q", "min": "-1mm", "max": "5mm", "n": 4},
                "y": {"name": "Vr", "min": "0", "max": "1mm/s", "n": 3}}}, "'Q' is not an initial coordinate"),

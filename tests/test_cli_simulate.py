@@ -48,7 +48,7 @@ def test_missing_problem_folder(tmp_path):
 def test_malformed_problem_file(tmp_path):
     (tmp_path / "problem.py").write_text("def build_problem(:\n")
     res = run("simulate", str(tmp_path))
-    assert res.exit_code == 2 and "error while loading the problem file" in res.stderr
+    assert res.exit_code == 2 and "cannot load the problem file" in res.stderr and "line 1" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
 
 

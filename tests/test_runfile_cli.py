@@ -91,7 +91,7 @@ def test_overrides_and_start_from_file(tmp_path):
 
 @pytest.mark.parametrize("args, needle", [
     (["--set", "Pd=3kg"], "Pd"),
-    (["--set", "settings.bogus=1"], "unknown setting"),
+    (["--set", "settings.bogus=1"], "unknown key 'bogus' in [settings]"),
     (["--set", "T=80ms"], "outside the range"),
     (["--set", "nonsense"], "KEY=VALUE"),
 ])

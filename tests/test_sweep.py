@@ -133,7 +133,7 @@ def test_overlay_matches_branches_and_plots(small, tmp_path):
 
 
 @pytest.mark.parametrize("patch, needle", [
-    ({"bogus": 1}, "unknown key(s) bogus"),
+    ({"bogus": 1}, "unknown key 'bogus'"),
     ({"sweep": {"min": "50ms", "max": "60ms", "step": "1ms"}}, "needs a [sweep] table"),
     ({"sweep": {"parameter": "Q", "min": "50ms", "max": "60ms", "step": "1ms"}}, "swept parameter 'Q'"),
     ({"sweep": {"parameter": "T", "min": "50ms", "max": "40ms", "step": "1ms"}}, "max must be above min"),

@@ -37,18 +37,53 @@ def fail(message: str, code: int = 2):
     sys.exit(code)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (or SIGHUP) received: handled like Ctrl-C, so the files being written are closed
+    with what was computed so far."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _on_signal(signum, frame):
+    raise Terminated(signum)
+
+
+def _install_signal_handlers():
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _on_signal)
+
+
 def guarded(fn):
-    """Turn library errors into a one-line message and exit status 2."""
+    """Turn library errors into a one-line message and exit status 2.
+
+    An exception raised in a user's problem code (a problem folder's ``problem.py``,
+    ``monitors.py`` ...) is the user's error too: exit 2 naming that file and line.  SIGTERM and
+    SIGHUP are handled like Ctrl-C: the files being written keep every point so far."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kw):
+        from ..io.outputs import held_outputs, release_outputs_since
+
+        _install_signal_handlers()
+        locks = held_outputs()
         try:
             return fn(*args, **kw)
         except HybridContError as exc:
-            fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-        except KeyboardInterrupt:
-            click.echo("interrupted: results computed so far have been kept", err=True)
-            sys.exit(130)
+            fail(str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        except KeyboardInterrupt as exc:
+            sig = getattr(exc, "signum", None)
+            what = "interrupted" if sig is None else f"terminated by signal {sig}"
+            click.echo(f"{what}: results computed so far have been kept", err=True)
+            sys.exit(130 if sig is None else 128 + int(sig))
         except BrokenPipeError:  # output piped into e.g. `head`, which closed early
             try:
                 sys.stdout = open(os.devnull, "w")
@@ -59,19 +94,29 @@ def guarded(fn):
             raise
         except click.ClickException:
             raise
-        except Exception as exc:  # a bug: say so in one line unless debugging
+        except Exception as exc:  # the user's problem code, or a bug: one line unless debugging
             if os.environ.get("HYBRIDCONT_DEBUG"):
                 raise
+            from ..model.problem import user_code_error
+
+            where = user_code_error(exc)
+            if where is not None:
+                fail(f"the problem's code raised an error: {where}; fix the problem file")
             fail(f"internal error {type(exc).__name__}: {exc} (set HYBRIDCONT_DEBUG=1 for the traceback and "
-                 f"please report it)", code=1)
+                 f"please report it)".replace("\n", " "), code=1)
+        finally:
+            release_outputs_since(locks)  # the outputs this command claimed
 
     return wrapper
 
 
 def parse_extra_args(args, problem):
-    """Split ``--NAME VALUE`` / ``--NAME=VALUE`` pairs into (set name, parameter overrides)."""
+    """Split ``--NAME VALUE`` / ``--NAME=VALUE`` pairs into (set name, parameter overrides).
+
+    Two options setting one parameter (``--T 72ms --f 18Hz``, or ``--T`` twice) are refused."""
     set_name = None
     overrides = {}
+    given = {}  # parameter name -> the option that set it
     i = 0
     words = list(args)
     while i < len(words):
@@ -88,9 +133,17 @@ def parse_extra_args(args, problem):
             val = words[i + 1]
             i += 2
         if key in ("set", problem.set_label):
+            if set_name is not None:
+                raise InputError(f"--{key} is given twice ({set_name}, {val}); give one")
             set_name = val
         else:
-            problem.parse_parameter(key, val)  # validates name and value now (clear error)
+            pname, _ = problem.parse_parameter(key, val)  # validates name and value now (clear error)
+            if pname in given:
+                prev = given[pname]
+                if prev == key:
+                    raise InputError(f"--{key} is given twice; give it once")
+                raise InputError(f"--{prev} and --{key} both set parameter {pname}; give one of them")
+            given[pname] = key
             overrides[key] = val
     return set_name, overrides
 
@@ -152,6 +205,46 @@ def info(msg, quiet=False):
         click.echo(msg, err=True)
 
 
+#: file suffixes the plots can be written as (matplotlib chooses the format by the suffix)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_plot_output(path, what="--plot", *, derived=()):
+    """Check a plot path (and the files named after it, ``derived`` suffixes such as
+    ``"_phase"``) before the work; returns it as a Path, or None."""
+    from ..io.outputs import check_output
+
+    if path is None:
+        return None
+    p = check_output(path, what=what, suffixes=PLOT_SUFFIXES)
+    for tail in derived:
+        check_output(p.with_name(p.stem + tail + p.suffix), what=what, suffixes=PLOT_SUFFIXES)
+    return p
+
+
+def check_data_output(path, what="--out", *, inputs=(), others=()):
+    """Check an HDF5 output path before the work and take its lock (held while this process
+    runs); ``inputs``: (path, description) of files read by the command; ``others``: other
+    outputs of the command, which must differ from this one."""
+    from ..io.outputs import check_output, same_file
+
+    if path is None:
+        return None
+    for o, desc in others:
+        if o is not None and same_file(path, o):
+            raise InputError(f"{what} {path} is also {desc}; give two different files")
+    return check_output(path, what=what, inputs=inputs, lock=True)
+
+
+def check_count(value, what, minimum=1, *, allow=()):
+    if value in allow:
+        return value
+    if value < minimum:
+        extra = f" (or {', '.join(map(str, allow))})" if allow else ""
+        raise InputError(f"{what} must be at least {minimum}{extra} (got {value})")
+    return value
+
+
 # --------------------------------------------------------------------------
 # the group
 # --------------------------------------------------------------------------
@@ -167,7 +260,7 @@ _EXTRA = {"ignore_unknown_options": True, "allow_extra_args": True}
 @main.command("simulate", context_settings=_EXTRA)
 @click.argument("problem", type=click.Path())
 @click.option("--params", "param_file", type=click.Path(), help="parameter file (TOML) with values and units")
-@click.option("--x0", default="", help="initial coordinates, e.g. Xr=1mm,Vr=0 (others default, capsule at rest)")
+@click.option("--x0", default=None, help="initial coordinates, e.g. Xr=1mm,Vr=0 (others default, capsule at rest)")
 @click.option("--mode", "mode0", default=None, help="initial mode (default: inferred from the state)")
 @click.option("--periods", type=int, default=300, show_default=True, help="forcing periods to simulate")
 @click.option("--time", "duration", default=None, help="simulate this long instead (e.g. 2s)")
@@ -195,33 +288,39 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
     from ..model.units import parse_quantity
     from ..simulation.simulator import SimulationOptions, simulate
 
+    # everything is checked before the first simulation
+    check_count(periods, "--periods")
+    check_count(max_period, "--max-period")
+    check_count(plot_periods, "--plot-periods")
+    check_count(history_periods, "--history-periods", 0, allow=(-1,))
+    if not steady_tol > 0:
+        raise InputError("--steady-tol must be positive")
+    if x0 is not None and not x0.strip():
+        raise InputError("--x0 is empty; give initial coordinates NAME=VALUE,..., e.g. --x0 Xr=1mm,Vr=0 "
+                         "(or leave the option out)")
+    if vary and out:
+        raise InputError("--out stores one run; with --vary run simulate once per value with --out")
     prob = load_problem_arg(problem)
     set_name, overrides = parse_extra_args(ctx.args, prob)
     values = prob.parameter_values(set_name, overrides, parameter_file=param_file)
     pv = prob.pvec(values)
-    if periods < 1:
-        raise InputError(f"--periods must be at least 1 (got {periods})")
-    if max_period < 1:
-        raise InputError("--max-period must be at least 1")
-    if not steady_tol > 0:
-        raise InputError("--steady-tol must be positive")
     z0 = prob.initial_state(parse_assignments(x0), pv)
     sec = prob.seconds(pv)
     t_end = math.inf
     n_per = periods
     if duration is not None:
         t_s = parse_quantity(duration, "s", name="--time")
-        if not t_s > 0:
-            raise InputError("--time must be positive")
+        if not (t_s > 0 and math.isfinite(t_s)):
+            raise InputError("--time must be a positive finite duration, e.g. --time 2s")
         t_end = t_s / sec
         n_per = None
     if prob.system.poincare is None and n_per is not None:
         raise InputError(f"problem {prob.name} has no forcing period; give --time instead of --periods")
+    check_plot_output(plot)
+    check_data_output(out, others=[(plot, "the --plot file")])
     opts = SimulationOptions(steady_tol=steady_tol, max_period=max_period, stop_at_steady=stop_at_steady,
                              min_periods=min(10, periods))
     if vary:
-        if out:
-            raise InputError("--out stores one run; with --vary run simulate once per value with --out")
         return _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end, n_per, opts, plot,
                               plot_periods, as_json)
     bar = None
@@ -261,7 +360,7 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         summary.update(prob.headline(st))  # the problem's headline quantities (capsule: Vavg, Tc)
         summary["units"] = st.get("units", {})
     if out:
-        from ..io.hdf5 import open_output, write_simulation
+        from ..io.hdf5 import write_output, write_simulation
 
         th = None
         if history_periods != 0 and res.segments:
@@ -269,8 +368,7 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
             t_a = res.segments[0].t0 if history_periods < 0 or len(pt) <= history_periods else pt[-history_periods - 1]
             nper = max(1, int(np.sum(pt >= t_a)))
             th = np.linspace(t_a, res.t_final, min(500_000, 400 * nper))
-        with open_output(out, problem=prob.name) as f:
-            write_simulation(f, res, prob, t_history=th, summary=summary)
+        write_output(out, lambda f: write_simulation(f, res, prob, t_history=th, summary=summary), problem=prob.name)
         summary["out"] = str(out)
     if plot:
         from ..plot.figures import plot_time_history
@@ -313,11 +411,16 @@ def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end
     if not items:
         raise InputError(f"--vary {vary}: give at least one value")
     pname, _ = prob.parse_parameter(name, items[0])
-    runs, rows = [], []
+    for k in overrides:
+        if prob.parse_parameter(k, overrides[k])[0] == pname:
+            raise InputError(f"--{k} and --vary {name}=... both set parameter {pname}; give one of them")
+    starts = []  # every value checked before the first simulation
     for v in items:
         values = prob.parameter_values(set_name, {**overrides, name: v}, parameter_file=param_file)
         pv = prob.pvec(values)
-        z0 = prob.initial_state(parse_assignments(x0), pv)
+        starts.append((v, pv, prob.initial_state(parse_assignments(x0), pv)))
+    runs, rows = [], []
+    for v, pv, z0 in starts:
         res = simulate(prob.system, pv, z0, t_end=t_end, periods=n_per, mode0=mode0, options=opts)
         row = {"value": v, "status": res.status, "message": res.message, "k": None}
         label = f"{name} = {v}"

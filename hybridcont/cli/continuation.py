@@ -33,21 +33,34 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     computed) and a PNG of the branch.
     """
     from ..runs.runfile import load_run, run_continuation
+    from .app import check_plot_output
 
     run = load_run(runfile)
     log = None if quiet else (lambda m: click.echo(m, err=True))
     cmd = ["hybridcont", "continue", str(runfile)] + [f"--set {o}" for o in overrides] + ([f"--out {out}"] if out else [])
-    branches = run_continuation(run, overrides=overrides, out=out, log=log, command=" ".join(cmd))
-    cr, branch = branches[0]
     png = None
-    if not no_plot:
-        png = Path(plot_path) if plot_path else Path(cr.out).with_suffix(".png")
+
+    def check_plot(run, problem, outs):  # before the work, with the run's outputs known
+        nonlocal png
+        if not no_plot:
+            png = Path(plot_path) if plot_path else Path(outs[0]).with_suffix(".png")
+            regions_wanted = isinstance(run.get("plot"), dict) and bool(run["plot"].get("regions"))
+            check_plot_output(png, "--plot", derived=("_regions",) if regions_wanted else ())
+
+    branches = run_continuation(run, overrides=overrides, out=out, log=log, command=" ".join(cmd), check=check_plot)
+    cr, branch = branches[0]
+    if png is not None and not any(b.points for _, b in branches):
+        if log:
+            log("no points computed: no plot")
+        png = None
+    if png is not None:
         from ..plot.figures import plot_branch_file
 
-        ys = [y for y in (cr.plot_y or ()) if y in branch.points[0].monitors] if branch.points else []
+        first = next(b for _, b in branches if b.points)
+        ys = [y for y in (cr.plot_y or ()) if y in first.points[0].monitors]
         plot_branch_file(cr.out, png, x=cr.parameter, ys=ys or None, branch=None if len(branches) > 1 else cr.name)
     regions = None
-    if not no_plot:
+    if png is not None:
         regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
     summaries = [_branch_summary(b, c, png) for c, b in branches]
     if as_json:
@@ -106,17 +119,21 @@ def _branch_summary(branch, cr, png):
 @guarded
 def info_cmd(file, as_json):
     """List the branches and special points of a continuation file (or describe a simulation file)."""
-    from ..io.hdf5 import list_branches, read_branch
+    from ..io.hdf5 import branch_has_points, list_branches, read_branch, require_points
 
     names = list_branches(file)
+    if not names:
+        raise InputError(f"{file} holds no continuation branches (a simulation file? use h5py or hybridcont.io.hdf5.read_simulation)")
     out = {"file": str(file), "branches": []}
-    for nm in names:
-        br = read_branch(file, nm)
+    brs = [read_branch(file, nm) for nm in names]
+    if not any(branch_has_points(br) for br in brs):
+        require_points(brs[0], file)
+    for br in brs:
         pts = br["points"]
         n = len(pts.get("index", []))
         out["branches"].append({
-            "name": nm, "parameter": br["attrs"].get("parameter"), "unit": br["attrs"].get("unit"),
-            "points": n, "status": int(br["attrs"].get("status", -1)), "message": br["attrs"].get("message", ""),
+            "name": br["name"], "parameter": br["attrs"].get("parameter"), "unit": br["attrs"].get("unit"),
+            "points": n, "status": _int_attr(br["attrs"].get("status", -1)), "message": br["attrs"].get("message", ""),
             "range": [float(np.min(pts["param"])), float(np.max(pts["param"]))] if n else None,
             "monitors": [k for k in pts if k not in ("index", "param", "stable", "n_unstable", "mu_max", "signature",
                                                       "label", "multipliers")],
@@ -124,18 +141,34 @@ def info_cmd(file, as_json):
             "special_points": br["special"],
             "profiles": len(br["profiles"]),
         })
-    if not names:
-        raise InputError(f"{file} holds no continuation branches (a simulation file? use h5py or hybridcont.io.hdf5.read_simulation)")
     if as_json:
         emit_json(out)
         return
     for b in out["branches"]:
+        if not b["points"]:
+            click.echo(f"branch {b['name']}: no points; status {b['status']} ({b['message']})")
+            continue
         click.echo(f"branch {b['name']}: {b['points']} points in {b['parameter']} [{b['unit']}] "
                    f"{b['range'][0]:.6g}..{b['range'][1]:.6g}; {b['mode_sequences']} mode sequences; status "
                    f"{b['status']} ({b['message']})")
         click.echo(f"  monitors: {', '.join(b['monitors'])}")
-        for s in b["special_points"]:
-            click.echo(f"  {s['label']:3s} #{s['index']:<5d} {b['parameter']} = {s['param']:.9g} {b['unit']}  {s['info']}")
+        for sp in b["special_points"]:
+            click.echo(f"  {str(sp.get('label', '')):3s} #{_int_attr(sp.get('index', -1)):<5d} {b['parameter']} = "
+                       f"{_float(sp.get('param')):.9g} {b['unit']}  {sp.get('info', '')}")
+
+
+def _int_attr(v):
+    try:
+        return int(v)
+    except (TypeError, ValueError):
+        return -1
+
+
+def _float(v):
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
 
 
 def _range_arg(text, what):
@@ -226,7 +259,25 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
     """
     from ..plot.figures import plot_branch_file, plot_phase_portraits, plot_profiles
 
+    from ..io.hdf5 import branch_has_points, list_branches, read_branch, require_points
+    from .app import check_plot_output
+
+    # checked before the work: the file's branches have points, the PNG paths can be written
+    names = list_branches(file)
+    if not names:
+        raise InputError(f"{file} holds no continuation branches; was it written by 'hybridcont continue'?")
+    if branch is not None and branch not in names:
+        raise InputError(f"{file} has no branch '{branch}'; branches: {', '.join(names)}")
+    brs = [read_branch(file, nm) for nm in ([branch] if branch else names)]
+    if not any(branch_has_points(br) for br in brs):
+        require_points(brs[0], file)
     png = Path(out) if out else Path(file).with_suffix(".png")
+    derived = (["_phase"] if phase else []) + (["_profile"] if profiles else [])
+    check_plot_output(png, "--out", derived=derived)
+    if regions:  # the sampling is stored in --regions-file, or in FILE itself
+        from .app import check_data_output
+
+        check_data_output(regions_file or file, "--regions-file" if regions_file else "FILE")
     outs = []
     result = {}
     if regions:

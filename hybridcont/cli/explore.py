@@ -7,7 +7,8 @@ import click
 import numpy as np
 
 from ..errors import InputError
-from .app import _EXTRA, emit_json, guarded, info, parse_assignments, parse_extra_args
+from .app import (_EXTRA, check_data_output, check_plot_output, emit_json, guarded, info, parse_assignments,
+                  parse_extra_args)
 
 
 def _executor_options(f):
@@ -130,6 +131,8 @@ def register(main):
         plot = plot or output.get("plot")
         if resume and not out:
             raise InputError("--resume needs --out (or output.out in the run file)")
+        check_plot_output(plot)
+        check_data_output(out, others=[(plot, "the --plot file")])
         ex = _make_executor(executor, workers, scheduler)
         info(f"basins: {job.n_points} points ({len(job.x.values)} {job.x.name} x {len(job.y.values)} {job.y.name}) "
              f"on {getattr(ex, 'workers', 1)} {ex.name} worker(s)", quiet or as_json)
@@ -210,6 +213,15 @@ def register(main):
         plot = plot or output.get("plot")
         if resume and not out:
             raise InputError("--resume needs --out (or output.out in the run file)")
+        brs = None
+        if overlays:  # read before the sweep: a bad overlay file fails now, not after the work
+            from ..explore.sweep import branches_from_file
+
+            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter)]
+        check_plot_output(plot, derived=("_overlay",) if overlays else ())
+        if overlays and not plot:
+            check_plot_output(f"sweep_{job.parameter}_overlay.png", "the overlay plot")
+        check_data_output(out, others=[(plot, "the --plot file")], inputs=[(f, "an --overlay file") for f in overlays])
         ex = _make_executor(executor, workers, scheduler)
         info(f"sweep: {job.parameter} over {job.grid.size} values, {len(job.initial)} initial condition(s), "
              f"chains {', '.join(job.settings.directions) or 'none'}, on {getattr(ex, 'workers', 1)} {ex.name} worker(s)",
@@ -230,9 +242,8 @@ def register(main):
         if overlays:
             from pathlib import Path as _P
 
-            from ..explore.sweep import branches_from_file, plot_overlay
+            from ..explore.sweep import plot_overlay
 
-            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter)]
             png = _P(plot).with_name(_P(plot).stem + "_overlay.png") if plot else _P(f"sweep_{job.parameter}_overlay.png")
             _, matches = plot_overlay(res, brs, png, title=f"{job.problem.name}: sweep over continuation branches")
             summary["overlay_plot"] = str(png)

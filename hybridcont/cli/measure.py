@@ -30,6 +30,16 @@ def _load_runs(problem_path, data):
     return prob, read_dataset(data, prob)
 
 
+def _positive(v, what):
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{what} must be a positive number (got {v})")
+
+
+def _fraction(v, what):
+    if not (math.isfinite(v) and 0 <= v < 1):
+        raise InputError(f"{what} must be a fraction in [0, 1) (got {v})")
+
+
 def _clean(obj):
     if isinstance(obj, dict):
         return {k: _clean(v) for k, v in obj.items() if not str(k).startswith("_")}
@@ -97,9 +107,15 @@ def register(main):
     def synth_cmd(problem, out, effects, assignments, set_name, run_spec, duration, sampling_hz, noise, seed, settle,
                   as_json, quiet):
         """Write measurement-like runs of PROBLEM (plus effects) into --out."""
+        from ..io.outputs import check_output
         from ..measure.synth import synthesize_dataset
         from ..model.problem import load_problem
 
+        if duration is not None:
+            _positive(duration, "--duration")
+        if sampling_hz is not None:
+            _positive(sampling_hz, "--sampling-hz")
+        check_output(out, what="--out", kind="folder")  # before the work
         prob = load_problem(problem, effects=tuple(effects)) if effects else load_problem(problem)
         if prob.measurement is None:
             raise InputError(f"problem {prob.name} declares no measurement model; synth needs its channels")
@@ -143,6 +159,11 @@ def register(main):
         from ..measure.fitting import problem_with_file
 
         limit_blas_threads(1)
+        _fraction(skip, "--skip")
+        if plot:
+            from ..io.outputs import check_output
+
+            check_output(plot, what="--plot", kind="folder")
         prob, runs = _load_runs(problem, data)
         prob, extra = problem_with_file(problem, prob, param_file)
         m = prob.measurement
@@ -222,6 +243,9 @@ def register(main):
         from ..measure.sweeps import plot_sweep_discrepancy, sweep_discrepancy
         from ..model.problem import load_problem
 
+        from .app import check_plot_output
+
+        check_plot_output(plot)
         default = ["model", "refit"] + [f"model{i}" for i in range(3, 10)]
         labels = list(labels) + default[len(labels):len(branch_files)]
         if len(labels) != len(branch_files) or len(set(labels)) != len(labels):
@@ -290,6 +314,7 @@ def register(main):
 
         if max_nfev < 1:
             raise InputError(f"--max-nfev must be at least 1 (got {max_nfev})")
+        _fraction(skip, "--skip")
         prob, runs = _load_runs(problem, data)
         d = diagnose(problem, runs, candidates=list(candidates) or None, skip=skip, max_nfev=max_nfev,
                      progress=_progress(quiet), candidate_evaluations=candidate_evaluations,
@@ -324,10 +349,15 @@ def register(main):
     @guarded
     def fit_cmd(problem, data, effects, out, plot, skip, max_nfev, as_json, quiet):
         """Fit PROBLEM (base parameters, then each --effect added in turn) to --data."""
+        from ..io.outputs import check_output
         from ..measure.fitting import fit_sequence, write_parameter_file
+        from .app import check_plot_output
 
         if max_nfev < 1:
             raise InputError(f"--max-nfev must be at least 1 (got {max_nfev})")
+        _fraction(skip, "--skip")
+        check_output(out, what="--out", suffixes=(".toml",))  # before the fit: a computed fit is never lost
+        check_plot_output(plot)
         prob, runs = _load_runs(problem, data)
         steps = fit_sequence(problem, runs, list(effects), skip=skip, max_nfev=max_nfev, progress=_progress(quiet))
         write_parameter_file(out, steps[-1], prob)

@@ -1105,11 +1105,10 @@ def _open_run(path, data, problem, overrides, keys):
     where = str(path) if path is not None else "run"
     if data is None:
         data = read_toml(path)
+    from ..runs.schema import check_explore_file
+
     prob = _problem_from_run(data, path, problem)
-    allowed = keys | {prob.set_label}
-    bad = [k for k in data if k not in allowed]
-    if bad:
-        raise InputError(f"{where}: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(allowed))}")
+    check_explore_file(data, where, kind="basins" if "grid" in keys else "sweep", set_label=prob.set_label)
     return where, data, prob, _run_values(data, prob, where, overrides)
 
 

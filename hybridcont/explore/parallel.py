@@ -109,15 +109,55 @@ class SerialExecutor:
         pass
 
 
+def _watch_parent(parent_pid: int):  # pragma: no cover - runs in a worker
+    import time
+
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(1)
+        time.sleep(0.5)
+
+
+def _worker_init(parent_pid: int, deathsig: bool):  # pragma: no cover - runs in a worker
+    """Initializer of every pool worker: the worker ends with its parent.
+
+    On Linux the kernel kills the worker when its parent ends, however it ends (SIGKILL
+    included; ``prctl(PR_SET_PDEATHSIG)``); elsewhere a watchdog thread polls the parent.
+    Ctrl-C is left to the parent (which ends the pool); SIGTERM ends the worker at once."""
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    if deathsig and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent ended before this worker started
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="parent-watchdog").start()
+
+
 class ProcessExecutor:
     """A local process pool (``concurrent.futures``).  The start method defaults to ``fork`` on
-    Linux (workers inherit the compiled kernels: no start-up cost) and ``spawn`` elsewhere."""
+    Linux (workers inherit the compiled kernels: no start-up cost) and ``spawn`` elsewhere.
+
+    Workers end with their parent (SIGINT, SIGTERM or SIGKILL of the parent: see
+    :func:`_worker_init`), and :meth:`close` with tasks still running (an error, Ctrl-C)
+    terminates them instead of waiting.  Usable as a context manager."""
 
     name = "process"
 
     def __init__(self, workers: int | None = None, start_method: str | None = None):
         import concurrent.futures as cf
         import multiprocessing as mp
+        import threading
 
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
             raise InputError(f"--workers must be a positive integer (got {workers!r})")
@@ -125,17 +165,58 @@ class ProcessExecutor:
         self._cf = cf
         if start_method is None:
             start_method = "fork" if sys.platform.startswith("linux") else "spawn"
-        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context(start_method))
+        # PR_SET_PDEATHSIG follows the thread that forks the worker: only safe from the main thread
+        deathsig = threading.current_thread() is threading.main_thread()
+        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context(start_method),
+                                            initializer=_worker_init, initargs=(os.getpid(), deathsig))
+        self._futures = []
 
     def submit(self, fn, arg):
-        return self._pool.submit(fn, arg)
+        fut = self._pool.submit(fn, arg)
+        self._futures = [f for f in self._futures if not f.done()] + [fut]
+        return fut
 
     def wait_any(self, futures):
         done, pending = self._cf.wait(list(futures), return_when=self._cf.FIRST_COMPLETED)
         return list(done), list(pending)
 
+    def processes(self) -> list:
+        """The worker processes alive now (multiprocessing.Process objects)."""
+        return [p for p in list(getattr(self._pool, "_processes", {}).values()) if p.is_alive()]
+
+    def terminate(self):
+        """End the pool now: pending tasks are cancelled and running ones killed."""
+        procs = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            try:
+                p.terminate()
+            except (OSError, ValueError, AttributeError):  # pragma: no cover - already gone
+                pass
+        for p in procs:
+            try:
+                p.join(timeout=2.0)
+                if p.is_alive():  # pragma: no cover - SIGTERM ignored
+                    p.kill()
+                    p.join(timeout=2.0)
+            except (OSError, ValueError, AttributeError, AssertionError):  # pragma: no cover
+                pass
+
     def close(self):
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        if any(not f.done() for f in self._futures):
+            self.terminate()
+        else:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.terminate()
+        else:
+            self.close()
+        return False
 
 
 class DaskExecutor:

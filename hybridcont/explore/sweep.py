@@ -894,7 +894,8 @@ def load_sweep_run(path=None, *, data=None, problem=None, overrides=None, settin
 
     def qty(v, what):
         try:
-            return parse_quantity(v, q.unit, name=f"sweep {what}", display_unit=q.shown_unit)
+            si = parse_quantity(v, q.unit, name=f"sweep {what}", display_unit=q.shown_unit)
+            return si if what == "step" else q.check(si, source=f"sweep {what}")
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
 

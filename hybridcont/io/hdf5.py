@@ -29,31 +29,107 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
+from .outputs import check_output, commit_temporary, lock_output, release_output, temporary_name
 
-__all__ = ["open_output", "append_rows", "write_simulation", "read_simulation", "str_array"]
+__all__ = ["open_output", "write_output", "open_existing", "read_branch", "list_branches", "read_profile",
+           "require_points", "append_rows", "write_simulation", "read_simulation", "str_array"]
 
 
 def _command_line():
     return " ".join([Path(sys.argv[0]).name] + sys.argv[1:])
 
 
+class OutputFile(h5py.File):
+    """An output file opened by :func:`open_output`: holds the output's lock until closed."""
+
+    _lock_key = None
+
+    def close(self):
+        try:
+            super().close()
+        finally:
+            if self._lock_key is not None:
+                release_output(self._lock_key)
+                self._lock_key = None
+
+
+def _h5_error(path, exc, doing="open"):
+    msg = str(exc)
+    if "lock" in msg.lower():
+        return InputError(f"{path} is open in another process (HDF5 file lock: a run writing it?); wait for it "
+                          f"to end or use another file")
+    return InputError(f"cannot {doing} {path} ({exc}); check the path and permissions")
+
+
 def open_output(path, *, problem: str = "", command: str | None = None, mode: str = "w") -> h5py.File:
-    """Create (or, with mode="a", reopen) an output file with the standard root attributes."""
+    """Create (or, with mode="a", reopen) an output file with the standard root attributes.
+
+    The output's lock (:func:`hybridcont.io.outputs.lock_output`) is taken *before* the file
+    is opened and held until it is closed: a second writer is refused without touching it.
+    A new file (``mode="w"``) is created under a temporary name and moved into place once it
+    holds its root attributes, so the path always holds a valid HDF5 file."""
     path = Path(path)
+    check_output(path, what="output")
+    key = lock_output(path, what="output")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create folder {path.parent} for {path} ({exc}); choose another path") from None
-    try:
-        f = h5py.File(path, mode)
-    except OSError as exc:
-        raise InputError(f"cannot open {path} for writing ({exc}); check the path and permissions") from None
-    if mode == "w" or "hybridcont_version" not in f.attrs:
-        f.attrs["hybridcont_version"] = __version__
-        f.attrs["created"] = datetime.datetime.now().isoformat(timespec="seconds")
-        f.attrs["command"] = command if command is not None else _command_line()
-        f.attrs["problem"] = problem
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create folder {path.parent} for {path} ({exc}); choose another path") from None
+        if mode == "a" and not path.exists():
+            mode = "w"
+        if mode == "w":
+            tmp = temporary_name(path)
+            try:
+                f = OutputFile(tmp, "w")
+            except OSError as exc:
+                tmp.unlink(missing_ok=True)
+                raise _h5_error(path, exc, "create") from None
+            try:
+                _root_attrs(f, problem, command)
+                f.flush()
+                commit_temporary(tmp, path)
+            except BaseException:
+                f.close()
+                tmp.unlink(missing_ok=True)
+                raise
+        else:
+            try:
+                f = OutputFile(path, mode)
+            except OSError as exc:
+                raise _h5_error(path, exc) from None
+            if "hybridcont_version" not in f.attrs:
+                _root_attrs(f, problem, command)
+    except BaseException:
+        release_output(key)
+        raise
+    f._lock_key = key
     return f
+
+
+def write_output(path, fill, *, problem: str = "", command: str | None = None) -> Path:
+    """Write a whole HDF5 file at once: ``fill(f)`` writes into a temporary file next to ``path``,
+    which is moved into place when ``fill`` returns (an error or an interruption leaves the old
+    file, or none)."""
+    from .outputs import atomic_output
+
+    path = Path(path)
+    with atomic_output(path, what="output") as tmp:
+        try:
+            f = h5py.File(tmp, "w")
+        except OSError as exc:
+            raise _h5_error(path, exc, "create") from None
+        with f:
+            _root_attrs(f, problem, command)
+            fill(f)
+    return path
+
+
+def _root_attrs(f, problem, command):
+    f.attrs["hybridcont_version"] = __version__
+    f.attrs["created"] = datetime.datetime.now().isoformat(timespec="seconds")
+    f.attrs["command"] = command if command is not None else _command_line()
+    f.attrs["problem"] = problem
 
 
 def open_existing(path) -> h5py.File:
@@ -64,7 +140,20 @@ def open_existing(path) -> h5py.File:
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+        if "lock" in str(exc).lower():
+            raise InputError(f"{path} is being written by a running process (HDF5 file lock); wait for it to "
+                             f"end") from None
+        raise InputError(f"{path}: not a readable HDF5 file ({str(exc).splitlines()[0]})") from None
+
+
+#: what a malformed file (not written by hybridcont, or truncated) raises inside h5py and numpy
+_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, OSError, RuntimeError,
+              UnicodeDecodeError, json.JSONDecodeError)
+
+
+def _malformed(path, what, exc):
+    detail = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return InputError(f"{path}: {what} is malformed ({detail}); was it written by hybridcont?")
 
 
 def str_array(items):
@@ -152,11 +241,8 @@ def write_simulation(f: h5py.File, result, problem, *, t_history=None, summary=N
 
 def read_simulation(path, group: str = "simulation") -> dict:
     """Read a simulation group back as a dict of numpy arrays and attributes."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"file {path} does not exist; check the path")
     try:
-        with h5py.File(path, "r") as f:
+        with open_existing(path) as f:
             if group not in f:
                 raise InputError(f"{path} holds no '{group}' group; was it written by 'hybridcont simulate --out'?")
             g = f[group]
@@ -169,8 +255,10 @@ def read_simulation(path, group: str = "simulation") -> dict:
             if "history" in g:
                 out["history"] = {k: g["history"][k][()] for k in g["history"]}
             return out
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+    except InputError:
+        raise
+    except _MALFORMED as exc:
+        raise _malformed(path, f"/{group}", exc) from None
 
 
 # --------------------------------------------------------------------------
@@ -284,19 +372,34 @@ def _s(x):
 
 def list_branches(path) -> list:
     """Names of the branches in a continuation file."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"file {path} does not exist; check the path")
-    try:
-        with h5py.File(path, "r") as f:
-            return list(f["branches"]) if "branches" in f else []
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+    with open_existing(path) as f:
+        if "branches" not in f:
+            return []
+        g = f["branches"]
+        if not isinstance(g, h5py.Group):
+            raise _malformed(path, "/branches", TypeError("a dataset, not a group"))
+        return [k for k in g if isinstance(g[k], h5py.Group)]
+
+
+def _rows(group, path, what):
+    """Datasets of a group of row-wise columns, cut to the rows every column has (a run killed
+    while writing a point may leave one column a row longer than another)."""
+    cols = {}
+    for k, ds in group.items():
+        if not isinstance(ds, h5py.Dataset) or ds.ndim == 0:
+            raise _malformed(path, f"{what}/{k}", TypeError("not a column of rows"))
+        v = ds[()]
+        cols[k] = np.array([_s(x) for x in v]) if ds.dtype.kind in "OS" else v
+    n = min((len(v) for v in cols.values()), default=0)
+    return {k: v[:n] for k, v in cols.items()}, n
 
 
 def read_branch(path, name: str | None = None) -> dict:
     """A branch as arrays: ``points`` (dict of arrays), ``special`` (list of dicts),
-    ``signatures``, ``attrs``, ``profiles`` (indices of stored profiles)."""
+    ``signatures``, ``attrs``, ``profiles`` (indices of stored profiles).
+
+    Raises InputError on a file that is not a continuation file or a malformed branch; a branch
+    may have no points (``len(points.get("index", [])) == 0``)."""
     names = list_branches(path)
     if not names:
         raise InputError(f"{path} holds no branches; was it written by 'hybridcont continue'?")
@@ -304,43 +407,62 @@ def read_branch(path, name: str | None = None) -> dict:
         name = names[0]
     if name not in names:
         raise InputError(f"{path} has no branch '{name}'; branches: {', '.join(names)}")
-    with h5py.File(path, "r") as f:
-        g = f["branches"][name]
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
-        pts = {}
-        if "points" in g:
-            for k, ds in g["points"].items():
-                v = ds[()]
-                pts[k] = np.array([_s(x) for x in v]) if ds.dtype.kind in "OS" else v
-        special = []
-        if "special" in g and "index" in g["special"]:
-            s = g["special"]
-            n = s["index"].shape[0]
-            for i in range(n):
-                d = {}
-                for k, ds in s.items():
-                    v = ds[i]
-                    d[k] = _s(v) if ds.dtype.kind in "OS" else (v.item() if hasattr(v, "item") else v)
-                special.append(d)
-        sigs = [_s(x) for x in g["signatures"][()]] if "signatures" in g else []
-        profiles = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
-        file_attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    try:
+        with open_existing(path) as f:
+            g = f["branches"][name]
+            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+            pts, n = _rows(g["points"], path, f"branch {name} points") if "points" in g else ({}, 0)
+            if n and "param" not in pts:
+                raise TypeError("the points have no 'param' column")
+            if n and "index" not in pts:  # written by hand: number the points
+                pts["index"] = np.arange(n)
+            special = []
+            if "special" in g and "index" in g["special"]:
+                cols, m = _rows(g["special"], path, f"branch {name} special")
+                for i in range(m):
+                    special.append({k: (v[i].item() if hasattr(v[i], "item") else v[i]) if v.dtype.kind not in "U" else
+                                    str(v[i]) for k, v in cols.items()})
+            sigs = [_s(x) for x in g["signatures"][()]] if "signatures" in g else []
+            profiles = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+            file_attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    except InputError:
+        raise
+    except _MALFORMED as exc:
+        raise _malformed(path, f"branch {name}", exc) from None
     return {"name": name, "attrs": attrs, "points": pts, "special": special, "signatures": sigs,
             "profiles": profiles, "file": file_attrs}
 
 
+def branch_has_points(br: dict) -> bool:
+    return len(br["points"].get("index", [])) > 0
+
+
+def require_points(br: dict, path) -> dict:
+    """``br`` (from :func:`read_branch`), or InputError when the branch has no points."""
+    if not branch_has_points(br):
+        msg = br["attrs"].get("message", "")
+        raise InputError(f"{path}: branch {br['name']} has no points" + (f" (its run: {msg})" if msg else "")
+                         + "; run the continuation again")
+    return br
+
+
 def read_profile(path, branch: str, index: int) -> dict:
     """The stored orbit profile of point ``index``: segments' states, modes, durations, parameters."""
-    with h5py.File(path, "r") as f:
-        g = f["branches"][branch]
-        if "profiles" not in g or str(index) not in g["profiles"]:
-            have = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
-            raise InputError(f"{path}: branch {branch} stores no profile for point {index}; stored: {have[:20]}")
-        pg = g["profiles"][str(index)]
-        out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
-                   (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
-        n = len(out["modes"])
-        out["segments"] = [pg[f"seg{i}"][()] for i in range(n)]
-        out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
-        out["mesh"] = [pg[f"mesh{i}"][()] for i in range(n)] if "mesh0" in pg else None
+    try:
+        with open_existing(path) as f:
+            g = f["branches"][branch]
+            if "profiles" not in g or str(index) not in g["profiles"]:
+                have = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
+                raise InputError(f"{path}: branch {branch} stores no profile for point {index}; stored: {have[:20]}")
+            pg = g["profiles"][str(index)]
+            out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
+                       (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
+            n = len(out["modes"])
+            out["segments"] = [pg[f"seg{i}"][()] for i in range(n)]
+            out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
+            out["mesh"] = [pg[f"mesh{i}"][()] for i in range(n)] if "mesh0" in pg else None
+    except InputError:
+        raise
+    except _MALFORMED as exc:
+        raise _malformed(path, f"the profile of point {index} of branch {branch}", exc) from None
     return out

@@ -94,12 +94,9 @@ class Sweep:
 def _unit_factor(unit, si_unit, where):
     if unit is None or unit == si_unit:
         return 1.0
-    from ..model.units import to_si
+    from ..model.units import unit_factor
 
-    try:
-        return float(to_si(1.0, unit))
-    except Exception as exc:  # noqa: BLE001 - report any unit problem in one line
-        raise InputError(f"{where}: cannot read unit '{unit}' ({exc}); give e.g. \"mm\"") from None
+    return unit_factor(unit, si_unit, name=where)  # checks the dimension too ("ms" is no acceleration)
 
 
 class RecordFormat:
@@ -404,14 +401,17 @@ def _fmt_of(values):
 
 def write_run(folder, run: Run):
     """Write ``run`` as ``folder/NAME.csv`` + ``NAME.json`` (SI)."""
+    from ..io.outputs import atomic_output, write_text_atomic
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     names = list(run.channels)
     arr = np.column_stack([run.t] + [run.channels[c] for c in names])
-    np.savetxt(folder / f"{run.name}.csv", arr, delimiter=",", header=",".join(["t"] + names), comments="",
-               fmt=["%.6f"] + [_fmt_of(run.channels[c]) for c in names])
-    with open(folder / f"{run.name}.json", "w") as fh:
-        json.dump(run.sidecar(), fh, indent=2)
+    # each file whole or not at all; the sidecar first, the CSV (which makes it a run) last
+    write_text_atomic(folder / f"{run.name}.json", json.dumps(run.sidecar(), indent=2))
+    with atomic_output(folder / f"{run.name}.csv") as tmp:
+        np.savetxt(tmp, arr, delimiter=",", header=",".join(["t"] + names), comments="",
+                   fmt=["%.6f"] + [_fmt_of(run.channels[c]) for c in names])
     return folder / f"{run.name}.csv"
 
 

@@ -207,9 +207,10 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
         except ValueError:
             ctx = None
     if ctx is not None:
-        from concurrent.futures import ProcessPoolExecutor
+        from ..explore.parallel import ProcessExecutor
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        # workers end with this process (SIGINT, SIGTERM, SIGKILL), and with an error here
+        with ProcessExecutor(workers, start_method="fork") as ex:
             futs = {nm: ex.submit(_candidate_job, nm) for nm in order}
             for nm in order:
                 rows[nm] = futs[nm].result()

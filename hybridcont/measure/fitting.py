@@ -362,9 +362,9 @@ def write_parameter_file(path, step, problem):
         if k not in base_names:
             s = f" # +- {unc[k]:.3g}" if k in unc and unc[k] is not None and math.isfinite(unc[k]) else ""
             lines.append(f"{k} = {v!r}{s}")
-    from pathlib import Path
+    from ..io.outputs import write_text_atomic
 
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")  # the old file stays until the new one is whole
     return path
 
 

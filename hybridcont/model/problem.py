@@ -70,7 +70,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["Coordinate", "Problem", "load_problem", "read_parameter_file", "read_toml"]
+__all__ = ["Coordinate", "Problem", "load_problem", "read_parameter_file", "read_toml", "user_code_error"]
 
 
 @dataclass(frozen=True)
@@ -396,12 +396,84 @@ def parameter_sets_from_toml(path, system: HybridSystem) -> dict:
     return out
 
 
+#: folders of the problems loaded in this process: frames of files inside them are the user's code
+_PROBLEM_FOLDERS: set = set()
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+
+
+def _frames(tb):
+    out = []
+    while tb is not None:
+        out.append((tb.tb_frame.f_code.co_filename, tb.tb_lineno, tb.tb_frame.f_code.co_name))
+        tb = tb.tb_next
+    return out
+
+
+def _in_folder(filename, folders) -> bool:
+    try:
+        f = Path(filename).resolve()
+    except (OSError, ValueError):
+        return False
+    return any(d == f.parent or d in f.parents for d in folders)
+
+
+def _source_line(filename, lineno) -> str:
+    import linecache
+
+    return linecache.getline(filename, lineno).strip()
+
+
+def _describe_user_frame(exc, filename, lineno, func) -> str:
+    src = _source_line(filename, lineno)
+    what = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
+    where = f"{filename}, line {lineno}" + (f", in {func}" if func and func != "<module>" else "")
+    first = what.splitlines()[0] if what else type(exc).__name__
+    return f"{where}: {first}" + (f" [{src}]" if src else "")
+
+
+def user_code_error(exc, folders=None, *, strict: bool = True) -> str | None:
+    """The one-line report of an exception raised by a user's problem code, or None.
+
+    Looks through the traceback for the innermost frame in a loaded problem's folder
+    (``problem.py``, ``monitors.py``, ``effects.py`` ...) and names that file and line, with its
+    source text.  With ``strict`` (used for errors after loading), the exception counts as the
+    user's only when no frame of hybridcont itself lies deeper (else it is hybridcont's bug)."""
+    folders = {Path(d).resolve() for d in (folders if folders is not None else _PROBLEM_FOLDERS)}
+    if not folders:
+        return None
+    frames = _frames(exc.__traceback__)
+    if isinstance(exc, SyntaxError) and exc.filename and _in_folder(exc.filename, folders):
+        return (f"{exc.filename}, line {exc.lineno}: SyntaxError: {exc.msg}"
+                + (f" [{exc.text.strip()}]" if exc.text else ""))
+    idx = [i for i, (fn, _, _) in enumerate(frames) if _in_folder(fn, folders)]
+    if not idx:
+        return None
+    i = idx[-1]
+    if strict and any(_in_folder(fn, {_PACKAGE_DIR}) for fn, _, _ in frames[i + 1:]):
+        return None
+    return _describe_user_frame(exc, *frames[i])
+
+
+def _user_error(exc, file, what):
+    folder = {file.parent.resolve()}
+    msg = user_code_error(exc, folder, strict=False)
+    if msg is None:
+        msg = f"{file}: {type(exc).__name__}: {exc}".splitlines()[0]
+    return ProblemDefinitionError(f"{what}: {msg}; fix the problem file")
+
+
 def load_problem(path, **options) -> Problem:
-    """Load a problem folder (or its ``problem.py``) and build it with ``options``."""
+    """Load a problem folder (or its ``problem.py``) and build it with ``options``.
+
+    An error in the problem's own code (while importing the file, in ``build_problem``, in
+    ``monitors.py``) is a :class:`ProblemDefinitionError` naming the user's file and line."""
+    import inspect
+
     p = Path(path)
     file = p / "problem.py" if p.is_dir() else p
     if not file.is_file():
         raise InputError(f"no problem file at {file}; give a folder holding problem.py (e.g. problems/capsule)")
+    _PROBLEM_FOLDERS.add(file.parent.resolve())
     modname = f"hybridcont_problem_{abs(hash(str(file.resolve())))}"
     spec = importlib.util.spec_from_file_location(modname, file)
     mod = importlib.util.module_from_spec(spec)
@@ -411,16 +483,23 @@ def load_problem(path, **options) -> Problem:
     except HybridContError:
         raise
     except Exception as exc:
-        raise ProblemDefinitionError(f"{file}: error while loading the problem file ({type(exc).__name__}: {exc}); fix the file") from None
+        raise _user_error(exc, file, "cannot load the problem file") from None
     build = getattr(mod, "build_problem", None)
-    if build is None:
+    if build is None or not callable(build):
         raise ProblemDefinitionError(f"{file}: defines no build_problem(**options) function; add one returning a Problem")
+    try:
+        inspect.signature(build).bind(**options)
+    except TypeError as exc:
+        raise InputError(f"{file}: build_problem() does not accept these options ({exc}); "
+                         f"options given: {', '.join(options) or 'none'}") from None
+    except ValueError:  # no signature (a builtin): let the call decide
+        pass
     try:
         prob = build(**options)
     except HybridContError:
         raise
-    except TypeError as exc:
-        raise InputError(f"{file}: build_problem() does not accept these options ({exc})") from None
+    except Exception as exc:
+        raise _user_error(exc, file, "build_problem() failed") from None
     if not isinstance(prob, Problem):
         raise ProblemDefinitionError(f"{file}: build_problem() returned {type(prob).__name__}, not a Problem")
     prob.path = file.parent
@@ -430,7 +509,9 @@ def load_problem(path, **options) -> Problem:
         mmod = importlib.util.module_from_spec(mspec)
         try:
             mspec.loader.exec_module(mmod)
+        except HybridContError:
+            raise
         except Exception as exc:
-            raise ProblemDefinitionError(f"{mon_file}: error while loading ({type(exc).__name__}: {exc}); fix the file") from None
+            raise _user_error(exc, mon_file, "cannot load monitors.py") from None
         prob.orbit_monitors = getattr(mmod, "orbit_monitors", None)
     return prob

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["ureg", "parse_quantity", "to_si", "from_si", "format_quantity", "dimension_name"]
+__all__ = ["ureg", "parse_quantity", "to_si", "from_si", "format_quantity", "dimension_name", "unit_factor"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -138,3 +138,28 @@ def format_quantity(value_si: float, unit: str, digits: int = 6) -> str:
     """Format an SI value in ``unit`` (e.g. ``format_quantity(0.0722, 'ms') -> '72.2 ms'``)."""
     v = from_si(value_si, unit)
     return f"{v:.{digits}g} {unit}".strip()
+
+
+def unit_factor(unit, expected: str, *, name: str = "unit") -> float:
+    """SI value of one ``unit``, which must have the dimension of ``expected`` (an SI unit such
+    as ``"m"``, ``"m/s^2"``; ``""`` for dimensionless): ``unit_factor("mm", "m") == 1e-3``;
+    ``unit_factor("ms", "m/s^2")`` raises InputError (a time is not an acceleration)."""
+    import pint
+
+    if not isinstance(unit, str) or not unit.strip():
+        raise InputError(f"{name}: {unit!r} is not a unit; give e.g. \"{expected or '1'}\"")
+    reg = ureg()
+    try:
+        u = reg.Unit(unit.strip())
+    except Exception as exc:  # noqa: BLE001 - pint raises many types on malformed text
+        detail = str(exc).split("\n")[0]
+        raise InputError(f"{name}: cannot read unit '{unit}' ({detail}); give e.g. \"{expected or '1'}\"") from None
+    want = reg.Unit(expected).dimensionality if expected else reg.dimensionless.dimensionality
+    if u.dimensionality != want:
+        got = dimension_name(str(u)) if str(u) != "dimensionless" else "a dimensionless number"
+        raise InputError(f"{name}: '{unit}' is {got} but {dimension_name(expected)} is expected; give a unit of "
+                         f"{dimension_name(expected)}, e.g. \"{expected or '1'}\"")
+    try:
+        return float((1.0 * u).to_base_units().magnitude)
+    except pint.errors.PintError as exc:  # pragma: no cover - offset units
+        raise InputError(f"{name}: unit '{unit}' cannot be converted ({exc})") from None

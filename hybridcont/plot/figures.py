@@ -32,8 +32,13 @@ def save_figure(fig, path):
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot create folder {path.parent} for {path} ({exc}); choose another path") from None
-    fig.savefig(path, dpi=130)
-    _mpl().close(fig)
+    from ..io.outputs import atomic_output
+
+    try:
+        with atomic_output(path, what="plot") as tmp:  # never half a PNG, even when interrupted
+            fig.savefig(tmp, dpi=130, format=path.suffix.lstrip(".").lower() or "png")
+    finally:
+        _mpl().close(fig)
     return path
 
 

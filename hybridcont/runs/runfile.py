@@ -36,15 +36,13 @@ _SETTINGS_ORBIT = {"ntst", "ncol", "adapt_mesh", "max_restarts", "restart_step",
 
 def load_run(path) -> dict:
     """Read and check a run file; returns the dict with ``_path`` and ``_text`` added."""
+    from .schema import check_run_file
+
     path = Path(path)
     data = read_toml(path)
-    unknown = set(data) - _TOP - _SECTIONS
-    if unknown:
-        raise InputError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; allowed: "
-                         f"{', '.join(sorted(_TOP | _SECTIONS))}")
-    if "problem" not in data:
-        raise InputError(f"{path}: no 'problem' key; give the problem folder, e.g. problem = \"..\"")
+    check_run_file(data, path)  # every section's keys and value types (runs/schema.py)
     data["_path"] = str(path.resolve())
+    data["_file"] = str(path)  # as given, for messages
     data["_text"] = path.read_text()
     return data
 
@@ -124,12 +122,11 @@ def _display_value(problem, pname, v):
 
 def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
     """Resolve a run dict: load the problem, parameters, start (simulating if needed)."""
-    from ..core.continuation import ContinuationSettings, Event
-    from ..orbits.driver import OrbitSettings
+    from ..core.continuation import Event
 
     base = Path(run.get("_path", ".")).parent
     prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
-    set_name = run.get("set", run.get("surface"))
+    set_name = run.get("set", run.get(prob.set_label))
     pfile = _resolve(base, run["params"]) if run.get("params") else None
     fixed = dict(run.get("fixed", {}))
     values = prob.parameter_values(set_name, fixed, parameter_file=pfile)
@@ -165,19 +162,7 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         raise InputError(f"run file: the start value {pname} = {v0:g} {q.shown_unit} lies outside the range "
                          f"[{bounds[0]:g}, {bounds[1]:g}]; set it in [fixed] or change the range")
     pvec = prob.pvec(values)
-    sset = dict(run.get("settings", {}))
-    unknown = set(sset) - _SETTINGS_CORE - _SETTINGS_ORBIT
-    if unknown:
-        raise InputError(f"run file: unknown setting(s) {', '.join(sorted(unknown))}; allowed: "
-                         f"{', '.join(sorted(_SETTINGS_CORE | _SETTINGS_ORBIT))}")
-    core = {k: v for k, v in sset.items() if k in _SETTINGS_CORE}
-    core.setdefault("ds", 0.05)
-    core.setdefault("ds_min", 1e-9)
-    core.setdefault("ds_max", 0.5)
-    core.setdefault("max_steps", 400)
-    core.setdefault("newton_max_iter", 15)
-    settings = ContinuationSettings(direction=direction, **core)
-    orbit_settings = OrbitSettings(**{k: v for k, v in sset.items() if k in _SETTINGS_ORBIT})
+    settings, orbit_settings = run_settings(run, direction)
     mons = dict(run.get("monitors", {}))
     events = []
     for ev in mons.get("events", []) if isinstance(mons.get("events", []), list) else [
@@ -193,15 +178,52 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         if not (bounds[0] <= v_file <= bounds[1]):
             raise InputError(f"run file: the stored start point has {pname} = {v_file:g} {q.shown_unit}, outside the "
                              f"range [{bounds[0]:g}, {bounds[1]:g}]; change the range")
-    out_path = out or run.get("out")
-    if out_path is None:
-        raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
-    out_path = _resolve(Path.cwd(), out_path) if out else _resolve(base, out_path)
+    out_path = output_path(run, out)
     name = run.get("name") or Path(run.get("_path", "run")).stem
     plot_y = run.get("plot", {}).get("y") if isinstance(run.get("plot"), dict) else None  # None: the problem's
     period_k = int(run.get("start", {}).get("period_k", 1))
     return ContinuationRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
                            active, out_path, name, plot_y, period_k)
+
+
+def run_settings(run: dict, direction=1):
+    """(ContinuationSettings, OrbitSettings) of a run's ``[settings]`` (with the run files'
+    defaults); both check their values."""
+    from ..core.continuation import ContinuationSettings
+    from ..orbits.driver import OrbitSettings
+
+    sset = dict(run.get("settings", {}))
+    unknown = set(sset) - _SETTINGS_CORE - _SETTINGS_ORBIT
+    if unknown:
+        raise InputError(f"run file: unknown setting(s) {', '.join(sorted(unknown))}; allowed: "
+                         f"{', '.join(sorted(_SETTINGS_CORE | _SETTINGS_ORBIT))}")
+    core = {k: v for k, v in sset.items() if k in _SETTINGS_CORE}
+    core.setdefault("ds", 0.05)
+    core.setdefault("ds_min", 1e-9)
+    core.setdefault("ds_max", 0.5)
+    core.setdefault("max_steps", 400)
+    core.setdefault("newton_max_iter", 15)
+    settings = ContinuationSettings(direction=direction, **core)
+    orbit_settings = OrbitSettings(**{k: v for k, v in sset.items() if k in _SETTINGS_ORBIT})
+    return settings, orbit_settings
+
+
+def output_path(run: dict, out=None) -> Path:
+    """The output file of a run: ``out`` (from --out, relative to the current folder) or the run
+    file's ``out`` (relative to the run file)."""
+    if out is None and run.get("out") is None:
+        raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
+    if out is not None:
+        return _resolve(Path.cwd(), out)
+    return _resolve(Path(run.get("_path", ".")).parent, run["out"])
+
+
+def start_file(run: dict) -> Path | None:
+    """The file a run starts from (``[start] file``), or None."""
+    st = run.get("start", {})
+    if not isinstance(st, dict) or "file" not in st:
+        return None
+    return _resolve(Path(run.get("_path", ".")).parent, st["file"])
 
 
 def _start(run, prob, pvec, base, log, fixed_names=()):
@@ -351,17 +373,35 @@ def switch_run(run: dict, out) -> dict | None:
     return new
 
 
-def run_continuation(run, *, overrides=(), out=None, log=None, command=None) -> list:
+def run_continuation(run, *, overrides=(), out=None, log=None, command=None, check=None) -> list:
     """Everything a run file asks for, in order: its branch (or each of its ``[[branches]]``),
     then the branch of its ``[switch]``, all written into one HDF5 file.  ``run``: a run-file
     path or a dict as :func:`load_run` returns; ``overrides``: ``KEY=VALUE`` strings as for
     ``--set``.  Returns a list of (:class:`ContinuationRun`, OrbitBranch).  The CLI's
-    ``continue`` and the Python API (:func:`hybridcont.continue_run`) both call this."""
+    ``continue`` and the Python API (:func:`hybridcont.continue_run`) both call this.
+
+    Before any work the run is validated and its outputs checked and locked
+    (:func:`hybridcont.runs.schema.check_before_work`); ``check(run, problem, outputs)``, if
+    given, adds the caller's own checks (the CLI's plot path) at that point."""
+    from ..io.outputs import held_outputs, release_outputs_since
+    from .schema import check_before_work
+
     if not isinstance(run, dict):
         run = load_run(run)
     base = Path(run.get("_path", ".")).parent
     prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
     run = apply_overrides(run, overrides, prob)
+    locks = held_outputs()
+    try:
+        outs = check_before_work(run, prob, out=out, log=log)
+        if check is not None:
+            check(run, prob, outs)
+        return _run_branches(run, out, log, command)
+    finally:
+        release_outputs_since(locks)  # the outputs are written: others may write them now
+
+
+def _run_branches(run, out, log, command) -> list:
     branches = []
     for i, sub in enumerate(expand_branches(run)):
         if log and "branches" in run:

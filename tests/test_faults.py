@@ -1,0 +1,530 @@
+"""Bad input and faults (issue #12's table): every case is a one-line error with exit status 2,
+checked before the work, and no output is lost, truncated or half-written.
+
+Each test names the row of the table it covers.  The CLI runs in-process (click's runner)
+unless the case needs a second process (locks, signals)."""
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hybridcont.cli.app import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CAPSULE = ROOT / "problems" / "capsule"
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_line_error(res, code=2):
+    """The result is exit ``code`` with exactly one line on stderr and no traceback."""
+    assert res.exit_code == code, (res.exit_code, res.output, res.stderr)
+    err = res.stderr.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    assert "Traceback" not in res.output + res.stderr and "internal error" not in err
+    return err
+
+
+def digest(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def unwritable_folder(tmp_path):
+    """A folder nobody can write into: read-only for a normal user; as root (who may write
+    anywhere) a path under /proc, where no file can be created."""
+    d = tmp_path / "ro"
+    d.mkdir(exist_ok=True)
+    d.chmod(0o555)
+    if os.access(d, os.W_OK):
+        return Path("/proc/hybridcont-no-such-folder")
+    return d
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fail the test if a simulation or a continuation starts (the checks come first)."""
+    import hybridcont.orbits.driver as driver
+    import hybridcont.runs.runfile as runfile
+    import hybridcont.simulation.simulator as simulator
+
+    def boom(*a, **k):
+        raise AssertionError("work started before the input was checked")
+
+    monkeypatch.setattr(simulator, "simulate", boom)
+    monkeypatch.setattr(driver, "continue_orbits", boom)
+    monkeypatch.setattr(runfile, "prepare_run", boom)
+    return boom
+
+
+RUN = '''
+problem = "{problem}"
+surface = "aluminium"
+out = "{out}"
+name = "short"
+[fixed]
+Pd = "172.4 mN"
+D = 0.5
+T = "70 ms"
+[continuation]
+parameter = "T"
+range = ["69.9 ms", "70.5 ms"]
+direction = "up"
+[start]
+x0 = {{Xr = "1.57 mm", Vr = "-108.6 mm/s"}}
+periods = 200
+[settings]
+ds = 0.05
+ds_max = 0.2
+max_steps = 8
+[plot]
+y = ["Tc", "Vavg"]
+'''
+
+
+def runfile(tmp_path, edit=None, name="run.toml", out="br.h5"):
+    text = RUN.format(problem=CAPSULE, out=tmp_path / out)
+    if edit:
+        old, new = edit
+        assert old in text, old
+        text = text.replace(old, new)
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def branch_file(tmp_path_factory):
+    """A short real continuation (6 points, EP at 70.5 ms)."""
+    d = tmp_path_factory.mktemp("branch")
+    rf = runfile(d)
+    res = run("continue", rf, "--quiet", "--no-plot")
+    assert res.exit_code == 0, res.stderr
+    return d / "br.h5"
+
+
+# ---------------------------------------------------------------- row: two runs, one --out
+def _hold_lock(path):
+    """A second process that holds the output lock of ``path`` until its stdin closes."""
+    code = ("import sys; from hybridcont.io.outputs import lock_output; lock_output(sys.argv[1]); "
+            "print('locked', flush=True); sys.stdin.read()")
+    p = subprocess.Popen([sys.executable, "-c", code, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         text=True)
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_second_run_on_a_locked_output_leaves_it_untouched(tmp_path, branch_file, no_work):
+    out = tmp_path / "br.h5"
+    out.write_bytes(branch_file.read_bytes())
+    before = digest(out)
+    holder = _hold_lock(out)
+    try:
+        err = one_line_error(run("continue", runfile(tmp_path), "--quiet"))
+        assert "being written by another run" in err and f"process {holder.pid}" in err
+        one_line_error(run("simulate", CAPSULE, "--periods", "2", "--out", out))
+    finally:
+        holder.stdin.close()
+        holder.wait(10)
+    assert digest(out) == before
+    # the lock died with its holder: the next run may write
+    from hybridcont.io.outputs import lock_output, release_output
+
+    release_output(lock_output(out))
+
+
+def test_lock_is_released_when_its_holder_is_killed(tmp_path):
+    import signal
+
+    from hybridcont.io.outputs import OutputLockedError, lock_output, release_output
+
+    out = tmp_path / "x.h5"
+    holder = _hold_lock(out)
+    with pytest.raises(OutputLockedError):
+        lock_output(out)
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(10)
+    release_output(lock_output(out))
+
+
+# ---------------------------------------------------------------- row: [start] file = --out
+def test_start_file_is_never_overwritten(tmp_path, branch_file, no_work):
+    start = tmp_path / "start.h5"
+    start.write_bytes(branch_file.read_bytes())
+    before = digest(start)
+    rf = runfile(tmp_path, ('x0 = {Xr = "1.57 mm", Vr = "-108.6 mm/s"}', f'file = "{start}"\nlabel = "EP"'),
+                 out="start.h5")
+    err = one_line_error(run("continue", rf, "--quiet"))
+    assert "start file" in err and "start.h5" in err
+    rf2 = runfile(tmp_path, ('x0 = {Xr = "1.57 mm", Vr = "-108.6 mm/s"}', f'file = "{start}"\nlabel = "EP"'),
+                  name="run2.toml")
+    err = one_line_error(run("continue", rf2, "--quiet", "--out", start))
+    assert "start file" in err
+    assert digest(start) == before
+
+
+# ---------------------------------------------------------------- row: info on a branch with no points
+def test_info_and_plot_on_a_branch_without_points(tmp_path):
+    p = tmp_path / "empty.h5"
+    with h5py.File(p, "w") as f:  # as left by an interrupted start, or written by h5py
+        g = f.create_group("branches/b0")
+        g.attrs["parameter"] = "T"
+        g.attrs["message"] = "running (or interrupted)"
+    for cmd in (("info", p), ("plot", p, "--out", tmp_path / "x.png")):
+        err = one_line_error(run(*cmd))
+        assert "has no points" in err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_interrupt_during_the_start_simulation_writes_nothing(tmp_path, monkeypatch):
+    import hybridcont.simulation.simulator as simulator
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(simulator, "simulate", interrupted)
+    res = run("continue", runfile(tmp_path), "--quiet")
+    assert res.exit_code == 130 and "interrupted" in res.stderr
+    assert not (tmp_path / "br.h5").exists() and not list(tmp_path.glob(".br.h5*"))
+
+
+# ---------------------------------------------------------------- row: [fixed] D = [0.5]
+@pytest.mark.parametrize("edit, needles", [
+    (("D = 0.5", "D = [0.5]"), ["[fixed]", "D = [0.5]"]),
+    (("D = 0.5", 'D = "0.5 kg"'), ["D"]),
+    (('T = "70 ms"', 'T = "70 ms"\nf = "14 Hz"'), ["T and f"]),
+    (("max_steps = 8", 'max_steps = "8"'), ["[settings]", "max_steps"]),
+    (("ds = 0.05", "ds = true"), ["[settings]", "ds"]),
+])
+def test_wrong_types_name_the_key(tmp_path, no_work, edit, needles):
+    err = one_line_error(run("continue", runfile(tmp_path, edit), "--quiet"))
+    for n in needles:
+        assert n in err, err
+
+
+# ---------------------------------------------------------------- row: the user's build_problem raises
+def test_user_problem_errors_name_the_file_and_line(tmp_path):
+    d = tmp_path / "myproblem"
+    d.mkdir()
+    (d / "problem.py").write_text(textwrap.dedent('''\
+        import math
+
+
+        def helper(x):
+            return math.sqrt(x)
+
+
+        def build_problem(**options):
+            return helper(-1.0)
+        '''))
+    err = one_line_error(run("simulate", d))
+    assert f"{d / 'problem.py'}, line 5, in helper" in err and "ValueError: math domain error" in err
+    assert "return math.sqrt(x)" in err
+    (d / "problem.py").write_text("def build_problem():\n    return len(3)\n")
+    err = one_line_error(run("simulate", d))
+    assert "line 2" in err and "TypeError" in err and "does not accept" not in err
+    # options the function does not take: that message, and only then
+    (d / "problem.py").write_text("def build_problem():\n    return None\n")
+    from hybridcont.errors import InputError
+    from hybridcont.model.problem import load_problem
+
+    with pytest.raises(InputError, match="does not accept these options"):
+        load_problem(d, effects=("x",))
+
+
+def test_errors_later_in_user_code_name_its_line(tmp_path):
+    """An orbit summary (user code run after loading) that raises: exit 2 with its line."""
+    src = (CAPSULE / "problem.py").read_text()
+    d = tmp_path / "capsule2"
+    d.mkdir()
+    for f in CAPSULE.iterdir():
+        if f.is_file():
+            (d / f.name).write_text(f.read_text())
+    assert "orbit_summary=" in src
+    text = src.replace("orbit_summary=", "orbit_summary=lambda *a: 1 / 0 if True else ", 1)
+    (d / "problem.py").write_text(text)
+    err = one_line_error(run("simulate", d, "--periods", "300", "--stop-at-steady", "--T", "70ms"))
+    assert "problem.py, line" in err and "ZeroDivisionError" in err
+
+
+# ---------------------------------------------------------------- row: diagnose --max-nfev 0
+def test_diagnose_max_nfev_zero_is_refused_at_once(tmp_path, monkeypatch):
+    import hybridcont.measure.fitting as fitting
+
+    monkeypatch.setattr(fitting, "diagnose", lambda *a, **k: (_ for _ in ()).throw(AssertionError("fit started")))
+    err = one_line_error(run("diagnose", CAPSULE, "--data", tmp_path, "--max-nfev", "0"))
+    assert "--max-nfev" in err
+    err = one_line_error(run("fit", CAPSULE, "--data", tmp_path, "--max-nfev", "0"))
+    assert "--max-nfev" in err
+
+
+# ---------------------------------------------------------------- row: outputs into bad places
+def _bad_places(tmp_path):
+    folder = tmp_path / "adir"
+    folder.mkdir(exist_ok=True)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    return [unwritable_folder(tmp_path) / "x.png", folder, afile / "x.png"]
+
+
+def test_plot_outputs_are_checked_before_the_work(tmp_path, branch_file, no_work):
+    for bad in _bad_places(tmp_path):
+        one_line_error(run("plot", branch_file, "--out", bad))
+        one_line_error(run("simulate", CAPSULE, "--periods", "2", "--plot", bad))
+        one_line_error(run("continue", runfile(tmp_path), "--quiet", "--plot", bad))
+    # a name matplotlib would silently extend ('x' -> 'x.png'): refused, no untrue "wrote x"
+    err = one_line_error(run("plot", branch_file, "--out", tmp_path / "noext"))
+    assert ".png" in err
+
+
+def test_synth_and_fit_outputs_are_checked_before_the_work(tmp_path, monkeypatch):
+    import hybridcont.measure.fitting as fitting
+    import hybridcont.measure.synth as synth
+
+    def boom(*a, **k):
+        raise AssertionError("work started before the output was checked")
+
+    monkeypatch.setattr(synth, "synthesize_dataset", boom)
+    monkeypatch.setattr(fitting, "fit_sequence", boom)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for bad in (unwritable_folder(tmp_path) / "data", afile):
+        one_line_error(run("synth", CAPSULE, "--out", bad, "--duration", "0.2"))
+    for bad in _bad_places(tmp_path)[:2] + [tmp_path / "fit.txt"]:
+        one_line_error(run("fit", CAPSULE, "--data", tmp_path, "--out", bad))
+
+
+# ---------------------------------------------------------------- row: key typos
+@pytest.mark.parametrize("edit, needles", [
+    (('direction = "up"', 'direcion = "up"'), ["'direcion'", "[continuation]", "did you mean 'direction'"]),
+    (("periods = 200", "perods = 200"), ["'perods'", "[start]"]),
+    (('y = ["Tc", "Vavg"]', 'yy = ["Tc", "Vavg"]'), ["'yy'", "[plot]"]),
+    (('y = ["Tc", "Vavg"]', 'y = ["Tc", "Vavgg"]'), ["'Vavgg'", "not a monitor", "did you mean 'Vavg'"]),
+    (("[settings]", "[settings]\nntsst = 3"), ["'ntsst'", "[settings]"]),
+    (("[plot]", '[monitors]\nevents = [{monitor = "Vavg", valeu = 0.0}]\n[plot]'), ["'valeu'", "[monitors]"]),
+    (("[plot]", '[monitors]\nevents = [{monitor = "Vavx", value = 0.0}]\n[plot]'), ["'Vavx'", "not a monitor"]),
+    (("[plot]", '[switch]\nat = "PD"\noccurence = 1\n[plot]'), ["'occurence'", "[switch]"]),
+    (('name = "short"', 'name = "short"\n[[branches]]\nname = "a"\ndirecton = 1'), ["'directon'", "[[branches]] #1"]),
+    (('name = "short"', 'name = "short"\n[[branches]]\nname = "a"\ncontinuation = {direcion = "up"}'),
+     ["'direcion'", "[[branches]] #1", "[continuation]"]),
+    (("x0 = {", "x0 = {Qq = 1, "), ["'Qq'"]),
+    (('surface = "aluminium"', 'surfac = "aluminium"'), ["'surfac'", "did you mean 'surface'"]),
+])
+def test_unknown_keys_anywhere_name_key_and_section(tmp_path, no_work, edit, needles):
+    err = one_line_error(run("continue", runfile(tmp_path, edit), "--quiet"))
+    for n in needles:
+        assert n in err, err
+
+
+def test_unknown_keys_in_basins_and_sweep_run_files(tmp_path, no_work):
+    base = (CAPSULE / "runs" / "basins_72p2.toml").read_text().replace('problem = ".."', f'problem = "{CAPSULE}"')
+    for old, new, needle in (("[output]", "[output]\nplt = 1", "'plt' in [output]"),
+                             ("merge_tol", "merge_toll", "merge_toll"),
+                             ('n = 200}', 'n = 200, step = 3}', "'step'")):
+        (tmp_path / "b.toml").write_text(base.replace(old, new, 1))
+        err = one_line_error(run("basins", tmp_path / "b.toml", "--quiet", "--executor", "serial"))
+        assert needle in err, err
+    base = (CAPSULE / "runs" / "sweep_183mN.toml").read_text().replace('problem = ".."', f'problem = "{CAPSULE}"')
+    for old, new, needle in (('step = "1 ms"', 'stepp = "1 ms"', "'stepp' in [sweep]"),
+                             ('min = "50 ms"', 'min = "-50 ms"', "parameter T")):
+        (tmp_path / "s.toml").write_text(base.replace(old, new, 1))
+        err = one_line_error(run("sweep", tmp_path / "s.toml", "--quiet", "--executor", "serial"))
+        assert needle in err, err
+
+
+# ---------------------------------------------------------------- row: sidecar units of the wrong dimension
+def _measured_run(folder, units):
+    from hybridcont.measure.data import Run, write_run
+
+    t = np.arange(600) / 1000.0
+    r = Run("r1", t, 1e-3 * np.sin(t), np.cos(t), ((t % 0.05) < 0.025).astype(float), "aluminium", 0.18, 0.05,
+            0.5, 1000.0)
+    write_run(folder, r)
+    m = json.loads((folder / "r1.json").read_text())
+    m["units"] = units
+    (folder / "r1.json").write_text(json.dumps(m))
+    return folder / "r1.csv"
+
+
+@pytest.mark.parametrize("units, good", [({"xc": "s"}, False), ({"am": "ms"}, False), ({"am": "mm/s^2"}, True),
+                                         ({"xc": "mm"}, True), ({"t": "kg"}, False)])
+def test_sidecar_units_must_have_the_right_dimension(tmp_path, units, good):
+    from hybridcont.errors import InputError
+    from hybridcont.measure.data import read_run
+
+    p = _measured_run(tmp_path, units)
+    if good:
+        r = read_run(p)
+        col, unit = next(iter(units.items()))
+        from hybridcont.model.units import to_si
+
+        raw = np.loadtxt(p, delimiter=",", skiprows=1)[:, ["t", "xc", "am", "fe"].index(col)]
+        assert np.allclose(getattr(r, col), raw * to_si(1.0, unit))
+    else:
+        with pytest.raises(InputError, match="is expected"):
+            read_run(p)
+
+
+@pytest.mark.parametrize("csv, meta, needle", [
+    ("T,vavg\n0.1,0.001\n-0.2,0.002\n", {}, "line 3"),
+    ("T,vavg\n100,0.001\n120,0.002\n", {"units": {"T": "kg"}}, "is expected"),
+])
+def test_measured_sweep_checks(tmp_path, csv, meta, needle):
+    (tmp_path / "s.csv").write_text(csv)
+    (tmp_path / "s.json").write_text(json.dumps({"surface": "intestine", "Pd": 0.2758, "D": 0.5, **meta}))
+    err = one_line_error(run("compare-sweep", "--sweep", tmp_path / "s.csv", "--branches", tmp_path / "none.h5"))
+    assert needle in err
+
+
+# ---------------------------------------------------------------- row: --T and --f together
+@pytest.mark.parametrize("args, needle", [
+    (["--T", "72ms", "--f", "18Hz"], "--T and --f both set parameter T"),
+    (["--T", "72ms", "--T", "73ms"], "--T is given twice"),
+    (["--surface", "aluminium", "--set", "intestine"], "given twice"),
+    (["--D", "0.5", "--vary", "D=0.4,0.5"], "both set parameter D"),
+])
+def test_conflicting_options(args, needle, no_work):
+    err = one_line_error(run("simulate", CAPSULE, "--periods", "2", *args))
+    assert needle in err
+
+
+def test_conflicting_overrides_in_continue(tmp_path, no_work):
+    err = one_line_error(run("continue", runfile(tmp_path), "--set", "f=14Hz", "--quiet"))
+    assert "T and f" in err
+
+
+# ---------------------------------------------------------------- row: plot --out DIR and odd counts
+@pytest.mark.parametrize("args, needle", [
+    (["--plot-periods", "0"], "--plot-periods"),
+    (["--history-periods", "-2"], "--history-periods"),
+    (["--x0", ""], "--x0 is empty"),
+    (["--time", "inf"], "--time"),
+    (["--time", "-1s"], "--time"),
+    (["--max-period", "0"], "--max-period"),
+])
+def test_simulate_option_values(args, needle, no_work):
+    err = one_line_error(run("simulate", CAPSULE, "--periods", "2", *args))
+    assert needle in err
+
+
+def test_history_periods_minus_one_stores_the_whole_history(tmp_path):
+    """-1 is documented as 'all': the stored history starts at t = 0 and spans every period."""
+    out = tmp_path / "s.h5"
+    res = run("simulate", CAPSULE, "--periods", "6", "--history-periods", "-1", "--out", out, "--quiet")
+    assert res.exit_code == 0, res.stderr
+    with h5py.File(out, "r") as f:
+        t = f["simulation/history/time"][()]
+        T = json.loads(f["simulation"].attrs["parameters"])["T"]
+    assert t[0] == 0.0 and t[-1] == pytest.approx(6 * T, rel=1e-9)
+
+
+# ---------------------------------------------------------------- row: empty range, unwritable --out
+@pytest.mark.parametrize("edit, extra, needle", [
+    (('range = ["69.9 ms", "70.5 ms"]', 'range = ["70 ms", "70 ms"]'), [], "empty or reversed"),
+    (('range = ["69.9 ms", "70.5 ms"]', 'range = ["71 ms", "69 ms"]'), [], "empty or reversed"),
+    (('range = ["69.9 ms", "70.5 ms"]', 'range = ["69.9 ms"]'), [], "expected 2 values"),
+    (('range = ["69.9 ms", "70.5 ms"]', 'range = ["69.9 mN", "70.5 ms"]'), [], "a force but a time"),
+    (('T = "70 ms"', 'T = "80 ms"'), [], "outside the range"),
+    (None, ["--out", "UNWRITABLE"], "cannot write"),
+])
+def test_run_is_validated_before_any_work(tmp_path, no_work, edit, extra, needle):
+    extra = [str(unwritable_folder(tmp_path) / "x.h5") if a == "UNWRITABLE" else a for a in extra]
+    err = one_line_error(run("continue", runfile(tmp_path, edit), "--quiet", *extra))
+    assert needle in err
+    assert not (tmp_path / "br.h5").exists()
+
+
+# ---------------------------------------------------------------- atomic writes
+def test_a_failed_write_leaves_the_old_file(tmp_path):
+    from hybridcont.io.outputs import atomic_output, write_text_atomic
+
+    p = tmp_path / "f.toml"
+    write_text_atomic(p, "a = 1\n")
+    with pytest.raises(RuntimeError):
+        with atomic_output(p) as tmp:
+            tmp.write_text("a = 2 and half of")
+            raise RuntimeError("killed mid-write")
+    assert p.read_text() == "a = 1\n" and os.listdir(tmp_path) == ["f.toml"]
+    write_text_atomic(p, "a = 3\n")
+    assert p.read_text() == "a = 3\n" and os.listdir(tmp_path) == ["f.toml"]
+
+
+def test_stream_outputs_are_valid_from_their_creation(tmp_path):
+    """open_output: the path holds a valid HDF5 file from the moment it exists; an old file is
+    replaced only by a valid new one."""
+    from hybridcont.io.hdf5 import open_output
+
+    p = tmp_path / "s.h5"
+    with open_output(p, problem="x") as f:
+        f.create_group("first")
+    with open_output(p, problem="y") as f:
+        f.flush()  # already in place and readable by another process, the old content gone
+        code = ("import h5py, sys; f = h5py.File(sys.argv[1], 'r', locking=False); "
+                "print(f.attrs['problem'], sorted(f))")
+        seen = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=60)
+        assert seen.stdout.strip() == "y []", seen.stderr
+        f.create_group("second")
+    with h5py.File(p, "r") as g:
+        assert list(g) == ["second"]
+    assert sorted(os.listdir(tmp_path)) == ["s.h5"]
+
+
+# ---------------------------------------------------------------- row: workers end with their parent
+PARENT = textwrap.dedent('''\
+    import sys, time
+    from hybridcont.explore.parallel import ProcessExecutor
+
+    def spin(x):
+        while True:
+            pass
+
+    if __name__ == "__main__":
+        with ProcessExecutor(2) as ex:
+            futs = [ex.submit(spin, i) for i in range(2)]
+            time.sleep(1.0)
+            print(" ".join(str(p.pid) for p in ex.processes()), flush=True)
+            futs[0].result()
+    ''')
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (reaped by nobody yet) is dead too
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("signame", ["SIGKILL", "SIGTERM", "SIGINT"])
+def test_pool_workers_end_with_their_parent(tmp_path, signame):
+    import signal
+
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        pids = [int(x) for x in parent.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        parent.send_signal(getattr(signal, signame))
+        parent.wait(20)
+        deadline = time.time() + 10
+        while any(_alive(p) for p in pids) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids), f"workers outlived their parent ({signame})"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
