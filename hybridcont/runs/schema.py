@@ -151,6 +151,11 @@ PLOT = {
     "chains": Key(LIST, "axes along which attractors are followed", items=Key(STR, choices=("x", "y"))),
     "vtol": Key(NUMBER, "progression classifier: |Vavg| below this is none", positive=True),
     "options": Key(TABLE, "region simulation settings (SweepSettings fields)", values=Key((INT, NUMBER, STR, BOOL, LIST))),
+    "numbering": Key(STR, "order in which points of one label are numbered",
+                     choices=("arclength", "ascending", "descending")),
+    "names": Key(TABLE, "a label's prefix or its list of names, e.g. {SN = \"F\"}, {PD = [\"PD2\", \"PD1\"]}",
+                 values=Key((STR, LIST), items=Key(STR))),
+    "named": Key((STR, LIST), "labels named in the diagram (\"all\" or a list; others are marked)", items=Key(STR)),
 }
 
 SWITCH = {
