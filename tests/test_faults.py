@@ -259,9 +259,9 @@ def test_errors_later_in_user_code_name_its_line(tmp_path):
 
 # ---------------------------------------------------------------- row: diagnose --max-nfev 0
 def test_diagnose_max_nfev_zero_is_refused_at_once(tmp_path, monkeypatch):
-    import hybridcont.measure.fitting as fitting
+    import hybridcont.measure.diagnose as diagnose
 
-    monkeypatch.setattr(fitting, "diagnose", lambda *a, **k: (_ for _ in ()).throw(AssertionError("fit started")))
+    monkeypatch.setattr(diagnose, "diagnose", lambda *a, **k: (_ for _ in ()).throw(AssertionError("fit started")))
     err = one_line_error(run("diagnose", CAPSULE, "--data", tmp_path, "--max-nfev", "0"))
     assert "--max-nfev" in err
     err = one_line_error(run("fit", CAPSULE, "--data", tmp_path, "--max-nfev", "0"))
@@ -347,8 +347,8 @@ def _measured_run(folder, units):
     from hybridcont.measure.data import Run, write_run
 
     t = np.arange(600) / 1000.0
-    r = Run("r1", t, 1e-3 * np.sin(t), np.cos(t), ((t % 0.05) < 0.025).astype(float), "aluminium", 0.18, 0.05,
-            0.5, 1000.0)
+    r = Run("r1", t, {"xc": 1e-3 * np.sin(t), "am": np.cos(t), "fe": ((t % 0.05) < 0.025).astype(float)},
+            {"Pd": 0.18, "T": 0.05, "D": 0.5}, "aluminium", 1000.0, set_key="surface")
     write_run(folder, r)
     m = json.loads((folder / "r1.json").read_text())
     m["units"] = units
@@ -362,9 +362,12 @@ def test_sidecar_units_must_have_the_right_dimension(tmp_path, units, good):
     from hybridcont.errors import InputError
     from hybridcont.measure.data import read_run
 
+    from hybridcont.model.problem import load_problem
+
+    prob = load_problem(CAPSULE)
     p = _measured_run(tmp_path, units)
     if good:
-        r = read_run(p)
+        r = read_run(p, prob)
         col, unit = next(iter(units.items()))
         from hybridcont.model.units import to_si
 
@@ -372,17 +375,18 @@ def test_sidecar_units_must_have_the_right_dimension(tmp_path, units, good):
         assert np.allclose(getattr(r, col), raw * to_si(1.0, unit))
     else:
         with pytest.raises(InputError, match="is expected"):
-            read_run(p)
+            read_run(p, prob)
 
 
 @pytest.mark.parametrize("csv, meta, needle", [
     ("T,vavg\n0.1,0.001\n-0.2,0.002\n", {}, "line 3"),
     ("T,vavg\n100,0.001\n120,0.002\n", {"units": {"T": "kg"}}, "is expected"),
 ])
-def test_measured_sweep_checks(tmp_path, csv, meta, needle):
+def test_measured_sweep_checks(tmp_path, branch_file, csv, meta, needle):
     (tmp_path / "s.csv").write_text(csv)
     (tmp_path / "s.json").write_text(json.dumps({"surface": "intestine", "Pd": 0.2758, "D": 0.5, **meta}))
-    err = one_line_error(run("compare-sweep", "--sweep", tmp_path / "s.csv", "--branches", tmp_path / "none.h5"))
+    err = one_line_error(run("compare-sweep", "--sweep", tmp_path / "s.csv", "--branches", branch_file,
+                             "--problem", CAPSULE))
     assert needle in err
 
 

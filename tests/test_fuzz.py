@@ -139,11 +139,11 @@ def _with_unit(v, unit):
 
 
 @st.composite
-def mutated(draw, base: dict, n_max=3):
-    """``base`` with 1..n_max mutations: delete, add an unknown key, change a value's type or
+def mutated(draw, base: dict, n_max=3, n_min=1):
+    """``base`` with n_min..n_max mutations: delete, add an unknown key, change a value's type or
     unit, put an odd value (out of range, NaN, huge), swap a table for a scalar."""
     doc = copy.deepcopy(base)
-    for _ in range(draw(st.integers(1, n_max))):
+    for _ in range(draw(st.integers(n_min, n_max))):
         paths = _paths(doc)
         op = draw(st.sampled_from(["delete", "add", "value", "unit", "scale"]))
         if not paths:
@@ -381,7 +381,18 @@ def mutated_csv(draw, text):
     return "\n".join(lines) + "\n"
 
 
-def _data_case(csv, meta, kind="run"):
+_PROBLEM = []
+
+
+def _capsule():
+    if not _PROBLEM:
+        from hybridcont.model.problem import load_problem
+
+        _PROBLEM.append(load_problem(CAPSULE))
+    return _PROBLEM[0]
+
+
+def _data_case(csv, meta, kind="run", branches=None):
     from hybridcont.measure.data import read_dataset, read_sweep
 
     with tempfile.TemporaryDirectory(prefix="hc-fuzz-") as d:
@@ -390,21 +401,21 @@ def _data_case(csv, meta, kind="run"):
         if meta is not None:
             (d / "r1.json").write_text(meta if isinstance(meta, str) else json.dumps(meta))
         if kind == "run":
-            runs = check_reader("data files (runs)", read_dataset, d, surfaces=["aluminium", "intestine"])
+            runs = check_reader("data files (runs)", read_dataset, d, _capsule())
             for r in runs or ():
-                assert len(r.t) == len(r.xc) == len(r.am) == len(r.fe) > 0
+                assert all(len(v) == len(r.t) for v in r.channels.values()) and len(r.t) > 0
                 assert np.all(np.isfinite(r.t)) and np.all(np.diff(r.t) > 0)
         else:
-            check_reader("data files (sweeps)", read_sweep, d / "r1.csv", surfaces=["aluminium", "intestine"])
+            check_reader("data files (sweeps)", read_sweep, d / "r1.csv", _capsule())
             check_cli("data files (compare-sweep)", ["compare-sweep", "--sweep", d / "r1.csv", "--branches",
-                                                     d / "missing.h5"], d, inputs=["r1.csv", "r1.json"])
+                                                     branches, "--problem", CAPSULE], d, inputs=["r1.csv", "r1.json"])
 
 
 @st.composite
 def mutated_meta(draw):
     if draw(st.integers(0, 9)) == 0:
         return draw(st.sampled_from(["", "{", "[]", "null", '{"surface": }']))
-    doc = draw(mutated(META, n_max=2))
+    doc = draw(mutated(META, n_max=2, n_min=0))
     if draw(st.booleans()):
         doc["units"] = {draw(st.sampled_from(["t", "xc", "am", "fe", "vavg", "T", "zz"])):
                         draw(st.sampled_from(["mm", "s", "ms", "kg", "mm/s^2", "", "xyz", "g", "um"]))}
@@ -422,17 +433,17 @@ SWEEP_META = {"surface": "aluminium", "Pd": 0.1833, "D": 0.5}
 
 
 @settings(max_examples=8, **FAST)
-@given(mutated_csv(SWEEP_CSV), mutated(SWEEP_META, n_max=2))
-def test_fuzz_sweep_data_files(csv, meta):
-    _data_case(csv, meta, kind="sweep")
+@given(mutated_csv(SWEEP_CSV), mutated(SWEEP_META, n_max=2, n_min=0))
+def test_fuzz_sweep_data_files(branch_file, csv, meta):
+    _data_case(csv, meta, kind="sweep", branches=branch_file)
 
 
 @pytest.mark.slow
 @settings(max_examples=300, **SLOW)
 @given(mutated_csv(_csv_text()), mutated_meta(), st.booleans())
-def test_fuzz_data_files_slow(csv, meta, sweep):
+def test_fuzz_data_files_slow(branch_file, csv, meta, sweep):
     if sweep:
-        _data_case(SWEEP_CSV if csv.startswith("t,") else csv, meta, kind="sweep")
+        _data_case(SWEEP_CSV if csv.startswith("t,") else csv, meta, kind="sweep", branches=branch_file)
     else:
         _data_case(csv, meta)
 

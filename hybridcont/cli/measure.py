@@ -242,7 +242,6 @@ def register(main):
         from ..measure.data import read_sweep
         from ..measure.sweeps import plot_sweep_discrepancy, sweep_discrepancy
         from ..model.problem import load_problem
-
         from .app import check_plot_output
 
         check_plot_output(plot)
