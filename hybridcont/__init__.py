@@ -1,10 +1,18 @@
 """hybridcont: numerical continuation and bifurcation analysis of hybrid dynamical systems.
 
-Public API (see README.md):
+Public API (see README.md, "Python API"):
 
 - hybrid system definition: :class:`SystemBuilder`, :class:`Parameter`, :class:`State`, :class:`HybridSystem`
 - problems with a physical reading: :class:`Problem`, :class:`Coordinate`, :func:`load_problem`
-- simulation: :func:`simulate`, :class:`SimulationOptions`, :class:`SimulationResult`
+- simulation: :func:`simulate_problem`, :func:`summarize`, :func:`simulate` (system level),
+  :class:`SimulationOptions`, :class:`SimulationResult`
+- continuation of hybrid periodic orbits: :func:`continue_run` (a run file),
+  :func:`continue_branch` (from arguments), :func:`continue_orbits` (the driver),
+  :class:`OrbitSettings`
+- the generic continuation core: :func:`continuation`, :class:`ContinuationProblem`,
+  :class:`ContinuationSettings`, :class:`PseudoArclength`, :class:`Monitor`, :class:`Event`
+- results: :func:`load_branch`, :func:`load_branches`, :class:`StoredBranch` (arrays, special
+  points, profiles, pandas DataFrames), :func:`plot_branch`
 - errors: :class:`HybridContError` and subclasses
 """
 __version__ = "0.1.0"
@@ -22,6 +30,11 @@ from .errors import ConvergenceError, HybridContError, InputError, ProblemDefini
 from .model.problem import Coordinate, Problem, load_problem
 from .model.system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
 from .simulation.simulator import SimulationOptions, SimulationResult, SteadyState, detect_period, simulate
+from .core.continuation import (ContinuationProblem, ContinuationSettings, Event, Monitor, PseudoArclength,
+                                continuation)
+from .orbits.driver import OrbitSettings, continue_orbits
+from .io.branches import SpecialPoint, StoredBranch, load_branch, load_branches
+from .api import continue_branch, continue_run, plot_branch, simulate_problem, summarize
 
 __all__ = [
     "__version__",
@@ -29,4 +42,8 @@ __all__ = [
     "SystemBuilder", "Parameter", "State", "HybridSystem", "ModeLevels",
     "Problem", "Coordinate", "load_problem",
     "simulate", "SimulationOptions", "SimulationResult", "SteadyState", "detect_period",
+    "simulate_problem", "summarize",
+    "continuation", "ContinuationProblem", "ContinuationSettings", "PseudoArclength", "Monitor", "Event",
+    "continue_orbits", "OrbitSettings", "continue_run", "continue_branch",
+    "load_branch", "load_branches", "StoredBranch", "SpecialPoint", "plot_branch",
 ]

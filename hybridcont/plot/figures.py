@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..io.branches import monitor_names, point_names, run_plot_options
 from ..model.units import from_si
 
 __all__ = ["plot_time_history", "new_figure", "save_figure", "plot_displacement_histories", "plot_profiles",
@@ -192,67 +193,12 @@ def _segments_by_stability(x, y, stable):
     return runs
 
 
-def point_names(br, *, numbering=None, names=None, named=None, end_points=False) -> list:
-    """(index into the branch's points, label, name) of its special points (end points only with ``end_points``;
-    name None for the labels not in ``named``, a list of labels or ``"all"``: those are marked,
-    not named).
-
-    Points of one label are numbered ``label1, label2, ...`` in the order ``numbering`` says:
-    ``"arclength"`` (along the branch, the default), ``"ascending"`` or ``"descending"`` (in
-    the continuation parameter).  ``names`` maps a label to another prefix (``{"SN": "F"}``)
-    or to the list of names in that order (``{"PD": ["PD2", "PD1"]}``, a publication's names).
-    Without arguments these come from the ``[plot]`` table of the run file stored with the branch."""
-    opts = _run_plot_options(br)
-    numbering = numbering or opts.get("numbering") or "arclength"
-    names = names if names is not None else opts.get("names") or {}
-    named = named if named is not None else opts.get("named")
-    if numbering not in ("arclength", "ascending", "descending"):
-        raise InputError(f"numbering '{numbering}': use arclength, ascending or descending")
-    pts = br["points"]
-    idx = np.asarray(pts.get("index", np.arange(len(pts.get("param", ())))))
-    pos = {int(i): j for j, i in enumerate(idx)}
-    by_label = {}
-    for sp in br["special"]:
-        if (sp["label"] == "EP" and not end_points) or int(sp["index"]) not in pos:
-            continue
-        by_label.setdefault(sp["label"], []).append((pos[int(sp["index"])], float(sp["param"])))
-    out = []
-    for lab, items in by_label.items():
-        if numbering != "arclength":
-            items = sorted(items, key=lambda it: it[1], reverse=numbering == "descending")
-        given = names.get(lab)
-        for n, (j, _) in enumerate(items, start=1):
-            if isinstance(given, (list, tuple)) and n <= len(given):
-                nm = str(given[n - 1])
-            else:
-                prefix = given if isinstance(given, str) else lab
-                nm = f"{prefix}{'_' if prefix[-1:].isdigit() else ''}{n}"
-            out.append((j, lab, nm if named in (None, "all") or lab in named else None))
-    return sorted(out)
-
-
-def _run_plot_options(br) -> dict:
-    """The ``[plot]`` table of the run file stored with a branch ({} if none)."""
-    text = br["attrs"].get("run")
-    if not text:
-        return {}
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover
-        import tomli as tomllib
-    try:
-        plot = tomllib.loads(text).get("plot", {})
-    except (tomllib.TOMLDecodeError, TypeError):
-        return {}
-    return plot if isinstance(plot, dict) else {}
-
-
 def _branch_xy(br, xname, yname):
     pts = br["points"]
     par = br["attrs"].get("parameter")
     xk = "param" if xname in (None, par) else xname
     if xk not in pts or yname not in pts:
-        known = [par, *branch_monitors(br)]
+        known = [par, *monitor_names(br)]
         raise InputError(f"branch {br['name']} has no monitor '{xname if xk != 'param' else par}' or '{yname}'; "
                          f"monitors: {', '.join(str(k) for k in known)}")
     return np.asarray(pts[xk], float), np.asarray(pts[yname], float), np.asarray(pts["stable"]).astype(bool)
@@ -396,21 +342,12 @@ def _draw_row(fig, cell, brs, x, yname, colors, *, numbering=None, names=None, n
     return ax
 
 
-_BOOKKEEPING = ("index", "param", "stable", "n_unstable", "mu_max", "signature", "label", "multipliers")
-
-
-def branch_monitors(br) -> list:
-    """Names of the monitors a branch (from :func:`hybridcont.io.hdf5.read_branch`) records."""
-    par = br["attrs"].get("parameter")
-    return [k for k in br["points"] if k not in _BOOKKEEPING and k != par]
-
-
 def default_monitors(br) -> list:
     """The monitors a diagram of ``br`` shows when the user names none: the run file's
     ``[plot] y``, else what the branch's problem declares (``plot_spec['diagram']``), else its
     first monitor that varies along the branch."""
-    avail = branch_monitors(br)
-    run_y = [m for m in (_run_plot_options(br).get("y") or []) if m in avail]
+    avail = monitor_names(br)
+    run_y = [m for m in (run_plot_options(br).get("y") or []) if m in avail]
     if run_y:
         return run_y
     prob_path = br["attrs"].get("problem_path")
