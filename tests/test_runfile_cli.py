@@ -10,6 +10,7 @@ from click.testing import CliRunner
 
 from hybridcont.cli.app import main
 from hybridcont.io.hdf5 import read_branch, read_profile
+from hybridcont.status import Status
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"
@@ -138,7 +139,7 @@ def test_interrupted_run_leaves_valid_file(tmp_path, monkeypatch):
 
     rf = _runfile(tmp_path)
     cr = prepare_run(load_run(rf))
-    orig = orbits._record
+    orig = orbits._Tracer._record
     calls = {"n": 0}
 
     def failing(*a, **k):
@@ -147,12 +148,12 @@ def test_interrupted_run_leaves_valid_file(tmp_path, monkeypatch):
             raise RuntimeError("simulated crash")
         return orig(*a, **k)
 
-    monkeypatch.setattr(orbits, "_record", failing)
+    monkeypatch.setattr(orbits._Tracer, "_record", failing)
     with pytest.raises(RuntimeError):
         execute_run(cr)
     br = read_branch(tmp_path / "br.h5")
     assert len(br["points"]["param"]) == 3
-    assert br["attrs"]["status"] == 2 and "simulated crash" in br["attrs"]["message"]
+    assert br["attrs"]["status"] == Status.FAILED and "simulated crash" in br["attrs"]["message"]
     # the CLI reports an interruption in one line and keeps the file
     res = run("info", tmp_path / "br.h5", "--json")
     assert res.exit_code == 0 and json.loads(res.output)["branches"][0]["points"] == 3

@@ -1,6 +1,7 @@
 """CLI commands ``continue``, ``info`` and ``plot`` (continuation branches in HDF5)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -63,6 +64,7 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     if png is not None:
         regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
     summaries = [_branch_summary(b, c, png) for c, b in branches]
+    failed = [s["name"] for s in summaries if s["coverage"]["failed"]]
     if as_json:
         obj = summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
                                                         "plot": str(png) if png else None}
@@ -72,9 +74,14 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     else:
         for (c, b), summary in zip(branches, summaries):
             click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
+            for line in _coverage_lines(summary["coverage"], c.parameter, b.unit):
+                click.echo(line)
             for s in summary["special_points"]:
                 click.echo(f"  {s['label']:3s} {c.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
         click.echo(f"wrote {cr.out}" + (f" and {png}" if png else "") + (f" and {regions['plot']}" if regions else ""))
+    if failed:  # everything is written; the exit status says that a requested branch did not reach an end
+        click.echo(f"error: branch(es) {', '.join(failed)} failed before reaching an end (see the coverage)", err=True)
+        sys.exit(3)
 
 
 def _run_file_regions(run, out, png, quiet, log):
@@ -108,9 +115,25 @@ def _branch_summary(branch, cr, png):
         "message": branch.message,
         "points": len(branch.points),
         "mode_sequences": len(branch.signatures),
-        "special_points": [{"label": s.label, "index": s.index, "param": s.param, "unit": branch.unit, "info": s.info,
-                            "stable": bool(s.stable), "monitors": s.monitors} for s in branch.special],
+        "special_points": [{"label": str(s.label), "index": s.index, "param": s.param, "unit": branch.unit,
+                            "info": s.info, "stable": bool(s.stable), "monitors": s.monitors} for s in branch.special],
+        "coverage": branch.coverage,
     }
+
+
+def _coverage_lines(cov, parameter, unit):
+    """Human-readable coverage: the part of the range covered and how each end was reached."""
+    if not cov:
+        return []
+    c, r = cov.get("covered"), cov.get("range")
+    frac = cov.get("fraction")
+    head = (f"  coverage: {parameter} {c[0]:.9g}..{c[1]:.9g} {unit}" if c else "  coverage: no points") + \
+        (f" of {r[0]:g}..{r[1]:g} ({100 * frac:.1f} %)" if frac is not None and r else "") + \
+        ("  FAILED" if cov.get("failed") else "" if cov.get("complete") else "  (stopped by a limit)")
+    lines = [head]
+    for e in cov.get("ends", []):
+        lines.append(f"    {e['direction']:4s} end: {e['reason']} at {parameter} = {e['param']:.9g} ({e['message']})")
+    return lines
 
 
 @click.command("info")
@@ -140,6 +163,7 @@ def info_cmd(file, as_json):
             "mode_sequences": len(br["signatures"]),
             "special_points": br["special"],
             "profiles": len(br["profiles"]),
+            "coverage": _stored_coverage(br),
         })
     if as_json:
         emit_json(out)
@@ -152,6 +176,8 @@ def info_cmd(file, as_json):
                    f"{b['range'][0]:.6g}..{b['range'][1]:.6g}; {b['mode_sequences']} mode sequences; status "
                    f"{b['status']} ({b['message']})")
         click.echo(f"  monitors: {', '.join(b['monitors'])}")
+        for line in _coverage_lines(b["coverage"], b["parameter"], b["unit"]):
+            click.echo(line)
         for sp in b["special_points"]:
             click.echo(f"  {str(sp.get('label', '')):3s} #{_int_attr(sp.get('index', -1)):<5d} {b['parameter']} = "
                        f"{_float(sp.get('param')):.9g} {b['unit']}  {sp.get('info', '')}")
@@ -169,6 +195,22 @@ def _float(v):
         return float(v)
     except (TypeError, ValueError):
         return float("nan")
+
+
+def _stored_coverage(br):
+    """The coverage a branch file stores (files written before it was stored: from the points)."""
+    import json
+
+    from ..status import Status
+
+    cov = br["attrs"].get("coverage")
+    if cov:
+        return json.loads(cov)
+    q = br["points"].get("param", [])
+    st = Status.of(br["attrs"].get("status", -1))
+    bounds = json.loads(br["attrs"]["bounds"]) if "bounds" in br["attrs"] else None
+    return {"range": bounds, "covered": [float(np.min(q)), float(np.max(q))] if len(q) else None, "fraction": None,
+            "complete": st.reached_end, "failed": st.failed, "ends": []}
 
 
 def _range_arg(text, what):

@@ -120,7 +120,8 @@ Status codes (``Branch.status``, like ``scipy.integrate.solve_bvp``)
 --------------------------------------------------------------------
 0 reached ``max_steps``; 1 a monitor left its ``bounds`` (EP); 2 step size
 fell below ``ds_min`` (corrector or tangent failure); 3 stopped by a hook;
-4 restart requested by a hook; 5 terminal user event.  See ``STATUS_MESSAGES``.
+4 restart requested by a hook; 5 terminal user event.  See ``STATUS_MESSAGES``.  The codes are
+members of :class:`hybridcont.status.Status`, the enumeration the periodic-orbit layer shares.
 """
 from __future__ import annotations
 
@@ -138,6 +139,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import ConvergenceError, InputError
+from ..status import Status
 from .newton import newton, solve_linear
 
 __all__ = [
@@ -165,23 +167,17 @@ __all__ = [
     "STATUS_MESSAGES",
 ]
 
-STATUS_RUNNING = -1
-STATUS_MAX_STEPS = 0
-STATUS_BOUNDS = 1
-STATUS_STEP_TOO_SMALL = 2
-STATUS_STOPPED = 3
-STATUS_RESTART = 4
-STATUS_TERMINAL_EVENT = 5
+# one enumeration shared with the periodic-orbit layer (hybridcont.status); the names below stay
+STATUS_RUNNING = Status.RUNNING
+STATUS_MAX_STEPS = Status.MAX_STEPS
+STATUS_BOUNDS = Status.BOUNDS
+STATUS_STEP_TOO_SMALL = Status.STEP_TOO_SMALL
+STATUS_STOPPED = Status.STOPPED
+STATUS_RESTART = Status.RESTART
+STATUS_TERMINAL_EVENT = Status.TERMINAL_EVENT
 
-STATUS_MESSAGES = {
-    STATUS_RUNNING: "continuation has not finished",
-    STATUS_MAX_STEPS: "reached the maximum number of steps",
-    STATUS_BOUNDS: "a monitor left its bounds (EP)",
-    STATUS_STEP_TOO_SMALL: "step size fell below ds_min",
-    STATUS_STOPPED: "stopped by a point hook",
-    STATUS_RESTART: "restart requested by a point hook",
-    STATUS_TERMINAL_EVENT: "a terminal event was reached",
-}
+STATUS_MESSAGES = {st: st.message for st in (STATUS_RUNNING, STATUS_MAX_STEPS, STATUS_BOUNDS, STATUS_STEP_TOO_SMALL,
+                                             STATUS_STOPPED, STATUS_RESTART, STATUS_TERMINAL_EVENT)}
 
 _FAILURE_STATUSES = (STATUS_STEP_TOO_SMALL,)
 

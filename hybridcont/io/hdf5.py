@@ -346,7 +346,7 @@ class BranchWriter:
         if bvp is None:
             return
         pg = self.g.require_group("profiles").create_group(str(op.index))
-        pg.attrs["label"] = op.label or ""
+        pg.attrs["label"] = str(op.label or "")
         pg.attrs["param"] = op.param
         pg.attrs["signature"] = op.signature_id
         pg.attrs["modes"] = _json(bvp.signature.modes)
@@ -359,6 +359,41 @@ class BranchWriter:
             pg.create_dataset(f"seg{i}", data=X)
             pg.create_dataset(f"tau{i}", data=c.basis_times())
             pg.create_dataset(f"mesh{i}", data=c.mesh)
+
+    def set_attrs(self, **attrs):
+        for k, v in attrs.items():
+            self.g.attrs[k] = v if isinstance(v, (str, int, float)) else _json(v)
+        self.f.flush()
+
+    def reorder(self, order):
+        """Store the points in the order ``order`` (their indices as written), renumbered
+        0..n-1: the rows of ``points``, the special points (and their indices) and the names of
+        the profiles follow.  Used for a branch traced both ways from its start."""
+        order = np.asarray(order, dtype=np.int64)
+        n = len(order)
+        pts = self.g["points"] if "points" in self.g else None
+        if pts is None or n == 0 or np.array_equal(order, np.arange(n)):
+            return
+        if pts["index"].shape[0] != n or sorted(order.tolist()) != list(range(n)):
+            raise ValueError("reorder: the order must be a permutation of the stored points")
+        new = np.empty(n, dtype=np.int64)
+        new[order] = np.arange(n)
+        for k, ds in pts.items():
+            ds[...] = np.arange(n) if k == "index" else ds[()][order]
+        if "special" in self.g and "index" in self.g["special"]:
+            s = self.g["special"]
+            idx = new[s["index"][()]]
+            rows = np.argsort(idx, kind="stable")
+            for k, ds in s.items():
+                ds[...] = idx[rows] if k == "index" else ds[()][rows]
+        if "profiles" in self.g:
+            pg = self.g["profiles"]
+            names = list(pg)
+            for nm in names:
+                pg.move(nm, f"_{nm}")
+            for nm in names:
+                pg.move(f"_{nm}", str(int(new[int(nm)])))
+        self.f.flush()
 
     def close(self, status, message):
         self.g.attrs["status"] = int(status)

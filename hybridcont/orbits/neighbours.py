@@ -16,7 +16,11 @@ that is a valid hybrid orbit:
   target, eA' the exit of A' on eA's guard and direction, landing where eB did),
   with A' a short segment or a zero-duration visit;
 * ``demote``: a segment of (nearly) zero duration becomes a zero-duration visit;
-* ``promote``: a zero-duration visit becomes a short segment.
+* ``promote``: a zero-duration visit becomes a short segment;
+* ``excise``: a vanishing excursion is removed: ``A --e1 | B --e2 | A --e3`` (B shrinking to
+  zero, its entry and exit events coinciding, e.g. a slip phase that disappears) becomes
+  ``A --e3``, the two visits of A joined into one segment - the inverse of a grazing that
+  inserts an excursion.
 
 Nothing here knows a particular model: modes, exits, guards and resets come
 from the :class:`~hybridcont.model.system.HybridSystem`.
@@ -102,6 +106,38 @@ def _promote(sig, i):
     return out
 
 
+def _excise(system, sig, i):
+    """Segment i removed together with the event that entered it, when the segment before and
+    the one after are in the same mode: ``A --e1 | B --e2 | A --e3`` becomes ``A --e3``."""
+    n = len(sig)
+    if not 1 <= i <= n - 2:  # (the joined segment must not wrap around the orbit's start)
+        return []
+    h, j = i - 1, i + 1
+    a, b, c = sig[h], sig[i], sig[j]
+    if a.via or b.via or a.mode != c.mode:
+        return []
+    new = list(sig)
+    new[h] = SegmentSpec(a.mode, c.exit, c.via)
+    keep = [k for k in range(n) if k not in (i, j)]
+    new_sig = [new[k] for k in keep]
+    return [("excise", Signature(new_sig), {"kind": "excise", "h": h, "i": i, "j": j})]
+
+
+def _joined(bvp_old, U_old, h, i, j, coll):
+    """States of segments h, i, j of the old profile joined in time, on the basis times of
+    ``coll``, and the total duration."""
+    durs = np.abs(bvp_old.durations(U_old))
+    T = float(durs[h] + durs[i] + durs[j])
+    t = coll.basis_times() * T
+    edges = np.cumsum([0.0, durs[h], durs[i], durs[j]])
+    X = np.empty((len(t), bvp_old.n))
+    for seg, (a, b) in zip((h, i, j), zip(edges[:-1], edges[1:])):
+        sel = (t >= a) & (t <= b) if seg == j else (t >= a) & (t < b)
+        if np.any(sel):
+            X[sel] = bvp_old.states_at(U_old, seg, (t[sel] - a) / max(b - a, 1e-300))
+    return X, T
+
+
 def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
     """Initial guess for ``bvp_new`` from the old profile: old segments are copied, a new
     short segment is a constant state of duration ``tiny``."""
@@ -148,6 +184,15 @@ def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
             else:
                 filled.append((X, T))
         new_parts = filled
+    elif kind == "excise":
+        h, i, j = how["h"], how["i"], how["j"]
+        for k, _ in enumerate(sig_old):
+            if k in (i, j):
+                continue
+            if k == h:
+                new_parts.append(_joined(bvp_old, U_old, h, i, j, bvp_new.colls[len(new_parts)]))
+            else:
+                new_parts.append(parts[k])
     else:  # pragma: no cover - internal
         raise ValueError(kind)
     return bvp_new.pack(new_parts)
@@ -156,7 +201,8 @@ def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
 def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, *, ntst, ncol, monitors=None):
     """Candidate ``(name, bvp, U0)`` near a change located at segment ``index`` of the old
     signature: swaps of the events at both ends of segments ``index`` and ``index + 1``,
-    demotion of segment ``index`` to a zero-duration visit, promotion of its visits.  The
+    demotion of segment ``index`` to a zero-duration visit, promotion of its visits, excision of
+    segment ``index`` (or of the one after it) as a vanishing excursion.  The
     short segments get a duration of the order of the shortest old one."""
     system = problem.system
     sig = bvp_old.signature
@@ -168,6 +214,8 @@ def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int,
         cands += _swap(system, sig, i)
     cands += _demote(sig, index % n)
     cands += _promote(sig, index % n)
+    for i in (index % n, (index + 1) % n):
+        cands += _excise(system, sig, i)
     out, seen = [], set()
     for name, new_sig, how in cands:
         key = tuple(new_sig)

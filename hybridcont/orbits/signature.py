@@ -15,6 +15,7 @@ from ..core.continuation import ContinuationProblem, Monitor, TestFunction
 from ..errors import InputError
 from .bvp import HybridOrbitBVP, _exit_index, exit_chain
 from .floquet import floquet_multipliers
+from .labels import Change
 
 __all__ = ["OrbitSettings", "SignatureProblem", "GR_TOL"]
 
@@ -273,11 +274,11 @@ class SignatureProblem:
             tau = np.linspace(0.0, 1.0, 8 * c.ntst + 1)
             self.fine.append(tau)
             term = _exit_index(sys_, sg.mode, sg.exit)
-            self.tests.append((f"MS:T@{i}", "duration", i, None, False, False))
+            self.tests.append((Change.duration(i), "duration", i, None, False, False))
             for k, ex in enumerate(sys_.mode(sg.mode).exits):
-                self.tests.append((f"GR:{ex.name}@{i}", "guard", i, k, None, k == term))
+                self.tests.append((Change.guard(ex.name, i), "guard", i, k, None, k == term))
             for j, (m, e) in enumerate(sg.via):
-                self.tests.append((f"MS:via{j}@{i}", "via", i, (m, e), False, False))
+                self.tests.append((Change.visit(j, i), "via", i, (m, e), False, False))
         # entry flags from the current solution: guards that are zero at a segment start
         self.entry = {}
         self._ref = None
@@ -402,7 +403,7 @@ class SignatureProblem:
     def test_functions(self):
         tfs = []
         for label, *_ in (self.tests if self.settings.check_validity else ()):
-            if any(label.startswith(f"GR:{name}@") for name in self.graze):
+            if label.kind == "guard" and label.exit in self.graze:
                 continue  # held at zero: its own grazing is the curve, not a change of sequence
             tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u)[label])))
         if self.settings.detect_pd:

@@ -24,7 +24,8 @@ try:
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_run", "apply_overrides", "ContinuationRun", "prepare_run", "execute_run", "run_continuation"]
+__all__ = ["load_run", "apply_overrides", "ResolvedRun", "prepare_run", "execute_run", "run_continuation",
+           "expand_branches", "switch_runs", "switch_run"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
 _SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
@@ -78,11 +79,14 @@ def apply_overrides(run: dict, overrides, problem=None) -> dict:
     return run
 
 
-class ContinuationRun:
-    """Everything a continuation needs, resolved from a run file."""
+class ResolvedRun:
+    """Everything one branch of a run file needs, resolved: the problem, parameter values, the
+    continuation parameter and its range, the start, settings, events, the output and the
+    directions to trace (``"one"`` or ``"both"``).  ``switched_from`` describes the branch point
+    a switched branch starts at; ``switches`` are the follow-up switches of the branch."""
 
     def __init__(self, run, problem, values, pvec, parameter, bounds, start, settings, orbit_settings, events,
-                 extra_parameters, active, out, name, plot_y, period_k):
+                 extra_parameters, active, out, name, plot_y, period_k, directions="one", switched_from=None):
         self.run = run
         self.problem = problem
         self.values = values
@@ -99,6 +103,8 @@ class ContinuationRun:
         self.name = name
         self.plot_y = plot_y
         self.period_k = period_k
+        self.directions = directions
+        self.switched_from = switched_from
 
 
 def _resolve(base: Path, p):
@@ -120,7 +126,7 @@ def _display_value(problem, pname, v):
     return float(v)
 
 
-def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
+def prepare_run(run: dict, *, out=None, log=None) -> ResolvedRun:
     """Resolve a run dict: load the problem, parameters, start (simulating if needed)."""
     from ..core.continuation import Event
 
@@ -144,11 +150,16 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
         if not isinstance(rng, (list, tuple)) or len(rng) != 2:
             raise InputError("run file: continuation.range must be [lo, hi] (numbers in the display unit or strings with units)")
         bounds = tuple(sorted(_display_value(prob, pname, v) for v in rng))
-    direction = cont.get("direction", 1)
+    # both directions through the start unless one is given (a switched branch: one, see below)
+    direction = cont.get("direction", "both")
+    directions = "one"
     if isinstance(direction, str):
-        direction = {"up": 1, "down": -1, "+": 1, "-": -1}.get(direction.lower())
+        if direction.lower() == "both":
+            direction, directions = 1, "both"
+        else:
+            direction = {"up": 1, "down": -1, "+": 1, "-": -1}.get(direction.lower())
     if direction not in (1, -1):
-        raise InputError("run file: continuation.direction must be \"up\", \"down\", 1 or -1")
+        raise InputError("run file: continuation.direction must be \"up\", \"down\", \"both\", 1 or -1")
     extra = list(cont.get("extra_parameters", []))
     active = {k: float(v) for k, v in dict(cont.get("active", {})).items()}
     # the start value of the continuation parameter must lie in the range
@@ -182,8 +193,12 @@ def prepare_run(run: dict, *, out=None, log=None) -> ContinuationRun:
     name = run.get("name") or Path(run.get("_path", "run")).stem
     plot_y = run.get("plot", {}).get("y") if isinstance(run.get("plot"), dict) else None  # None: the problem's
     period_k = int(run.get("start", {}).get("period_k", 1))
-    return ContinuationRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
-                           active, out_path, name, plot_y, period_k)
+    switched_from = None
+    if isinstance(start, tuple) and len(start) == 6:  # a switched branch: the other way is its mirror image
+        switched_from = start[5]
+        directions = "one"
+    return ResolvedRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
+                       active, out_path, name, plot_y, period_k, directions, switched_from)
 
 
 def run_settings(run: dict, direction=1):
@@ -287,10 +302,16 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
         if not hits:
             have = sorted({s["label"] for s in br["special"]})
             raise InputError(f"{path}: branch {br['name']} has no special point '{label}'; it has {', '.join(have) or 'none'}")
-        n = int(st.get("occurrence", 1))
-        if not 1 <= n <= len(hits):
-            raise InputError(f"{path}: only {len(hits)} point(s) labelled {label}; occurrence must be 1..{len(hits)}")
-        idx = int(hits[n - 1]["index"])
+        if st.get("param") is not None:  # the point with this label nearest to a parameter value
+            q = _display_value(prob, br["attrs"].get("parameter"), st["param"]) if isinstance(st["param"], str) \
+                else float(st["param"])
+            idx = int(min(hits, key=lambda h: abs(float(h["param"]) - q))["index"])
+        else:
+            n = int(st.get("occurrence", 1))
+            if not 1 <= n <= len(hits):
+                raise InputError(f"{path}: only {len(hits)} point(s) labelled {label} on branch {br['name']}; "
+                                 f"occurrence must be 1..{len(hits)}")
+            idx = int(hits[n - 1]["index"])
     prof = read_profile(path, br["name"], int(idx))
     sig = Signature(SegmentSpec(m, e, tuple(tuple(v) for v in via)) for m, e, via in
                     zip(prof["modes"], prof["exits"], prof["vias"]))
@@ -311,12 +332,16 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
         if switch not in ("period_doubling", "pd", "PD"):
             raise InputError(f"start.switch = {switch!r}: only \"period_doubling\" is known")
         from ..orbits.driver import OrbitSettings, period_doubling_start
+        from ..orbits.restarts import forcing_periods
 
         U = bvp.solve(U, pv)
-        k = int(st.get("period_k", 1))
-        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, orbit_settings=OrbitSettings(ntst=max(ntst) if isinstance(ntst, list) else ntst,
-                                                                          ncol=max(ncol)), k=k)
-        return (bvp2, U2, pv, t0, 2 * k)
+        k = forcing_periods(prob.system, sig) or int(st.get("period_k", 1))
+        bvp2, U2, t0 = period_doubling_start(prob, bvp, U, pv, orbit_settings=OrbitSettings(
+            ntst=max(ntst) if isinstance(ntst, list) else ntst, ncol=max(ncol)), k=k)
+        k2 = forcing_periods(prob.system, bvp2.signature) or 2 * k
+        q = float(prof.get("param", float("nan")))
+        where = f"PD of the period-{k} branch {br['name']} at {q:.9g}"
+        return (bvp2, U2, pv, t0, k2, f"the period-{k2} branch emanates from the {where}")
     return (bvp, U, pv)
 
 
@@ -332,7 +357,8 @@ def _merge(base, over):
 
 def expand_branches(run: dict) -> list:
     """A run file with ``[[branches]]`` tables is several runs into one file: each table
-    overrides the top-level values (name, start, continuation.direction, ...)."""
+    overrides the top-level values (name, start, continuation.direction, ...); a branch's own
+    ``switch`` replaces the top-level one."""
     items = run.get("branches")
     if not items:
         return [run]
@@ -341,43 +367,72 @@ def expand_branches(run: dict) -> list:
     base = {k: v for k, v in run.items() if k != "branches"}
     out = []
     for i, it in enumerate(items):
-        r = _merge(base, it)
+        r = _merge({k: v for k, v in base.items() if not ("switch" in it and k == "switch")}, it)
         r.setdefault("name", f"{base.get('name', 'branch')}_{i}")
         out.append(r)
     return out
 
 
-def switch_run(run: dict, out) -> dict | None:
-    """The follow-up run of a run file's ``[switch]`` section: branch switching at a special
-    point of the first run (``at = "PD"``, ``occurrence``), continued as branch ``name`` in the
-    same file, with its own ``direction`` and ``range`` (default: the first run's)."""
+def _switch_specs(run: dict) -> list:
+    """The switches of a run: a ``[switch]`` table, or a list of them (``[[switch]]``: a chain,
+    each switching at a special point of the branch the one before started)."""
     sw = run.get("switch")
     if not sw:
-        return None
-    if sw.get("at", "PD") != "PD":
-        raise InputError("[switch] at = ...: only \"PD\" (period doubling) is supported")
-    new = copy.deepcopy(run)
-    new.pop("switch")
-    new["start"] = {"file": str(Path(out).resolve()), "label": "PD", "occurrence": int(sw.get("occurrence", 1)),
-                    "switch": "period_doubling", "period_k": int(run.get("start", {}).get("period_k", 1))}
-    new["name"] = sw.get("name", f"{run.get('name', 'branch')}_period2")
-    cont = dict(new.get("continuation", {}))
-    for key in ("direction", "range"):
-        if key in sw:
-            cont[key] = sw[key]
-    new["continuation"] = cont
-    if "settings" in sw:
-        st = dict(new.get("settings", {}))
-        st.update(sw["settings"])
-        new["settings"] = st
-    return new
+        return []
+    specs = [sw] if isinstance(sw, dict) else list(sw)
+    if not all(isinstance(x, dict) for x in specs):
+        raise InputError("run file: switch must be a table ([switch]) or a list of tables ([[switch]])")
+    for x in specs:
+        if x.get("at", "PD") != "PD":
+            raise InputError(f"[switch] at = {x.get('at')!r}: only \"PD\" (period doubling) is supported")
+    return specs
+
+
+def switch_runs(run: dict, out) -> list:
+    """The follow-up runs of a run's switches, in order: branch switching at a PD of the branch
+    before (``occurrence`` along it, or the PD nearest to ``param``), continued as branch
+    ``name`` in the same file, with its own ``direction``, ``range`` and ``settings`` (default:
+    the run's).  The period k of the branch switched from is read from its mode sequence, so a
+    chain of switches follows a period-doubling cascade (period 2k from period k)."""
+    follow = []
+    prev = run
+    for j, sw in enumerate(_switch_specs(run)):
+        new = copy.deepcopy({k: v for k, v in run.items() if k not in ("switch", "branches")})
+        start = {"file": str(Path(out).resolve()), "branch": prev.get("name"), "label": "PD",
+                 "switch": "period_doubling"}
+        if sw.get("param") is not None:
+            start["param"] = sw["param"]
+        else:
+            start["occurrence"] = int(sw.get("occurrence", 1))
+        new["start"] = start
+        new["name"] = sw.get("name", f"{prev.get('name', 'branch')}_switched")
+        cont = dict(new.get("continuation", {}))
+        cont.pop("direction", None)
+        for key in ("direction", "range"):
+            if key in sw:
+                cont[key] = sw[key]
+        new["continuation"] = cont
+        if "settings" in sw:
+            st = dict(new.get("settings", {}))
+            st.update(sw["settings"])
+            new["settings"] = st
+        follow.append(new)
+        prev = new
+    return follow
+
+
+def switch_run(run: dict, out) -> dict | None:
+    """The first follow-up run of a run's ``[switch]`` (see :func:`switch_runs`), or None."""
+    follow = switch_runs(run, out)
+    return follow[0] if follow else None
 
 
 def run_continuation(run, *, overrides=(), out=None, log=None, command=None, check=None) -> list:
     """Everything a run file asks for, in order: its branch (or each of its ``[[branches]]``),
-    then the branch of its ``[switch]``, all written into one HDF5 file.  ``run``: a run-file
-    path or a dict as :func:`load_run` returns; ``overrides``: ``KEY=VALUE`` strings as for
-    ``--set``.  Returns a list of (:class:`ContinuationRun`, OrbitBranch).  The CLI's
+    each followed by the branches of its switches (``[switch]``, or a chain ``[[switch]]``),
+    all written into one HDF5 file.  ``run``: a run-file path or a dict as :func:`load_run`
+    returns; ``overrides``: ``KEY=VALUE`` strings as for
+    ``--set``.  Returns a list of (:class:`ResolvedRun`, OrbitBranch).  The CLI's
     ``continue`` and the Python API (:func:`hybridcont.continue_run`) both call this.
 
     Before any work the run is validated and its outputs checked and locked
@@ -402,37 +457,48 @@ def run_continuation(run, *, overrides=(), out=None, log=None, command=None, che
 
 
 def _run_branches(run, out, log, command) -> list:
-    branches = []
-    for i, sub in enumerate(expand_branches(run)):
+    """Every branch of a run file: the ``[[branches]]`` (or the run itself) and, after each, its
+    switches.  Returns ``[(ResolvedRun, OrbitBranch)]`` in order of computation.  A switch whose
+    branch has no PD to switch at is an InputError naming the branch."""
+    done = []
+    for sub in expand_branches(run):
         if log and "branches" in run:
             log(f"branch {sub.get('name')}")
-        cr = prepare_run(sub, out=out, log=log)
-        branch = execute_run(cr, log=log, command=command, append=i > 0)
-        branches.append((cr, branch))
-    cr, branch = branches[0]
-    follow = switch_run(run, cr.out)
-    if follow is not None:
-        if not any(s.label == "PD" for s in branch.special):
-            raise InputError(f"[switch]: the branch {cr.name} has no period-doubling point to switch at")
-        if log:
-            log(f"switching to the period-doubled branch at PD {follow['start']['occurrence']}")
-        cr2 = prepare_run(follow, out=str(cr.out), log=log)
-        branches.append((cr2, execute_run(cr2, log=log, command=command, append=True)))
-    return branches
+        rr = prepare_run(sub, out=out, log=log)
+        done.append((rr, execute_run(rr, log=log, command=command, append=bool(done))))
+        branch = done[-1][1]
+        for follow in switch_runs(sub, rr.out):
+            if not any(s.label == "PD" for s in branch.special):
+                raise InputError(f"[switch]: the branch {done[-1][0].name} has no period-doubling point to switch at "
+                                 f"({len(branch.points)} points, {done[-1][0].parameter} "
+                                 f"{_span(branch)}; {branch.message})")
+            if log:
+                log(f"switching to the period-doubled branch {follow['name']} at a PD of {done[-1][0].name}")
+            rr = prepare_run(follow, out=str(rr.out), log=log)
+            branch = execute_run(rr, log=log, command=command, append=True)
+            done.append((rr, branch))
+    return done
 
 
-def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
-    """Run the continuation, writing the branch to HDF5 point by point; returns the OrbitBranch."""
+def _span(branch):
+    q = branch.params
+    return f"{q.min():.9g}..{q.max():.9g}" if len(q) else "(no points)"
+
+
+def execute_run(cr: ResolvedRun, *, log=None, command=None, append=False):
+    """Run the continuation, writing the branch to HDF5 point by point; returns the OrbitBranch.
+    A branch traced both ways is stored along its arclength once done (or interrupted)."""
     from ..io.hdf5 import BranchWriter, open_output
     from ..orbits.driver import continue_orbits
+    from ..status import Status
 
     start = cr.start
     pvec = cr.pvec
     tangent0 = None
     period_k = cr.period_k
     if isinstance(start, tuple):
-        if len(start) == 5:  # branch switching: (bvp, U, p, tangent, period)
-            bvp, U, pv_file, tangent0, period_k = start
+        if len(start) == 6:  # branch switching: (bvp, U, p, tangent, period, where)
+            bvp, U, pv_file, tangent0, period_k, _ = start
         else:
             bvp, U, pv_file = start
         pvec = pv_file
@@ -440,8 +506,19 @@ def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
     q = cr.problem.system.parameter(cr.parameter)
     settings_json = {"core": {k: getattr(cr.settings, k) for k in ("ds", "ds_min", "ds_max", "max_steps", "newton_tol",
                                                                      "event_tol", "direction")},
-                     "orbit": {k: getattr(cr.orbit_settings, k) for k in sorted(_SETTINGS_ORBIT)}}
+                     "orbit": {k: getattr(cr.orbit_settings, k) for k in sorted(_SETTINGS_ORBIT)},
+                     "directions": cr.directions}
     f = open_output(cr.out, problem=cr.problem.name, command=command, mode="a" if append else "w")
+    halves = ([], [])
+
+    def on_point(op, br):
+        halves[op.half].append(op.index)
+        writer.point(op, br)
+
+    def store_order():
+        if halves[1]:
+            writer.reorder(list(reversed(halves[1])) + halves[0])
+
     try:
         writer = BranchWriter(f, cr.name, parameter=cr.parameter, unit=q.shown_unit, attrs={
             "parameters": cr.problem.system.param_dict(pvec),
@@ -450,20 +527,25 @@ def execute_run(cr: ContinuationRun, *, log=None, command=None, append=False):
             "problem_path": str(cr.problem.path) if cr.problem.path else "",
             "bounds": list(cr.bounds), "extra_parameters": cr.extra_parameters, "active": cr.active,
             "monitor_units": {n: cr.problem.system.parameter(n).shown_unit
-                              for n in [cr.parameter, *cr.extra_parameters]}})
+                              for n in [cr.parameter, *cr.extra_parameters]},
+            "switched_from": cr.switched_from or ""})
         branch = None
         try:
             branch = continue_orbits(cr.problem, pvec, start, parameter=cr.parameter, settings=cr.settings,
-                                     orbit_settings=cr.orbit_settings, bounds=cr.bounds,
-                                     callback=lambda op, br: writer.point(op, br), log=log,
+                                     orbit_settings=cr.orbit_settings, bounds=cr.bounds, callback=on_point, log=log,
                                      extra_parameters=cr.extra_parameters, active=cr.active, events=cr.events,
-                                     period_k=period_k, tangent0=tangent0)
+                                     period_k=period_k, tangent0=tangent0, directions=cr.directions,
+                                     switched_from=cr.switched_from)
+            store_order()
+            writer.set_attrs(coverage=branch.coverage)
             writer.close(branch.status, branch.message)
         except KeyboardInterrupt:
-            writer.close(3, "interrupted by the user; the points so far are stored")
+            store_order()
+            writer.close(Status.INTERRUPTED, "interrupted by the user; the points so far are stored")
             raise
         except Exception as exc:
-            writer.close(2, f"failed: {type(exc).__name__}: {exc}")
+            store_order()
+            writer.close(Status.FAILED, f"failed: {type(exc).__name__}: {exc}")
             raise
     finally:
         f.close()

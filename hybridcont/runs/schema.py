@@ -102,8 +102,8 @@ SETTINGS = {  # ContinuationSettings (core) and OrbitSettings (orbits) fields
 
 _RANGE = Key(LIST, "[lo, hi] in the display unit or strings with units", items=Key(QUANTITY), length=2,
              example='range = ["50 ms", "90 ms"]')
-_DIRECTION = Key((STR, INT), "initial direction: \"up\" or \"down\" (or 1, -1)", choices=("up", "down", "+", "-", 1, -1),
-                 example='direction = "up"')
+_DIRECTION = Key((STR, INT), "\"both\" (default: through the start both ways) or one: \"up\", \"down\" (or 1, -1)",
+                 choices=("both", "up", "down", "+", "-", 1, -1), example='direction = "up"')
 
 CONTINUATION = {
     "parameter": Key(STR, "the continuation parameter", example='parameter = "T"'),
@@ -123,6 +123,7 @@ START = {
     "branch": Key(STR, "branch of the start file"),
     "label": Key(STR, "special-point label of the start file (e.g. \"GR\")"),
     "occurrence": Key(INT, "which point with that label (1 = first)", **_POSINT),
+    "param": Key(QUANTITY, "the point with that label nearest to this parameter value (instead of occurrence)"),
     "index": Key(INT, "point index in the start file", minimum=0),
     "attractor": Key(INT, "attractor number of a basin file", minimum=0),
     "switch": Key(STR, "branch switching at the start point", choices=("period_doubling", "pd", "PD")),
@@ -160,7 +161,8 @@ PLOT = {
 
 SWITCH = {
     "at": Key(STR, "special point to switch at", choices=("PD",)),
-    "occurrence": Key(INT, "which one (1 = first)", **_POSINT),
+    "occurrence": Key(INT, "which one (1 = first, along the branch as stored)", **_POSINT),
+    "param": Key(QUANTITY, "the PD nearest to this parameter value (instead of occurrence)"),
     "name": Key(STR, "name of the new branch"),
     "direction": _DIRECTION,
     "range": _RANGE,
@@ -181,7 +183,9 @@ CONTINUATION_RUN = {
     "monitors": Key(TABLE, "user events on monitors", keys=MONITORS),
     "settings": Key(TABLE, "continuation and orbit settings", keys=SETTINGS),
     "plot": Key(TABLE, "plotted monitors and regions", keys=PLOT),
-    "switch": Key(TABLE, "branch switching after the run", keys=SWITCH),
+    "switch": Key((TABLE, LIST), "branch switching after the run: [switch], or a chain [[switch]] (each at a PD of "
+                  "the branch the one before started); inside [[branches]]: that branch's own", keys=SWITCH,
+                  items=Key(TABLE, keys=SWITCH)),
     "branches": Key(LIST, "several runs into one file, each overriding the top level", items=Key(TABLE)),
 }
 
@@ -579,8 +583,7 @@ def _validate_one(run, problem, where: _Where, produced=()):
 
         g = pl["grid"]
         _wrap(sec("plot"), _grid_arg, g if isinstance(g, (int, str)) else "x".join(str(v) for v in g))
-    swt = run.get("switch")
-    if swt:
+    for swt in ([run["switch"]] if isinstance(run.get("switch"), dict) else list(run.get("switch") or [])):
         sww = sec("switch")
         if "range" in swt:
             a, b = (_qty(problem, pname, v, sww, "range") for v in swt["range"])

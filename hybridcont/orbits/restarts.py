@@ -1,0 +1,633 @@
+"""Restarts at mode-sequence changes: a located change in, a new signature and its first point out.
+
+When continuation of one signature locates a change (a test of :class:`~hybridcont.orbits.labels.Change`
+changes sign: a grazing, a duration reaching zero, a zero-duration visit that starts to last),
+:func:`restart` finds how the branch goes on.  Its input is a :class:`LocatedChange` (the old
+signature's problem, the located point with its tangent along the direction of travel, the change)
+and the :class:`BranchMemory` of the branch so far; its output is one of
+
+* :class:`Restart` - the new signature's BVP, its first point (converged just beyond the change)
+  and the tangent that continues the branch in the direction of travel;
+* :class:`FalseAlarm` - beyond the point the mode sequence is unchanged: go on with the old
+  signature from a point just beyond (the test that fired is muted near that point);
+* :class:`Refusal` - nothing works: a message naming the parameter value, every signature tried
+  and why each was refused.
+
+**Candidates**, in this order (the first acceptable one wins):
+
+1. the mode sequence read from a short simulation from points beyond the change on the old branch
+   (arclength ``restart_step * 10^j``, j = 0..4) and - where the branch turns back there - from
+   the located state with the parameters moved to the other side;
+2. where the test that fired is on its invalid side beyond the point (a *corner*: two events
+   coincide and the simulated order of the events is decided by the simulation's transient), the
+   sequences one local change away (:mod:`hybridcont.orbits.neighbours`: two events swapped, a
+   vanishing segment turned into a zero-duration visit, a visit into a short segment);
+3. at a codimension-two point of the hybrid structure (other validity tests are zero at the
+   located point too), every composition of the local changes of the coinciding events: the
+   sequences consistent with their local ordering.
+
+**Acceptance.**  A candidate must converge, continue the old orbit (monitors and parameters close
+to their values at the change), be a valid hybrid orbit with a margin, and, once oriented, move
+on in the direction of travel: its orientation is chosen by a trial step each way (the way on
+which it stays valid wins; ties go to the way whose motion - measured on the main parameter, the
+monitors and the state at the Poincare section, a representation that does not depend on the
+signature - agrees with the motion that brought the branch to the change).  A candidate is
+refused if that trial step lands on computed points (it runs back along the branch: the angle
+between its motion and the nearest stretch of the branch so far is small), if it returns to a
+signature already left at this point, or if it was already taken from this point and the branch
+came back to the same change (so a branch can neither turn back nor loop).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ConvergenceError
+from ..simulation.simulator import SimulationOptions, SteadyState, simulate
+from .bvp import HybridOrbitBVP, exit_chain, signature_from_steady
+from .labels import Change
+from .signature import GR_TOL, SignatureProblem
+
+__all__ = ["LocatedChange", "BranchMemory", "Restart", "FalseAlarm", "Refusal", "restart", "forcing_periods",
+           "one_period", "step_beyond", "orbit_coordinates"]
+
+_FACTORS = (1.0, 10.0, 100.0, 1e3, 1e4)
+RETRACE_SIN = 0.2  # a trial step within ~11.5 degrees of the branch so far runs back along it
+
+
+# --------------------------------------------------------------------------
+# data passed in and out
+# --------------------------------------------------------------------------
+@dataclass
+class LocatedChange:
+    """A located mode-sequence change: ``point`` (a core ContinuationPoint of ``sp``'s problem,
+    its tangent along the direction of travel), the ``change`` that fired, the orbit settings,
+    the problem's monitor builder and the forcing periods ``period_k`` of the orbit."""
+
+    problem: object
+    sp: SignatureProblem
+    point: object
+    change: Change
+    orbit_settings: object
+    period_k: int = 1
+    monitors_fn: object = None
+    travel: np.ndarray | None = None  # motion (orbit coordinates) that brought the branch here
+    previous: object = None  # the point of the branch before the located one (its test values)
+
+    @property
+    def param(self) -> float:
+        return float(self.point.u[-self.sp.nf])
+
+
+@dataclass
+class Restart:
+    bvp: HybridOrbitBVP
+    U: np.ndarray
+    p: np.ndarray
+    tangent: np.ndarray | None
+    k_new: int
+    how: str
+    tried: list = field(default_factory=list)
+
+
+@dataclass
+class FalseAlarm:
+    U: np.ndarray
+    p: np.ndarray
+    tried: list = field(default_factory=list)
+
+
+@dataclass
+class Refusal:
+    message: str
+    tried: list = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------
+# orbit coordinates independent of the signature, and what a branch remembers
+# --------------------------------------------------------------------------
+def orbit_coordinates(bvp, U, p, monitors: dict, system=None) -> np.ndarray:
+    """A point of the branch in coordinates that do not depend on the signature: the monitors
+    (the free parameters among them; sorted by name) and the periodic coordinates of the state at
+    the start of the orbit (just after the Poincare section)."""
+    system = system or bvp.system
+    keys = sorted(k for k in monitors if k not in ("fold", "pd") and not k.startswith("graze:"))
+    x0 = bvp.unpack(U)[0][0][0]
+    return np.concatenate([[float(monitors[k]) for k in keys], np.asarray(x0, float)[system.periodic_mask]])
+
+
+def _monitors_of(bvp, U, p, sp):
+    """The monitors as the core reports them: the free parameters (display units) and the
+    problem's orbit monitors (a monitor named like a free parameter is the parameter)."""
+    mons = dict(bvp.monitor_values(U, p))
+    mons.update({q: float(p[i] / f) for q, i, f in zip(sp.params, sp.ips, sp.factors)})
+    return mons
+
+
+class BranchMemory:
+    """What a branch has computed: its points in orbit coordinates (a polyline, for the re-trace
+    test), the changes handled at each location and the options taken there."""
+
+    def __init__(self):
+        self.points = []  # orbit coordinates of every recorded point, in order of computation
+        self.breaks = set()  # indices i where points[i-1] -> points[i] is not a stretch of branch
+        self.sites = []  # [coordinates, parameter, set of signatures left, set of options taken]
+
+    # ---- points ---------------------------------------------------------------
+    def add(self, e, *, new_stretch=False):
+        if new_stretch and self.points:
+            self.breaks.add(len(self.points))
+        self.points.append(np.asarray(e, float))
+
+    def scale(self, extra=()) -> np.ndarray:
+        pts = list(self.points) + [np.asarray(x, float) for x in extra]
+        A = np.array(pts)
+        spread = np.ptp(A, axis=0) if len(A) > 1 else np.zeros(A.shape[1])
+        return np.maximum(spread, 1e-9 * (1.0 + np.max(np.abs(A), axis=0)))
+
+    def distance(self, a, b, s=None) -> float:
+        s = self.scale((a, b)) if s is None else s
+        return float(np.linalg.norm((np.asarray(a) - np.asarray(b)) / s))
+
+    def retraces(self, probe, origin) -> bool:
+        """True if the step origin -> probe runs back along the branch computed so far: the
+        distance from probe to the polyline of computed points is small against the step."""
+        if len(self.points) < 2:
+            return False
+        s = self.scale((probe, origin))
+        P = np.asarray(probe, float) / s
+        O = np.asarray(origin, float) / s
+        step = float(np.linalg.norm(P - O))
+        if not step > 0:
+            return False
+        A = np.array(self.points) / s
+        d = math.inf
+        for i in range(1, len(A)):
+            if i in self.breaks:
+                continue
+            a, b = A[i - 1], A[i]
+            ab = b - a
+            L2 = float(ab @ ab)
+            t = 0.0 if L2 == 0 else float(np.clip((P - a) @ ab / L2, 0.0, 1.0))
+            d = min(d, float(np.linalg.norm(P - (a + t * ab))))
+        return d < RETRACE_SIN * step
+
+    # ---- changes ----------------------------------------------------------------
+    def site(self, e, q):
+        """The record of the change location at orbit coordinates ``e`` (parameter ``q``),
+        created if new: ``[e, q, signatures left here, options taken here]``."""
+        for rec in self.sites:
+            if abs(rec[1] - q) <= 1e-7 * (1.0 + abs(q)) and self.distance(rec[0], e) <= 1e-5:
+                return rec
+        rec = [np.asarray(e, float), float(q), set(), set()]
+        self.sites.append(rec)
+        return rec
+
+
+# --------------------------------------------------------------------------
+# simulation helpers
+# --------------------------------------------------------------------------
+def forcing_periods(system, signature):
+    """Number of forcing periods of an orbit of ``signature``: how often its transitions pass
+    the Poincare section (0 if the system has none)."""
+    if system.poincare is None:
+        return 0
+    return sum(1 for sg in signature for m, k in exit_chain(system, sg)
+               if system.mode(m).exits[k].name == system.poincare)
+
+
+def one_period(problem, pvec, z0, mode0, k=1):
+    """Simulate 2k Poincare periods from z0 and return a SteadyState-like record of the
+    last k: their start is a real section crossing, so the mode sequence read from them
+    starts correctly even when an event moved across the section."""
+    res = simulate(problem.system, pvec, z0, periods=2 * k, mode0=mode0,
+                   options=SimulationOptions(max_period=1, steady_tol=1e300))
+    i0 = int(res.poincare_seg[k - 1])
+    i1 = int(res.poincare_seg[2 * k - 1])
+    segs = res.segments[i0:i1]  # the transitions right after the last section belong to the next period
+    fake = SteadyState(k, 0.0, res.poincare_t[k - 1], res.t_final, segs, res.poincare_z[k - 1].copy(), res.z_final)
+    return res, fake
+
+
+def pack_simulated(problem, bvp, res, fake, p):
+    """Initial guess of ``bvp`` from the simulated segments of ``fake`` (drift coordinates
+    anchored at the first state)."""
+    from ..simulation.simulator import _segment_states
+
+    tab = res._tables()
+    parts = []
+    segs = [s for s in fake.segments if s.duration > 0]
+    for c, seg in zip(bvp.colls, segs):
+        tt = seg.t0 + c.basis_times() * seg.duration
+        Z = _segment_states(problem.system, p, seg, tt, tab if seg.dense is None else None)
+        parts.append((Z, seg.duration))
+    drift = ~problem.system.periodic_mask
+    off = parts[0][0][0].copy()
+    return bvp.pack([(Z - np.where(drift, off, 0.0)[None, :], T) for Z, T in parts])
+
+
+def step_beyond(sp, cp, pt, delta):
+    """Solve the old BVP at arclength ``delta`` beyond point ``pt`` along its tangent."""
+    from ..core.newton import newton
+
+    t = np.asarray(pt.tangent, float)
+    u0 = np.asarray(pt.u, float)
+
+    def fun(u):
+        return np.append(cp.residual(u), t @ (u - u0) - delta)
+
+    def jac(u):
+        import scipy.sparse as sp_
+
+        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(t[None, :])], format="csc")
+
+    res = newton(fun, jac, u0 + delta * t, tol=1e-11, max_iter=20)
+    return (res.x if res.converged else u0 + delta * t), t
+
+
+def _simulated_signature(problem, sp, U, p, orbit_settings, monitors_fn, k_per):
+    """Read the mode sequence from a simulation of the orbit (bvp, U) at parameters p, pose and
+    converge its BVP; returns ``(bvp, U, p, k_new)`` or a string saying why not."""
+    bvp_old = sp.bvp
+    X0, _ = bvp_old.unpack(U)[0]
+    z0 = X0[0].copy()
+    mode0 = bvp_old.signature[0].mode
+    try:
+        res, fake = one_period(problem, p, z0, mode0, k=k_per)
+        sig, _ = signature_from_steady(problem.system, fake)
+    except Exception as exc:  # e.g. Zeno chatter right at a tangency: the caller steps further
+        return f"simulation failed ({type(exc).__name__}: {exc})"
+    bvp = HybridOrbitBVP(problem.system, sig, ntst=orbit_settings.ntst, ncol=orbit_settings.ncol, monitors=monitors_fn)
+    U0 = pack_simulated(problem, bvp, res, fake, p)
+    durs = bvp.durations(U0)
+    k_new = int(np.argmin(durs))  # the newest (shortest) segment: the one a grazing has just inserted
+    try:
+        U1 = bvp.solve(U0, p, tol=1e-10, max_iter=30)
+    except ConvergenceError:
+        # near a fold the parameter is a bad coordinate: free it and hold the new segment's duration
+        U1 = _solve_holding_duration(bvp, U0, p, sp.ip, k_new)
+        if U1 is None:
+            return (bvp, None, p, k_new)
+        U1, p = U1
+    if orbit_settings.adapt_mesh:
+        bvp, U1 = bvp.remesh(U1)
+        try:
+            U1 = bvp.solve(U1, p)
+        except ConvergenceError:
+            return (bvp, None, p, k_new)
+    return bvp, U1, p, k_new
+
+
+def _solve_holding_duration(bvp, U0, p, ip, k):
+    """Newton on the BVP with parameter ip free and the duration of segment k fixed."""
+    import scipy.sparse as sp_
+
+    from ..core.newton import newton
+
+    T_idx = int(bvp.offsets[k]) + bvp.colls[k].nx
+    T_fix = float(U0[T_idx])
+
+    def split(v):
+        pp = p.copy()
+        pp[ip] = v[-1]
+        return v[:-1], pp
+
+    def fun(v):
+        U, pp = split(v)
+        return np.append(bvp.residual(U, pp), U[T_idx] - T_fix)
+
+    def jac(v):
+        U, pp = split(v)
+        _, JU, Jp = bvp.evaluate(U, pp)
+        row = sp_.csr_matrix(([1.0], ([0], [T_idx])), shape=(1, len(v)))
+        return sp_.vstack([sp_.hstack([JU, sp_.csc_matrix(Jp[:, [ip]])]), row], format="csc")
+
+    res = newton(fun, jac, np.append(U0, p[ip]), tol=1e-10, max_iter=30)
+    if not res.converged:
+        return None
+    return split(res.x)
+
+
+# --------------------------------------------------------------------------
+# acceptance tests
+# --------------------------------------------------------------------------
+def _implausible(problem, cand, sp_old, orbit_settings, mon_old):
+    """Why a converged candidate is not the continuation of the old orbit (None if it is): it
+    must be a neighbour of the old signature (at most two segments more or fewer), continue the
+    old orbit (monitors and free parameters close to their values at the change) and pass its own
+    validity tests with a margin (positive durations, zero-duration visits that fire clearly, no
+    guard on its firing side inside a segment long enough for the sign to mean something)."""
+    bvp, U, p, _ = cand
+    if abs(len(bvp.signature) - len(sp_old.bvp.signature)) > 2:
+        return f"{len(bvp.signature)} segments against {len(sp_old.bvp.signature)}: not one local change away"
+    sp = SignatureProblem(problem, bvp, p, sp_old.params, sp_old.factors, orbit_settings)
+    sp.set_reference(U, p)
+    u = sp.join(U, p)
+    mons = _monitors_of(bvp, U, p, sp)
+    for k, v0 in mon_old.items():
+        if k in mons and abs(mons[k] - v0) > 1e-2 * (1.0 + abs(v0)):
+            return f"does not continue the old orbit ({k} = {mons[k]:.6g} against {v0:.6g} at the change)"
+    vals = sp.validity(u)
+    for label, v in vals.items():
+        if label.kind == "duration" and not v > 0:
+            return f"not a hybrid orbit: segment {label.segment} has duration {v:.3g}"
+        if label.kind == "visit" and not v > 1e-9:
+            return f"not a hybrid orbit: the zero-duration visit after segment {label.segment} does not fire ({v:.3g})"
+    durs = bvp.durations(U)
+    long_ = durs > 1e-4 * float(np.sum(np.abs(durs)))
+    for label, kind, i, k, _, term in sp.tests:
+        if kind == "guard" and not term and long_[i] and vals[label] > GR_TOL:
+            return f"not a hybrid orbit: the guard of {label.exit} is on its firing side inside segment {i}"
+    return None
+
+
+def _n_invalid(vals):
+    """Number of validity tests on their invalid side."""
+    return sum(1 for label, v in vals.items() if label.invalid(v))
+
+
+def _null_vector(sp, cp, u):
+    import scipy.sparse as sp_
+
+    from ..core.newton import solve_linear
+
+    J = cp.jacobian(u)
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal(J.shape[1])
+    t = solve_linear(sp_.vstack([J, sp_.csr_matrix(r[None, :])], format="csc"), np.append(np.zeros(J.shape[0]), 1.0))
+    return t / np.linalg.norm(t)
+
+
+def orient(problem, cand, sp_old, orbit_settings, delta, prefer, travel=None, memory=None, origin=None):
+    """Orientation of the new piece: a trial step each way along the null vector of the new
+    signature's problem.  The way on which the new sequence stays valid wins; on a tie, the way
+    whose motion in orbit coordinates agrees with ``travel`` (the motion that brought the branch
+    to the change), else the one closer to ``prefer``.  Returns ``(tangent, probe_coordinates)``
+    (tangent None with several free parameters: the core chooses)."""
+    from ..core.continuation import ContinuationPoint
+
+    bvp, U, p, _ = cand
+    sp = SignatureProblem(problem, bvp, p, sp_old.params, sp_old.factors, orbit_settings)
+    sp.set_reference(U, p)
+    cp = sp.continuation_problem()
+    u = sp.join(U, p)
+    try:
+        t = _null_vector(sp, cp, u)
+    except np.linalg.LinAlgError:
+        return prefer, None
+    scores, probes = {}, {}
+    for sgn in (1.0, -1.0):
+        pt = ContinuationPoint(0, 0, u, sgn * t, {}, 0.0, 0)
+        ub, _ = step_beyond(sp, cp, pt, delta)
+        scores[sgn] = _n_invalid(sp.validity(ub))
+        Ub, pb = sp.split(ub)
+        probes[sgn] = orbit_coordinates(bvp, Ub, pb, _monitors_of(bvp, Ub, pb, sp))
+    if scores[1.0] != scores[-1.0]:
+        sgn = 1.0 if scores[1.0] < scores[-1.0] else -1.0
+        return sgn * t, probes[sgn]
+    sgn = 1.0 if prefer is None or float(np.dot(prefer, t)) >= 0 else -1.0
+    if travel is not None and origin is not None and memory is not None:
+        s = memory.scale((probes[1.0], probes[-1.0], origin))
+        along = [float(((probes[g] - origin) / s) @ (travel / s)) for g in (1.0, -1.0)]
+        norms = [float(np.linalg.norm((probes[g] - origin) / s)) * float(np.linalg.norm(travel / s)) for g in (1.0, -1.0)]
+        cosines = [a / n if n > 0 else 0.0 for a, n in zip(along, norms)]
+        if max(abs(c) for c in cosines) > 1e-3 and abs(cosines[0] - cosines[1]) > 1e-3:
+            sgn = 1.0 if cosines[0] > cosines[1] else -1.0
+    return sgn * t, probes[sgn]
+
+
+def _invalid_beyond(sp, change, step):
+    """True if the test that located the change is on its invalid side just beyond it."""
+    v = sp.validity(step(10.0)).get(change)
+    if v is None:
+        return False
+    return change.invalid(v)
+
+
+# --------------------------------------------------------------------------
+# candidate generators
+# --------------------------------------------------------------------------
+def _simulated_candidates(lc, step, same):
+    """Sequences read by simulation from points beyond the change (see the module docstring).
+    ``same`` collects the first beyond point where the sequence read is the old one."""
+    sp = lc.sp
+    U_s, p_s = sp.split(lc.point.u)
+    old = tuple(sp.bvp.signature)
+    for fac in _FACTORS:
+        U_b, p_b = sp.split(step(fac))
+        for U_c, p_c, how in ((U_b, p_b, f"simulated {fac:g} restart steps beyond"),
+                              (U_s, 2 * p_s - p_b, f"simulated with the parameters moved {fac:g} steps to the other side")):
+            got = _simulated_signature(lc.problem, sp, U_c, p_c, lc.orbit_settings, lc.monitors_fn, lc.period_k)
+            if isinstance(got, str):
+                yield how, None, got
+                continue
+            if tuple(got[0].signature) == old:
+                if not same:
+                    same.append((U_b, p_b))
+                yield how, None, "the simulated sequence is the old one"
+                continue
+            if got[1] is None:
+                yield how, got, "Newton failed on the simulated sequence"
+                continue
+            yield how, got, None
+
+
+def _neighbour_candidates(lc, step, segments=None, factors=(10.0, 100.0, 1e3, 1e4)):
+    """Sequences one local change away at the change's segment (or at ``segments``), converged
+    at points beyond the change; per distance, the candidates are ordered by their deviation
+    from the old monitors."""
+    from .neighbours import neighbour_candidates
+
+    sp = lc.sp
+    segs = [lc.change.segment] if segments is None else list(segments)
+    mon_old = dict(lc.point.monitors)
+    for fac in factors:
+        U_b, p_b = sp.split(step(fac))
+        found = []
+        for seg in segs:
+            for name, bvp, U0 in neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
+                                                      ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn):
+                found.append((f"{name} at segment {seg}, {fac:g} steps beyond", bvp, U0, p_b))
+        yield from _converged(found, mon_old)
+
+
+def _converged(found, mon_old):
+    done = []
+    for how, bvp, U0, p_b in found:
+        try:
+            U1 = bvp.solve(U0, p_b, tol=1e-10, max_iter=30)
+        except ConvergenceError:
+            done.append((math.inf, how, (bvp, None, p_b, 0), "Newton failed"))
+            continue
+        k_new = int(np.argmin(bvp.durations(U1)))
+        dev = sum(abs(v - mon_old[k]) for k, v in bvp.monitor_values(U1, p_b).items() if k in mon_old)
+        done.append((dev, how, (bvp, U1, p_b, k_new), None))
+    done.sort(key=lambda item: item[0])
+    for _, how, cand, why in done:
+        yield how, cand, why
+
+
+def coinciding_changes(sp, u, change, previous=None, rel=1e-6, drop=1e-3):
+    """The other validity tests that vanish at the located point ``u`` too (a codimension-two
+    point of the hybrid structure): ``|value| <= rel`` times the test's scale, or - given the
+    test values at the ``previous`` point of the branch - a value that fell by the factor
+    ``drop`` over the last step (an event approaching the located one)."""
+    vals = sp.validity(u)
+    U, _ = sp.split(u)
+    durs = np.abs(sp.bvp.durations(U))
+    total = float(np.sum(durs))
+    before = dict(getattr(previous, "tests", None) or {})
+    out = []
+    for label, v in vals.items():
+        if label == change:
+            continue
+        scale = total if label.kind == "duration" else 1.0
+        v0 = before.get(str(label))
+        if abs(v) <= rel * scale or (v0 is not None and math.isfinite(v0) and abs(v) <= drop * abs(v0)):
+            out.append(label)
+    return out
+
+
+def _corner_candidates(lc, step):
+    """At a codimension-two point: the local changes of every coinciding event, and their
+    compositions (two changes applied one after the other), converged beyond the point."""
+    from .neighbours import neighbour_candidates
+
+    sp = lc.sp
+    others = coinciding_changes(sp, lc.point.u, lc.change, lc.previous)
+    if not others:
+        return
+    segs = sorted({lc.change.segment} | {c.segment for c in others})
+    n = len(sp.bvp.signature)
+    mon_old = dict(lc.point.monitors)
+    seen = {tuple(sp.bvp.signature)}
+    for fac in (10.0, 100.0, 1e3):
+        U_b, p_b = sp.split(step(fac))
+        firsts = []
+        for seg in segs:
+            firsts += [(f"{name} at segment {seg}", bvp, U0) for name, bvp, U0 in
+                       neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
+                                            ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn)]
+        found = []
+        for how, bvp, U0 in firsts:
+            if tuple(bvp.signature) not in seen:
+                seen.add(tuple(bvp.signature))
+                found.append((f"corner: {how}, {fac:g} steps beyond", bvp, U0, p_b))
+            m = len(bvp.signature)
+            for seg in segs:
+                for seg2 in {(seg - 1) % m, seg % m, (seg + m - n) % m}:
+                    for name2, bvp2, U2 in neighbour_candidates(lc.problem, bvp, U0, p_b, seg2,
+                                                                ntst=lc.orbit_settings.ntst,
+                                                                ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn):
+                        key = tuple(bvp2.signature)
+                        if key in seen:
+                            continue
+                        seen.add(key)
+                        found.append((f"corner: {how} then {name2} at segment {seg2}, {fac:g} steps beyond",
+                                      bvp2, U2, p_b))
+        yield from _converged(found, mon_old)
+
+
+# --------------------------------------------------------------------------
+# the restart
+# --------------------------------------------------------------------------
+def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
+    """How the branch goes on after the located change ``lc`` (see the module docstring)."""
+    memory = memory if memory is not None else BranchMemory()
+    sp = lc.sp
+    os_ = lc.orbit_settings
+    cp = sp.continuation_problem()
+    beyond = {}
+
+    def step(fac):
+        if fac not in beyond:
+            beyond[fac] = step_beyond(sp, cp, lc.point, os_.restart_step * fac)[0]
+        return beyond[fac]
+
+    U_s, p_s = sp.split(lc.point.u)
+    origin = orbit_coordinates(sp.bvp, U_s, p_s, dict(lc.point.monitors))
+    site = memory.site(origin, lc.param)
+    site[2].add(tuple(sp.bvp.signature))
+    mon_old = dict(lc.point.monitors)
+    tried = []
+    same = []
+    t_old = np.asarray(lc.point.tangent, float)
+    direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
+
+    def judge(how, cand):
+        """None if ``cand`` is acceptable, else the reason it is not; sets the tangent."""
+        key = tuple(cand[0].signature)
+        if key in site[2]:
+            return "returns to a sequence left at this point"
+        if key in site[3]:
+            return "already taken from this point, and the branch came back to this change"
+        why = _implausible(lc.problem, cand, sp, os_, mon_old)
+        if why:
+            return why
+        return None
+
+    def accept(how, cand):
+        bvp, U, p, k_new = cand
+        prefer = np.zeros(bvp.n_unknowns + sp.nf)
+        if len(bvp.signature) > len(sp.bvp.signature):
+            prefer[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
+        else:
+            prefer[-sp.nf] = direction
+        tangent, probe = None, None
+        if sp.nf == 1:
+            tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
+                                    origin)
+        if probe is not None and memory.retraces(probe, origin):
+            return None, "runs back along computed points of the branch"
+        site[3].add(tuple(bvp.signature))
+        return Restart(bvp, U, p, tangent, k_new, how, tried), None
+
+    def consider(gen):
+        for how, cand, why in gen:
+            if why is None:
+                why = judge(how, cand)
+            if why is None:
+                res, why = accept(how, cand)
+                if res is not None:
+                    return res
+            tried.append((cand[0].signature.describe() if cand is not None else "-", how, why))
+        return None
+
+    res = consider(_simulated_candidates(lc, step, same))
+    neighbours_done = False
+    if res is None and _invalid_beyond(sp, lc.change, step):
+        neighbours_done = True
+        res = consider(_neighbour_candidates(lc, step))
+        if res is not None and log:
+            log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
+    if res is not None:
+        return res
+    if same and ("false alarm",) not in site[3]:
+        site[3].add(("false alarm",))
+        return FalseAlarm(*same[0], tried)
+    if not neighbours_done:
+        res = consider(_neighbour_candidates(lc, step))
+        if res is not None:
+            if log:
+                log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
+            return res
+    res = consider(_corner_candidates(lc, step))
+    if res is not None:
+        if log:
+            log(f"new mode sequence at a corner of the hybrid structure ({res.how}) at {lc.change}")
+        return res
+    return Refusal(_refusal_message(lc, tried), tried)
+
+
+def _refusal_message(lc, tried):
+    seen = {}
+    for sig, how, why in tried:
+        seen.setdefault((sig, why), how)
+    parts = [f"[{sig}] ({how}): {why}" for (sig, why), how in itertools.islice(seen.items(), 12)]
+    more = len(seen) - 12
+    return (f"no valid continuation after {lc.change.special} ({lc.change.describe(lc.sp.bvp.signature)}) at "
+            f"{lc.sp.param} = {lc.param:.9g}; tried {len(tried)} candidate(s): " + "; ".join(parts) +
+            (f"; and {more} more" if more > 0 else ""))
