@@ -17,7 +17,7 @@ import numpy as np
 
 from ..core.bifurcation import is_stable
 from ..core.continuation import ContinuationSettings, PseudoArclength, iterate
-from ..errors import ConvergenceError, HybridContError, InputError
+from ..errors import InputError
 from .bvp import HybridOrbitBVP, signature_from_steady
 from .restarts import forcing_periods, one_period, pack_simulated
 from .signature import OrbitSettings, SignatureProblem
@@ -127,8 +127,8 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
                 break
         if moved is None:
             return 0, None, "period doubling (the side of the new branch is not resolved within 20 steps)"
-    except (HybridContError, ConvergenceError, np.linalg.LinAlgError) as exc:
-        return 0, None, f"period doubling (the side of the new branch is not determined: {exc})"
+    except Exception as exc:  # an annotation of the PD: it never ends the run
+        return 0, None, f"period doubling (the side of the new branch is not determined: {type(exc).__name__}: {exc})"
     side = 1 if float(moved.u[-1]) > q_pd else -1
     mu = sp.multipliers(moved.u)
     stable = bool(is_stable(mu, orbit_settings.stability_tol))
