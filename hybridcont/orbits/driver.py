@@ -539,7 +539,7 @@ class _Tracer:
         mu = sp.multipliers(pt.u)
         stable = bool(is_stable(mu, self.os.stability_tol)) if len(mu) else True
         label, info, change = _label(sp, pt)
-        if change is not None and self._is_muted(pt, sp, muted):
+        if change is not None and (self._is_muted(pt, sp, muted) or self._listed(change, float(pt.u[-sp.nf]))):
             label, info, change = None, "", None
         if is_start and self.switched_from is not None:
             label, info = Kind.BP, f"branch point: {self.switched_from}"
@@ -559,6 +559,13 @@ class _Tracer:
         if label is not None:
             br.special.append(op)
         return op
+
+    def _listed(self, change, q):
+        """True for a grazing of a transition already listed at the same parameter value (at a
+        corner the same grazing is seen again on the next signature): it is listed once."""
+        return change.kind == "guard" and any(
+            s.change is not None and s.change.kind == "guard" and s.change.exit == change.exit and
+            _same_param(s.param, q) for s in self.branch.special)
 
     def _at_switch_start(self, pt):
         """True for a fold located within the first step of a switched branch at its start."""
