@@ -93,7 +93,7 @@ def main():
     print(f"process pool ({nw} workers, incl. start-up): {t_pool:.2f} s wall, "
           f"{1e3 * t_pool / job.n_points:.3f} ms/point, {res.periods.mean():.2f} periods/point")
     for a in res.attractors:
-        print(f"  A{a.id}: {100 * res.shares()[a.id]:6.2f}%  Vavg = {a.Vavg:.4f} mm/s, Tc = {a.Tc:.4f} ms, {a.description}")
+        print(f"  {100 * res.shares()[a.id]:6.2f}%  {a.label()}")
 
     if not args.no_dask:
         import distributed

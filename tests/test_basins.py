@@ -50,7 +50,7 @@ def _label_at(job, res, xr_mm, vr_mm):
 def test_three_attractors_with_paper_values(small):
     job, res = small
     assert len(res.attractors) == 3
-    got = sorted((a.Vavg, a.Tc, a.description) for a in res.attractors)
+    got = sorted((a.quantity("Vavg"), a.quantity("Tc"), a.description) for a in res.attractors)
     for (v, tc, d), (gv, gtc, gd) in zip(sorted([P1, P2, P3]), got):
         assert gv == pytest.approx(v, abs=2e-3) and gtc == pytest.approx(tc, abs=2e-3) and gd == d
     byname = {a.description: a.id for a in res.attractors}
@@ -83,8 +83,8 @@ def test_merging_is_invariant_to_grid_order(prob, small):
     rev = _job(prob, xs=np.linspace(-1, 5, 13)[::-1], ys=np.array([-150, -125, -112, -100, -50, 0, 50, 100, 150.0])[::-1],
                chunk=7, seed_points=0)
     res2 = compute_basins(rev, executor="serial", progress=False)
-    assert [(a.k, round(a.Vavg, 6), a.description) for a in res2.attractors] == \
-           [(a.k, round(a.Vavg, 6), a.description) for a in res.attractors]
+    assert [(a.k, round(a.quantity("Vavg"), 6), a.description) for a in res2.attractors] == \
+           [(a.k, round(a.quantity("Vavg"), 6), a.description) for a in res.attractors]
     np.testing.assert_array_equal(res2.labels[::-1, ::-1], res.labels)
 
 
@@ -152,7 +152,7 @@ def test_attractor_seed_for_continuation(prob, small, tmp_path):
         seed = attractor_seed(out, a.id, problem=prob)
         assert seed.steady.k == a.k and seed.mode0 in prob.system.mode_names
         st = prob.summarize(seed.steady, seed.pvec)
-        assert st["Vavg"] == pytest.approx(a.Vavg, abs=1e-6) and st["description"] == a.description
+        assert st["Vavg"] == pytest.approx(a.quantity("Vavg"), abs=1e-6) and st["description"] == a.description
         assert prob.system.infer_mode(seed.z0, seed.pvec) == seed.steady.segments[0].mode
     with pytest.raises(InputError, match="no attractor 7"):
         attractor_seed(out, 7, problem=prob)

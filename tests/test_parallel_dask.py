@@ -27,8 +27,8 @@ def serial(job):
 
 def _same(a, b):
     np.testing.assert_array_equal(a.labels, b.labels)
-    assert [(x.k, x.description, round(x.Vavg, 8)) for x in a.attractors] == \
-           [(x.k, x.description, round(x.Vavg, 8)) for x in b.attractors]
+    assert [(x.k, x.description, round(x.quantity("Vavg"), 8)) for x in a.attractors] == \
+           [(x.k, x.description, round(x.quantity("Vavg"), 8)) for x in b.attractors]
 
 
 def _square(x):

@@ -48,7 +48,7 @@ def test_classification_matches_direct_simulation(capsule):
         v = sorted(round(_steady_vavg(P, {**vals, "T": P.parse_parameter("T", T)[1]}, ic), 5) for ic in ICS_72P2)
         truth[iy] = sorted(set(v))
     assert len(truth[0]) == 3 and len(truth[1]) == 1
-    got = sorted(round(a["Vavg"], 5) for a in res.attractors[0][0])
+    got = sorted(round(a["quantities"]["Vavg"], 5) for a in res.attractors[0][0])
     assert got == truth[0]
     assert res.n_attractors[0, 0] == 3 and res.n_attractors[1, 0] == 1 and res.n_attractors[1, 1] == 1
     codes, names = classify(res, "multistability")
@@ -107,7 +107,7 @@ def test_region_labels_land_between_the_fold_curves(tmp_path, capsule):
         d, t = r["label_at"]
         assert t > np.interp(d, *_F1) or t < np.interp(d, *_F2)
     with h5py.File(h5, "r") as f:
-        assert "regions/D_T/classes/multistability" in f and "regions/D_T/records/Vavg" in f
+        assert "regions/D_T/classes/multistability" in f and "regions/D_T/records/quantities/Vavg" in f
     # a re-plot reads the stored sampling
     again = regions_for_file(h5, ["progression"], tmp_path / "again.png", grid=(5, 7), yrange=("52ms", "80ms"),
                              executor="serial", progress=False)

@@ -43,11 +43,12 @@ def _direct_vavg(prob, T_ms, ic):
 
 def test_records_match_direct_simulations(prob, small):
     r = small.records
+    vavg = small.quantity("Vavg")
     for i in np.nonzero(np.char.startswith(r["source"].astype(str), "ic"))[0]:
         T_ms = r["value"][i] * 1e3
         ic = ICS[int(r["source"][i][2:])]
         assert r["status"][i] == ST_PERIODIC
-        assert r["Vavg"][i] == pytest.approx(_direct_vavg(prob, round(T_ms, 6), ic), abs=1e-6)
+        assert vavg[i] == pytest.approx(_direct_vavg(prob, round(T_ms, 6), ic), abs=1e-6)
 
 
 def test_up_and_down_chains_find_the_multistable_window(small):
@@ -56,7 +57,7 @@ def test_up_and_down_chains_find_the_multistable_window(small):
 
     def at(T, s):
         i = np.nonzero(np.isclose(r["value"], T * 1e-3) & (src == s))[0]
-        return r["Vavg"][i[0]], r["description"][i[0]]
+        return small.quantity("Vavg")[i[0]], r["description"][i[0]]
 
     # coming from small T the capsule stays stationary; from large T it keeps impacting
     for T in (60, 64):
@@ -74,7 +75,7 @@ def test_attractor_numbers_per_value(small):
     r = small.records
     for T in (52, 60, 64, 76):
         sel = np.isclose(r["value"], T * 1e-3)
-        vs = r["Vavg"][sel]
+        vs = small.quantity("Vavg")[sel]
         labs = r["attractor"][sel]
         # records share a number exactly when they reached the same orbit
         for a in range(len(vs)):
@@ -104,8 +105,17 @@ def test_hdf5_resume_after_interruption_equals_one_run(prob, small, tmp_path):
     for rr in (res.records, back.records):
         np.testing.assert_array_equal(rr["source"].astype(str), small.records["source"].astype(str))
         np.testing.assert_allclose(rr["value"], small.records["value"])
-        np.testing.assert_allclose(rr["Vavg"], small.records["Vavg"], atol=1e-9)
         np.testing.assert_array_equal(rr["attractor"], small.records["attractor"])
+    for q in ("Vavg", "Tc"):
+        np.testing.assert_allclose(res.quantity(q), small.quantity(q), atol=1e-9)
+        np.testing.assert_allclose(back.quantity(q), small.quantity(q), atol=1e-9)
+    assert back.quantities == ["Vavg", "Tc"] and back.units == {"Vavg": "mm/s", "Tc": "ms"}
+    import h5py
+
+    with h5py.File(out, "r") as f:  # the documented layout: float columns with their units
+        ds = f["sweep/records/quantities/Vavg"]
+        assert ds.attrs["unit"] == "mm/s" and f["sweep/records/quantities/Tc"].attrs["unit"] == "ms"
+        np.testing.assert_allclose(ds[()], small.quantity("Vavg"), atol=1e-9)
     with pytest.raises(InputError, match="different sweep"):
         compute_sweep(_job(prob, transient=50), executor="serial", out=out, resume=True, progress=False)
 
@@ -119,11 +129,12 @@ def test_overlay_matches_branches_and_plots(small, tmp_path):
     ]
     m = match_branches(small, branches)
     r = small.records
+    vavg = small.quantity("Vavg")
     for i in range(len(r["value"])):
-        want = 0 if r["Vavg"][i] == 0 else (1 if r["value"][i] >= 0.056 else -1)
+        want = 0 if vavg[i] == 0 else (1 if r["value"][i] >= 0.056 else -1)
         if want == 1 and not np.isclose(r["value"][i], [0.064, 0.08]).any():
             continue  # between branch points the interpolated branch is only approximate
-        assert m[i, 0] == want, (r["value"][i], r["Vavg"][i], m[i])
+        assert m[i, 0] == want, (r["value"][i], vavg[i], m[i])
     assert np.all(m[m[:, 0] == 0, 1] == 1)
     png, _ = plot_overlay(small, branches, tmp_path / "o.png")
     assert png.stat().st_size > 10000
@@ -181,5 +192,6 @@ def test_full_sweep_183mN_multistable_window_at_small_T(tmp_path):
     assert 50 < lo < 62 and 62 < hi < 75  # at small T only
     r = res.records
     big = r["value"] > 0.1
-    assert np.all(r["Vavg"][big & (r["status"] == ST_PERIODIC)] > 0)  # forward motion at large T
-    assert np.all(r["Vavg"][r["value"] < 0.053] == 0)  # stationary at the smallest T
+    vavg = res.quantity("Vavg")
+    assert np.all(vavg[big & (r["status"] == ST_PERIODIC)] > 0)  # forward motion at large T
+    assert np.all(vavg[r["value"] < 0.053] == 0)  # stationary at the smallest T

@@ -101,7 +101,7 @@ def _run_file_regions(run, out, png, quiet, log):
     return run_regions(out, classes, rpng, grid=grid, xrange=pl.get("xrange"), yrange=pl.get("yrange"),
                        initial=[{k: str(v) for k, v in d.items()} for d in initial] if initial else None,
                        chains=tuple(pl.get("chains", ("x", "y"))), options=pl.get("options"), quiet=quiet,
-                       vtol=float(pl.get("vtol", 1e-3)), log=log)
+                       vtol=pl.get("vtol"), log=log)
 
 
 def _branch_summary(branch, cr, png):
@@ -236,7 +236,7 @@ def _grid_arg(text):
 
 def run_regions(file, classifiers, png, *, x=None, y=None, branch=None, grid=(12, 12), xrange=None, yrange=None,
                 initial=None, chains=("x", "y"), options=None, store=None, recompute=False, executor=None,
-                quiet=False, vtol=1e-3, log=None):
+                quiet=False, vtol=None, log=None):
     """Regions plot of a continuation file (used by ``plot --regions`` and run files' [plot] regions)."""
     from ..explore.regions import regions_for_file
     from ..explore.sweep import SweepSettings
@@ -253,7 +253,8 @@ def _region_options(f):
     opts = [
         click.option("--regions", "regions", multiple=True,
                      help="classify the plane bounded by the curves by simulation and label its regions: "
-                          "multistability (number of attractors) or progression (sign of Vavg); repeatable"),
+                          "multistability (number of attractors), sign:QUANTITY (sign of a headline quantity) "
+                          "or a classifier the problem declares (the capsule: progression); repeatable"),
         click.option("--grid", default="12", show_default=True, help="region samples: N or NXxNY"),
         click.option("--xrange", default=None, help="region window MIN:MAX on x (default: the curves' extent + 10%)"),
         click.option("--yrange", default=None, help="region window MIN:MAX on y, e.g. 50ms:78ms"),
@@ -261,8 +262,9 @@ def _region_options(f):
                                                        "e.g. --x0 Xr=3mm,Vr=-100mm/s; default: the problem's"),
         click.option("--chains", default="x,y", show_default=True,
                      help="axes along which attractors are followed sample to sample (x, y, both or none)"),
-        click.option("--vtol", type=float, default=1e-3, show_default=True,
-                     help="progression classifier: |Vavg| below this [mm/s] is no progression"),
+        click.option("--vtol", type=float, default=None,
+                     help="sign classifiers: |value| up to this counts as zero, in the quantity's unit "
+                          "(default: the problem's declared tol, else 1e-6 of the largest |value|)"),
         click.option("--region-option", "region_options", default="",
                      help="simulation settings NAME=VALUE,..., e.g. transient=200,max_periods=300"),
         click.option("--regions-file", type=click.Path(), default=None,

@@ -155,8 +155,8 @@ def register(main):
                    f"unresolved {100 * summary['unresolved_share']:.2f}%, failed {100 * summary['failed_share']:.2f}%, "
                    f"{summary['mean_periods']:.1f} periods per point on average")
         for a in summary["attractors"]:
-            click.echo(f"  A{a['id']}: {100 * a['share']:6.2f}% of the grid - period {a['k']}, "
-                       f"Vavg = {a['Vavg']:.6g} mm/s, Tc = {a['Tc']:.6g} ms - {a['description']}")
+            qs = "".join(f", {_quantity(n, v, summary['units'])}" for n, v in a["quantities"].items())
+            click.echo(f"  A{a['id']}: {100 * a['share']:6.2f}% of the grid - period {a['k']}{qs} - {a['description']}")
         if out:
             click.echo(f"wrote {out}")
         if plot:
@@ -172,16 +172,21 @@ def register(main):
     @click.option("--option", "options", default="", help="sweep settings NAME=VALUE,..., e.g. transient=200")
     @click.option("--out", type=click.Path(), default=None, help="HDF5 file the records stream into")
     @click.option("--resume", is_flag=True, help="continue an interrupted --out file of the same sweep")
-    @click.option("--plot", type=click.Path(), default=None, help="PNG of Vavg against the parameter")
+    @click.option("--plot", type=click.Path(), default=None,
+                  help="PNG of a headline quantity (see --monitor) of every attractor against the parameter")
+    @click.option("--monitor", default=None,
+                  help="quantity on the plot's vertical axis: a headline quantity of the problem (default: its "
+                       "first, e.g. the capsule's Vavg) or k (the orbit's period)")
     @click.option("--overlay", "overlays", multiple=True, type=click.Path(),
-                  help="continuation file(s) whose branches are drawn under the sweep (writes PLOT_overlay.png)")
+                  help="continuation file(s) whose branches (their monitor of the same name) are drawn under "
+                       "the sweep (writes PLOT_overlay.png)")
     @_executor_options
     @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
     @click.option("--quiet", is_flag=True, help="no progress bar")
     @click.pass_context
     @guarded
-    def sweep_cmd(ctx, run, problem_path, parameter, prange, x0s, options, out, resume, plot, overlays, executor,
-                  workers, scheduler, as_json, quiet):
+    def sweep_cmd(ctx, run, problem_path, parameter, prange, x0s, options, out, resume, plot, monitor, overlays,
+                  executor, workers, scheduler, as_json, quiet):
         """Brute-force parameter sweep up and down, with fixed initial conditions.
 
         RUN is a TOML run file (see problems/capsule/runs/sweep_183mN.toml); flags override it, e.g.
@@ -213,11 +218,16 @@ def register(main):
         plot = plot or output.get("plot")
         if resume and not out:
             raise InputError("--resume needs --out (or output.out in the run file)")
-        brs = None
+        _check_monitor(monitor, job.problem)
         if overlays:  # read before the sweep: a bad overlay file fails now, not after the work
             from ..explore.sweep import branches_from_file
 
-            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter)]
+            mon = monitor or (job.problem.summary_keys[0] if job.problem.summary_keys else None)
+            if mon is None:
+                raise InputError(f"--overlay: problem {job.problem.name} declares no headline quantity; name the "
+                                 f"monitor to overlay with --monitor")
+            for f in overlays:
+                branches_from_file(f, parameter=job.parameter, monitor=mon)
         check_plot_output(plot, derived=("_overlay",) if overlays else ())
         if overlays and not plot:
             check_plot_output(f"sweep_{job.parameter}_overlay.png", "the overlay plot")
@@ -234,18 +244,27 @@ def register(main):
         summary["problem"] = job.problem.name
         if out:
             summary["out"] = str(out)
+        if monitor is not None and monitor != "k" and monitor not in res.quantities:
+            raise InputError(f"--monitor {monitor}: the sweep has no such quantity; it has: "
+                             f"{', '.join(res.quantities + ['k'])}")
+        monitor = monitor or res.default_monitor()
         if plot:
             fixed = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters
                               if k != job.parameter)
-            plot_sweep(res, plot, title=f"{job.problem.name}: sweep in {job.parameter} at {fixed}")
+            plot_sweep(res, plot, monitor=monitor, title=f"{job.problem.name}: sweep in {job.parameter} at {fixed}")
             summary["plot"] = str(plot)
+            summary["monitor"] = monitor
         if overlays:
             from pathlib import Path as _P
 
-            from ..explore.sweep import plot_overlay
+            from ..explore.sweep import branches_from_file, plot_overlay
 
+            # again, now that the sweep's unit of the monitor is known (a monitor in other units is converted)
+            brs = [b for f in overlays for b in branches_from_file(f, parameter=job.parameter, monitor=monitor,
+                                                                   unit=res.unit_of(monitor))]
             png = _P(plot).with_name(_P(plot).stem + "_overlay.png") if plot else _P(f"sweep_{job.parameter}_overlay.png")
-            _, matches = plot_overlay(res, brs, png, title=f"{job.problem.name}: sweep over continuation branches")
+            _, matches = plot_overlay(res, brs, png, monitor=monitor,
+                                      title=f"{job.problem.name}: sweep over continuation branches")
             summary["overlay_plot"] = str(png)
             ok = matches[:, 0] >= 0
             summary["on_branch"] = int(np.sum(ok))
@@ -265,6 +284,23 @@ def register(main):
             click.echo(f"wrote {out}")
         if plot:
             click.echo(f"wrote {plot}")
+
+
+def _check_monitor(monitor, problem):
+    """--monitor before the work: k, or one of the declared summary_keys (undeclared ones are known
+    only from the summaries, so they are checked after the sweep)."""
+    if monitor is None or monitor == "k" or not problem.summary_keys:
+        return
+    if monitor not in problem.summary_keys:
+        raise InputError(f"--monitor {monitor}: not a headline quantity of problem {problem.name}; use one of "
+                         f"{', '.join(list(problem.summary_keys) + ['k'])}")
+
+
+def _quantity(name, value, units):
+    if value is None:
+        return f"{name} = n/a"
+    u = units.get(name, "")
+    return f"{name} = {value:.6g}" + (f" {u}" if u else "")
 
 
 def _show(problem, name, value):

@@ -25,10 +25,12 @@ Zeno behaviour is *failed*.
 **Identification and merging.**  A new attractor is re-simulated (with
 segments) from the point's final state to its :class:`SteadyState`; it is
 the same as a known attractor when the period ``k``, the cyclic mode
-sequence, the summary's ``Vavg`` and the orbit points (up to a cyclic shift)
-agree within ``merge_tol``.  At the end attractors get canonical numbers
-(sorted by decreasing ``Vavg``, then ``k``, ``Tc``, orbit point), so the
-result does not depend on the order in which the grid was visited.
+sequence, the problem's headline quantities (its ``summary_keys``, e.g. the
+capsule's ``Vavg`` and ``Tc``; :mod:`hybridcont.explore.quantities`) and the
+orbit points (up to a cyclic shift) agree within ``merge_tol``.  At the end
+attractors get canonical numbers (sorted by the first headline quantity
+descending, then ``k``, the other headline quantities, the orbit point), so
+the result does not depend on the order in which the grid was visited.
 
 **Files.**  Results stream into HDF5 (:mod:`hybridcont.io.hdf5`), one chunk at a
 time; a job interrupted at any moment resumes with ``resume=True`` and gives
@@ -45,8 +47,13 @@ the same result as one run.  Layout (group ``/basins``)::
     /basins/attractor_index (ny, nx) canonical attractor number per point,
                             -1 unresolved, -2 failed (written when complete)
     /basins/periods         (ny, nx) periods simulated per point
-    /basins/attractors/{id, raw_id, k, Vavg, Tc, share, description, mode_sequence,
+    /basins/attractors/{id, raw_id, k, share, description, mode_sequence,
                         z_seed, mode_seed, points, summary}
+                            summary: the orbit summary (JSON) of each attractor
+    /basins/attractors/quantities/<name>
+                            each headline quantity (float, NaN where absent; attr unit, as
+                            the summary reports it); group attrs names (JSON list, in
+                            order), units (JSON)
 """
 from __future__ import annotations
 
@@ -60,6 +67,7 @@ from numba import njit
 
 from ..errors import InputError
 from ..simulation import kernels as fk
+from . import quantities as hq
 
 __all__ = ["BasinSettings", "GridAxis", "BasinJob", "Attractor", "BasinResult", "AttractorSeed",
            "grid_states", "infer_modes", "numeric_tables", "classify_points", "AttractorRegistry",
@@ -195,14 +203,12 @@ class Attractor:
     summary: dict
     share: float = 0.0
     raw_id: int = -1
+    headline: dict = field(default_factory=dict)  # headline quantity -> value (NaN where absent)
+    units: dict = field(default_factory=dict)  # headline quantity -> unit
 
-    @property
-    def Vavg(self):
-        return float(self.summary.get("Vavg", math.nan))
-
-    @property
-    def Tc(self):
-        return float(self.summary.get("Tc", math.nan))
+    def quantity(self, name):
+        """Headline quantity ``name`` of the attractor (NaN where its summary lacks it)."""
+        return float(self.headline.get(name, math.nan))
 
     @property
     def description(self):
@@ -214,10 +220,8 @@ class Attractor:
 
     def label(self):
         parts = [f"A{self.id}: {self.description}"]
-        if math.isfinite(self.Vavg):
-            parts.append(f"Vavg = {self.Vavg:.4g} mm/s")
-        if math.isfinite(self.Tc):
-            parts.append(f"Tc = {self.Tc:.4g} ms")
+        parts += [f"{n} = {v:.4g}" + (f" {self.units[n]}" if self.units.get(n) else "")
+                  for n, v in self.headline.items() if math.isfinite(v)]
         if self.k > 1:
             parts.append(f"period {self.k}")
         return ", ".join(parts)
@@ -235,6 +239,8 @@ class BasinResult:
     fixed: dict = field(default_factory=dict)
     problem_path: str = ""
     path: Path | None = None
+    quantities: list = field(default_factory=list)  # names of the headline quantities, in order
+    units: dict = field(default_factory=dict)
 
     def shares(self):
         """Share of the grid per attractor id and for 'unresolved' / 'failed'."""
@@ -246,16 +252,18 @@ class BasinResult:
 
     def summary(self):
         sh = self.shares()
-        return {
+        return hq.json_safe({
             "grid": {"x": self.x.name, "nx": len(self.x.values), "y": self.y.name, "ny": len(self.y.values)},
             "n_points": int(self.labels.size),
-            "attractors": [{"id": a.id, "k": a.k, "Vavg": a.Vavg, "Tc": a.Tc, "description": a.description,
-                            "mode_sequence": a.mode_sequence, "share": sh[a.id],
-                            "units": {"Vavg": "mm/s", "Tc": "ms"}} for a in self.attractors],
+            "quantities": list(self.quantities),
+            "units": {n: self.units.get(n, "") for n in self.quantities},
+            "attractors": [{"id": a.id, "k": a.k, "quantities": {n: a.quantity(n) for n in self.quantities},
+                            "description": a.description, "mode_sequence": a.mode_sequence, "share": sh[a.id]}
+                           for a in self.attractors],
             "unresolved_share": sh["unresolved"],
             "failed_share": sh["failed"],
             "mean_periods": float(np.mean(self.periods)) if self.periods.size else 0.0,
-        }
+        })
 
 
 # --------------------------------------------------------------------------
@@ -601,8 +609,8 @@ class AttractorRegistry:
         for i, a in enumerate(self.items):
             if a.k != cand.k or not _same_cycle(a.summary.get("mode_sequence", []), cand.summary.get("mode_sequence", [])):
                 continue
-            va, vc = a.summary.get("Vavg"), cand.summary.get("Vavg")
-            if va is not None and vc is not None and abs(va - vc) > 1e3 * s.merge_tol * (1.0 + abs(va)):
+            if not hq.same_quantities(hq.headline_of(self.problem, a.summary)[0],
+                                      hq.headline_of(self.problem, cand.summary)[0], 1e3 * s.merge_tol):
                 continue
             pts_ok = any(np.max(_rel_dist(np.roll(a.points, r, axis=0), cand.points, self.mask)) <= s.merge_tol
                          for r in range(a.k))
@@ -638,7 +646,7 @@ def _plain(d):
 # HDF5 streaming
 # --------------------------------------------------------------------------
 _GROUP = "basins"
-_FILE_VERSION = 1
+_FILE_VERSION = 2  # 2: headline quantities in attractors/quantities (1: Vavg, Tc columns)
 
 
 def _job_attrs(job: BasinJob):
@@ -708,17 +716,23 @@ def _s(b):
 # --------------------------------------------------------------------------
 # the driver
 # --------------------------------------------------------------------------
-def _canonical(items, counts):
-    """Order raw attractors canonically; returns list of raw ids in canonical order."""
+def _canonical(items, counts, problem):
+    """Order raw attractors canonically (first headline quantity descending, k, the other headline
+    quantities, orbit point); returns (raw ids in canonical order, quantity names, their units)."""
+    found = [i for i in range(len(items)) if counts.get(i, 0) > 0]
+    heads = {i: hq.headline_of(problem, items[i].summary) for i in found}
+    names = hq.quantity_names(problem, [heads[i][0] for i in found])
+    scales = hq.scales_of([heads[i][0] for i in found], names)
+    units = {}
+    for i in found:
+        units.update({k: v for k, v in heads[i][1].items() if k not in units})
+
     def key(i):
         a = items[i]
-        v = a.summary.get("Vavg")
-        tc = a.summary.get("Tc")
         p = a.points[np.lexsort(a.points.T[::-1])][0] if len(a.points) else np.zeros(1)
-        return (-(round(v, 6) if v is not None else 0.0), a.k, round(tc, 6) if tc is not None else 0.0,
-                tuple(np.round(p, 6)))
+        return hq.canonical_key(heads[i][0], a.k, names, scales) + (tuple(np.round(p, 6)),)
 
-    return sorted([i for i in range(len(items)) if counts.get(i, 0) > 0], key=key)
+    return sorted(found, key=key), names, {n: units.get(n, "") for n in names}
 
 
 def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = False, progress: bool = True,
@@ -849,19 +863,22 @@ def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = Fal
 
 def _finish(job, items, raw_label, periods):
     counts = {i: int(np.sum(raw_label == i)) for i in range(len(items))}
-    order = _canonical(items, counts)
+    prob = job.problem
+    order, names, units = _canonical(items, counts, prob)
     remap = np.full(len(items) + 3, UNRESOLVED, dtype=np.int64)
     atts = []
     for new, rid in enumerate(order):
         remap[rid] = new
         a = items[rid]
+        vals = hq.headline_of(prob, a.summary)[0]
         atts.append(Attractor(new, a.k, a.points, a.z_seed, a.mode_seed, a.summary,
-                              counts[rid] / raw_label.size, raw_id=rid))
+                              counts[rid] / raw_label.size, raw_id=rid,
+                              headline={n: vals.get(n, math.nan) for n in names}, units=units))
     labels = np.where(raw_label >= 0, remap[np.clip(raw_label, 0, None)], raw_label)
     ny, nx = job.shape
-    prob = job.problem
     return BasinResult(job.x, job.y, labels.reshape(ny, nx), periods.reshape(ny, nx), atts, dict(job.values),
-                       job.settings, dict(job.fixed), str(prob.path) if prob.path is not None else prob.name)
+                       job.settings, dict(job.fixed), str(prob.path) if prob.path is not None else prob.name,
+                       quantities=names, units=units)
 
 
 def _write_final(g, result: BasinResult):
@@ -883,10 +900,7 @@ def _write_final(g, result: BasinResult):
     ag.create_dataset("id", data=np.array([a.id for a in atts], dtype=np.int32))
     ag.create_dataset("raw_id", data=np.array([a.raw_id for a in atts], dtype=np.int32))
     ag.create_dataset("k", data=np.array([a.k for a in atts], dtype=np.int32))
-    ds = ag.create_dataset("Vavg", data=np.array([a.Vavg for a in atts], dtype=float))
-    ds.attrs["unit"] = "mm/s"
-    ds = ag.create_dataset("Tc", data=np.array([a.Tc for a in atts], dtype=float))
-    ds.attrs["unit"] = "ms"
+    hq.write_columns(ag.create_group("quantities"), [a.headline for a in atts], result.quantities, result.units)
     ag.create_dataset("share", data=np.array([a.share for a in atts], dtype=float))
     ag.create_dataset("description", data=str_array([a.description for a in atts]))
     ag.create_dataset("mode_sequence", data=str_array([json.dumps(a.mode_sequence) for a in atts]))
@@ -919,16 +933,20 @@ def read_basins(path) -> BasinResult:
             d = g["grid"][nm]
             axes.append(GridAxis(_s(d.attrs["name"]), d[()], _s(d.attrs["unit"]), _s(d.attrs["display_unit"])))
         ag = g["attractors"]
+        # files of version 1 (before headline quantities) have no quantities group: none are read
+        names, units = hq.read_names(ag["quantities"]) if "quantities" in ag else ([], {})
+        cols = {n: ag["quantities"][n][()] for n in names}
         atts = []
         for i in range(ag["id"].shape[0]):
             k = int(ag["k"][i])
             atts.append(Attractor(int(ag["id"][i]), k, ag["points"][i][:k].copy(), ag["z_seed"][i].copy(),
                                   _s(ag["mode_seed"][i]), json.loads(_s(ag["summary"][i])), float(ag["share"][i]),
-                                  int(ag["raw_id"][i])))
+                                  int(ag["raw_id"][i]), headline={n: float(cols[n][i]) for n in names},
+                                  units=units))
         settings = BasinSettings(**json.loads(g.attrs["settings"]))
         return BasinResult(axes[0], axes[1], g["attractor_index"][()].astype(np.int64), g["periods"][()].astype(np.int64),
                            atts, json.loads(g.attrs["parameters"]), settings, json.loads(g.attrs["fixed"]),
-                           _s(g.attrs["problem"]), path)
+                           _s(g.attrs["problem"]), path, quantities=names, units=units)
 
 
 # --------------------------------------------------------------------------

@@ -16,22 +16,37 @@ of :mod:`hybridcont.explore.sweep`:
   sample.
 
 Each simulation drops ``transient`` periods and looks for a periodic steady
-state (:func:`hybridcont.explore.sweep.simulate_to_attractor`); records at one
-sample that reach the same orbit (period, cyclic mode sequence, orbit point
-within ``merge_tol``, up to a shift along a period-k orbit) are one
+state (:func:`hybridcont.explore.sweep.simulate_to_attractor`) and records the
+orbit's period, description and headline quantities (the problem's
+``summary_keys``, :mod:`hybridcont.explore.quantities`); records at one sample
+that reach the same orbit (period, cyclic mode sequence, headline quantities,
+orbit point within ``merge_tol``, up to a shift along a period-k orbit) are one
 attractor.  Rows and columns run as tasks on any executor of
 :mod:`hybridcont.explore.parallel`, with a tqdm bar.
 
 The attractors found are then *classified* per sample by a named classifier
-(:data:`CLASSIFIERS`; classifying is instant, so several classifiers share
+(:func:`classifier_for`; classifying is instant, so several classifiers share
 one sampling):
 
 - ``multistability``: the number of distinct periodic attractors:
   ``monostable`` (1), ``bistable`` (2), ``multistable`` (3 or more);
-- ``progression``: the signs of the attractors' ``Vavg`` (tolerance
-  ``vtol``, mm/s): ``forward``, ``backward``, ``none`` (no mean motion),
-  ``both`` (forward and backward attractors coexist), ``forward or none``,
-  ``backward or none``.
+- ``sign:<quantity>``, for any headline quantity: the signs of the
+  attractors' values of it (a value within ``tol`` of zero, in the
+  quantity's own unit, counts as zero): ``<q> > 0``, ``<q> < 0``, ``<q> = 0``,
+  ``<q> of both signs`` (positive and negative attractors coexist),
+  ``<q> > 0 or <q> = 0``, ``<q> < 0 or <q> = 0``;
+- a sign classifier the problem declares by name in ``plot_spec["regions"]``
+  with its own class names, e.g. the capsule's ``progression``::
+
+      "regions": {"progression": {"quantity": "Vavg", "positive": "forward",
+                                  "negative": "backward", "zero": "none",
+                                  "both": "both", "tol": 1e-3}}
+
+  gives ``forward``, ``backward``, ``none``, ``both``, ``forward or none``,
+  ``backward or none`` by the sign of Vavg with tolerance 1e-3 mm/s.
+
+The tolerance is, in this order: the one given (``--vtol``), the declared
+``tol``, else 1e-6 of the largest magnitude of the quantity over the plane.
 
 A sample where no simulation settled on a periodic orbit is ``unresolved``.
 Samples of one class that are grid neighbours (4-connectivity) form a
@@ -47,13 +62,18 @@ replaces it.  Layout::
                                        and y), parameters (JSON, SI), settings (JSON), initial
                                        (JSON), chains (JSON), complete
     /regions/<x>_<y>/grid/x, y  sample values (SI)
-    /regions/<x>_<y>/records/{ix, iy, source, status, k, Vavg, Tc, description,
-                              mode_sequence, z, periods, attractor}
-                                one row per simulation; attractor: number of the distinct
-                                attractor at that sample (-1: none)
+    /regions/<x>_<y>/records/{ix, iy, source, status, k, description, mode_sequence,
+                              headline, z, periods, attractor}
+                                one row per simulation; headline: JSON dict of the headline
+                                quantities (null where absent); attractor: number of the
+                                distinct attractor at that sample (-1: none)
+    /regions/<x>_<y>/records/quantities/<name>
+                                the headline quantities as float columns, attr unit; group
+                                attrs names (JSON list), units (JSON)
     /regions/<x>_<y>/n_attractors   (ny, nx) distinct periodic attractors per sample
     /regions/<x>_<y>/n_unresolved   (ny, nx) simulations that did not settle
-    /regions/<x>_<y>/classes/<classifier>   (ny, nx) class number (attr names: JSON list)
+    /regions/<x>_<y>/classes/<classifier>   (ny, nx) class number (attrs names: JSON list;
+                                for sign classifiers quantity, unit, tol)
 """
 from __future__ import annotations
 
@@ -65,9 +85,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from . import quantities as hq
 
-__all__ = ["RegionJob", "RegionResult", "CLASSIFIERS", "classify", "compute_regions", "read_regions",
-           "region_labels", "job_from_branches", "plot_regions"]
+__all__ = ["RegionJob", "RegionResult", "Multistability", "SignClassifier", "classifier_for", "classifier_names",
+           "classify", "compute_regions", "read_regions", "region_labels", "job_from_branches", "plot_regions"]
 
 UNRESOLVED = "unresolved"
 
@@ -75,38 +96,121 @@ UNRESOLVED = "unresolved"
 # --------------------------------------------------------------------------
 # classifiers: list of attractor dicts at one sample -> class name
 # --------------------------------------------------------------------------
-def _multistability(atts, **_):
-    n = len(atts)
-    return "monostable" if n == 1 else "bistable" if n == 2 else "multistable"
+@dataclass(frozen=True)
+class Multistability:
+    """The number of coexisting periodic attractors."""
+
+    name: str = "multistability"
+    names: tuple = ("monostable", "bistable", "multistable")
+    colors: tuple = ("#9ecae1", "#fdae6b", "#e6550d")
+    description: str = "number of coexisting periodic attractors"
+
+    def __call__(self, atts, tol=None):
+        n = len(atts)
+        return self.names[0] if n == 1 else self.names[1] if n == 2 else self.names[2]
+
+    def resolve_tol(self, result, tol):
+        return None
 
 
-def _progression(atts, vtol=1e-3, **_):
-    signs = set()
-    for a in atts:
-        v = a["Vavg"]
-        if not math.isfinite(v):
-            continue
-        signs.add(1 if v > vtol else -1 if v < -vtol else 0)
-    if not signs:
-        return UNRESOLVED
-    if 1 in signs and -1 in signs:
-        return "both"
-    if signs == {1}:
-        return "forward"
-    if signs == {-1}:
-        return "backward"
-    if signs == {0}:
-        return "none"
-    return "forward or none" if 1 in signs else "backward or none"
+@dataclass(frozen=True)
+class SignClassifier:
+    """The signs of the attractors' values of a headline ``quantity``: class ``positive``,
+    ``negative``, ``zero`` (within ``tol`` of zero, in the quantity's unit), ``both`` (positive and
+    negative coexist), ``"<positive> or <zero>"``, ``"<negative> or <zero>"``."""
+
+    name: str
+    quantity: str
+    positive: str = ""
+    negative: str = ""
+    zero: str = ""
+    both: str = ""
+    tol: float | None = None
+
+    def __post_init__(self):
+        q = self.quantity
+        for attr, default in (("positive", f"{q} > 0"), ("negative", f"{q} < 0"), ("zero", f"{q} = 0"),
+                              ("both", f"{q} of both signs")):
+            if not getattr(self, attr):
+                object.__setattr__(self, attr, default)
+
+    @property
+    def names(self):
+        return (self.positive, self.negative, self.zero, self.both, f"{self.positive} or {self.zero}",
+                f"{self.negative} or {self.zero}")
+
+    colors = ("#a1d99b", "#fc9272", "#d9d9d9", "#9e9ac8", "#c7e9c0", "#fcbba1")
+
+    @property
+    def description(self):
+        return f"sign of {self.quantity} of the attractor(s)"
+
+    def resolve_tol(self, result, tol):
+        """The tolerance used: ``tol`` given, else the declared one, else 1e-6 of the largest |value|."""
+        if tol is not None:
+            return float(tol)
+        if self.tol is not None:
+            return float(self.tol)
+        vals = [abs(a["quantities"].get(self.quantity, math.nan)) for row in result.attractors for lst in row
+                for a in lst]
+        vals = [v for v in vals if math.isfinite(v)]
+        return 1e-6 * max(vals) if vals else 0.0
+
+    def __call__(self, atts, tol=0.0):
+        signs = set()
+        for a in atts:
+            v = a["quantities"].get(self.quantity, math.nan)
+            if not math.isfinite(v):
+                continue
+            signs.add(1 if v > tol else -1 if v < -tol else 0)
+        if not signs:
+            return UNRESOLVED
+        if 1 in signs and -1 in signs:
+            return self.both
+        if signs == {1}:
+            return self.positive
+        if signs == {-1}:
+            return self.negative
+        if signs == {0}:
+            return self.zero
+        return self.names[4] if 1 in signs else self.names[5]
 
 
-#: name -> (function(attractors, **options) -> class name, class names in display order, description)
-CLASSIFIERS = {
-    "multistability": (_multistability, ["monostable", "bistable", "multistable"],
-                       "number of coexisting periodic attractors"),
-    "progression": (_progression, ["forward", "backward", "none", "both", "forward or none", "backward or none"],
-                    "sign of the average velocity Vavg of the attractor(s), tolerance vtol [mm/s]"),
-}
+def classifier_names(problem, quantities=None) -> list:
+    """Names ``classify`` accepts for ``problem``: multistability, the problem's declared region
+    classifiers, ``sign:<q>`` for each headline quantity (``quantities``, default its summary_keys)."""
+    qs = list(quantities) if quantities is not None else list(getattr(problem, "summary_keys", ()) or ())
+    declared = list(_declared(problem))
+    return ["multistability"] + declared + [f"sign:{q}" for q in qs]
+
+
+def _declared(problem):
+    return (getattr(problem, "plot_spec", None) or {}).get("regions", {}) if problem is not None else {}
+
+
+def classifier_for(name, problem=None, quantities=None):
+    """The classifier called ``name`` (see the module docstring).  ``quantities``: the headline
+    quantities the sampling holds; None (before sampling) accepts ``sign:<q>`` for any q of a problem
+    that declares no summary_keys but has an orbit summary."""
+    if name == "multistability":
+        return Multistability()
+    decl = _declared(problem)
+    if name in decl:
+        d = dict(decl[name])
+        return SignClassifier(name, d.pop("quantity"), **d)
+    known = quantities
+    if known is None and problem is not None:
+        known = list(problem.summary_keys) or (None if problem.orbit_summary is not None else [])
+    if isinstance(name, str) and name.startswith("sign:") and name[5:]:
+        q = name[5:]
+        if known is None or q in known:
+            return SignClassifier(name, q)
+        if not known:
+            raise InputError(f"region classifier '{name}': problem {getattr(problem, 'name', '')} has no headline "
+                             f"quantities (no summary_keys or orbit_summary); use multistability")
+        raise InputError(f"region classifier '{name}': '{q}' is not a headline quantity; known: {', '.join(known)}")
+    names = classifier_names(problem, known if known is not None else ["<quantity>"])
+    raise InputError(f"unknown region classifier '{name}'; known: {', '.join(names)}")
 
 
 # --------------------------------------------------------------------------
@@ -181,7 +285,9 @@ class RegionJob:
 @dataclass
 class RegionResult:
     """Attractors found at every sample: ``records`` (one row per simulation, columns as in the
-    file), ``attractors[iy][ix]`` (list of dicts k, Vavg, Tc, description, sources)."""
+    file; ``headline`` holds dicts), ``attractors[iy][ix]`` (list of dicts k, quantities (name ->
+    value), description, sources), the headline ``quantities`` (names) and their ``units``;
+    ``problem`` (when known) gives the classifiers it declares."""
 
     x: str
     y: str
@@ -193,6 +299,9 @@ class RegionResult:
     n_unresolved: np.ndarray
     attrs: dict = field(default_factory=dict)
     path: Path | None = None
+    quantities: list = field(default_factory=list)
+    quantity_units: dict = field(default_factory=dict)
+    problem: object = None
 
     @property
     def n_attractors(self):
@@ -220,7 +329,7 @@ def _attractor_lists(records, nx, ny):
         while len(lst) <= a:
             lst.append(None)
         if lst[a] is None:
-            lst[a] = {"k": int(records["k"][i]), "Vavg": float(records["Vavg"][i]), "Tc": float(records["Tc"][i]),
+            lst[a] = {"k": int(records["k"][i]), "quantities": dict(records["headline"][i]),
                       "description": str(records["description"][i]), "sources": []}
         lst[a]["sources"].append(str(records["source"][i]))
     for row in out:
@@ -229,12 +338,15 @@ def _attractor_lists(records, nx, ny):
     return out, n_unres
 
 
-def classify(result: RegionResult, classifier: str, **options):
-    """Class number per sample ((ny, nx) int, -1 unresolved) and the class names."""
-    if classifier not in CLASSIFIERS:
-        raise InputError(f"unknown region classifier '{classifier}'; known: {', '.join(CLASSIFIERS)}")
-    fn, names, _ = CLASSIFIERS[classifier]
-    names = list(names)
+def classify(result: RegionResult, classifier: str, *, tol=None, problem=None):
+    """Class number per sample ((ny, nx) int, -1 unresolved) and the class names.
+
+    ``classifier``: a name :func:`classifier_for` knows (the problem: ``problem``, else the
+    result's); ``tol``: the tolerance of sign classifiers in the quantity's unit (default: the
+    declared one, else 1e-6 of the quantity's largest magnitude over the plane)."""
+    fn = classifier_for(classifier, problem if problem is not None else result.problem, result.quantities)
+    tol = fn.resolve_tol(result, tol)
+    names = list(fn.names)
     ny, nx = len(result.ys), len(result.xs)
     codes = np.full((ny, nx), -1, dtype=np.int64)
     for iy in range(ny):
@@ -242,7 +354,7 @@ def classify(result: RegionResult, classifier: str, **options):
             atts = result.attractors[iy][ix]
             if not atts:
                 continue
-            c = fn(atts, **options)
+            c = fn(atts, tol)
             if c == UNRESOLVED:
                 continue
             if c not in names:
@@ -282,15 +394,14 @@ def _label_sample(recs, idx, xv, base, job, mask):
     """Attractor numbers of the records ``idx`` of one sample (sweep's merging rules)."""
     from .sweep import _label_attractors
 
-    sub = {c: np.asarray(recs[c])[idx] for c in ("status", "k", "mode_sequence")}
+    sub = {c: np.asarray(recs[c])[idx] for c in ("status", "k", "mode_sequence", "headline")}
     sub["z"] = np.asarray(recs["z"])[idx]
     sub["value"] = np.full(len(idx), xv)
     return _label_attractors(sub, [xv], mask, job.settings, job.problem, base, job.x)
 
 
 _COLS_INT = ("ix", "iy", "status", "k", "periods", "attractor")
-_COLS_FLOAT = ("Vavg", "Tc")
-_COLS_STR = ("source", "description", "mode_sequence")
+_COLS_STR = ("source", "description", "mode_sequence", "headline")
 
 
 def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> RegionResult:
@@ -359,10 +470,13 @@ def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> 
             ex.close()
     rows.sort(key=lambda r: (r["iy"], r["ix"], r["source"]))
     recs = {c: np.array([r[c] for r in rows], dtype=np.int64) for c in _COLS_INT if c != "attractor"}
-    for c in _COLS_FLOAT:
-        recs[c] = np.array([r[c] for r in rows], float)
     for c in _COLS_STR:
         recs[c] = np.array([str(r[c]) for r in rows], dtype=object)
+    recs["headline"] = _objects([dict(r["headline"]) for r in rows])
+    units = {}
+    for r in rows:
+        units.update({k: v for k, v in r.get("units", {}).items() if k not in units})
+    names = hq.quantity_names(prob, recs["headline"])
     recs["z"] = np.array([r["z"] for r in rows], float).reshape(len(rows), prob.system.n)
     recs["attractor"] = np.full(len(rows), -1, dtype=np.int64)
     mask = np.asarray(prob.system.periodic_mask, bool)
@@ -374,7 +488,14 @@ def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> 
     atts, n_unres = _attractor_lists(recs, nx, ny)
     qx, qy = (prob.system.parameter(n) for n in (job.x, job.y))
     return RegionResult(job.x, job.y, {job.x: (qx.unit, qx.shown_unit), job.y: (qy.unit, qy.shown_unit)}, xs, ys,
-                        recs, atts, n_unres, attrs=job.attrs())
+                        recs, atts, n_unres, attrs=job.attrs(), quantities=names,
+                        quantity_units={n: units.get(n, "") for n in names}, problem=prob)
+
+
+def _objects(items):
+    arr = np.empty(len(items), dtype=object)
+    arr[:] = items
+    return arr
 
 
 # --------------------------------------------------------------------------
@@ -407,17 +528,13 @@ def write_regions(path, result: RegionResult, classes=None):
         r = result.records
         for c in _COLS_INT:
             rg.create_dataset(c, data=np.asarray(r[c], np.int64))
-        for c in _COLS_FLOAT:
-            rg.create_dataset(c, data=np.asarray(r[c], float))
         for c in _COLS_STR:
-            rg.create_dataset(c, data=str_array(r[c]))
+            rg.create_dataset(c, data=str_array([hq.encode(v) if c == "headline" else v for v in r[c]]))
         rg.create_dataset("z", data=np.asarray(r["z"], float))
+        hq.write_columns(rg.create_group("quantities"), r["headline"], result.quantities, result.quantity_units)
         g.create_dataset("n_attractors", data=result.n_attractors)
         g.create_dataset("n_unresolved", data=result.n_unresolved)
-        cg = g.create_group("classes")
-        for cname, (codes, names) in (classes or {}).items():
-            ds = cg.create_dataset(cname, data=np.asarray(codes, np.int64))
-            ds.attrs["names"] = json.dumps(list(names))
+        _store_classes(g.create_group("classes"), classes or {})
         g.attrs["complete"] = True
     result.path = path
     return path
@@ -429,12 +546,19 @@ def add_classes(path, result: RegionResult, classes):
 
     with h5py.File(path, "a") as f:
         g = f["regions"][_group_name(result.x, result.y)]
-        cg = g.require_group("classes")
-        for cname, (codes, names) in classes.items():
-            if cname in cg:
-                del cg[cname]
-            ds = cg.create_dataset(cname, data=np.asarray(codes, np.int64))
-            ds.attrs["names"] = json.dumps(list(names))
+        _store_classes(g.require_group("classes"), classes)
+
+
+def _store_classes(cg, classes):
+    """``classes``: classifier name -> (codes, names[, info dict stored as attributes])."""
+    for cname, item in classes.items():
+        codes, names = item[0], item[1]
+        if cname in cg:
+            del cg[cname]
+        ds = cg.create_dataset(cname, data=np.asarray(codes, np.int64))
+        ds.attrs["names"] = json.dumps(list(names))
+        for k, v in (item[2] if len(item) > 2 else {}).items():
+            ds.attrs[k] = "" if v is None else v
 
 
 def read_regions(path, x, y, *, expect: dict | None = None, problem=None):
@@ -465,12 +589,17 @@ def read_regions(path, x, y, *, expect: dict | None = None, problem=None):
                     return None
         xs, ys = g["grid"]["x"][()], g["grid"]["y"][()]
         rg = g["records"]
-        recs = {c: rg[c][()] for c in _COLS_INT + _COLS_FLOAT + ("z",)}
+        if "headline" not in rg or "quantities" not in rg:
+            return None  # written by an older hybridcont: sample again
+        recs = {c: rg[c][()] for c in _COLS_INT + ("z",)}
         for c in _COLS_STR:
             recs[c] = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in rg[c][()]], dtype=object)
+        recs["headline"] = _objects([hq.decode(v) for v in recs["headline"]])
+        names, qunits = hq.read_names(rg["quantities"])
     units = {k: tuple(v) for k, v in json.loads(attrs["units"]).items()}
     atts, n_unres = _attractor_lists(recs, xs.size, ys.size)
-    return RegionResult(attrs["x"], attrs["y"], units, xs, ys, recs, atts, n_unres, attrs=attrs, path=path)
+    return RegionResult(attrs["x"], attrs["y"], units, xs, ys, recs, atts, n_unres, attrs=attrs, path=path,
+                        quantities=names, quantity_units=qunits, problem=problem)
 
 
 # --------------------------------------------------------------------------
@@ -583,9 +712,7 @@ def job_from_branches(path, *, x=None, y=None, branch=None, grid=(12, 12), xrang
 # --------------------------------------------------------------------------
 # plot
 # --------------------------------------------------------------------------
-_CLASS_COLORS = {"monostable": "#9ecae1", "bistable": "#fdae6b", "multistable": "#e6550d",
-                 "forward": "#a1d99b", "backward": "#fc9272", "none": "#d9d9d9", "both": "#9e9ac8",
-                 "forward or none": "#c7e9c0", "backward or none": "#fcbba1", UNRESOLVED: "#636363"}
+_UNRESOLVED_COLOR = "#636363"
 _CURVE_COLORS = ["k", "tab:blue", "tab:red", "tab:purple", "tab:brown", "tab:cyan"]
 _EXTRA_COLORS = ["#e7ba52", "#8ca252", "#bd9e39", "#ad494a", "#a55194"]
 
@@ -600,8 +727,9 @@ def plot_regions(result: RegionResult, classifications, png, *, branches=(), tit
     """One panel per classifier: samples shaded by class, one label per connected region, the
     curves on top (stable solid, unstable dashed, special points marked).
 
-    ``classifications``: dict classifier -> (codes, names).  Returns (path, regions per
-    classifier)."""
+    ``classifications``: dict classifier -> (codes, names[, info]); a classifier's colours follow
+    its class order (:class:`SignClassifier`: positive green, negative red, zero grey, ...).
+    Returns (path, regions per classifier)."""
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
@@ -612,9 +740,17 @@ def plot_regions(result: RegionResult, classifications, png, *, branches=(), tit
     xd, yd = result.display("x"), result.display("y")
     xu, yu = result.units[result.x][1], result.units[result.y][1]
     out = {}
-    for ax, (cname, (codes, names)) in zip(axes[0], items):
+    for ax, (cname, item) in zip(axes[0], items):
+        codes, names = item[0], item[1]
+        info = item[2] if len(item) > 2 else {}
+        try:
+            fn = classifier_for(cname, result.problem, result.quantities)
+        except InputError:
+            fn = None
+        palette = list(fn.colors) if fn is not None else []
         allnames = [UNRESOLVED] + list(names)
-        cols = [_CLASS_COLORS.get(n, _EXTRA_COLORS[i % len(_EXTRA_COLORS)]) for i, n in enumerate(allnames)]
+        cols = [_UNRESOLVED_COLOR] + [palette[i] if i < len(palette) else _EXTRA_COLORS[i % len(_EXTRA_COLORS)]
+                                      for i in range(len(names))]
         cmap = ListedColormap(cols)
         ax.pcolormesh(_edges(xd), _edges(yd), codes + 1, cmap=cmap, vmin=-0.5, vmax=len(allnames) - 0.5, alpha=0.45,
                       shading="flat", zorder=0)
@@ -640,12 +776,38 @@ def plot_regions(result: RegionResult, classifications, png, *, branches=(), tit
         ax.set_ylim(_edges(yd)[0], _edges(yd)[-1])
         ax.set_xlabel(f"{result.x} [{xu}]" if xu else result.x)
         ax.set_ylabel(f"{result.y} [{yu}]" if yu else result.y)
-        ax.set_title(f"{cname}: {CLASSIFIERS.get(cname, (None, None, cname))[2]}", fontsize=9)
+        ax.set_title(f"{cname}: {_describe(fn, info, result)}", fontsize=9)
         out[cname] = regions
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, png), out
+
+
+def _describe(fn, info, result):
+    """Panel title: what the classifier looks at, with the tolerance and its unit."""
+    if fn is None:
+        return ""
+    text = fn.description
+    if info.get("quantity"):
+        unit = info.get("unit") or ""
+        text += f", tolerance {info.get('tol', 0):.3g}" + (f" {unit}" if unit else "")
+    return text
+
+
+def classes_for(result: RegionResult, classifiers, *, tol=None, problem=None) -> dict:
+    """classifier -> (codes, names, info) for each of ``classifiers``; info (stored with the classes
+    and in the summary): for sign classifiers ``quantity``, ``unit`` and the ``tol`` used."""
+    out = {}
+    for c in classifiers:
+        fn = classifier_for(c, problem if problem is not None else result.problem, result.quantities)
+        codes, names = classify(result, c, tol=tol, problem=problem)
+        info = {}
+        if isinstance(fn, SignClassifier):
+            info = {"quantity": fn.quantity, "unit": result.quantity_units.get(fn.quantity, ""),
+                    "tol": fn.resolve_tol(result, tol)}
+        out[c] = (codes, names, info)
+    return out
 
 
 def summary(result: RegionResult, classifications, regions=None):
@@ -659,13 +821,16 @@ def summary(result: RegionResult, classifications, regions=None):
            "samples_with_unresolved_runs": int(np.sum(result.n_unresolved > 0)),
            "max_attractors": int(result.n_attractors.max()) if result.n_attractors.size else 0,
            "stored_in": str(result.path) if result.path else None, "classifiers": {}}
-    for cname, (codes, names) in classifications.items():
+    out["quantities"] = list(result.quantities)
+    out["quantity_units"] = {n: result.quantity_units.get(n, "") for n in result.quantities}
+    for cname, item in classifications.items():
+        codes, names = item[0], item[1]
         n = codes.size
         shares = {UNRESOLVED if c < 0 else names[c]: float(np.sum(codes == c)) / n
                   for c in sorted(set(codes.ravel().tolist()))}
         regs = (regions or {}).get(cname) or region_labels(result, codes, names)
-        out["classifiers"][cname] = {"shares": shares, "regions": regs}
-    return out
+        out["classifiers"][cname] = {"shares": shares, "regions": regs, **(item[2] if len(item) > 2 else {})}
+    return hq.json_safe(out)
 
 
 # --------------------------------------------------------------------------
@@ -673,25 +838,29 @@ def summary(result: RegionResult, classifications, regions=None):
 # --------------------------------------------------------------------------
 def regions_for_file(path, classifiers, png, *, x=None, y=None, branch=None, grid=(12, 12), xrange=None, yrange=None,
                      initial=None, chains=("x", "y"), settings=None, store=None, recompute=False, executor=None,
-                     progress=True, vtol=1e-3, title=None, log=None):
+                     progress=True, vtol=None, title=None, log=None):
     """Regions of the plane of a two-parameter continuation file ``path``, drawn to ``png``.
 
     The sampling is read from ``store`` (default: ``path``) if one of the same job is there
-    (unless ``recompute``), else computed and stored.  Returns the summary (see :func:`summary`)
-    with ``plot``, ``recomputed`` and ``seconds``."""
+    (unless ``recompute``), else computed and stored.  ``vtol``: the tolerance of sign
+    classifiers, in their quantity's unit (default: declared, else automatic; see the module
+    docstring).  Returns the summary (see :func:`summary`) with ``plot``, ``recomputed`` and
+    ``seconds``."""
     import time
 
     classifiers = list(classifiers)
-    for c in classifiers:
-        if c not in CLASSIFIERS:
-            raise InputError(f"unknown region classifier '{c}'; known: {', '.join(CLASSIFIERS)}")
     if not classifiers:
         raise InputError("give at least one region classifier")
+    if vtol is not None and (isinstance(vtol, bool) or not (isinstance(vtol, (int, float)) and math.isfinite(vtol)
+                                                         and vtol >= 0)):
+        raise InputError(f"the sign tolerance (vtol) must be a non-negative number (got {vtol!r})")
     job, brs = job_from_branches(path, x=x, y=y, branch=branch, grid=grid, xrange=xrange, yrange=yrange,
                                  initial=initial, chains=chains, settings=settings)
+    for c in classifiers:  # before any simulation
+        classifier_for(c, job.problem)
     store = Path(store) if store else Path(path)
     t0 = time.perf_counter()
-    res = None if recompute else read_regions(store, job.x, job.y, expect=job.attrs())
+    res = None if recompute else read_regions(store, job.x, job.y, expect=job.attrs(), problem=job.problem)
     fresh = res is None
     if fresh:
         if log:
@@ -700,8 +869,7 @@ def regions_for_file(path, classifiers, png, *, x=None, y=None, branch=None, gri
         res = compute_regions(job, executor=executor, progress=progress)
     elif log:
         log(f"regions: using the sampling stored in {store}")
-    opts = {"vtol": vtol}
-    classes = {c: classify(res, c, **opts) for c in classifiers}
+    classes = classes_for(res, classifiers, tol=vtol)
     if fresh:
         write_regions(store, res, classes)
     else:
@@ -712,7 +880,7 @@ def regions_for_file(path, classifiers, png, *, x=None, y=None, branch=None, gri
     png, regs = plot_regions(res, classes, png, branches=brs,
                              title=title or f"{job.problem.name}: regions in ({job.x}, {job.y}) at {who}")
     out = summary(res, classes, regs)
-    out.update(plot=str(png), recomputed=fresh, seconds=time.perf_counter() - t0, vtol_mm_s=vtol)
+    out.update(plot=str(png), recomputed=fresh, seconds=time.perf_counter() - t0)
     return out
 
 

@@ -10,12 +10,16 @@ each value the system is simulated to its attractor from
 
 Each simulation drops ``transient`` forcing periods, then looks for a
 periodic steady state (period ``k <= max_period``, ``steady_tol``) within
-``max_periods`` periods; the orbit found is summarised (``Vavg``, ``Tc``,
-mode sequence, description) with :meth:`Problem.summarize`.  A run that does
-not settle is recorded as *unresolved* with its mean drift velocity over the
-detection window.  Records at one value that reach the same orbit (same
-``k``, cyclic mode sequence, orbit point within ``merge_tol``) share an
-attractor number, so coexisting attractors (multistability) can be counted.
+``max_periods`` periods; the orbit found is summarised with
+:meth:`Problem.summarize`: its period ``k``, mode sequence, description and the
+problem's *headline quantities* (:mod:`hybridcont.explore.quantities`: its
+``summary_keys``, e.g. the capsule's ``Vavg`` and ``Tc``, with the units its
+summary reports).  A run that does not settle is recorded as *unresolved*,
+with the headline quantities of its last 50 periods taken as one orbit (for
+the capsule: the mean drift velocity).  Records at one value that reach the
+same orbit (same ``k``, cyclic mode sequence, headline quantities and orbit
+point within ``merge_tol``) share an attractor number, so coexisting
+attractors (multistability) can be counted.
 
 Work is split into tasks run by :mod:`hybridcont.explore.parallel`: the chains in
 blocks of ``block`` values (the next block starts from the state the last
@@ -24,17 +28,24 @@ stream into HDF5 as blocks finish; ``resume=True`` continues an interrupted
 file.  Layout (group ``/sweep``)::
 
     /sweep                  attrs: problem, parameter, unit, display_unit, parameters (JSON, SI),
-                                   settings (JSON), initial (JSON), complete
+                                   settings (JSON), initial (JSON), units (JSON: unit of each
+                                   headline quantity, as the summaries report it), complete
     /sweep/values           parameter grid (SI)
-    /sweep/records/{value, source, status, k, Vavg, Tc, description, mode_sequence,
+    /sweep/records/{value, source, status, k, description, mode_sequence, headline,
                     z, periods, attractor}
                             one row per simulation; source "up", "down" or "ic<j>";
-                            status 0 periodic, 1 unresolved, 2 failed; attractor: number
+                            status 0 periodic, 1 unresolved, 2 failed; headline: JSON dict of
+                            the headline quantities (null where absent); attractor: number
                             of the distinct attractor at that value (-1 none)
+    /sweep/records/quantities/<name>
+                            the headline quantities as float columns (NaN where absent),
+                            attr unit; group attrs names (JSON list, in order), units (JSON)
+                            (written when the sweep completes)
     /sweep/chains/{source, block, z, mode}
                             state each finished chain block ended in (for resume)
 
-:func:`plot_sweep` draws ``Vavg`` against the parameter; :func:`plot_overlay`
+:func:`plot_sweep` draws a headline quantity (default: the first; the period
+``k`` for a problem without any) against the parameter; :func:`plot_overlay`
 draws the same dots over continuation branches given as arrays
 (parameter, monitor, stable flag per point), and :func:`match_branches`
 tells which branch each simulated attractor lies on.
@@ -49,6 +60,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HybridContError, InputError
+from . import quantities as hq
 
 __all__ = ["SweepSettings", "SweepJob", "SweepResult", "compute_sweep", "read_sweep", "plot_sweep",
            "plot_overlay", "match_branches", "load_sweep_run", "simulate_to_attractor"]
@@ -133,6 +145,10 @@ class SweepJob:
 
 @dataclass
 class SweepResult:
+    """The records of a sweep: ``records`` (column name -> array, one row per simulation; column
+    ``headline`` holds each record's dict of headline quantities), ``quantities`` (their names, in
+    the problem's order) and ``units`` (name -> unit)."""
+
     parameter: str
     unit: str
     display_unit: str
@@ -142,6 +158,23 @@ class SweepResult:
     settings: SweepSettings
     problem_path: str = ""
     path: Path | None = None
+    quantities: list = field(default_factory=list)
+    units: dict = field(default_factory=dict)
+
+    def quantity(self, name):
+        """One float per record: headline quantity ``name`` (NaN where absent), or the period ``k``."""
+        if name in self.quantities:
+            return hq.columns(self.records.get("headline", []), [name])[name]
+        if name == "k":
+            return np.asarray(self.records["k"], float)
+        raise InputError(f"the sweep has no quantity '{name}'; it has: {', '.join(self.quantities + ['k'])}")
+
+    def default_monitor(self):
+        """The quantity plots draw by default: the first headline quantity, else the period k."""
+        return self.quantities[0] if self.quantities else "k"
+
+    def unit_of(self, name):
+        return self.units.get(name, "")
 
     def attractors_at(self, value, rtol=1e-12):
         r = self.records
@@ -170,13 +203,16 @@ class SweepResult:
             for i in sel:
                 a = int(r["attractor"][i])
                 key = a if a >= 0 else f"unresolved-{r['source'][i]}"
-                atts.setdefault(key, {"Vavg": float(r["Vavg"][i]), "Tc": float(r["Tc"][i]), "k": int(r["k"][i]),
+                h = r["headline"][i]
+                atts.setdefault(key, {"k": int(r["k"][i]), "quantities": {n: h.get(n) for n in self.quantities},
                                       "description": str(r["description"][i]), "status": int(r["status"][i]),
                                       "sources": []})["sources"].append(str(r["source"][i]))
             per_value.append({"value": from_si(float(v), self.display_unit), "attractors": list(atts.values())})
-        return {
+        return hq.json_safe({
             "parameter": self.parameter,
             "unit": self.display_unit,
+            "quantities": list(self.quantities),
+            "units": {n: self.unit_of(n) for n in self.quantities},
             "n_values": int(self.grid.size),
             "n_records": int(len(r["value"])),
             "unresolved": int(np.sum(r["status"] == ST_UNRESOLVED)),
@@ -185,7 +221,7 @@ class SweepResult:
             "multistable_range": ([from_si(float(ms.min()), self.display_unit), from_si(float(ms.max()), self.display_unit)]
                                   if ms.size else None),
             "per_value": per_value,
-        }
+        })
 
 
 # --------------------------------------------------------------------------
@@ -211,8 +247,8 @@ def simulate_to_attractor(problem, pvec, z0, settings: SweepSettings, mode0=None
     z = np.array(z0, float)
     z[~np.asarray(sys_.periodic_mask, bool)] = 0.0  # drift coordinates restart at 0
     mode = _infer(sys_, z, pv, mode0)
-    rec = {"status": ST_FAILED, "k": 0, "Vavg": math.nan, "Tc": math.nan, "description": "", "mode_sequence": "[]",
-           "z": np.full(sys_.n, np.nan), "periods": 0}
+    rec = {"status": ST_FAILED, "k": 0, "headline": hq.headline_of(problem, {})[0], "units": {}, "description": "",
+           "mode_sequence": "[]", "z": np.full(sys_.n, np.nan), "periods": 0}
     try:
         if s.transient:
             r0 = simulate(sys_, pv, z, periods=s.transient, mode0=mode, options=SimulationOptions(record=False))
@@ -230,12 +266,13 @@ def simulate_to_attractor(problem, pvec, z0, settings: SweepSettings, mode0=None
             r2 = simulate(sys_, pv, r1.z_final, periods=4 * k + 2 * s.max_period + 8, mode0=r1.mode_final, options=opts2)
             if r2.steady is not None:
                 st = problem.summarize(r2.steady, pv)
-                rec.update(status=ST_PERIODIC, k=int(r2.steady.k), Vavg=float(st.get("Vavg", math.nan)),
-                           Tc=float(st.get("Tc", math.nan)), description=str(st.get("description", "")),
+                vals, units = hq.headline_of(problem, st)
+                rec.update(status=ST_PERIODIC, k=int(r2.steady.k), headline=vals, units=units,
+                           description=str(st.get("description", "")),
                            mode_sequence=json.dumps(st.get("mode_sequence", [])), z=np.array(r2.steady.z_start))
                 return rec, r2.z_final, r2.mode_final
             r1 = r2
-        # unresolved: mean drift over a recorded window
+        # unresolved: the headline quantities of a recorded window taken as one orbit (the mean drift)
         m = min(50, s.max_periods)
         r3 = simulate(sys_, pv, r1.z_final, periods=m, mode0=r1.mode_final, options=SimulationOptions(record=True))
         if len(r3.poincare_t) >= 2 and problem.orbit_summary is not None:
@@ -244,8 +281,9 @@ def simulate_to_attractor(problem, pvec, z0, settings: SweepSettings, mode0=None
                                  r3.segments[r3.poincare_seg[0]:r3.poincare_seg[i1]], r3.poincare_z[0].copy(),
                                  r3.poincare_z[i1].copy())
             st = problem.summarize(pseudo, pv)
-            rec["Vavg"] = float(st.get("Vavg", math.nan))
-            rec["description"] = "unresolved (no period <= %d): %s" % (s.max_period, st.get("description", ""))
+            rec["headline"], rec["units"] = hq.headline_of(problem, st)
+            rec["description"] = (f"unresolved (no period <= {s.max_period}; last {i1} periods): "
+                                  f"{st.get('description', '')}")
         else:
             rec["description"] = f"unresolved (no period <= {s.max_period})"
         rec["status"] = ST_UNRESOLVED
@@ -306,8 +344,8 @@ def _sweep_task(payload):
 # HDF5
 # --------------------------------------------------------------------------
 _GROUP = "sweep"
-_COLS_NUM = ("value", "status", "k", "Vavg", "Tc", "periods")
-_COLS_STR = ("source", "description", "mode_sequence")
+_COLS_NUM = ("value", "status", "k", "periods")
+_COLS_STR = ("source", "description", "mode_sequence", "headline")
 
 
 def _job_attrs(job: SweepJob):
@@ -341,8 +379,28 @@ def _append_records(g, recs):
         dt = np.int64 if c in ("status", "k", "periods") else float
         append_rows(rg, c, np.array([r[c] for r in recs], dtype=dt), flush=False)
     for c in _COLS_STR:
-        append_rows(rg, c, [str(r[c]) for r in recs], dtype=str, flush=False)
+        append_rows(rg, c, [_cell(r, c) for r in recs], dtype=str, flush=False)
+    _merge_units(g, recs)
     append_rows(rg, "z", np.array([r["z"] for r in recs], float), flush=True)
+
+
+def _cell(rec, c):
+    return hq.encode(rec[c]) if c == "headline" else str(rec[c])
+
+
+def _merge_units(g, recs):
+    """Add the units the records' summaries report to the group's ``units`` attribute."""
+    units = _units_attr(g)
+    new = dict(units)
+    for r in recs:
+        new.update({k: v for k, v in r.get("units", {}).items() if k not in new})
+    if new != units:
+        g.attrs["units"] = json.dumps(new)
+
+
+def _units_attr(g):
+    v = g.attrs.get("units")
+    return json.loads(_s(v)) if v is not None else {}
 
 
 def _read_records(g):
@@ -353,17 +411,27 @@ def _read_records(g):
     for c in _COLS_STR:
         if c in rg:
             out[c] = np.array([_s(x) for x in rg[c][()]], dtype=object)
+    if "headline" in out:
+        out["headline"] = _objects([hq.decode(x) for x in out["headline"]])
     return out
+
+
+def _objects(items):
+    arr = np.empty(len(items), dtype=object)
+    arr[:] = items
+    return arr
 
 
 def _s(b):
     return b.decode() if isinstance(b, bytes) else str(b)
 
 
-def _same_orbit(a_k, a_seq, a_z, b_k, b_seq, b_z, mask, tol):
+def _same_orbit(a_k, a_seq, a_z, b_k, b_seq, b_z, mask, tol, a_h=None, b_h=None):
     from .basins import _same_cycle
 
     if a_k != b_k or not _same_cycle(json.loads(a_seq), json.loads(b_seq)):
+        return False
+    if a_h is not None and b_h is not None and not hq.same_quantities(a_h, b_h, 1e3 * tol):
         return False
     za, zb = np.asarray(a_z)[mask], np.asarray(b_z)[mask]
     return float(np.max(np.abs(za - zb)) / (1.0 + np.max(np.abs(za)))) <= tol
@@ -380,21 +448,23 @@ def _label_attractors(records, grid, mask, settings, problem, base_values, param
         return lab
     for v in grid:
         sel = np.nonzero(np.isclose(records["value"], v, rtol=1e-12, atol=0) & (records["status"] == ST_PERIODIC))[0]
-        reps = []  # (k, seq, list of orbit points)
+        reps = []  # (k, seq, list of orbit points, headline)
+        heads = records.get("headline")
         for i in sel:
             k = int(records["k"][i])
             seq = records["mode_sequence"][i]
             z = records["z"][i]
+            h = heads[i] if heads is not None else None
             found = -1
-            for a, (ka, sa, pts) in enumerate(reps):
-                if any(_same_orbit(ka, sa, p, k, seq, z, mask, settings.merge_tol) for p in pts):
+            for a, (ka, sa, pts, ha) in enumerate(reps):
+                if any(_same_orbit(ka, sa, p, k, seq, z, mask, settings.merge_tol, ha, h) for p in pts):
                     found = a
                     break
             if found < 0:
                 pts = [z]
                 if k > 1 and problem is not None:
                     pts = _orbit_points(problem, {**base_values, parameter: float(v)}, z, k)
-                reps.append((k, seq, pts))
+                reps.append((k, seq, pts, h))
                 found = len(reps) - 1
             lab[i] = found
     return lab
@@ -568,19 +638,24 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
             f.close()
     if g is not None:
         records = _read_records(g)
+        units = _units_attr(g)
     else:
         records = _records_from(all_recs, prob.system.n)
+        units = {}
+        for r in all_recs:
+            units.update({k: v for k, v in r.get("units", {}).items() if k not in units})
     records = _dedupe(records)
     mask = np.asarray(prob.system.periodic_mask, bool)
     records["attractor"] = _label_attractors(records, asc, mask, s, prob, base, job.parameter)
     q = prob.system.parameter(job.parameter)
+    names = hq.quantity_names(prob, records.get("headline", []))
     result = SweepResult(job.parameter, q.unit, q.shown_unit, grid, records, dict(job.values), s,
-                         path_str or prob.name, out)
+                         path_str or prob.name, out, names, {n: units.get(n, "") for n in names})
     if g is not None:
         # rewrite the records in canonical order with their attractor numbers
         del g["records"]
         rg = g.create_group("records")
-        _write_columns(rg, records)
+        _write_columns(rg, records, result)
         g.attrs["complete"] = True
         f.flush()
         f.close()
@@ -592,6 +667,7 @@ def _records_from(recs, n):
            for c in _COLS_NUM}
     for c in _COLS_STR:
         out[c] = np.array([str(r[c]) for r in recs], dtype=object)
+    out["headline"] = _objects([dict(r["headline"]) for r in recs])
     out["z"] = np.array([r["z"] for r in recs], float).reshape(len(recs), n)
     return out
 
@@ -617,17 +693,16 @@ def _source_rank(src):
     return (2, int(src[2:]) if src[2:].isdigit() else 0)
 
 
-def _write_columns(rg, records):
+def _write_columns(rg, records, result):
     from ..io.hdf5 import str_array
 
     for c in _COLS_NUM:
         rg.create_dataset(c, data=np.asarray(records[c]))
     for c in _COLS_STR:
-        rg.create_dataset(c, data=str_array(records[c]))
+        rg.create_dataset(c, data=str_array([hq.encode(x) if c == "headline" else x for x in records[c]]))
     rg.create_dataset("z", data=np.asarray(records["z"], float))
     rg.create_dataset("attractor", data=np.asarray(records["attractor"], np.int64))
-    rg["Vavg"].attrs["unit"] = "mm/s"
-    rg["Tc"].attrs["unit"] = "ms"
+    hq.write_columns(rg.create_group("quantities"), records["headline"], result.quantities, result.units)
 
 
 def read_sweep(path) -> SweepResult:
@@ -642,81 +717,103 @@ def read_sweep(path) -> SweepResult:
         if not g.attrs.get("complete", False):
             raise InputError(f"{path}: the sweep is not complete; finish it with 'hybridcont sweep ... --out {path} --resume'")
         recs = _read_records(g)
+        if "headline" not in recs:
+            raise InputError(f"{path}: written by an older hybridcont (no headline column); run the sweep again")
         recs["attractor"] = g["records"]["attractor"][()]
         sd = json.loads(g.attrs["settings"])
         settings = SweepSettings.from_dict(sd)
         vals = json.loads(g.attrs["parameters"])
+        names, units = hq.read_names(g["records"]["quantities"])
         return SweepResult(_s(g.attrs["parameter"]), _s(g.attrs["unit"]), _s(g.attrs["display_unit"]),
-                           g["values"][()], recs, vals, settings, _s(g.attrs["problem"]), path)
+                           g["values"][()], recs, vals, settings, _s(g.attrs["problem"]), path, names, units)
 
 
 # --------------------------------------------------------------------------
 # plots
 # --------------------------------------------------------------------------
 _SOURCE_STYLE = {"up": ("^", "sweep up"), "down": ("v", "sweep down")}
-_KIND_COLORS = {"front and back contacts": "tab:red", "front contacts only": "tab:orange",
-                "back contacts only": "tab:blue", "no contact": "tab:green"}
+_KIND_PALETTE = ["tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink",
+                 "tab:olive", "tab:cyan"]
+_OTHER = "0.75"
 
 
-def _dot_color(desc, status):
+def _kind(desc, status):
+    """What a dot's colour says: the first clause of the orbit's description (up to the first comma,
+    e.g. the capsule's "front and back contacts"), or "unresolved"/"failed"."""
+    if status == ST_UNRESOLVED:
+        return "unresolved"
     if status != ST_PERIODIC:
-        return "0.4"
-    for k, c in _KIND_COLORS.items():
-        if str(desc).startswith(k):
-            return c
-    return "tab:purple"
+        return "failed"
+    first = str(desc).split(",")[0].strip()
+    return first or "periodic"
 
 
-def _draw_dots(ax, result: SweepResult, monitor="Vavg"):
+def _kind_colors(kinds):
+    """Colour per kind: periodic kinds in sorted order from the palette (the kinds after the palette's
+    length share a light grey), unresolved dark grey, failed black."""
+    fixed = {"unresolved": "0.4", "failed": "k"}
+    periodic = sorted(k for k in set(kinds) if k not in fixed)
+    out = {k: (_KIND_PALETTE[i] if i < len(_KIND_PALETTE) else _OTHER) for i, k in enumerate(periodic)}
+    out.update({k: c for k, c in fixed.items() if k in kinds})
+    return out
+
+
+def _monitor(result, monitor):
+    return result.default_monitor() if monitor is None else monitor
+
+
+def _draw_dots(ax, result: SweepResult, monitor=None):
     from ..model.units import from_si
 
     r = result.records
     x = from_si(np.asarray(r["value"], float), result.display_unit)
-    y = np.asarray(r[monitor], float)
+    y = result.quantity(_monitor(result, monitor))
     srcs = np.asarray(r["source"]).astype(str)
-    seen = set()
+    kinds = [_kind(d, s) for d, s in zip(r["description"], r["status"])]
+    colors = _kind_colors(kinds)
+    dot = np.array([colors[k] for k in kinds], dtype=object)
     for src in sorted(set(srcs.tolist()), key=_source_rank):
         marker, label = _SOURCE_STYLE.get(src, ("o", f"initial condition {src[2:]}"))
         sel = srcs == src
         ms = 5 if src in _SOURCE_STYLE else 3.5
-        cols = [_dot_color(d, s) for d, s in zip(r["description"][sel], r["status"][sel])]
-        ax.scatter(x[sel], y[sel], c=cols, marker=marker, s=ms ** 2, linewidths=0.3, edgecolors="k",
+        ax.scatter(x[sel], y[sel], c=list(dot[sel]), marker=marker, s=ms ** 2, linewidths=0.3, edgecolors="k",
                    label=label, zorder=3, alpha=0.85 if src in _SOURCE_STYLE else 0.6)
-        seen.add(src)
     from matplotlib.lines import Line2D
 
     handles, labels = ax.get_legend_handles_labels()
-    kinds = set()
-    for d, s in zip(r["description"], r["status"]):
-        kinds.add(("unresolved", "0.4") if s != ST_PERIODIC else next(
-            ((k, c) for k, c in _KIND_COLORS.items() if str(d).startswith(k)), ("other", "tab:purple")))
-    for k, c in sorted(kinds):
-        handles.append(Line2D([], [], ls="none", marker="s", color=c, label=k))
+    shown = set()
+    for k, c in colors.items():
+        label = "other orbits" if c == _OTHER else k
+        if label not in shown:
+            shown.add(label)
+            handles.append(Line2D([], [], ls="none", marker="s", color=c, label=label))
     return handles
 
 
-def plot_sweep(result: SweepResult, path, *, monitor="Vavg", title=None):
-    """Vavg (or ``Tc``) of every attractor found against the swept parameter (Fig. 4 dots)."""
+def plot_sweep(result: SweepResult, path, *, monitor=None, title=None):
+    """A headline quantity (default: the first, else the period ``k``) of every attractor found against
+    the swept parameter (the paper's Fig. 4 dots), coloured by the first clause of its description."""
     from ..plot.figures import new_figure, save_figure
 
     fig, ax = new_figure(figsize=(9, 5.5))
     handles = _draw_dots(ax, result, monitor)
-    _finish_axes(ax, result, monitor, handles, title)
+    _finish_axes(ax, result, _monitor(result, monitor), handles, title)
     fig.tight_layout()
     return save_figure(fig, path)
 
 
 def _finish_axes(ax, result, monitor, handles, title):
-    unit = {"Vavg": "mm/s", "Tc": "ms"}.get(monitor, "")
     ax.set_xlabel(f"{result.parameter} [{result.display_unit}]" if result.display_unit else result.parameter)
-    ax.set_ylabel(f"{monitor} [{unit}]" if unit else monitor)
+    ax.set_ylabel(hq.quantity_label(monitor, result.units) if monitor != "k" else "period k of the orbit")
     ax.grid(alpha=0.3)
     ms = result.multistable()
     if ms.size:
         from ..model.units import from_si
 
-        ax.axvspan(from_si(float(ms.min()), result.display_unit), from_si(float(ms.max()), result.display_unit),
-                   color="k", alpha=0.07, lw=0, label="coexisting attractors")
+        g = np.sort(np.asarray(result.grid, float))
+        half = 0.5 * float(np.min(np.diff(g))) if g.size > 1 else 0.0  # a single value stays visible
+        ax.axvspan(from_si(float(ms.min()) - half, result.display_unit), from_si(float(ms.max()) + half,
+                   result.display_unit), color="k", alpha=0.07, lw=0, label="coexisting attractors")
         from matplotlib.patches import Patch
 
         handles.append(Patch(color="k", alpha=0.15, label="several attractors found"))
@@ -752,8 +849,13 @@ def _as_branches(branches):
     return out
 
 
-def branches_from_file(path, *, monitor="Vavg", parameter=None):
-    """Continuation branches of a ``hybridcont continue`` file as overlay dicts (SI parameter)."""
+def branches_from_file(path, *, monitor=None, parameter=None, unit=None):
+    """Continuation branches of a ``hybridcont continue`` file as overlay dicts (SI parameter).
+
+    ``monitor``: the branch monitor to draw (default: the first headline quantity of the problem
+    recorded with the branches); ``unit``: the unit the overlay's quantity is in (the sweep's): a
+    monitor stored in another unit of the same dimension is converted, one of another dimension
+    refused."""
     from ..io.hdf5 import list_branches, read_branch
     from ..model.units import si_factor
 
@@ -764,17 +866,55 @@ def branches_from_file(path, *, monitor="Vavg", parameter=None):
         if parameter is not None and par != parameter:
             continue
         pts = br["points"]
+        if monitor is None:
+            monitor = _first_headline(path, br)
         if monitor not in pts:
-            raise InputError(f"{path}: branch {nm} has no monitor '{monitor}'")
+            have = [k for k in pts if k not in ("index", "param", "stable")]
+            raise InputError(f"{path}: branch {nm} has no monitor '{monitor}'; it has: {', '.join(have)}")
+        factor = _unit_ratio(path, nm, _branch_unit(br, monitor), unit, monitor)
         out.append({"parameter": np.asarray(pts["param"], float) * si_factor(br["attrs"].get("unit", "")),
-                    "monitor": np.asarray(pts[monitor], float), "stable": np.asarray(pts["stable"]).astype(bool),
-                    "label": nm})
+                    "monitor": np.asarray(pts[monitor], float) * factor,
+                    "stable": np.asarray(pts["stable"]).astype(bool), "label": nm})
     if not out:
         raise InputError(f"{path}: no continuation branch in {parameter or 'any parameter'} to overlay")
     return out
 
 
-def match_branches(result: SweepResult, branches, *, monitor="Vavg", rel_tol=0.02):
+def _first_headline(path, br):
+    pp = br["attrs"].get("problem_path")
+    prob = _worker_problem(pp) if pp else None
+    if prob is None or not prob.summary_keys:
+        raise InputError(f"{path}: the problem of branch {br['name']} declares no headline quantity; "
+                         f"name the monitor to overlay")
+    return prob.summary_keys[0]
+
+
+def _branch_unit(br, monitor):
+    mu = br["attrs"].get("monitor_units")
+    try:
+        return (json.loads(mu) if isinstance(mu, str) else dict(mu or {})).get(monitor)
+    except ValueError:
+        return None
+
+
+def _unit_ratio(path, name, have, want, monitor):
+    """Factor from the branch's unit ``have`` to ``want`` (1 when either is unknown or they agree)."""
+    from ..model.units import si_factor, ureg
+
+    if have is None or want is None or have == want:
+        return 1.0
+    try:
+        reg = ureg()
+        same = reg.Unit(have or "").dimensionality == reg.Unit(want or "").dimensionality
+    except Exception:  # a unit pint does not know
+        same = False
+    if not same:
+        raise InputError(f"{path}: branch {name} stores {monitor} in {have or 'no unit'}, the sweep in "
+                         f"{want or 'no unit'}; overlay a monitor of the same quantity")
+    return si_factor(have) / si_factor(want)
+
+
+def match_branches(result: SweepResult, branches, *, monitor=None, rel_tol=0.02):
     """Which branch each periodic record lies on.
 
     ``branches``: list of dicts with arrays ``parameter`` (SI, the swept parameter),
@@ -785,7 +925,7 @@ def match_branches(result: SweepResult, branches, *, monitor="Vavg", rel_tol=0.0
     (branch index, stable flag at that point) per record; -1 when on no branch."""
     brs = _as_branches(branches)
     r = result.records
-    y = np.asarray(r[monitor], float)
+    y = result.quantity(_monitor(result, monitor))
     allm = np.concatenate([b["monitor"] for b in brs] + [y[np.isfinite(y)]])
     span = float(np.ptp(allm)) if allm.size else 1.0
     span = span if span > 0 else 1.0
@@ -810,7 +950,7 @@ def match_branches(result: SweepResult, branches, *, monitor="Vavg", rel_tol=0.0
     return out
 
 
-def plot_overlay(result: SweepResult, branches, path, *, monitor="Vavg", title=None, rel_tol=0.02):
+def plot_overlay(result: SweepResult, branches, path, *, monitor=None, title=None, rel_tol=0.02):
     """The sweep's dots over continuation branches (solid: stable, dashed: unstable).
 
     ``branches``: see :func:`match_branches` (arrays; the reader of continuation HDF5 files
@@ -822,6 +962,7 @@ def plot_overlay(result: SweepResult, branches, path, *, monitor="Vavg", title=N
     from ..plot.figures import new_figure, save_figure
 
     brs = _as_branches(branches)
+    monitor = _monitor(result, monitor)
     fig, ax = new_figure(figsize=(9, 5.5))
     colors = ["k", "tab:brown", "tab:cyan", "tab:olive", "tab:pink"]
     extra = []
@@ -837,7 +978,7 @@ def plot_overlay(result: SweepResult, branches, path, *, monitor="Vavg", title=N
     for bi in range(len(brs)):
         sel = matches[:, 0] == bi
         if np.any(sel):
-            ax.scatter(from_si(np.asarray(r["value"], float)[sel], result.display_unit), np.asarray(r[monitor])[sel],
+            ax.scatter(from_si(np.asarray(r["value"], float)[sel], result.display_unit), result.quantity(monitor)[sel],
                        s=90, facecolors="none", edgecolors=colors[bi % len(colors)], linewidths=0.8, zorder=4)
     _finish_axes(ax, result, monitor, extra + handles, title)
     fig.tight_layout()

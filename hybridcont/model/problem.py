@@ -47,7 +47,16 @@ are refused) says what the figures draw:
   user names none (default: the first monitors of the branch);
 * ``time_unit``: the unit time axes are labelled in (``"ms"``, ``"s"``; ``""``
   for the model's own time).  Default: model time when ``time_unit`` is the
-  number 1, else ms or s by the forcing period.
+  number 1, else ms or s by the forcing period;
+* ``regions``: named region classifiers of ``plot --regions``
+  (:mod:`hybridcont.explore.regions`) by the sign of a headline quantity,
+  ``{name: {"quantity": Q, "positive": ..., "negative": ..., "zero": ...,
+  "both": ..., "tol": ...}}`` (all but ``quantity`` optional): the class
+  names of attractors with Q > tol, Q < -tol, |Q| <= tol and of samples
+  where positive and negative ones coexist; ``tol`` in Q's unit.  The
+  capsule's ``progression``: ``{"quantity": "Vavg", "positive": "forward",
+  "negative": "backward", "zero": "none", "tol": 1e-3}``.  Without a
+  declaration ``sign:Q`` classifies by any headline quantity Q.
 """
 from __future__ import annotations
 
@@ -137,6 +146,7 @@ class Problem:
             if known is None or nm not in known:
                 raise ProblemDefinitionError(f"problem {self.name}: plot_spec panel ({kind!r}, {nm!r}) is neither a "
                                              f"coordinate ('coord') nor an output ('output') of the problem")
+        _check_regions_spec(self)
         self._fcache = {}
         if self.measurement is not None:
             from .measurement import Measurement
@@ -335,7 +345,37 @@ class Problem:
         return out
 
 
-_PLOT_KEYS = {"panels", "shade", "phase", "phase_lines", "histories", "relative", "diagram", "time_unit"}
+_PLOT_KEYS = {"panels", "shade", "phase", "phase_lines", "histories", "relative", "diagram", "time_unit", "regions"}
+_REGION_KEYS = {"quantity", "positive", "negative", "zero", "both", "tol"}
+
+
+def _check_regions_spec(problem):
+    """plot_spec["regions"]: {name: {quantity, positive, negative, zero, both, tol}} (see the module docstring)."""
+    spec = problem.plot_spec.get("regions", {})
+    where = f"problem {problem.name}: plot_spec['regions']"
+    if not isinstance(spec, Mapping):
+        raise ProblemDefinitionError(f"{where} must be a dict name -> {{'quantity': ..., ...}}")
+    for name, d in spec.items():
+        if not isinstance(name, str) or not name or name == "multistability" or name.startswith("sign:"):
+            raise ProblemDefinitionError(f"{where}: {name!r} is not a valid classifier name (multistability and "
+                                         f"sign:<quantity> are built in)")
+        if not isinstance(d, Mapping) or "quantity" not in d:
+            raise ProblemDefinitionError(f"{where}['{name}'] must be a dict with at least 'quantity'")
+        bad = set(d) - _REGION_KEYS
+        if bad:
+            raise ProblemDefinitionError(f"{where}['{name}']: unknown key(s) {', '.join(sorted(bad))}; "
+                                         f"allowed: {', '.join(sorted(_REGION_KEYS))}")
+        q = d["quantity"]
+        if problem.summary_keys and q not in problem.summary_keys:
+            raise ProblemDefinitionError(f"{where}['{name}']: quantity '{q}' is not one of summary_keys "
+                                         f"({', '.join(problem.summary_keys)})")
+        for k in ("quantity", "positive", "negative", "zero", "both"):
+            if k in d and not (isinstance(d[k], str) and d[k]):
+                raise ProblemDefinitionError(f"{where}['{name}']: {k} must be a non-empty string")
+        tol = d.get("tol")
+        if tol is not None and (isinstance(tol, bool) or not isinstance(tol, (int, float))
+                                or not (math.isfinite(tol) and tol >= 0)):
+            raise ProblemDefinitionError(f"{where}['{name}']: tol must be a non-negative number (got {tol!r})")
 _GENERIC_SUMMARY = {"period_k", "steady_error", "orbit_period_s"}
 
 

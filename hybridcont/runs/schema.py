@@ -150,7 +150,8 @@ PLOT = {
     "initial": Key((TABLE, LIST), "initial conditions simulated at every region sample",
                    values=Key(QUANTITY), items=Key(TABLE, values=Key(QUANTITY))),
     "chains": Key(LIST, "axes along which attractors are followed", items=Key(STR, choices=("x", "y"))),
-    "vtol": Key(NUMBER, "progression classifier: |Vavg| below this is none", positive=True),
+    "vtol": Key(NUMBER, "sign classifiers of the regions: |value| up to this counts as zero (the quantity's unit)",
+                positive=True),
     "options": Key(TABLE, "region simulation settings (SweepSettings fields)", values=Key((INT, NUMBER, STR, BOOL, LIST))),
     "numbering": Key(STR, "order in which points of one label are numbered",
                      choices=("arclength", "ascending", "descending")),
@@ -569,11 +570,10 @@ def _validate_one(run, problem, where: _Where, produced=()):
     for y in [ys] if isinstance(ys, str) else ys:
         _check_monitor(y, known, sec("plot"), "y")
     if "regions" in pl:
-        from ..explore.regions import CLASSIFIERS
+        from ..explore.regions import classifier_for
 
         for c in [pl["regions"]] if isinstance(pl["regions"], str) else pl["regions"]:
-            if c not in CLASSIFIERS:
-                raise sec("plot").err(f"regions: unknown classifier '{c}'; known: {', '.join(CLASSIFIERS)}")
+            _wrap(sec("plot"), classifier_for, c, problem)
     if "options" in pl:
         from ..explore.sweep import SweepSettings
 

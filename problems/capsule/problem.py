@@ -274,7 +274,10 @@ def build_problem(effects=(), **options):
                    "phase_lines": [("x", G2, "front constraint G2", "tab:red"),
                                    ("x", -G3, "back constraint -G3", "tab:blue")],
                    "histories": ("Xc", "Xr"),
-                   "diagram": ("Tc", "Vavg")},
+                   "diagram": ("Tc", "Vavg"),
+                   # plot --regions progression: the direction the capsule moves in
+                   "regions": {"progression": {"quantity": "Vavg", "positive": "forward", "negative": "backward",
+                                               "zero": "none", "both": "both", "tol": 1e-3}}},
         summary_keys=("Vavg", "Tc"),
         user_parameters=("Pd", "T", "D"),
         options={"effects": [e.name for e in chosen], "effects_library": library,
