@@ -452,7 +452,7 @@ def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
     fac = [si_factor(P.system.parameter(q).shown_unit) for q in params]
     sp = SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
     u = sp.join(U, pv)
-    val, grad = sp._graze(u, "impact")
+    val, grad = sp.conditions.graze(u, "impact")
     amp = 0.05 / math.sqrt(_D(1.0, 0.1, 1.2))
     assert val == pytest.approx(amp - 1.0, abs=1e-7)  # max x1 - d (collocation error 2.5e-8 at ntst = 10)
     rng = np.random.default_rng(5)
@@ -460,7 +460,7 @@ def test_generic_grazing_condition_follows_the_exact_grazing_curve(P):
         dv = rng.standard_normal(len(u))
         dv /= np.linalg.norm(dv)
         h = 1e-6
-        fd = (sp._graze(u + h * dv, "impact")[0] - sp._graze(u - h * dv, "impact")[0]) / (2 * h)
+        fd = (sp.conditions.graze(u + h * dv, "impact")[0] - sp.conditions.graze(u - h * dv, "impact")[0]) / (2 * h)
         assert grad @ dv == pytest.approx(fd, rel=1e-5, abs=1e-8)
     # the curve: A is corrected onto the grazing at w = 1.2, then followed up to w = 1.5
     st = ContinuationSettings(ds=0.02, ds_max=0.05, max_steps=60, direction=1)

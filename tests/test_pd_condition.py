@@ -43,7 +43,7 @@ def test_pd_condition_locates_the_multiplier_minus_one(orbit):
         p = pv.copy()
         p[iD] = D
         state["U"] = bvp.solve(state["U"], p)
-        return sp._pd(sp.join(state["U"], p))[0], p
+        return sp.conditions.pd(sp.join(state["U"], p))[0], p
 
     D0, D1 = 0.475, 0.472
     g0, _ = g_at(D0)
@@ -68,13 +68,13 @@ def test_pd_condition_gradient_against_finite_differences(orbit):
     sp = SignatureProblem(P, bvp, pv, params, fac, OrbitSettings(ntst=10, ncol=4))
     sp.pd_condition = True
     u = sp.join(U, pv)
-    g, grad = sp._pd(u)
+    g, grad = sp.conditions.pd(u)
     rng = np.random.default_rng(3)
     for _ in range(3):
         d = rng.standard_normal(len(u))
         d /= np.linalg.norm(d)
         h = 1e-6
-        fd = (sp._pd(u + h * d)[0] - sp._pd(u - h * d)[0]) / (2 * h)
+        fd = (sp.conditions.pd(u + h * d)[0] - sp.conditions.pd(u - h * d)[0]) / (2 * h)
         assert grad @ d == pytest.approx(fd, rel=1e-5, abs=1e-9)
 
 

@@ -140,6 +140,7 @@ import scipy.sparse.linalg as spla
 
 from ..errors import ConvergenceError, InputError
 from ..status import Status
+from .linalg import augment, factorize
 from .newton import newton, solve_linear
 
 __all__ = [
@@ -254,7 +255,10 @@ class TestFunction:
     ``point.tangent``, ``point.monitors``).  ``validate(point) -> bool``, if
     given, is called at the located zero; returning False discards it (e.g.
     the neutral saddles of the Neimark-Sacker test).  With ``terminal=True``
-    the run ends at the located point (status 5).
+    the run ends at the located point (status 5).  ``uses_tangent=False`` declares
+    that ``fun`` reads only ``point.u`` and ``point.monitors``: its zeros are then
+    located without computing tangents at the trial points (chord iterations with
+    the factorization of the step's end, see the module docstring).
     """
 
     __test__ = False  # not a pytest test class
@@ -263,6 +267,7 @@ class TestFunction:
     fun: Callable[["ContinuationPoint"], float]
     validate: Callable[["ContinuationPoint"], bool] | None = field(default=None, kw_only=True)
     terminal: bool = field(default=False, kw_only=True)
+    uses_tangent: bool = field(default=True, kw_only=True)
 
     def __post_init__(self):
         if not isinstance(self.label, str) or not self.label:
@@ -678,78 +683,29 @@ def _hook_action(value) -> HookAction:
 # --------------------------------------------------------------------------
 # Linear algebra
 # --------------------------------------------------------------------------
-_PIVOT_THRESHOLD = 0.1
-
-
-def _perm_sign(perm) -> int:
-    """Sign of a permutation given as an index array: (-1)^(n - #cycles).
-
-    Cycles are counted by labelling every element with the smallest index of
-    its cycle (pointer doubling, O(n log n), vectorised).
-    """
-    perm = np.asarray(perm, dtype=np.int64)
-    n = perm.size
-    label = np.arange(n)
-    jump = perm.copy()
-    for _ in range(max(1, int(n).bit_length())):
-        label = np.minimum(label, label[jump])
-        jump = jump[jump]
-    cycles = int(np.count_nonzero(label == np.arange(n)))
-    return -1 if (n - cycles) % 2 else 1
-
-
 def lu_solve_det(M, rhs):
     """Solve ``M x = rhs`` by LU and return ``(x, sign(det M), log|det M|)``.
 
-    Sparse ``M`` uses SuperLU (``splu``): ``det = sign(perm_r) sign(perm_c)
-    prod(diag U)`` since ``L`` has a unit diagonal; dense ``M`` uses LAPACK
-    ``getrf`` (row pivots only).  Raises ``np.linalg.LinAlgError`` when ``M``
-    is singular.
+    Sparse ``M`` uses SuperLU (:func:`hybridcont.core.linalg.factorize`, the column ordering
+    of a recurring pattern reused): ``det = sign(perm_r) sign(perm_c) prod(diag U)`` since
+    ``L`` has a unit diagonal; dense ``M`` uses LAPACK ``getrf`` (row pivots only).  Raises
+    ``np.linalg.LinAlgError`` when ``M`` is singular.
 
     SuperLU runs with threshold pivoting (``diag_pivot_thresh=0.1``): with
     full partial pivoting a dense border row (the tangent) tends to be chosen
     as pivot after it has accumulated updates, which fills ``U`` densely.
     """
-    import time as _time
-
-    from .newton import LINALG_STATS
-
-    _t0 = _time.perf_counter()
-    try:
-        return _lu_solve_det(M, rhs)
-    finally:
-        LINALG_STATS["time"] += _time.perf_counter() - _t0
-        LINALG_STATS["count"] += 1
+    x, f = _lu_solve(M, rhs)
+    return x, f.sign, f.logabsdet
 
 
-def _lu_solve_det(M, rhs):
-    rhs = np.asarray(rhs, dtype=float)
-    if sp.issparse(M):
-        try:
-            lu = spla.splu(sp.csc_matrix(M, dtype=float), diag_pivot_thresh=_PIVOT_THRESHOLD)
-        except RuntimeError as exc:
-            raise np.linalg.LinAlgError(str(exc)) from exc
-        d = lu.U.diagonal()
-        sign = _perm_sign(lu.perm_r) * _perm_sign(lu.perm_c)
-        if np.any(d == 0):
-            raise np.linalg.LinAlgError("matrix is singular")
-        x = lu.solve(rhs)
-    else:
-        M = np.asarray(M, dtype=float)
-        if not np.all(np.isfinite(M)):
-            raise np.linalg.LinAlgError("matrix has non-finite entries")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", sla.LinAlgWarning)
-            lu, piv = sla.lu_factor(M, check_finite=False)
-        d = np.diag(lu)
-        if np.any(d == 0):
-            raise np.linalg.LinAlgError("matrix is singular")
-        sign = -1 if np.count_nonzero(piv != np.arange(piv.size)) % 2 else 1
-        x = sla.lu_solve((lu, piv), rhs, check_finite=False)
+def _lu_solve(M, rhs):
+    """(x, factorization) of ``M x = rhs``."""
+    f = factorize(M)
+    x = f.solve(np.asarray(rhs, dtype=float))
     if not np.all(np.isfinite(x)):
         raise np.linalg.LinAlgError("linear solve produced non-finite values")
-    sign *= -1 if np.count_nonzero(d < 0) % 2 else 1
-    return x, int(sign), float(np.sum(np.log(np.abs(d))))
+    return x, f
 
 
 # --------------------------------------------------------------------------
@@ -764,6 +720,8 @@ class _State:
     monitors: dict
     iterations: int = 0
     tests: dict = field(default_factory=dict)
+    lu: Any = None  # factorization of [A(u); border^T] (the tangent's), for chord iterations
+    border: np.ndarray | None = None
 
 
 class _Context:
@@ -865,7 +823,7 @@ class _Context:
     def _stack(self, J, rows):
         rows = np.atleast_2d(np.asarray(rows, dtype=float)) if len(rows) else np.zeros((0, self.N))
         if self.sparse or sp.issparse(J):
-            return sp.vstack([sp.csr_matrix(J), sp.csr_matrix(rows)], format="csc")
+            return augment(J, rows)
         return np.vstack([np.asarray(J, dtype=float).reshape(self.n, self.N), rows])
 
     def system(self, extra_fun, extra_grad):
@@ -895,22 +853,25 @@ class _Context:
         M = self._stack(self.problem.jacobian(u), rows)
         rhs = np.zeros(self.N)
         rhs[-1] = 1.0
-        z, sign, logdet = lu_solve_det(M, rhs)
+        z, lu = _lu_solve(M, rhs)
+        self._last_lu = lu
         nz = float(np.linalg.norm(z))
         if not nz > 0 or not math.isfinite(nz):
             raise np.linalg.LinAlgError("tangent has zero or non-finite norm")
-        return z / nz, sign, logdet + math.log(nz)
+        return z / nz, lu.sign, lu.logabsdet + math.log(nz)
 
     def state(self, u, c, iterations=0):
         t, sign, logdet = self.tangent(u, c)
         return _State(u=np.array(u, dtype=float), t=t, det_sign=sign, det_log=logdet,
-                      monitors=self.monitor_values(u), iterations=iterations)
+                      monitors=self.monitor_values(u), iterations=iterations, lu=self._last_lu,
+                      border=np.asarray(c, dtype=float))
 
 
 class _Test:
     """Internal scalar test function evaluated at states."""
 
-    def __init__(self, key, kind, label, value, *, terminal=False, validate=None, boundary=False):
+    def __init__(self, key, kind, label, value, *, terminal=False, validate=None, boundary=False,
+                 needs_tangent=False):
         self.key = key
         self.kind = kind
         self.label = label
@@ -918,6 +879,7 @@ class _Test:
         self.terminal = terminal
         self.validate = validate
         self.boundary = boundary  # inside >= 0, crossing when it becomes < 0
+        self.needs_tangent = needs_tangent  # its value reads the tangent or the determinant
 
     def value(self, state, ref):
         return float(self._value(state, ref))
@@ -999,11 +961,11 @@ class ContinuationRun:
         for name in ctx.fold_monitors:
             def fold_value(state, ref, _name=name):
                 return float(ctx.grad(_name, state.u) @ state.t)
-            tests.append(_Test(f"FP:{name}", "fold", "FP", fold_value))
+            tests.append(_Test(f"FP:{name}", "fold", "FP", fold_value, needs_tangent=True))
         if s.detect_branch_points:
             def bp_value(state, ref):
                 return state.det_sign * math.exp(min(state.det_log - ref.det_log, 700.0))
-            tests.append(_Test("BP", "branch_point", "BP", bp_value))
+            tests.append(_Test("BP", "branch_point", "BP", bp_value, needs_tangent=True))
         for ev in events:
             if ev.monitor not in ctx.monitors:
                 raise InputError(f"event '{ev.label}' refers to unknown monitor '{ev.monitor}' of problem "
@@ -1014,7 +976,8 @@ class ContinuationRun:
         for tf in test_functions:
             def tf_value(state, ref, _tf=tf):
                 return float(_tf.fun(_provisional_point(state)))
-            tests.append(_Test(tf.label, "test", tf.label, tf_value, terminal=tf.terminal, validate=tf.validate))
+            tests.append(_Test(tf.label, "test", tf.label, tf_value, terminal=tf.terminal, validate=tf.validate,
+                               needs_tangent=tf.uses_tangent))
         for name, (lo, hi) in s.bounds.items():
             if math.isfinite(lo):
                 t = _Test(f"EP:{name}<{lo:g}", "terminal", "EP",
@@ -1160,7 +1123,6 @@ class ContinuationRun:
             return None
         if float(st.t @ st_k.t) < math.cos(self.settings.max_angle):
             return None  # tangent turned more than a whole step may: a crossing branch
-        self._test_values(st)
         return st
 
     def _polish(self, fun, jac, x, max_extra=4):
@@ -1196,6 +1158,11 @@ class ContinuationRun:
         """
         s = self.settings
         g = lambda st: test.value(st, a)  # noqa: E731
+        if test.needs_tangent:
+            solve = self._solve_at
+        else:  # chord iterations from the factorization at the step's end, no tangents
+            chord = {"lu": self._chord_factorization(a, b, h)}
+            solve = lambda a_, h_, sig_, known_: self._solve_at_chord(a_, h_, sig_, known_, chord)  # noqa: E731
         lo, hi = 0.0, h
         glo, ghi = g(a), g(b)
         slo, shi = a, b
@@ -1218,12 +1185,12 @@ class ContinuationRun:
                 sig = 0.5 * (lo + hi)
             if not lo < sig < hi:
                 sig = 0.5 * (lo + hi)
-            st = self._solve_at(a, h, sig, known)
+            st = solve(a, h, sig, known)
             if st is None:
                 # e.g. a singular tangent system exactly at a branch point: try other interior points
                 for frac in (0.5, 0.25, 0.75):
                     sig = lo + frac * width
-                    st = self._solve_at(a, h, sig, known)
+                    st = solve(a, h, sig, known)
                     if st is not None:
                         break
             if st is None:
@@ -1233,7 +1200,7 @@ class ContinuationRun:
             if not math.isfinite(gs):
                 break
             if abs(gs) <= tol_g:
-                return sig, st, True
+                return self._complete(sig, st, a, True)
             if (gs > 0) == (ghi > 0):
                 hi, ghi, whi, shi = sig, gs, gs, st
                 if side == 1:
@@ -1247,8 +1214,80 @@ class ContinuationRun:
             widths.append(hi - lo)
         located = hi - lo <= tol_s
         if abs(glo) <= abs(ghi):
-            return lo, slo, located
-        return hi, shi, located
+            return self._complete(lo, slo, a, located)
+        return self._complete(hi, shi, a, located)
+
+    def _complete(self, sigma, st, a, located):
+        """(sigma, state, located) with the state's tangent and all its test values (a trial
+        point of a location carries only what the located test needed)."""
+        if st.t is None:
+            try:
+                st = self._ctx.state(st.u, a.t, st.iterations)
+            except np.linalg.LinAlgError:  # singular exactly there: keep the step's orientation
+                st.t, st.det_sign, st.det_log, located = np.array(a.t), a.det_sign, a.det_log, False
+        if len(st.tests) < len(self._tests):
+            self._test_values(st)
+        return sigma, st, located
+
+    def _chord_factorization(self, a, b, h):
+        """A factorization of the Jacobian of the step's system near its end b: the one of b's
+        tangent when that system is the step's own ([A(b); t_a^T] for pseudo-arclength)."""
+        cf, cg = self.algorithm.constraint(self._ctx, a.u, a.t, h)
+        row = np.asarray(cg(b.u), dtype=float)
+        if b.lu is not None and b.border is not None and np.array_equal(b.border, row):
+            return b.lu
+        fun, jac = self._ctx.system(cf, cg)
+        try:
+            return factorize(jac(b.u))
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+
+    def _solve_at_chord(self, a, h, sigma, known, chord):
+        """Point of the step at ``sigma`` without its tangent (for test functions that do not
+        read it): chord iterations with the factorization in ``chord`` (refreshed at the
+        current iterate when they contract slowly), from the interpolation between the known
+        points that bracket ``sigma``; the full Newton of :meth:`_solve_at` if they fail."""
+        for s_k, st_k in known:
+            if sigma == s_k:
+                return st_k
+        ctx, tol = self._ctx, self.settings.newton_tol
+        cf, cg = self.algorithm.constraint(ctx, a.u, a.t, sigma)
+        fun, jac = ctx.system(cf, cg)
+        s_lo, lo = max((k for k in known if k[0] < sigma), key=lambda k: k[0])
+        s_hi, hi = min((k for k in known if k[0] > sigma), key=lambda k: k[0])
+        x = lo.u + ((sigma - s_lo) / (s_hi - s_lo)) * (hi.u - lo.u)
+        r = fun(x)
+        rn = float(np.max(np.abs(r)))
+        refreshed = False
+        ok = False
+        its = 0
+        for its in range(1, 31):
+            lu = chord["lu"]
+            if lu is None or not math.isfinite(rn):
+                break
+            dx = lu.solve(-r)
+            x = x + dx
+            r = fun(x)
+            rn_new = float(np.max(np.abs(r)))
+            if not math.isfinite(rn_new):
+                break
+            small = float(np.max(np.abs(dx))) <= 1e-13 * (1.0 + float(np.max(np.abs(x))))
+            if rn_new <= tol and (small or rn_new >= 0.5 * rn):
+                ok = True
+                break
+            if rn_new > 0.3 * rn and rn_new > tol:
+                if refreshed and rn_new > rn:
+                    break
+                try:  # slow contraction: a new factorization here (later trial points are closer)
+                    chord["lu"] = factorize(jac(x))
+                    refreshed = True
+                except (np.linalg.LinAlgError, ValueError):
+                    break
+            rn = rn_new
+        if not ok:
+            return self._solve_at(a, h, sigma, known)
+        st = _State(u=x, t=None, det_sign=0, det_log=math.nan, monitors=ctx.monitor_values(x), iterations=its)
+        return st
 
     def _detect(self, a, b, h):
         found = []

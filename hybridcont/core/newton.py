@@ -6,14 +6,12 @@ factorised with SuperLU (``scipy.sparse.linalg.splu``).
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+
+from .linalg import LINALG_STATS, factorize
 
 __all__ = ["NewtonResult", "newton", "solve_linear", "LINALG_STATS"]
 
@@ -37,30 +35,15 @@ class NewtonResult:
     history: list = field(default_factory=list)
 
 
-#: cumulative time (s) and count of linear solves, for benchmarks (reset with ``LINALG_STATS.update(...)``)
-LINALG_STATS = {"time": 0.0, "count": 0}
-
-
 def solve_linear(J, rhs):
-    """Solve ``J dx = rhs`` (sparse LU for sparse ``J``, LAPACK otherwise).
+    """Solve ``J dx = rhs`` (sparse LU for sparse ``J`` with the column ordering of its pattern
+    reused, see :mod:`hybridcont.core.linalg`; LAPACK otherwise).
 
     SuperLU runs with threshold pivoting (``diag_pivot_thresh=0.1``), which keeps
     the fill of bordered collocation systems low.  Raises
     ``np.linalg.LinAlgError`` if ``J`` is (numerically) singular.
     """
-    t0 = time.perf_counter()
-    try:
-        if sp.issparse(J):
-            try:
-                lu = spla.splu(sp.csc_matrix(J), diag_pivot_thresh=0.1)
-            except RuntimeError as exc:  # "Factor is exactly singular"
-                raise np.linalg.LinAlgError(str(exc)) from exc
-            dx = lu.solve(np.asarray(rhs, dtype=float))
-        else:
-            dx = sla.solve(np.asarray(J, dtype=float), np.asarray(rhs, dtype=float))
-    finally:
-        LINALG_STATS["time"] += time.perf_counter() - t0
-        LINALG_STATS["count"] += 1
+    dx = factorize(J).solve(np.asarray(rhs, dtype=float))
     if not np.all(np.isfinite(dx)):
         raise np.linalg.LinAlgError("linear solve produced non-finite values")
     return dx

@@ -36,7 +36,7 @@ import numpy as np
 from ..core.newton import newton
 from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
-from .collocation import SegmentCollocation, casadi_to_csc
+from .collocation import SegmentCollocation
 
 __all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
 
@@ -221,14 +221,33 @@ class HybridOrbitBVP:
 
     # ---- equations ---------------------------------------------------------
     def _build(self, monitors):
+        """The compiled evaluation (:mod:`hybridcont.orbits.compiled`) from cached blocks; the
+        symbolic residual (for second derivatives) is built only when a condition needs it."""
+        from .compiled import SignatureEvaluator
+
+        self.compiled = SignatureEvaluator(self, monitors)
+        self.n_equations = self.compiled.n_equations
+        if self.n_equations != self.n_unknowns:
+            raise ProblemDefinitionError(
+                f"periodic-orbit BVP of {self.system.name}: {self.n_equations} equations for {self.n_unknowns} "
+                f"unknowns with the parameters fixed; the deficit must be 0 (one continuation parameter is freed by "
+                f"the caller)")
+        self.monitor_names = self.compiled.monitor_names
+        self.monitor_units = self.compiled.monitor_units
+        self._symbolic_cache = None
+        self._last = (None, None)
+
+    def _symbolic(self):
+        """(U, p, r, r_anti): MX symbols and the residual (with the closing condition made
+        anti-periodic in r_anti, see :meth:`pd_jacobian`), for exact second derivatives."""
+        if self._symbolic_cache is not None:
+            return self._symbolic_cache
         sys_ = self.system
         n, S = self.n, self.S
         U = ca.MX.sym("U", self.n_unknowns)
         p = ca.MX.sym("p", self.np)
-        eqs = []
-        eqs_anti = []  # the same equations with the wrap-around condition anti-periodic (see pd_jacobian)
+        eqs, eqs_anti = [], []
         drift = ~sys_.periodic_mask
-        self.eq_blocks = []
         for i, sg in enumerate(self.signature):
             c = self.colls[i]
             X = self._X(U, i)
@@ -256,54 +275,44 @@ class HybridOrbitBVP:
                 cont, anti = ca.vertcat(*rows), ca.vertcat(*rows_anti)
             eqs_anti += eqs[len(eqs_anti):] + [anti]
             eqs.append(cont)
-        r = ca.vertcat(*eqs)
-        self._r_anti = ca.vertcat(*eqs_anti)
-        self.n_equations = int(r.shape[0])
-        if self.n_equations != self.n_unknowns:
-            raise ProblemDefinitionError(
-                f"periodic-orbit BVP of {sys_.name}: {self.n_equations} equations for {self.n_unknowns} unknowns "
-                f"with the parameters fixed; the deficit must be 0 (one continuation parameter is freed by the caller)")
-        JU = ca.jacobian(r, U)
-        Jp = ca.jacobian(r, p)
-        self._F = ca.Function("bvp", [U, p], [r, JU, Jp], ["U", "p"], ["r", "JU", "Jp"])
-        self._Fr = ca.Function("bvp_r", [U, p], [r])
-        self._U, self._p, self._r = U, p, r
-        ctx = MonitorContext(self, U, p)
-        mons = dict(monitors(ctx)) if monitors is not None else {}
-        mons.setdefault("period", (ctx.total_time, ""))
-        names = list(mons)
-        exprs = [ca.MX(mons[k][0]) if not isinstance(mons[k][0], ca.MX) else mons[k][0] for k in names]
-        self.monitor_names = names
-        self.monitor_units = {k: mons[k][1] for k in names}
-        m = ca.vertcat(*exprs)
-        self._M = ca.Function("mon", [U, p], [m, ca.jacobian(m, U), ca.jacobian(m, p)])
+        self._symbolic_cache = (U, p, ca.vertcat(*eqs), ca.vertcat(*eqs_anti))
+        return self._symbolic_cache
+
+    def _full(self, U, pvec):
+        """The compiled full evaluation at (U, p), kept for the last point asked."""
+        U = np.asarray(U, float)
+        pvec = np.asarray(pvec, float)
+        key = (U.tobytes(), pvec.tobytes())
+        if self._last[0] != key:
+            self._last = (key, self.compiled.full(U, pvec))
+        return self._last[1]
 
     def pd_jacobian(self, U, pvec):
         """dF/dU with the wrap-around condition made anti-periodic (x_0(0) = -R(x_end) to first
         order): singular exactly when the orbit has the Floquet multiplier -1 (a period
         doubling), with the critical eigenvector, event-time shifts included, as null vector."""
-        if getattr(self, "_FA", None) is None:
-            self._FA = ca.Function("bvp_anti", [self._U, self._p], [ca.jacobian(self._r_anti, self._U)])
-        return casadi_to_csc(self._FA(U, pvec))
+        return self.compiled.jacobian_U(self._full(U, pvec)["jnz"], anti=True)
 
     def pd_gradient(self, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (pd_jacobian) v (exact, as fold_gradient)."""
-        return self._jacobian_form_gradient("_PG", self._r_anti, U, pvec, v, w)
+        return self._jacobian_form_gradient("_PG", 3, U, pvec, v, w)
 
     def fold_gradient(self, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (dF/dU) v: the exact second derivatives that
         the minimally augmented fold condition needs."""
-        return self._jacobian_form_gradient("_FG", self._r, U, pvec, v, w)
+        return self._jacobian_form_gradient("_FG", 2, U, pvec, v, w)
 
-    def _jacobian_form_gradient(self, attr, r, U, pvec, v, w):
+    def _jacobian_form_gradient(self, attr, which, U, pvec, v, w):
         """Gradient with respect to (U, p) of w^T (dr/dU) v (one CasADi reverse sweep over a forward
         directional derivative), its Function built once and kept in ``attr``."""
         if getattr(self, attr, None) is None:
+            sym = self._symbolic()
+            Us, ps, r = sym[0], sym[1], sym[which]
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
-            sval = ca.dot(ws, ca.jtimes(r, self._U, vs))
-            setattr(self, attr, ca.Function(attr.strip("_").lower(), [self._U, self._p, vs, ws],
-                                            [ca.gradient(sval, self._U), ca.gradient(sval, self._p)]))
+            sval = ca.dot(ws, ca.jtimes(r, Us, vs))
+            setattr(self, attr, ca.Function(attr.strip("_").lower(), [Us, ps, vs, ws],
+                                            [ca.gradient(sval, Us), ca.gradient(sval, ps)]))
         gU, gp = getattr(self, attr)(U, pvec, v, w)
         return np.array(gU).ravel(), np.array(gp).ravel()
 
@@ -312,28 +321,38 @@ class HybridOrbitBVP:
         the quadratic coefficient of the normal form, which vanishes at a cusp (exact second
         directional derivative from CasADi, forward over forward)."""
         if getattr(self, "_FQ", None) is None:
+            Us, ps, r, _ = self._symbolic()
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
-            d2 = ca.jtimes(ca.jtimes(self._r, self._U, vs), self._U, vs)
-            self._FQ = ca.Function("foldquad", [self._U, self._p, vs, ws], [ca.dot(ws, d2)])
+            d2 = ca.jtimes(ca.jtimes(r, Us, vs), Us, vs)
+            self._FQ = ca.Function("foldquad", [Us, ps, vs, ws], [ca.dot(ws, d2)])
         return float(self._FQ(U, pvec, v, w))
 
     def residual(self, U, pvec):
-        return np.array(self._Fr(U, pvec)).ravel()
+        return self.compiled.residual(np.asarray(U, float), np.asarray(pvec, float))
 
     def evaluate(self, U, pvec):
         """(residual, sparse dF/dU, dense dF/dp)."""
-        r, JU, Jp = self._F(U, pvec)
-        return np.array(r).ravel(), casadi_to_csc(JU), np.array(ca.densify(Jp))
+        d = self._full(U, pvec)
+        return d["r"], self.compiled.jacobian_U(d["jnz"]), self.compiled.jacobian_p(d["jpnz"]).toarray()
 
     def monitors(self, U, pvec):
         """(values, dM/dU dense, dM/dp dense) of the monitor functions."""
-        m, mU, mp = self._M(U, pvec)
-        return np.array(m).ravel(), np.array(ca.densify(mU)), np.array(ca.densify(mp))
+        d = self._full(U, pvec)
+        mU, mp = self.compiled.monitor_gradients(d["mU"], d["mp"])
+        return d["m"], mU, mp
+
+    def point_data(self, U, pvec):
+        """Monitors, guards on the fine grids and Floquet ingredients (no Jacobians), or the
+        full evaluation where it is at hand."""
+        U = np.asarray(U, float)
+        pvec = np.asarray(pvec, float)
+        if self._last[0] == (U.tobytes(), pvec.tobytes()):
+            return self._last[1]
+        return self.compiled.point(U, pvec)
 
     def monitor_values(self, U, pvec) -> dict:
-        v = np.array(self._M(U, pvec)[0]).ravel()
-        return dict(zip(self.monitor_names, v))
+        return dict(zip(self.monitor_names, self.point_data(U, pvec)["m"]))
 
     def solve(self, U0, pvec, *, tol=1e-10, max_iter=25):
         """Newton with the parameters fixed; returns U (raises ConvergenceError)."""
@@ -409,7 +428,6 @@ def _sample_in_segment(result, t0, t1, tt):
     return _segment_states(result.system, result.pvec, seg, tt, result._tables() if seg.dense is None else None)
 
 
-_COLL_CACHE = {}
 
 
 def projection_function(system: HybridSystem, mode: str):
@@ -433,14 +451,13 @@ def projection_function(system: HybridSystem, mode: str):
 
 
 def _coll_cache(system, mode, f, n, ntst, ncol, mesh):
-    """Share the (expensive) interval Functions between BVPs of the same system."""
-    key = (id(system), mode, ntst, ncol)
-    base = _COLL_CACHE.get(key)
+    """Share the interval Functions between BVPs of the same system: kept on the system
+    (its cache of compiled functions), so they live and die with it."""
+    key = ("collocation", mode, ntst, ncol)
+    base = system._fun_cache.get(key)
     if base is None:
         base = SegmentCollocation(f, n, ntst=ntst, ncol=ncol)
-        if len(_COLL_CACHE) > 512:
-            _COLL_CACHE.clear()
-        _COLL_CACHE[key] = base
+        system._fun_cache[key] = base
     if mesh is None:
         return base
     return base.with_mesh(mesh)

@@ -145,8 +145,14 @@ def basis_nodes(ncol: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, ncol + 1)
 
 
-def _lagrange_coefficients(nodes) -> np.ndarray:
-    """Monomial coefficients ``C[:, i]`` (lowest degree first) of the Lagrange polynomials."""
+def _lagrange_coefficients(nodes, derivative: int = 0) -> np.ndarray:
+    """Monomial coefficients ``C[:, i]`` (lowest degree first) of the Lagrange polynomials of
+    ``nodes`` (or of their ``derivative``-th derivatives); computed once per node set."""
+    return _basis_coefficients(tuple(float(x) for x in np.asarray(nodes, dtype=float).ravel()), int(derivative))
+
+
+@lru_cache(maxsize=128)
+def _basis_coefficients(nodes: tuple, derivative: int) -> np.ndarray:
     nodes = np.asarray(nodes, dtype=float)
     k = nodes.size
     C = np.empty((k, k))
@@ -154,6 +160,9 @@ def _lagrange_coefficients(nodes) -> np.ndarray:
         others = np.delete(nodes, i)
         c = npoly.polyfromroots(others) if others.size else np.ones(1)
         C[:, i] = c / np.prod(nodes[i] - others)
+    if derivative:
+        C = npoly.polyder(C, derivative, axis=0) if derivative < C.shape[0] else np.zeros((1, C.shape[1]))
+    C.setflags(write=False)
     return C
 
 
@@ -162,13 +171,11 @@ def lagrange_matrix(nodes, points, *, derivative: int = 0) -> np.ndarray:
 
     ``derivative`` is the order ``d`` of the derivative (0 = values).  So the
     interpolant of values ``y`` at ``nodes`` has ``d``-th derivative ``B @ y``
-    at ``points``.
+    at ``points``.  The basis coefficients are computed once per node set.
     """
     if derivative < 0:
         raise InputError(f"derivative order must be >= 0, got {derivative}")
-    C = _lagrange_coefficients(nodes)
-    if derivative:
-        C = npoly.polyder(C, derivative, axis=0) if derivative < C.shape[0] else np.zeros((1, C.shape[1]))
+    C = _lagrange_coefficients(nodes, derivative)
     pts = np.atleast_1d(np.asarray(points, dtype=float))
     return npoly.polyval(pts, C, tensor=True).T.reshape(pts.size, C.shape[1])
 

@@ -75,6 +75,11 @@ def saltation_matrix(system, sg, x_minus, pvec, next_mode):
     fm = np.array(system.rhs_function(sg.mode)(x_minus, pvec)).ravel()
     xp, Rx = _composite_reset(system, sg, x_minus, pvec, next_mode)
     fp = np.array(system.rhs_function(next_mode)(xp, pvec)).ravel()
+    return _saltation(Rx, fm, fp, hx)
+
+
+def _saltation(Rx, fm, fp, hx):
+    """S = R_x + (f+ - R_x f-) h_x / (h_x f-), unbounded (reported as such) at a grazing."""
     denom = float(hx @ fm)
     if abs(denom) < 1e-14 * (1 + np.linalg.norm(hx) * np.linalg.norm(fm)):
         # grazing: the saltation matrix is unbounded; report it as such
@@ -82,60 +87,52 @@ def saltation_matrix(system, sg, x_minus, pvec, next_mode):
     return Rx + np.outer(fp - Rx @ fm, hx) / denom
 
 
-def _transfer(bvp: HybridOrbitBVP, U, pvec, i):
+def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
+    """Transfer matrix of segment i: exp(A T) of an affine mode, else from the linearised
+    collocation equations already assembled in the point's Jacobian (as COCO's coll): with
+    dX = [dx0; dX_rest], R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0."""
     system = bvp.system
     sg = bvp.signature[i]
-    X, T = bvp.unpack(U)[i]
     if system.is_affine(sg.mode):
         A = system.affine_numeric(sg.mode, pvec)[0]
         return sla.expm(A * T)
-    # general mode: the linearised collocation equations (as COCO's coll): with dX = [dx0; dX_rest],
-    # R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0
-    import scipy.sparse as sp_
     import scipy.sparse.linalg as spla
 
-    from .collocation import casadi_to_csc
-
-    c = bvp.colls[i]
     n = system.n
-    key = ("coll_jac", id(c))
-    jf = system._fun_cache.get(key)
-    if jf is None:
-        Xs = ca.MX.sym("X", c.nx)
-        Ts = ca.MX.sym("T")
-        ps = ca.MX.sym("p", system.p.shape[0])
-        r = c.residual(Xs, Ts, ps)
-        jf = ca.Function("colljac", [Xs, Ts, ps], [ca.jacobian(r, Xs)])
-        system._fun_cache[key] = jf
-    Jx = casadi_to_csc(jf(X.ravel(), T, pvec))
-    A0 = Jx[:, :n]
-    Ar = Jx[:, n:]
-    sol = spla.splu(sp_.csc_matrix(Ar)).solve(-A0.toarray())
+    c = bvp.colls[i]
+    Jx = bvp.compiled.collocation_jacobian(data["jnz"], i)[:, :c.nx]
+    sol = spla.splu(Jx[:, n:].tocsc()).solve(-Jx[:, :n].toarray())
     return sol[-n:, :]
 
 
-def monodromy(bvp: HybridOrbitBVP, U, pvec) -> np.ndarray:
-    """Monodromy matrix (n x n) of the orbit U, starting at the start of segment 1."""
+def _all_affine(bvp):
+    return all(bvp.system.is_affine(m) for m in bvp.signature.modes)
+
+
+def monodromy(bvp: HybridOrbitBVP, U, pvec, data=None) -> np.ndarray:
+    """Monodromy matrix (n x n) of the orbit U, starting at the start of segment 1, from the
+    outputs of the compiled evaluation (``data``: the point's, evaluated if not given)."""
     system = bvp.system
+    pvec = np.asarray(pvec, float)
+    if data is None or (not _all_affine(bvp) and "jnz" not in data):
+        data = bvp.point_data(U, pvec) if _all_affine(bvp) else bvp._full(U, pvec)
     M = np.eye(system.n)
-    parts = bvp.unpack(U)
-    for i, sg in enumerate(bvp.signature):
-        Phi = _transfer(bvp, U, pvec, i)
-        X, _ = parts[i]
-        nxt = bvp.signature[(i + 1) % bvp.S].mode
-        S = saltation_matrix(system, sg, X[-1], pvec, nxt)
+    durations = bvp.durations(U)
+    for i in range(bvp.S):
+        Phi = _transfer(bvp, durations[i], pvec, i, data)
+        S = _saltation(*bvp.compiled.floquet_parts(data["floquet"], i))
         M = S @ Phi @ M
     return M
 
 
-def floquet_multipliers(bvp: HybridOrbitBVP, U, pvec, *, return_trivial=False):
+def floquet_multipliers(bvp: HybridOrbitBVP, U, pvec, *, return_trivial=False, data=None):
     """Non-trivial Floquet multipliers (sorted by decreasing modulus).
 
     The trivial multiplier is the eigenvalue whose eigenvector is best aligned
     with the vector field at the orbit's start; with ``return_trivial`` it is
     returned as well, as ``(multipliers, trivial)``."""
     system = bvp.system
-    M = monodromy(bvp, U, pvec)
+    M = monodromy(bvp, U, pvec, data)
     per = system.periodic_mask
     Mp = M[np.ix_(per, per)]
     w, V = np.linalg.eig(Mp)

@@ -1,0 +1,213 @@
+"""Sparse LU factorizations that reuse the analysis of a recurring sparsity pattern.
+
+Continuation factorizes matrices of one pattern again and again (every Newton step and
+tangent of a piece of branch).  :func:`factorize` orders the columns once per pattern
+(SuperLU's COLAMD on the first matrix) and gives later matrices of the same pattern to SuperLU
+already permuted, so only the numeric factorization (with threshold partial pivoting,
+``diag_pivot_thresh=0.1``) is repeated.  :func:`augment` stacks dense rows under a sparse
+matrix (the borders of continuation) with the index arrays of the result computed once per
+pattern, so the augmented matrices share one pattern too.
+
+A pattern is recognised by the identity of its index arrays (producers of recurring patterns
+hand out the same ``indices``/``indptr`` arrays) and, failing that, by their content.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = ["Factorization", "factorize", "augment", "perm_sign", "LINALG_STATS", "PIVOT_THRESHOLD"]
+
+#: cumulative time (s) and count of factorizations and solves, for benchmarks
+#: (reset with ``LINALG_STATS.update(time=0.0, count=0)``)
+LINALG_STATS = {"time": 0.0, "count": 0}
+
+PIVOT_THRESHOLD = 0.1
+
+
+class _PatternCache:
+    """Small LRU of per-pattern data, keyed by the identity (then the content) of index arrays."""
+
+    def __init__(self, size=16):
+        self._items = OrderedDict()
+        self.size = size
+
+    def get(self, M, extra=()):
+        key = (id(M.indptr), id(M.indices), M.shape, extra)
+        hit = self._items.get(key)
+        if hit is not None and hit[0] is M.indptr and hit[1] is M.indices:
+            self._items.move_to_end(key)
+            return hit[2]
+        for k, (ip, ix, val) in self._items.items():  # same pattern in other arrays
+            if k[2:] == (M.shape, extra) and np.array_equal(ip, M.indptr) and np.array_equal(ix, M.indices):
+                return val
+        return None
+
+    def put(self, M, value, extra=()):
+        key = (id(M.indptr), id(M.indices), M.shape, extra)
+        self._items[key] = (M.indptr, M.indices, value)
+        if len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return value
+
+
+_ORDERINGS = _PatternCache()
+_AUGMENTS = _PatternCache()
+
+
+class Factorization:
+    """LU factors of a square matrix: ``solve(b, trans=False)``, ``sign`` and ``logabsdet``
+    of the determinant."""
+
+    def __init__(self, lu, perm=None, dense=False):
+        self._lu = lu
+        self._perm = perm  # column permutation applied before SuperLU (None: none)
+        self._dense = dense
+
+    def solve(self, b, trans=False):
+        b = np.asarray(b, dtype=float)
+        t0 = time.perf_counter()
+        try:
+            if self._dense:
+                import scipy.linalg as sla
+
+                return sla.lu_solve(self._lu, b, trans=1 if trans else 0, check_finite=False)
+            if self._perm is None:
+                return self._lu.solve(b, trans="T" if trans else "N")
+            if trans:  # (A P)^T y = P^T b  <=>  A^T y = b
+                return self._lu.solve(b[self._perm] if b.ndim == 1 else b[self._perm, :], trans="T")
+            z = self._lu.solve(b)
+            x = np.empty_like(z)
+            x[self._perm] = z
+            return x
+        finally:
+            LINALG_STATS["time"] += time.perf_counter() - t0
+
+    def _det_parts(self):
+        if self._dense:
+            lu, piv = self._lu
+            d = np.diag(lu)
+            sign = -1 if np.count_nonzero(piv != np.arange(piv.size)) % 2 else 1
+        else:
+            d = self._lu.U.diagonal()
+            sign = perm_sign(self._lu.perm_r) * perm_sign(self._lu.perm_c)
+            if self._perm is not None:
+                sign *= perm_sign(self._perm)
+        return d, sign
+
+    @property
+    def sign(self) -> int:
+        d, sign = self._det_parts()
+        return int(sign * (-1 if np.count_nonzero(d < 0) % 2 else 1))
+
+    @property
+    def logabsdet(self) -> float:
+        d, _ = self._det_parts()
+        return float(np.sum(np.log(np.abs(d))))
+
+    @property
+    def singular(self) -> bool:
+        d, _ = self._det_parts()
+        return bool(np.any(d == 0))
+
+
+def perm_sign(perm) -> int:
+    """Sign of a permutation given as an index array: (-1)^(n - #cycles).
+
+    Cycles are counted by labelling every element with the smallest index of
+    its cycle (pointer doubling, O(n log n), vectorised).
+    """
+    perm = np.asarray(perm, dtype=np.int64)
+    n = perm.size
+    label = np.arange(n)
+    jump = perm.copy()
+    for _ in range(max(1, int(n).bit_length())):
+        label = np.minimum(label, label[jump])
+        jump = jump[jump]
+    cycles = int(np.count_nonzero(label == np.arange(n)))
+    return -1 if (n - cycles) % 2 else 1
+
+
+
+
+def factorize(M) -> Factorization:
+    """LU of ``M`` (sparse: SuperLU with the column ordering of its pattern reused; dense:
+    LAPACK).  Raises ``np.linalg.LinAlgError`` when ``M`` is exactly singular."""
+    t0 = time.perf_counter()
+    try:
+        if not sp.issparse(M):
+            import warnings
+
+            import scipy.linalg as sla
+
+            M = np.asarray(M, dtype=float)
+            if not np.all(np.isfinite(M)):
+                raise np.linalg.LinAlgError("matrix has non-finite entries")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", sla.LinAlgWarning)
+                f = Factorization(sla.lu_factor(M, check_finite=False), dense=True)
+            if f.singular:
+                raise np.linalg.LinAlgError("matrix is singular")
+            return f
+        M = M if sp.isspmatrix_csc(M) and M.dtype == float else sp.csc_matrix(M, dtype=float)
+        order = _ORDERINGS.get(M)
+        try:
+            if order is None:
+                lu = spla.splu(M, diag_pivot_thresh=PIVOT_THRESHOLD)
+                perm = np.asarray(lu.perm_c, dtype=np.int64)
+                _ORDERINGS.put(M, _column_gather(M, perm))
+                f = Factorization(lu)
+            else:
+                perm, gather, indices, indptr = order
+                Mp = sp.csc_matrix(M.shape, dtype=float)
+                Mp.data, Mp.indices, Mp.indptr = M.data[gather], indices, indptr
+                f = Factorization(spla.splu(Mp, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD), perm)
+        except RuntimeError as exc:  # "Factor is exactly singular"
+            raise np.linalg.LinAlgError(str(exc)) from exc
+        if f.singular:
+            raise np.linalg.LinAlgError("matrix is singular")
+        return f
+    finally:
+        LINALG_STATS["time"] += time.perf_counter() - t0
+        LINALG_STATS["count"] += 1
+
+
+def _column_gather(M, perm):
+    """(perm, data gather index, indices, indptr) of M[:, perm] for M's pattern."""
+    counts = np.diff(M.indptr)[perm]
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(M.indptr.dtype)
+    starts = M.indptr[perm]
+    gather = np.repeat(starts - indptr[:-1], counts) + np.arange(indptr[-1])
+    return perm, gather, M.indices[gather], indptr
+
+
+def augment(J, rows):
+    """``[J; rows]`` as csc (``J`` sparse ``(n, N)``, ``rows`` dense ``(k, N)``), the index
+    arrays of the result computed once per pattern of ``J`` and ``k``."""
+    rows = np.atleast_2d(np.asarray(rows, dtype=float))
+    k = rows.shape[0]
+    if not sp.isspmatrix_csc(J) or not J.has_sorted_indices:
+        return sp.vstack([sp.csr_matrix(J), sp.csr_matrix(rows)], format="csc")
+    lay = _AUGMENTS.get(J, (k,))
+    if lay is None:
+        n, N = J.shape
+        counts = np.diff(J.indptr) + k
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        pos_J = np.repeat(indptr[:-1] - J.indptr[:-1], np.diff(J.indptr)) + np.arange(J.indptr[-1])
+        pos_R = (indptr[1:, None] - k + np.arange(k)[None, :]).ravel()  # column-major: (N, k)
+        indices = np.empty(indptr[-1], dtype=np.int64)
+        indices[pos_J] = J.indices
+        indices[pos_R] = np.tile(n + np.arange(k), N)
+        idx_dtype = np.int32 if indptr[-1] < 2 ** 31 - 1 else np.int64
+        lay = _AUGMENTS.put(J, (indices.astype(idx_dtype), indptr.astype(idx_dtype), pos_J, pos_R), (k,))
+    indices, indptr, pos_J, pos_R = lay
+    data = np.empty(len(indices))
+    data[pos_J] = J.data
+    data[pos_R] = rows.T.ravel()
+    M = sp.csc_matrix((J.shape[0] + k, J.shape[1]), dtype=float)
+    M.data, M.indices, M.indptr = data, indices, indptr
+    return M

@@ -1,0 +1,320 @@
+"""One compiled evaluation per point of a signature's collocation BVP.
+
+The BVP of a signature is a chain of blocks that recur across signatures: the collocation
+equations of a segment depend only on (mode, ntst, ncol), the boundary conditions at its end
+only on (segment spec, next mode, whether the cycle closes there).  Each block is one small
+CasADi Function (SX, exact sparse Jacobians computed symbolically once), built the first time it is needed and kept on
+the system (``system._fun_cache``), so a new signature met after a restart costs no new
+differentiation.  A signature joins its blocks in one MX Function of ``(U, p)`` with flat
+numeric outputs, called through CasADi's zero-copy buffers:
+
+* ``residual``: the residual only (chord iterations of the location of special points);
+* ``point``: monitors and Floquet ingredients (test functions);
+* ``full``: residual, the nonzeros of dF/dU and dF/dp, monitors with their gradients, and the
+  point outputs (every Newton step and tangent of the continuation).
+
+The Jacobian's nonzeros come out in a fixed order; :class:`SignatureEvaluator` knows their
+rows and columns and the permutation to compressed-column order, so a ``scipy.sparse``
+matrix is filled by one gather without densifying and with the same index arrays at every
+point (the linear solver reuses its analysis of the pattern).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["SignatureEvaluator", "CscLayout", "Buffered", "cached_function"]
+
+def _sym(system):
+    return ca.SX if isinstance(system.z, ca.SX) else ca.MX
+
+
+def cached_function(system, key, build):
+    cache = system._fun_cache
+    v = cache.get(key)
+    if v is None:
+        v = build()
+        cache[key] = v
+    return v
+
+
+def _pattern(M):
+    r, c = M.sparsity().get_triplet()
+    return np.asarray(r, dtype=np.int64), np.asarray(c, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class _Coll:
+    fr: ca.Function  # (X, T, p, h) -> r
+    fj: ca.Function  # (X, T, p, h) -> r, dr/d[X;T] nonzeros, dr/dp nonzeros
+    jx: tuple  # (rows, cols) of dr/d[X;T]
+    jp: tuple
+
+
+@dataclass(frozen=True)
+class _Boundary:
+    fr: ca.Function  # (xe, xs, p) -> [event; continuity]
+    fj: ca.Function  # ... -> r, d/dxe nz, d/dxs nz, d/dp nz
+    je: tuple
+    js: tuple
+    jp: tuple
+    ff: ca.Function  # (xe, p) -> vec(Rx), f-, f+, hx (Floquet ingredients)
+
+
+def collocation_block(system, mode: str, c) -> _Coll:
+    def build():
+        Sym = ca.SX if c.f.is_a("SXFunction") else ca.MX
+        X = Sym.sym("X", c.nx)
+        T = Sym.sym("T")
+        p = Sym.sym("p", c.n_params)
+        h = Sym.sym("h", c.ntst)
+        r = c.residual(X, T, p if c.n_params else None, h=h)
+        Jx = ca.jacobian(r, ca.vertcat(X, T))
+        Jp = ca.jacobian(r, p)
+        fr = ca.Function("coll_r", [X, T, p, h], [r])
+        fj = ca.Function("coll_j", [X, T, p, h], [r, Jx.nz[:], Jp.nz[:]])
+        return _Coll(fr, fj, _pattern(Jx), _pattern(Jp))
+
+    return cached_function(system, ("compiled:coll", mode, c.ntst, c.ncol), build)
+
+
+def boundary_block(system, sg, next_mode: str, wrap: bool) -> _Boundary:
+    """Event and continuity conditions at the end of segment spec ``sg`` (see
+    :mod:`hybridcont.orbits.bvp`); ``wrap``: the cycle closes here (drift rows anchored)."""
+    from .bvp import _exit_index, exit_chain, projection_function
+
+    def build():
+        Sym = _sym(system)
+        n, npar = system.n, system.p.shape[0]
+        xe, xs, p = Sym.sym("xe", n), Sym.sym("xs", n), Sym.sym("p", npar)
+        k = _exit_index(system, sg.mode, sg.exit)
+        gfun = ca.Function("g", [system.z, system.p], [system.mode(sg.mode).exits[k].expr])
+        g = gfun(xe, p)
+        xp = xe
+        for m, kk in exit_chain(system, sg):
+            xp = system.reset_function(m, kk)(xp, p)
+        proj = projection_function(system, next_mode)
+        if proj is not None:
+            xp = proj(xp, p)
+        cont = xs - xp
+        if wrap:
+            drift = ~system.periodic_mask
+            cont = ca.vertcat(*[xs[r] if drift[r] else cont[r] for r in range(n)])
+        rb = ca.vertcat(g, cont)
+        Je, Js, Jp = ca.jacobian(rb, xe), ca.jacobian(rb, xs), ca.jacobian(rb, p)
+        fr = ca.Function("bc_r", [xe, xs, p], [rb])
+        fj = ca.Function("bc_j", [xe, xs, p], [rb, Je.nz[:], Js.nz[:], Jp.nz[:]])
+        fm = system.rhs_function(sg.mode)(xe, p)
+        fp = system.rhs_function(next_mode)(xp, p)
+        Rx = ca.densify(ca.jacobian(xp, xe))
+        hx = ca.densify(ca.jacobian(g, xe))
+        ff = ca.Function("bc_floquet", [xe, p], [ca.vec(Rx), fm, fp, ca.vec(hx)])
+        return _Boundary(fr, fj, _pattern(Je), _pattern(Js), _pattern(Jp), ff)
+
+    return cached_function(system, ("compiled:bc", sg, next_mode, bool(wrap)), build)
+
+
+class Buffered:
+    """A CasADi Function called through its zero-copy buffers: inputs U, p (numpy), outputs
+    numpy vectors (fresh copies)."""
+
+    def __init__(self, f: ca.Function):
+        self.f = f
+        self._ins = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._outs = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._buf, self._call = f.buffer()
+        for i, a in enumerate(self._ins):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._outs):
+            self._buf.set_res(i, memoryview(a))
+
+    def __call__(self, *args):
+        for a, v in zip(self._ins, args):
+            a[:] = v
+        self._call()
+        return [o.copy() for o in self._outs]
+
+
+class SignatureEvaluator:
+    """The compiled evaluation of one signature's BVP (see the module docstring).
+
+    ``residual(U, p)``, ``full(U, p)`` and ``point(U, p)`` return dicts of numpy arrays;
+    ``jacobian_U(jnz)`` / ``jacobian_p(jpnz)`` turn the nonzeros into ``csc_matrix``;
+    ``layout`` describes where each block's outputs are."""
+
+    def __init__(self, bvp, monitors_fn):
+        system = bvp.system
+        self.system = system
+        n, S, N = bvp.n, bvp.S, bvp.n_unknowns
+        npar = bvp.np
+        self.N, self.np = N, npar
+        U = ca.MX.sym("U", N)
+        p = ca.MX.sym("p", npar)
+        r_parts, rj_parts, jnz, jpnz, rows, cols, prow, pcol = [], [], [], [], [], [], [], []
+        floq = []
+        self.floq_slices = []
+        self.wrap_flip = None
+        self.coll_slices = []  # per segment: (start, stop) of its collocation block in the nonzeros, pattern
+        row0 = 0
+        nzpos = 0
+        fpos = 0
+        sig = bvp.signature
+        for i, sg in enumerate(sig):
+            c = bvp.colls[i]
+            a = int(bvp.offsets[i])
+            X, T = U[a:a + c.nx], U[a + c.nx]
+            h = ca.DM(c.h)
+            cb = collocation_block(system, sg.mode, c)
+            r_parts.append(cb.fr(X, T, p, h))
+            rc, jx, jp = cb.fj(X, T, p, h)
+            rj_parts.append(rc)
+            jnz.append(jx)
+            jpnz.append(jp)
+            rows.append(row0 + cb.jx[0])
+            cols.append(a + cb.jx[1])
+            prow.append(row0 + cb.jp[0])
+            pcol.append(cb.jp[1])
+            self.coll_slices.append((nzpos, nzpos + len(cb.jx[0]), cb.jx, c.n_equations, c.nx + 1))
+            nzpos += len(cb.jx[0])
+            row0 += c.n_equations
+            j = (i + 1) % S
+            wrap = j == 0
+            bb = boundary_block(system, sg, sig[j].mode, wrap)
+            xe = X[c.nx - n:c.nx]
+            b = int(bvp.offsets[j])
+            xs = U[b:b + n]
+            r_parts.append(bb.fr(xe, xs, p))
+            rb, je, js, jpb = bb.fj(xe, xs, p)
+            rj_parts.append(rb)
+            jnz += [je, js]
+            rows += [row0 + bb.je[0], row0 + bb.js[0]]
+            cols += [a + c.nx - n + bb.je[1], b + bb.js[1]]
+            if wrap:
+                # the anti-periodic closing condition x_0(0) = -R(x_end) (period doubling): the
+                # continuity rows' derivative with respect to the end state changes sign
+                drift = ~system.periodic_mask
+                er = bb.je[0]
+                flip = (er >= 1) & ~drift[np.clip(er - 1, 0, n - 1)]
+                self.wrap_flip = nzpos + np.flatnonzero(flip)
+            nzpos += len(bb.je[0]) + len(bb.js[0])
+            jpnz.append(jpb)
+            prow.append(row0 + bb.jp[0])
+            pcol.append(bb.jp[1])
+            row0 += n + 1
+            floq += list(bb.ff(xe, p))
+            self.floq_slices.append(fpos)
+            fpos += n * n + 3 * n
+        self.n_equations = row0
+        mon = self._monitor_function(bvp, monitors_fn)
+        m, mU, mp = mon(U, p)
+        self._mU_pattern = self._mon_pattern
+        r = ca.vertcat(*r_parts)
+        rj = ca.vertcat(*rj_parts)
+        Fq = ca.vertcat(*floq)
+        self._residual = Buffered(ca.Function("sig_r", [U, p], [r]))
+        self._point = Buffered(ca.Function("sig_pt", [U, p], [m, Fq]))
+        self._full = Buffered(ca.Function("sig_full", [U, p], [rj, ca.vertcat(*jnz), ca.vertcat(*jpnz), m, mU, mp, Fq]))
+        self._csc_U = CscLayout(np.concatenate(rows), np.concatenate(cols), (row0, N))
+        self._csc_p = CscLayout(np.concatenate(prow), np.concatenate(pcol), (row0, npar))
+        self.jac_rows = np.concatenate(rows)
+        self.jac_cols = np.concatenate(cols)
+        self.pjac_rows = np.concatenate(prow)
+        self.pjac_cols = np.concatenate(pcol)
+
+    def _monitor_function(self, bvp, monitors_fn):
+        from .bvp import MonitorContext
+
+        N, npar = self.N, self.np
+        for Sym in (_sym(self.system), ca.MX):
+            try:
+                U = Sym.sym("U", N)
+                p = Sym.sym("p", npar)
+                ctx = MonitorContext(bvp, U, p)
+                mons = dict(monitors_fn(ctx)) if monitors_fn is not None else {}
+                mons.setdefault("period", (ctx.total_time, ""))
+                names = list(mons)
+                exprs = [Sym(mons[k][0]) if not isinstance(mons[k][0], Sym) else mons[k][0] for k in names]
+                m = ca.vertcat(*exprs)
+                mU, mp = ca.jacobian(m, U), ca.jacobian(m, p)
+                f = ca.Function("mon", [U, p], [m, mU.nz[:], ca.densify(mp)])
+            except (RuntimeError, NotImplementedError, TypeError):
+                if Sym is ca.MX:
+                    raise
+                continue
+            self.monitor_names = names
+            self.monitor_units = {k: mons[k][1] for k in names}
+            self._mon_pattern = _pattern(mU)
+            return f
+        raise AssertionError("unreachable")
+
+    # ---- evaluations --------------------------------------------------------
+    def residual(self, U, p) -> np.ndarray:
+        return self._residual(U, p)[0]
+
+    def point(self, U, p) -> dict:
+        m, Fq = self._point(U, p)
+        return {"m": m, "floquet": Fq}
+
+    def full(self, U, p) -> dict:
+        r, jnz, jpnz, m, mU, mp, Fq = self._full(U, p)
+        return {"r": r, "jnz": jnz, "jpnz": jpnz, "m": m, "mU": mU, "mp": mp, "floquet": Fq}
+
+    # ---- assembly -------------------------------------------------------------
+    def jacobian_U(self, jnz, *, anti=False) -> sp.csc_matrix:
+        """dF/dU as csc from the nonzeros; ``anti``: with the anti-periodic closing condition."""
+        if anti:
+            jnz = jnz.copy()
+            jnz[self.wrap_flip] *= -1.0
+        return self._csc_U.matrix(jnz)
+
+    def jacobian_p(self, jpnz) -> sp.csc_matrix:
+        return self._csc_p.matrix(jpnz)
+
+    def monitor_gradients(self, mU, mp):
+        """(dM/dU dense, dM/dp dense)."""
+        nm = len(self.monitor_names)
+        G = np.zeros((nm, self.N))
+        r, c = self._mon_pattern
+        G[r, c] = mU
+        return G, mp.reshape(self.np, nm).T
+
+    def collocation_jacobian(self, jnz, i) -> sp.csc_matrix:
+        """d(collocation equations of segment i)/d[X_i; T_i] from the nonzeros."""
+        a, b, (r, c), nr, nc = self.coll_slices[i]
+        return sp.csc_matrix((jnz[a:b], (r, c)), shape=(nr, nc))
+
+    def floquet_parts(self, Fq, i):
+        """(Rx, f-, f+, hx) at the end of segment i."""
+        n = self.system.n
+        a = self.floq_slices[i]
+        Rx = Fq[a:a + n * n].reshape(n, n).T
+        fm = Fq[a + n * n:a + n * n + n]
+        fp = Fq[a + n * n + n:a + n * n + 2 * n]
+        hx = Fq[a + n * n + 2 * n:a + n * n + 3 * n]
+        return Rx, fm, fp, hx
+
+
+class CscLayout:
+    """Compressed-column layout of a fixed pattern given by (rows, cols) of a nonzero vector:
+    ``matrix(values)`` gathers the values into csc order (shared index arrays)."""
+
+    def __init__(self, rows, cols, shape):
+        order = np.lexsort((rows, cols))
+        self.order = order
+        self.shape = shape
+        idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
+        self.indices = rows[order].astype(idx_dtype)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
+
+    def matrix(self, values) -> sp.csc_matrix:
+        return _csc(np.asarray(values)[self.order], self.indices, self.indptr, self.shape)
+
+
+def _csc(data, indices, indptr, shape) -> sp.csc_matrix:
+    """csc_matrix on given index arrays without checks or copies (they are shared)."""
+    M = sp.csc_matrix(shape, dtype=float)
+    M.data, M.indices, M.indptr = data, indices, indptr
+    return M
