@@ -1,10 +1,13 @@
 """Sparse LU factorizations that reuse the analysis of a recurring sparsity pattern.
 
 Continuation factorizes matrices of one pattern again and again (every Newton step and
-tangent of a piece of branch).  :func:`factorize` orders the columns once per pattern
-(SuperLU's COLAMD on the first matrix) and gives later matrices of the same pattern to SuperLU
-already permuted, so only the numeric factorization (with threshold partial pivoting,
-``diag_pivot_thresh=0.1``) is repeated.  :func:`augment` stacks dense rows under a sparse
+tangent of a piece of branch).  :func:`factorize` chooses the column ordering once per pattern
+(the given order, which for collocation problems is the chain of collocation blocks with the
+border columns last, unless SuperLU's COLAMD fills clearly less) and gives later matrices of
+the same pattern to SuperLU already ordered, so only the numeric factorization (with threshold
+partial pivoting, ``diag_pivot_thresh=0.1``) is repeated.  SuperLU in block order measured
+as fast as KLU (kvxopt, symbolic analysis reused) and MKL Pardiso (pypardiso, numeric phase
+only) on the capsule's collocation systems, see the README.  :func:`augment` stacks dense rows under a sparse
 matrix (the borders of continuation) with the index arrays of the result computed once per
 pattern, so the augmented matrices share one pattern too.
 
@@ -157,12 +160,12 @@ def factorize(M) -> Factorization:
         order = _ORDERINGS.get(M)
         try:
             if order is None:
-                lu = spla.splu(M, diag_pivot_thresh=PIVOT_THRESHOLD)
-                perm = np.asarray(lu.perm_c, dtype=np.int64)
-                _ORDERINGS.put(M, _column_gather(M, perm))
-                f = Factorization(lu)
+                kind, f, gather = _choose_ordering(M)
+                _ORDERINGS.put(M, (kind, None, gather))
+            elif order[0] == "natural":
+                f = Factorization(spla.splu(M, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD))
             else:
-                perm, gather, indices, indptr = order
+                perm, gather, indices, indptr = order[2]
                 Mp = sp.csc_matrix(M.shape, dtype=float)
                 Mp.data, Mp.indices, Mp.indptr = M.data[gather], indices, indptr
                 f = Factorization(spla.splu(Mp, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD), perm)
@@ -174,6 +177,18 @@ def factorize(M) -> Factorization:
     finally:
         LINALG_STATS["time"] += time.perf_counter() - t0
         LINALG_STATS["count"] += 1
+
+
+def _choose_ordering(M):
+    """The column ordering of M's pattern, chosen once: the given order (for continuation of
+    collocation problems the chain of collocation blocks, border columns last, which keeps the
+    factors nearly block-banded) unless COLAMD's fills clearly less."""
+    natural = spla.splu(M, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD)
+    colamd = spla.splu(M, diag_pivot_thresh=PIVOT_THRESHOLD)
+    if natural.L.nnz + natural.U.nnz <= 1.5 * (colamd.L.nnz + colamd.U.nnz):
+        return ("natural", Factorization(natural), None)
+    perm = np.asarray(colamd.perm_c, dtype=np.int64)
+    return ("colamd", Factorization(colamd), _column_gather(M, perm))
 
 
 def _column_gather(M, perm):
