@@ -1,18 +1,23 @@
-"""The paper's Fig. 5 continuation against a brute-force simulation sweep, in one script.
+"""The paper's Fig. 5 continuation against its cost floor and a brute-force simulation sweep, in one script.
 
 1. Continuation: ``problems/capsule/runs/fig5.toml`` (setup included: problem loading,
-   CasADi function construction, the start simulation), wall time, and the share of it
-   spent in sparse linear solves (Newton corrections, tangents).
-2. Brute force (what users do without continuation): sweep T upward from 72.0 ms on the
+   CasADi function construction, the start simulation, every restart), wall time, and the share
+   of it spent in sparse factorizations and solves.
+2. Cost floor (issue #11): the work per point that cannot be avoided - one residual with its
+   sparse Jacobian and one sparse LU (with a solve) of the continuation system of the same size -
+   times 3 Newton steps per point, summed over the points of the branch, each point with the
+   system of its own mode sequence (timed here, best of several repetitions).
+3. Brute force (what users do without continuation): sweep T upward from 72.0 ms on the
    non-impacting attractor and downward from 62 ms on the front-and-back impacting attractor in
    steps of 0.01 ms, each step starting from the last state and simulating ``--periods``
    forcing periods; F1 is where the attractor followed upward is lost (Tc or Vavg jump: the
    grazing GR1 just before it is continuous), F2 where the impacting one is lost.  Both
    located to 0.01 ms.
 
-Prints both sets of values and the ratio of times.
+Prints the special points and the ratios continuation / floor (issue #11: at most 3) and brute
+force / continuation (at least 3).
 
-    .venv/bin/python benchmarks/bench_fig5.py [--periods 300] [--json]
+    .venv/bin/python benchmarks/bench_fig5.py [--periods 300] [--no-bruteforce] [--json]
 """
 from __future__ import annotations
 
@@ -26,10 +31,11 @@ import numpy as np
 
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
 from hybridcont import load_problem, simulate
-from hybridcont.core.newton import LINALG_STATS
+from hybridcont.core.linalg import LINALG_STATS, augment, factorize
 from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
 ROOT = Path(__file__).resolve().parents[1]
+NEWTON_STEPS = 3
 
 
 def run_continuation(out):
@@ -41,6 +47,59 @@ def run_continuation(out):
     wall = time.perf_counter() - t0
     sp = [(s.label, s.param) for s in branch.special]
     return wall, LINALG_STATS["time"], LINALG_STATS["count"], sp, branch
+
+
+def _best(fun, reps=15):
+    fun()
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fun()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def newton_step_cost(bvp, U, p):
+    """(seconds of residual + sparse Jacobian, seconds of LU + solve) of one Newton step of the
+    continuation system [F_U F_T; t^T] of this BVP at (U, p)."""
+    ev = bvp.compiled
+    rng = np.random.default_rng(0)
+    t = rng.standard_normal(bvp.n_unknowns + 1)
+    t /= np.linalg.norm(t)
+    ip = 0
+
+    def evaluate():
+        d = ev.full(U, p)
+        J = ev.jacobian_U(d["jnz"])
+        Jp = ev.jacobian_p(d["jpnz"])[:, [ip]]
+        return d, J, Jp
+
+    t_eval = _best(evaluate)
+    import scipy.sparse as sp
+
+    _, J, Jp = evaluate()
+    M = augment(sp.hstack([J, Jp], format="csc"), t[None, :])
+    rhs = np.ones(M.shape[0])
+    t_lu = _best(lambda: factorize(M).solve(rhs))
+    return t_eval, t_lu
+
+
+def cost_floor(branch):
+    """Sum over the branch's points of NEWTON_STEPS x (residual + Jacobian + LU) of their own
+    signature's system; returns (floor seconds, per-signature costs)."""
+    prob_p = {}
+    for pt in branch.points:
+        if pt.U is not None and pt.signature_id not in prob_p:
+            prob_p[pt.signature_id] = (pt.U, pt.pvec)
+    costs = {}
+    for sid, bvp in enumerate(branch.bvps):
+        if sid in prob_p:
+            U, p = prob_p[sid]
+        else:  # a piece without a stored profile: the cost does not depend on the values
+            U, p = np.ones(bvp.n_unknowns), next(iter(prob_p.values()))[1]
+        costs[sid] = (bvp.n_unknowns,) + newton_step_cost(bvp, U, p)
+    floor = sum(NEWTON_STEPS * (costs[pt.signature_id][1] + costs[pt.signature_id][2]) for pt in branch.points)
+    return floor, costs
 
 
 def state(prob, pv, res):
@@ -102,35 +161,51 @@ def brute_force(periods):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=300, help="periods per sweep step")
+    ap.add_argument("--no-bruteforce", action="store_true", help="skip the brute-force sweep")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    cpu0 = time.process_time()
     with tempfile.TemporaryDirectory() as tmp:
         wall, t_lin, n_lin, sp, branch = run_continuation(Path(tmp) / "fig5.h5")
+    cpu = time.process_time() - cpu0
+    floor, costs = cost_floor(branch)
     f1c = [v for lab, v in sp if lab == "SN" and 72.2 < v < 72.4]
     f2c = [v for lab, v in sp if lab == "SN" and 56 < v < 59]
-    t_bf, f1b, f2b, sims = brute_force(args.periods)
+    n = len(branch.points)
     out = {
         "continuation_wall_s": wall,
-        "linear_solve_s": t_lin,
-        "linear_solves": n_lin,
-        "linear_solve_share": t_lin / wall,
-        "continuation_points": len(branch.points),
+        "continuation_cpu_s": cpu,
+        "linear_algebra_s": t_lin,
+        "factorizations": n_lin,
+        "linear_algebra_share": t_lin / wall,
+        "continuation_points": n,
+        "signatures": len(branch.bvps),
+        "largest_system": max(c[0] for c in costs.values()) + 1,
+        "eval_ms_largest": 1e3 * max(c[1] for c in costs.values()),
+        "lu_ms_largest": 1e3 * max(c[2] for c in costs.values()),
+        "cost_floor_s": floor,
+        "ratio_continuation_over_floor": wall / floor,
+        "wall_per_point_ms": 1e3 * wall / n,
         "special_points": sp,
         "F1_continuation_ms": f1c[0] if f1c else None,
         "F2_continuation_ms": f2c[0] if f2c else None,
-        "bruteforce_wall_s": t_bf,
-        "bruteforce_simulations": sims,
-        "F1_bruteforce_ms": f1b,
-        "F2_bruteforce_ms": f2b,
-        "time_ratio_bruteforce_over_continuation": t_bf / wall,
     }
+    if not args.no_bruteforce:
+        t_bf, f1b, f2b, sims = brute_force(args.periods)
+        out.update({
+            "bruteforce_wall_s": t_bf,
+            "bruteforce_simulations": sims,
+            "F1_bruteforce_ms": f1b,
+            "F2_bruteforce_ms": f2b,
+            "ratio_bruteforce_over_continuation": t_bf / wall,
+        })
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         for k, v in out.items():
             if k != "special_points":
                 print(f"{k:45s} {v}")
-        print("special points:", ", ".join(f"{lab} {v:.6f}" for lab, v in sp))
+        print("special points:", ", ".join(f"{lab} {v:.7f}" for lab, v in sp))
 
 
 if __name__ == "__main__":

@@ -858,6 +858,8 @@ class _Context:
         nz = float(np.linalg.norm(z))
         if not nz > 0 or not math.isfinite(nz):
             raise np.linalg.LinAlgError("tangent has zero or non-finite norm")
+        if not self.settings.detect_branch_points:  # the determinant is read only by the BP test
+            return z / nz, 1, math.nan
         return z / nz, lu.sign, lu.logabsdet + math.log(nz)
 
     def state(self, u, c, iterations=0):
@@ -1098,7 +1100,7 @@ class ContinuationRun:
         ctx = self._ctx
         cf, cg = self.algorithm.constraint(ctx, a.u, a.t, sigma)
         fun, jac = ctx.system(cf, cg)
-        s_k, st_k = min(known, key=lambda item: abs(item[0] - sigma))
+        s_k, st_k = min((k for k in known if k[1].t is not None), key=lambda item: abs(item[0] - sigma))
         rate = float(np.asarray(cg(st_k.u), dtype=float) @ st_k.t)
         guesses = []
         if rate != 0.0 and math.isfinite(rate):

@@ -70,6 +70,7 @@ class Factorization:
         self._lu = lu
         self._perm = perm  # column permutation applied before SuperLU (None: none)
         self._dense = dense
+        self._det = None
 
     def solve(self, b, trans=False):
         b = np.asarray(b, dtype=float)
@@ -91,6 +92,11 @@ class Factorization:
             LINALG_STATS["time"] += time.perf_counter() - t0
 
     def _det_parts(self):
+        if self._det is None:
+            self._det = self._compute_det_parts()
+        return self._det
+
+    def _compute_det_parts(self):
         if self._dense:
             lu, piv = self._lu
             d = np.diag(lu)
@@ -171,8 +177,6 @@ def factorize(M) -> Factorization:
                 f = Factorization(spla.splu(Mp, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD), perm)
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise np.linalg.LinAlgError(str(exc)) from exc
-        if f.singular:
-            raise np.linalg.LinAlgError("matrix is singular")
         return f
     finally:
         LINALG_STATS["time"] += time.perf_counter() - t0

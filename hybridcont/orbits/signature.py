@@ -204,7 +204,10 @@ class SignatureProblem:
         missing = [k for k in want if k not in vals]
         if missing:
             U, p = self.split(u)
-            vals.update(self.validity_tests.values(U, p, self.point(u), missing))
+            data = self.point(u)
+            if "parts" not in data:
+                data["parts"] = self.bvp.unpack(U)
+            vals.update(self.validity_tests.values(U, p, data, missing))
         return vals if labels is None else {k: vals[k] for k in want}
 
     def test_functions(self):

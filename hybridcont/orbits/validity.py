@@ -78,8 +78,8 @@ class ValidityTests:
 
     def values(self, U, p, data, labels=None) -> dict:
         """Test values at (U, p) from the point's compiled outputs ``data``."""
-        bvp, sys_ = self.bvp, self.system
-        parts = bvp.unpack(U)
+        bvp = self.bvp
+        parts = data.get("parts") or bvp.unpack(U)
         out = {}
         for label in (self.labels if labels is None else labels):
             _, kind, i, k, _, term = self._by_label[label]
