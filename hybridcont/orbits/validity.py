@@ -80,6 +80,7 @@ class ValidityTests:
         """Test values at (U, p) from the point's compiled outputs ``data``."""
         bvp = self.bvp
         parts = data.get("parts") or bvp.unpack(U)
+        total = float(sum(abs(T) for _, T in parts))
         out = {}
         for label in (self.labels if labels is None else labels):
             _, kind, i, k, _, term = self._by_label[label]
@@ -87,7 +88,7 @@ class ValidityTests:
             if kind == "duration":
                 out[label] = T
             elif kind == "guard":
-                out[label] = self._excursion(i, k, X, T, p, term, data)
+                out[label] = self._excursion(i, k, X, T, p, term, data, total)
             else:
                 out[label] = self._via(bvp.signature[i], k, X, p)
         return out
@@ -123,7 +124,7 @@ class ValidityTests:
             r = grids[i] = (G, dg2[:, 0], dg2[:, 1], ddg2.reshape(2, ne).T[:, 0])
         return r
 
-    def _excursion(self, i, k, X, T, p, terminal, data):
+    def _excursion(self, i, k, X, T, p, terminal, data, total):
         """max over the segment of the signed guard (firing side positive), deflated at known zeros."""
         sys_ = self.system
         sg = self.bvp.signature[i]
@@ -151,10 +152,10 @@ class ValidityTests:
             psi[0] = 0.5 * s * ddg0
         if terminal:
             psi[-1] = -s * dg1
-        if entry or terminal:
-            # with known zeros divided out, a sample whose guard value is at the rounding level of
-            # the states says nothing (on a just-inserted short segment all interior ones are):
-            # the analytic limits at the ends and the resolved samples decide
+        if (entry or terminal) and abs(T) <= 1e-4 * total:
+            # with known zeros divided out, a sample of a just-inserted short segment whose guard
+            # value is at the rounding level of the states says nothing (the profile scales like
+            # T^order): the analytic limits at the ends and the resolved samples decide
             noise = 1e3 * np.finfo(float).eps * (1.0 + float(np.max(np.abs(X))))
             unresolved = np.abs(phi) <= noise
             unresolved[0] &= not entry
