@@ -532,3 +532,42 @@ def test_pool_workers_end_with_their_parent(tmp_path, signame):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def _children(pid):
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGKILL"])
+def test_cli_workers_end_with_the_command(tmp_path, signame):
+    """A `basins` run on 2 worker processes, ended by SIGTERM (a timeout) or SIGKILL: no worker
+    outlives it, and the output keeps every chunk finished."""
+    import signal
+
+    run_file = (CAPSULE / "runs" / "basins_72p2.toml").read_text().replace('problem = ".."', f'problem = "{CAPSULE}"')
+    (tmp_path / "b.toml").write_text(run_file)
+    p = subprocess.Popen([sys.executable, "-c", "from hybridcont.cli import main; main()", "basins",
+                          str(tmp_path / "b.toml"), "--out", str(tmp_path / "b.h5"), "--workers", "2", "--quiet"],
+                         cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while len(_children(p.pid)) < 2 and time.time() < deadline and p.poll() is None:
+            time.sleep(0.2)
+        workers = _children(p.pid)
+        assert len(workers) >= 2, p.stderr.read() if p.poll() is not None else "no workers"
+        time.sleep(1.0)
+        p.send_signal(getattr(signal, signame))
+        p.wait(60)
+        deadline = time.time() + 15
+        while any(_alive(w) for w in workers) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), f"workers outlived the command ({signame})"
+        if signame == "SIGTERM":
+            assert p.returncode == 128 + signal.SIGTERM and "terminated" in p.stderr.read()
+        with h5py.File(tmp_path / "b.h5", "r") as f:  # readable, not complete
+            assert not f["basins"].attrs["complete"]
+    finally:
+        if p.poll() is None:
+            p.kill()
