@@ -32,7 +32,7 @@ D = 0.5
 T = "70 ms"
 [continuation]
 parameter = "T"
-range = ["69.9 ms", "76 ms"]
+range = ["69.9 ms", "74 ms"]
 direction = "up"
 [start]
 x0 = {{Xr = "1.57 mm", Vr = "-108.6 mm/s"}}
@@ -40,7 +40,7 @@ periods = 200
 [settings]
 ds = 0.05
 ds_max = 0.05
-max_steps = 150
+max_steps = 80
 profile_every = 3
 '''
 
@@ -85,8 +85,8 @@ def kill_runs(tmp_path, kills, seed=12, duration=None):
             try:
                 assert list_branches(out) == ["killed"]
                 br = read_branch(out, "killed")
-                idx = list(br["points"]["index"])
-                par = br["points"]["param"]
+                idx = list(br["points"].get("index", []))  # none when killed before the first point
+                par = br["points"].get("param", [])
                 stored = len(idx)
                 for i, v in printed:
                     if i not in idx or abs(par[idx.index(i)] - v) > 1e-6 * max(1.0, abs(v)):

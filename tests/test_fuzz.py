@@ -209,6 +209,12 @@ RUN = {
 }
 
 
+RUN_BRANCHES = {**RUN, "branches": [{"name": "a", "continuation": {"direction": "down"}},
+                                    {"name": "b", "start": {"periods": 50}}],
+                "switch": {"at": "PD", "occurrence": 1, "name": "p2", "direction": "down"},
+                "plot": {"y": ["Vavg"], "numbering": "ascending", "names": {"SN": "F"}, "named": ["PD", "SN"]}}
+
+
 def _continue_case(doc, truncate=None, plot=False):
     with tempfile.TemporaryDirectory(prefix="hc-fuzz-") as d:
         d = Path(d)
@@ -239,8 +245,9 @@ def test_fuzz_truncated_run_files(frac):
 
 @pytest.mark.slow
 @settings(max_examples=200, **SLOW)
-@given(mutated(RUN, n_max=4), st.none() | st.floats(0.02, 0.99), st.booleans())
-def test_fuzz_run_files_slow(doc, truncate, plot):
+@given(st.sampled_from([RUN, RUN_BRANCHES]), st.data(), st.none() | st.floats(0.02, 0.99), st.booleans())
+def test_fuzz_run_files_slow(base, data, truncate, plot):
+    doc = data.draw(mutated(base, n_max=4))
     _continue_case(doc, truncate=truncate if truncate is not None and truncate < 0.3 else None, plot=plot)
 
 
@@ -291,14 +298,15 @@ def test_fuzz_explore_run_files_slow(kind, data):
 
 
 @pytest.mark.slow
-@settings(max_examples=25, **SLOW)
-@given(mutated(SWEEP, n_max=2))
-def test_fuzz_sweep_command_slow(doc):
+@settings(max_examples=40, **SLOW)
+@given(st.sampled_from(["basins", "sweep"]), st.data())
+def test_fuzz_explore_commands_slow(kind, data):
+    doc = data.draw(mutated(BASINS if kind == "basins" else SWEEP, n_max=2))
     with tempfile.TemporaryDirectory(prefix="hc-fuzz-") as d:
         d = Path(d)
-        doc = {**doc, "output": {"out": str(d / "s.h5"), "plot": str(d / "s.png")}}
+        doc = {**doc, "output": {"out": str(d / "o.h5"), "plot": str(d / "o.png")}}
         (d / "run.toml").write_text(to_toml(doc))
-        check_cli("run file (sweep command)", ["sweep", d / "run.toml", "--quiet", "--executor", "serial"], d)
+        check_cli(f"run file ({kind} command)", [kind, d / "run.toml", "--quiet", "--executor", "serial"], d)
 
 
 # --------------------------------------------------------------------------
@@ -500,7 +508,7 @@ def _apply_h5(path, ops):
                 elif op == "attr":
                     obj.attrs[["status", "message", "parameter", "modes", "durations", "unit"][i % 6]] = \
                         ["x", -5, "{", np.arange(3)][int(frac * 3.99)]
-        except OSError:  # the file is already unreadable: that is a case too
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError):  # already unreadable: a case too
             pass
 
 

@@ -57,10 +57,12 @@ def _settings_overrides(pairs, cls):
     return out
 
 
-def _run_data(ctx, run, problem_path, without_run):
-    """The run file's data, the problem and the --NAME VALUE overrides of the basins and sweep
-    commands (the parameter-set word, e.g. --surface, replaces the file's set)."""
+def _run_data(ctx, run, problem_path, without_run, kind):
+    """The run file's data (checked against its schema), the problem and the --NAME VALUE
+    overrides of the basins and sweep commands (the parameter-set word, e.g. --surface,
+    replaces the file's set)."""
     from ..model.problem import load_problem, read_toml
+    from ..runs.schema import check_explore_file
 
     if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
         ctx.args.insert(0, run)
@@ -73,6 +75,7 @@ def _run_data(ctx, run, problem_path, without_run):
         from ..explore.basins import _problem_from_run
 
         prob = _problem_from_run(data, run)
+    check_explore_file(data, run, kind=kind, set_label=prob.set_label)  # before the flags are merged in
     set_name, overrides = parse_extra_args(ctx.args, prob)
     data = dict(data)
     if set_name is not None:
@@ -110,7 +113,7 @@ def register(main):
         """
         from ..explore.basins import BasinSettings, compute_basins, load_basin_run, plot_basins
 
-        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --x and --y")
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --x and --y", "basins")
         grid = dict(data.get("grid", {}))
         for key, spec in (("x", xspec), ("y", yspec)):
             if spec:
@@ -196,7 +199,7 @@ def register(main):
         """
         from ..explore.sweep import SweepSettings, compute_sweep, load_sweep_run, plot_sweep
 
-        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --parameter and --range")
+        run, data, prob, overrides = _run_data(ctx, run, problem_path, "--problem with --parameter and --range", "sweep")
         sw = dict(data.get("sweep", {}))
         if parameter:
             sw["parameter"] = parameter
