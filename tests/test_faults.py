@@ -571,3 +571,37 @@ def test_cli_workers_end_with_the_command(tmp_path, signame):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+# ---------------------------------------------------------------- row: --T 1e30s (bounded, interruptible)
+def _cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-c", "from hybridcont.cli import main; main()", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_absurd_forcing_period_ends_with_exit_2():
+    """A forcing period far beyond the model's time scales: a bounded amount of work, then one
+    line and exit 2 (the simulator's SimulationLimitError), never an endless kernel."""
+    t0 = time.time()
+    p = _cli("simulate", CAPSULE, "--periods", "5", "--T", "1e30s", "--quiet")
+    assert p.returncode == 2, p.stderr[-500:]
+    err = p.stderr.strip()
+    assert len(err.splitlines()) == 1 and "forcing period" in err, err
+    assert time.time() - t0 < 280
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_long_simulation_ends_on_a_signal(signame, code):
+    """Ctrl-C (or SIGTERM) inside a long simulation: the command ends within seconds."""
+    import signal
+
+    p = subprocess.Popen([sys.executable, "-c", "from hybridcont.cli import main; main()", "simulate", str(CAPSULE),
+                          "--periods", "5", "--T", "1e6s", "--quiet"], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(8.0)  # imports, compiled kernels loaded, inside the stepping
+    assert p.poll() is None
+    t0 = time.time()
+    p.send_signal(getattr(signal, signame))
+    p.wait(30)
+    assert time.time() - t0 < 10 and p.returncode == code, (p.returncode, p.stderr.read()[-300:])
