@@ -18,31 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-CAPSULE = ROOT / "problems" / "capsule"
-
-RUN = '''
-problem = "{problem}"
-surface = "aluminium"
-out = "{out}"
-name = "killed"
-[fixed]
-Pd = "172.4 mN"
-D = 0.5
-T = "70 ms"
-[continuation]
-parameter = "T"
-range = ["69.9 ms", "74 ms"]
-direction = "up"
-[start]
-x0 = {{Xr = "1.57 mm", Vr = "-108.6 mm/s"}}
-periods = 200
-[settings]
-ds = 0.05
-ds_max = 0.05
-max_steps = 80
-profile_every = 3
-'''
+from short_runs import capsule_run
 
 POINT = re.compile(r"^\s*(\d+)\s+([-+0-9.eE]+) ms\s+T=")
 
@@ -59,7 +35,8 @@ def kill_runs(tmp_path, kills, seed=12, duration=None):
 
     out = tmp_path / "out.h5"
     rf = tmp_path / "run.toml"
-    rf.write_text(RUN.format(problem=CAPSULE, out=out))
+    rf.write_text(capsule_run(out, name="killed", end="74 ms",
+                              settings="ds = 0.05\nds_max = 0.05\nmax_steps = 80\nprofile_every = 3"))
     cmd = [sys.executable, "-c", "from hybridcont.cli import main; main()", "continue", str(rf), "--no-plot"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     if duration is None:  # one complete run tells how long a run takes here

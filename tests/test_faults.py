@@ -18,9 +18,7 @@ import pytest
 from click.testing import CliRunner
 
 from hybridcont.cli.app import main
-
-ROOT = Path(__file__).resolve().parents[1]
-CAPSULE = ROOT / "problems" / "capsule"
+from short_runs import CAPSULE, capsule_run
 
 
 def run(*args):
@@ -67,33 +65,8 @@ def no_work(monkeypatch):
     return boom
 
 
-RUN = '''
-problem = "{problem}"
-surface = "aluminium"
-out = "{out}"
-name = "short"
-[fixed]
-Pd = "172.4 mN"
-D = 0.5
-T = "70 ms"
-[continuation]
-parameter = "T"
-range = ["69.9 ms", "70.5 ms"]
-direction = "up"
-[start]
-x0 = {{Xr = "1.57 mm", Vr = "-108.6 mm/s"}}
-periods = 200
-[settings]
-ds = 0.05
-ds_max = 0.2
-max_steps = 8
-[plot]
-y = ["Tc", "Vavg"]
-'''
-
-
 def runfile(tmp_path, edit=None, name="run.toml", out="br.h5"):
-    text = RUN.format(problem=CAPSULE, out=tmp_path / out)
+    text = capsule_run(tmp_path / out, extra='[plot]\ny = ["Tc", "Vavg"]\n')
     if edit:
         old, new = edit
         assert old in text, old
@@ -513,6 +486,13 @@ def _alive(pid):
         return False
 
 
+def _wait_dead(pids, seconds):
+    deadline = time.time() + seconds
+    while any(_alive(p) for p in pids) and time.time() < deadline:
+        time.sleep(0.1)
+    return not any(_alive(p) for p in pids)
+
+
 @pytest.mark.parametrize("signame", ["SIGKILL", "SIGTERM", "SIGINT"])
 def test_pool_workers_end_with_their_parent(tmp_path, signame):
     import signal
@@ -525,10 +505,7 @@ def test_pool_workers_end_with_their_parent(tmp_path, signame):
         assert len(pids) == 2 and all(_alive(p) for p in pids)
         parent.send_signal(getattr(signal, signame))
         parent.wait(20)
-        deadline = time.time() + 10
-        while any(_alive(p) for p in pids) and time.time() < deadline:
-            time.sleep(0.1)
-        assert not any(_alive(p) for p in pids), f"workers outlived their parent ({signame})"
+        assert _wait_dead(pids, 10), f"workers outlived their parent ({signame})"
     finally:
         if parent.poll() is None:
             parent.kill()
@@ -560,10 +537,7 @@ def test_cli_workers_end_with_the_command(tmp_path, signame):
         time.sleep(1.0)
         p.send_signal(getattr(signal, signame))
         p.wait(60)
-        deadline = time.time() + 15
-        while any(_alive(w) for w in workers) and time.time() < deadline:
-            time.sleep(0.1)
-        assert not any(_alive(w) for w in workers), f"workers outlived the command ({signame})"
+        assert _wait_dead(workers, 15), f"workers outlived the command ({signame})"
         if signame == "SIGTERM":
             assert p.returncode == 128 + signal.SIGTERM and "terminated" in p.stderr.read()
         with h5py.File(tmp_path / "b.h5", "r") as f:  # readable, not complete

@@ -142,15 +142,10 @@ def _coverage_lines(cov, parameter, unit):
 @guarded
 def info_cmd(file, as_json):
     """List the branches and special points of a continuation file (or describe a simulation file)."""
-    from ..io.hdf5 import branch_has_points, list_branches, read_branch, require_points
+    from ..io.hdf5 import read_branches
 
-    names = list_branches(file)
-    if not names:
-        raise InputError(f"{file} holds no continuation branches (a simulation file? use h5py or hybridcont.io.hdf5.read_simulation)")
     out = {"file": str(file), "branches": []}
-    brs = [read_branch(file, nm) for nm in names]
-    if not any(branch_has_points(br) for br in brs):
-        require_points(brs[0], file)
+    brs = read_branches(file, nonempty=True)
     for br in brs:
         pts = br["points"]
         n = len(pts.get("index", []))
@@ -301,20 +296,12 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
 
       hybridcont plot out/fig7b.h5 --regions multistability --regions progression --grid 12
     """
+    from ..io.hdf5 import read_branches
     from ..plot.figures import plot_branch_file, plot_phase_portraits, plot_profiles
-
-    from ..io.hdf5 import branch_has_points, list_branches, read_branch, require_points
     from .app import check_plot_output
 
     # checked before the work: the file's branches have points, the PNG paths can be written
-    names = list_branches(file)
-    if not names:
-        raise InputError(f"{file} holds no continuation branches; was it written by 'hybridcont continue'?")
-    if branch is not None and branch not in names:
-        raise InputError(f"{file} has no branch '{branch}'; branches: {', '.join(names)}")
-    brs = [read_branch(file, nm) for nm in ([branch] if branch else names)]
-    if not any(branch_has_points(br) for br in brs):
-        require_points(brs[0], file)
+    read_branches(file, branch, nonempty=True)
     png = Path(out) if out else Path(file).with_suffix(".png")
     derived = (["_phase"] if phase else []) + (["_profile"] if profiles else [])
     check_plot_output(png, "--out", derived=derived)

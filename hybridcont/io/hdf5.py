@@ -31,8 +31,8 @@ from .. import __version__
 from ..errors import InputError
 from .outputs import check_output, commit_temporary, lock_output, release_output, temporary_name
 
-__all__ = ["open_output", "write_output", "open_existing", "read_branch", "list_branches", "read_profile",
-           "require_points", "append_rows", "write_simulation", "read_simulation", "str_array"]
+__all__ = ["open_output", "write_output", "open_existing", "read_branch", "read_branches", "list_branches",
+           "read_profile", "require_points", "append_rows", "write_simulation", "read_simulation", "str_array"]
 
 
 def _command_line():
@@ -466,6 +466,21 @@ def read_branch(path, name: str | None = None) -> dict:
         raise _malformed(path, f"branch {name}", exc) from None
     return {"name": name, "attrs": attrs, "points": pts, "special": special, "signatures": sigs,
             "profiles": profiles, "file": file_attrs}
+
+
+def read_branches(path, branch: str | None = None, *, nonempty: bool = False) -> list:
+    """Every branch of a continuation file (or the one named ``branch``) as :func:`read_branch`
+    gives them; InputError when there are none (or, with ``nonempty``, when none of them has
+    a point)."""
+    names = list_branches(path)
+    if not names:
+        raise InputError(f"{path} holds no continuation branches; was it written by 'hybridcont continue'?")
+    if branch is not None and branch not in names:
+        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(names)}")
+    brs = [read_branch(path, nm) for nm in ([branch] if branch else names)]
+    if nonempty and not any(branch_has_points(br) for br in brs):
+        require_points(brs[0], path)
+    return brs
 
 
 def branch_has_points(br: dict) -> bool:
