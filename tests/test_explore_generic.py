@@ -208,3 +208,19 @@ def test_declared_region_classifiers(tmp_path):
             Problem(sys_, plot_spec={"regions": spec})
     with pytest.raises(ProblemDefinitionError, match="not one of summary_keys"):
         Problem(sys_, plot_spec={"regions": {"p": {"quantity": "x"}}}, summary_keys=("y",))
+
+
+@pytest.mark.slow
+def test_duffing_sweep_finds_the_hysteresis_window_between_the_auto_folds(tmp_path):
+    """A problem without orbit summary (no headline quantities): the up and down chains in w find
+    two attractors exactly between the folds of the resonance curve, w = 2.0332952689 and
+    3.3787224302 (AUTO-07p, problems/duffing); the plot falls back to the period k."""
+    r = CliRunner().invoke(main, ["sweep", "--problem", str(ROOT / "problems" / "duffing"), "--parameter", "w",
+                                  "--range", "1.9:3.5:0.2", "--option", "transient=100,max_periods=100",
+                                  "--quiet", "--json", "--plot", str(tmp_path / "d.png")])
+    assert r.exit_code == 0, r.output
+    js = _strict_json(r.stdout)
+    assert js["quantities"] == [] and js["monitor"] == "k"
+    ms = js["multistable_values"]
+    assert ms == pytest.approx([2.1, 2.3, 2.5, 2.7, 2.9, 3.1, 3.3])
+    assert 2.0332952689 < min(ms) < 2.0332952689 + 0.2 and 3.3787224302 - 0.2 < max(ms) < 3.3787224302
