@@ -911,6 +911,7 @@ def _write_final(g, result: BasinResult):
     sh = result.shares()
     g.attrs["unresolved_share"] = sh["unresolved"]
     g.attrs["failed_share"] = sh["failed"]
+    g.attrs["version"] = _FILE_VERSION  # a resumed older file now has this layout
     g.attrs["complete"] = True
     g.file.flush()
 

@@ -507,6 +507,10 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
                 f.close()
                 raise InputError(f"{out}: holds no sweep to resume; drop --resume")
             g = f[_GROUP]
+            if "records" in g and "value" in g["records"] and "headline" not in g["records"]:
+                f.close()
+                raise InputError(f"{out}: written by an older hybridcont (Vavg/Tc columns, no headline); "
+                                 f"use another --out or drop --resume")
             want = _job_attrs(job)
             for key in ("parameter", "parameters", "settings", "initial"):
                 if str(g.attrs.get(key)) != str(want[key]):
