@@ -567,11 +567,12 @@ def test_absurd_forcing_period_ends_with_exit_2():
 @pytest.mark.slow
 @pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_long_simulation_ends_on_a_signal(signame, code):
-    """Ctrl-C (or SIGTERM) inside a long simulation: the command ends within seconds."""
+    """Ctrl-C (or SIGTERM) inside a long simulation (10^8 forcing periods): the command ends
+    within seconds."""
     import signal
 
     p = subprocess.Popen([sys.executable, "-c", "from hybridcont.cli import main; main()", "simulate", str(CAPSULE),
-                          "--periods", "5", "--T", "1e6s", "--quiet"], stdout=subprocess.DEVNULL,
+                          "--periods", "100000000", "--quiet"], stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True)
     time.sleep(8.0)  # imports, compiled kernels loaded, inside the stepping
     assert p.poll() is None
@@ -579,3 +580,44 @@ def test_long_simulation_ends_on_a_signal(signame, code):
     p.send_signal(getattr(signal, signame))
     p.wait(30)
     assert time.time() - t0 < 10 and p.returncode == code, (p.returncode, p.stderr.read()[-300:])
+
+
+SWALLOWER = textwrap.dedent('''\
+    import sys, time
+    from hybridcont.cli.app import guarded
+
+    @guarded
+    def work():
+        print("running", flush=True)
+        while True:
+            try:
+                time.sleep(0.02)
+            except KeyboardInterrupt:  # lost, as an interruption inside a C extension can be
+                pass
+
+    work()
+    ''')
+
+
+@pytest.mark.parametrize("signals, code", [(["SIGTERM"], 143), (["SIGINT", "SIGINT"], 130)])
+def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, code):
+    """If the interruption is swallowed, the command ends anyway: after the grace period
+    (SIGTERM) or at once on a second signal (Ctrl-C twice)."""
+    import signal
+
+    (tmp_path / "w.py").write_text(SWALLOWER)
+    p = subprocess.Popen([sys.executable, str(tmp_path / "w.py")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env={**os.environ, "HYBRIDCONT_SIGNAL_GRACE": "1.5"})
+    try:
+        assert p.stdout.readline().strip() == "running"
+        t0 = time.time()
+        for s in signals:
+            p.send_signal(getattr(signal, s))
+            time.sleep(0.3)
+        p.wait(20)
+        took = time.time() - t0
+        assert p.returncode == code and "did not end" in p.stderr.read()
+        assert took < (1.0 if len(signals) > 1 else 6.0)
+    finally:
+        if p.poll() is None:
+            p.kill()

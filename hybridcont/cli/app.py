@@ -46,20 +46,67 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+#: seconds a command has to end after Ctrl-C / SIGTERM before it is stopped hard
+SIGNAL_GRACE = float(os.environ.get("HYBRIDCONT_SIGNAL_GRACE", "10"))
+_ARMED: list = []  # timers armed by a first signal
+
+
+def _hard_exit(code):  # pragma: no cover - ends the process
+    try:
+        sys.stderr.write(f"error: the command did not end {SIGNAL_GRACE:g} s after the signal: stopped; the output "
+                         f"holds every point flushed so far\n")
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
+
+
 def _on_signal(signum, frame):
-    raise Terminated(signum)
-
-
-def _install_signal_handlers():
+    """Ctrl-C, SIGTERM, SIGHUP: raise in the main thread (the command closes its files with what
+    it computed). An interruption raised inside a C extension can be lost (CasADi checks for
+    signals inside its calls): if the command has not ended ``SIGNAL_GRACE`` s later, or on a
+    second signal, the process ends at once, which leaves the outputs as a kill does (every
+    flushed point kept)."""
     import signal
     import threading
 
+    if _ARMED:
+        _hard_exit(128 + signum)
+    t = threading.Timer(SIGNAL_GRACE, _hard_exit, args=(128 + signum,))
+    t.daemon = True
+    t.start()
+    _ARMED.append(t)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> dict:
+    """Install :func:`_on_signal` where the default handlers are; returns the previous ones."""
+    import signal
+    import threading
+
+    previous = {}
     if threading.current_thread() is not threading.main_thread():
-        return
-    for name in ("SIGTERM", "SIGHUP"):
+        return previous
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
-        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+        if sig is None:
+            continue
+        old = signal.getsignal(sig)
+        if old in (signal.SIG_DFL, None) or (sig == signal.SIGINT and old is signal.default_int_handler):
+            previous[sig] = old
             signal.signal(sig, _on_signal)
+    return previous
+
+
+def _restore_signal_handlers(previous: dict):
+    import signal
+
+    for t in _ARMED:
+        t.cancel()
+    _ARMED.clear()
+    for sig, old in previous.items():
+        signal.signal(sig, old if old is not None else signal.SIG_DFL)
 
 
 def guarded(fn):
@@ -73,7 +120,7 @@ def guarded(fn):
     def wrapper(*args, **kw):
         from ..io.outputs import held_outputs, release_outputs_since
 
-        _install_signal_handlers()
+        handlers = _install_signal_handlers()
         locks = held_outputs()
         try:
             return fn(*args, **kw)
@@ -106,6 +153,7 @@ def guarded(fn):
                  f"please report it)".replace("\n", " "), code=1)
         finally:
             release_outputs_since(locks)  # the outputs this command claimed
+            _restore_signal_handlers(handlers)
 
     return wrapper
 
