@@ -40,7 +40,7 @@ import numpy as np
 
 from ..errors import InputError
 from .attractors import DEFAULT_TOLERANCES, carry_seed, find_attractors, record_starts, steady_orbit
-from .readout import DenseOrbit, readout
+from .readout import ChannelTable, DenseOrbit, readout
 
 __all__ = ["PreparedRun", "prepare_run", "predict", "run_errors", "compare_runs", "plot_comparison",
            "residual_table", "limit_blas_threads", "drive_edges", "run_values", "forcing_period_s",
@@ -164,7 +164,7 @@ def _lsq_phase(t, x, signal, params, period, fs):
         return float(r @ r), c[1]
 
     grid = t[0] + np.arange(64) * period / 64
-    costs = [cost(g) for g in grid]
+    costs = [cost(g)[0] for g in grid]
     i = int(np.argmin(costs))
     a, b = grid[i] - period / 64, grid[i] + period / 64
     gr = (math.sqrt(5) - 1) / 2
@@ -186,19 +186,20 @@ def _lsq_phase(t, x, signal, params, period, fs):
 
 
 def _fold_sigma(t, x, t0, P, fs):
-    """Robust spread of x about its mean cycle of period P (folded at t0)."""
+    """Robust noise level of x about its mean cycle of period P: the samples sorted by their
+    phase (folded at t0), each compared with the line through its two phase neighbours (from
+    other periods, so the cycle's own slope and curvature hardly enter); the median absolute
+    deviation, scaled for the neighbours' own noise, is robust to the jumps of the cycle."""
     ph = (t - t0) % P
-    n_per = max(1.0, (t[-1] - t[0]) / P)
-    nb = max(int(round(P * fs)), int(n_per * P * fs / 4))
-    b = np.minimum((ph / P * nb).astype(int), nb - 1)
-    cnt = np.bincount(b, minlength=nb)
-    s = np.bincount(b, weights=x, minlength=nb)
-    ok = cnt[b] >= 2
-    if ok.sum() < 10:
+    if len(x) < 10:
         return float(np.std(x))
-    mean = s[b] / np.maximum(cnt[b], 1)
-    res = (x - mean)[ok] * np.sqrt(cnt[b][ok] / (cnt[b][ok] - 1.0))
-    return float(1.4826 * np.median(np.abs(res)))
+    o = np.argsort(ph, kind="stable")
+    p, v = ph[o], x[o]
+    dp = p[2:] - p[:-2]
+    w = np.where(dp > 0, (p[1:-1] - p[:-2]) / np.where(dp > 0, dp, 1.0), 0.5)
+    r = v[1:-1] - (v[:-2] + w * (v[2:] - v[:-2]))
+    scale = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
+    return float(1.4826 * np.median(np.abs(r) / scale))
 
 
 def prepare_run(run, problem, *, skip: float = 0.4) -> PreparedRun:
@@ -297,6 +298,8 @@ class _Evaluator:
         self.P = orbit.k * prep.period
         self.sec = orbit.sec
         self.dense = dense_orbit(problem, pv, orbit, prep.run.sampling_hz)
+        tab = ChannelTable(self.dense, self.ro, pv, self.sources, self.dz)
+        self.table = tab if tab.ok else None
 
     def taus(self, j, delta):
         u = self.prep.t - self.prep.t_on - delta - j * self.T
@@ -304,6 +307,9 @@ class _Evaluator:
         return self.orbit.t_start + (u - cyc * self.P) / self.sec, cyc
 
     def signals(self, tau, cyc, names=None):
+        if self.table is not None and (names is None or list(names) == self.sources):
+            vals, j = self.table.values(tau, cyc)
+            return vals, self.dense.modes[j], None
         Z, j = self.dense.states_index(tau)
         if self.dz is not None:
             Z = Z + cyc[:, None] * self.dz[None, :]

@@ -435,7 +435,9 @@ def effect_scan(problem_path, problem, preps, extra=None, *, free=None) -> dict:
     order).  Each affine effect with a family is evaluated at ``HINT_SCAN_FRACTIONS`` of its
     range (both signs for two-sided ranges): its gain is the largest share of the projected
     residual it removes (negative: it only makes things worse).  Non-affine effects are skipped
-    (slow).  Cost: one evaluation of the runs per base parameter and per scanned value."""
+    when the base model is affine (they would cost far more than the base); a base model
+    that is not affine scans them all.  Cost: one evaluation of the runs per base parameter
+    and per scanned value."""
     extra = dict(extra or {})
     problems = Problems(problem_path)
     lib = problem.measurement.effects or {}
@@ -459,9 +461,10 @@ def effect_scan(problem_path, problem, preps, extra=None, *, free=None) -> dict:
 
     rp = proj(r0)
     chi = float(rp @ rp) or 1e-300
+    base_affine = all(problem.system.is_affine(md) for md in problem.system.mode_names)
     effects = {}
     for nm, eff in lib.items():
-        if nm in current or not eff.affine or not eff.family:
+        if nm in current or (base_affine and not eff.affine) or not eff.family:
             continue
         prob = problems.get(tuple(current + [nm]))
         best = None

@@ -12,7 +12,7 @@ import math
 import casadi as ca
 import numpy as np
 
-__all__ = ["Readout", "readout", "DenseOrbit"]
+__all__ = ["Readout", "readout", "DenseOrbit", "ChannelTable"]
 
 
 class Readout:
@@ -151,13 +151,15 @@ def readout(problem, sources) -> Readout:
 class DenseOrbit:
     """States of a simulated orbit at many times by cubic Hermite interpolation.
 
-    Each segment of the orbit is sampled once on a uniform grid (spacing at most ``h``, finer
-    where the mode's own time scale asks for it) together with the vector field at the nodes;
-    between nodes the state is the cubic Hermite interpolant of values and derivatives (error
-    ~ (h rho)^4 / 384 relative, rho the mode's spectral radius).  Segments are never crossed
-    (resets and mode switches stay exact).  ``states(t)`` -> (Z, modes) like
-    ``SimulationResult.sample`` at a fraction of its cost when the same orbit is read at many
-    phase shifts."""
+    Each segment of the orbit is sampled once on a grid of nodes together with the vector
+    field there; between nodes the state is the cubic Hermite interpolant of values and
+    derivatives (error ~ (h rho)^4 / 384 relative, rho the mode's spectral radius).  Node
+    spacing: at most ``h``, and 0.3 / rho for the mode's eigenvalues that do not decay within a
+    node spacing; the fast *decaying* ones (a stiff but stable mode, such as a tiny lag) only
+    need fine nodes where they are excited, at the segment's start, until they have decayed
+    (e^-30).  Segments are never crossed (resets and mode switches stay exact).
+    ``states(t)`` -> (Z, modes) like ``SimulationResult.sample`` at a fraction of its cost
+    when the same orbit is read at many phase shifts."""
 
     MAX_NODES = 40000
 
@@ -169,34 +171,25 @@ class DenseOrbit:
             segs = list(segments[:1])
         self.t0 = np.array([sg.t0 for sg in segs])
         self.modes = np.array([sg.mode for sg in segs], dtype=object)
-        hs, ns, nodes, owner = [], [], [], []
+        nodes = []
         budget = self.MAX_NODES
         for j, sg in enumerate(segs):
             dur = sg.t1 - sg.t0
-            hj = h
-            if sys_.is_affine(sg.mode):
-                A = sys_.affine_numeric(sg.mode, pv)[0]
-                rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
-                if rho > 0:
-                    hj = min(hj, 0.3 / rho)
-            n = max(2, int(math.ceil(dur / hj)) + 1)
-            n = min(n, max(2, budget // max(1, len(segs) - j)))
-            budget -= n
-            hs.append(dur / (n - 1))
-            ns.append(n)
-            nodes.append(sg.t0 + np.arange(n) * (dur / (n - 1)))
-            owner.append(np.full(n, j))
-        self.h = np.array(hs)
-        self.n = np.array(ns)
-        self.off = np.concatenate([[0], np.cumsum(ns)[:-1]])
+            loc = self._local_nodes(sys_, sg, pv, dur, h, max(2, budget // max(1, len(segs) - j)))
+            budget -= len(loc)
+            nodes.append(sg.t0 + loc)
+        self.n = np.array([len(x) for x in nodes])
+        self.off = np.concatenate([[0], np.cumsum(self.n)[:-1]])
         T = np.concatenate(nodes)
-        own = np.concatenate(owner)
+        self.T = T
         Z = np.empty((len(T), sys_.n))
         D = np.empty_like(Z)
+        inner = np.ones(len(T), bool)
+        inner[self.off + self.n - 1] = False
+        Zi, _ = sub.sample(T[inner])
+        Z[inner] = Zi
         for j, sg in enumerate(segs):
-            a, b = self.off[j], self.off[j] + ns[j]
-            Zj, _ = sub.sample(T[a:b - 1]) if ns[j] > 1 else (np.empty((0, sys_.n)), None)
-            Z[a:b - 1] = Zj
+            a, b = self.off[j], self.off[j] + self.n[j]
             Z[b - 1] = sg.z1
             if sys_.is_affine(sg.mode):
                 A, bb, _, _ = sys_.affine_numeric(sg.mode, pv)
@@ -204,25 +197,109 @@ class DenseOrbit:
             else:
                 F = sys_.rhs_function(sg.mode).map(b - a)
                 D[a:b] = np.array(F(Z[a:b].T, np.tile(pv[:, None], (1, b - a)))).reshape(sys_.n, -1).T
-        del own
         self.Z, self.D = Z, D
+        hn = np.diff(T)
+        self.hn = np.append(hn, 1.0)
+
+    @staticmethod
+    def _local_nodes(sys_, sg, pv, dur, h, cap):
+        hs = h
+        fast = None
+        if sys_.is_affine(sg.mode):
+            A = sys_.affine_numeric(sg.mode, pv)[0]
+            if A.size:
+                ev = np.linalg.eigvals(A)
+                dec = ev.real < -3.0 / h
+                slow = ev[~dec]
+                if slow.size and np.max(np.abs(slow)) > 0:
+                    hs = min(h, 0.3 / float(np.max(np.abs(slow))))
+                if np.any(dec):
+                    f = ev[dec]
+                    fast = (0.3 / float(np.max(np.abs(f))), 30.0 / float(np.min(-f.real)))
+        n = max(2, int(math.ceil(dur / hs)) + 1)
+        loc = np.linspace(0.0, dur, min(n, cap))
+        if fast is not None and fast[0] < dur:
+            tf = min(dur, fast[1])
+            extra = np.arange(0.0, tf, fast[0])[: max(0, cap - len(loc))]
+            loc = np.unique(np.concatenate([loc, extra]))
+        return loc
 
     def states(self, t):
         """(Z, modes) at model times ``t``."""
         Z, j = self.states_index(t)
         return Z, self.modes[j]
 
-    def states_index(self, t):
-        """(Z, segment index) at model times ``t`` (the segment's mode is ``self.modes[j]``)."""
+    def index(self, t):
+        """(segment j, node g, local coordinate s in [0, 1], node spacing h) of model times ``t``."""
         t = np.atleast_1d(np.asarray(t, float))
         j = np.clip(np.searchsorted(self.t0, t, side="right") - 1, 0, len(self.t0) - 1)
-        h = self.h[j]
-        u = (t - self.t0[j]) / h
-        i = np.clip(np.floor(u).astype(np.int64), 0, self.n[j] - 2)
-        s = np.clip(u - i, 0.0, 1.0)[:, None]
-        g = self.off[j] + i
+        g = np.searchsorted(self.T, t, side="right") - 1
+        g = np.clip(g, self.off[j], self.off[j] + self.n[j] - 2)
+        h = self.hn[g]
+        s = np.clip((t - self.T[g]) / h, 0.0, 1.0)
+        return j, g, s, h
+
+    def states_index(self, t):
+        """(Z, segment index) at model times ``t`` (the segment's mode is ``self.modes[j]``)."""
+        j, g, s, h = self.index(t)
+        s = s[:, None]
         s2, s3 = s * s, s * s * s
         hh = h[:, None]
         Z = ((2 * s3 - 3 * s2 + 1) * self.Z[g] + (s3 - 2 * s2 + s) * hh * self.D[g]
              + (3 * s2 - 2 * s3) * self.Z[g + 1] + (s3 - s2) * hh * self.D[g + 1])
         return Z, j
+
+    def node_segments(self):
+        """Segment index of every node."""
+        return np.repeat(np.arange(len(self.n)), self.n)
+
+    def hermite(self, V, dV):
+        """Cubic coefficients (nodes, 4, m) of quantities with node values ``V`` (nodes, m) and time
+        derivatives ``dV``: on node interval g, q(s) = sum_k C[g, k] s^k, s in [0, 1]."""
+        hh = self.hn[:, None]
+        a0 = V
+        a1 = hh * dV
+        V1 = np.vstack([V[1:], V[-1:]])
+        d1 = hh * np.vstack([dV[1:], dV[-1:]])
+        a2 = -3 * a0 - 2 * a1 + 3 * V1 - d1
+        a3 = 2 * a0 + a1 - 2 * V1 + d1
+        return np.stack([a0, a1, a2, a3], axis=1)
+
+
+class ChannelTable:
+    """Channels of a dense orbit as cubic polynomials per node interval (channels affine in the
+    state in every mode of the orbit): one gather per evaluation instead of states + readout.
+    A drift of the non-periodic states by ``cyc * dz`` shifts channel values by ``cyc * K``."""
+
+    def __init__(self, dense: DenseOrbit, ro: Readout, pv, names, dz=None):
+        co = ro.coefficients(pv)
+        nseg = dense.node_segments()
+        cols, dcols, kcols = [], [], []
+        self.ok = True
+        for nm in names:
+            if nm in ro.problem.coordinates:
+                c = co[("coord", nm)]
+                cs = [c] * len(dense.modes)
+            else:
+                cs = [co[("out", nm, md)] for md in dense.modes]
+            if any(c is None for c in cs):
+                self.ok = False
+                return
+            C = np.array([c[0] for c in cs])[nseg]
+            d = np.array([c[1] for c in cs])[nseg]
+            cols.append(np.einsum("ij,ij->i", dense.Z, C) + d)
+            dcols.append(np.einsum("ij,ij->i", dense.D, C))
+            kcols.append(C @ dz if dz is not None else np.zeros(len(nseg)))
+        self.names = list(names)
+        self.coef = dense.hermite(np.array(cols).T, np.array(dcols).T)
+        self.K = np.array(kcols).T
+        self.dense = dense
+
+    def values(self, t, cyc=None):
+        """{name: values} at model times ``t`` (drift cycles ``cyc``), and the segment indices."""
+        j, g, s, _ = self.dense.index(t)
+        C = self.coef[g]
+        v = ((C[:, 3] * s[:, None] + C[:, 2]) * s[:, None] + C[:, 1]) * s[:, None] + C[:, 0]
+        if cyc is not None:
+            v = v + cyc[:, None] * self.K[g]
+        return {nm: v[:, i] for i, nm in enumerate(self.names)}, j

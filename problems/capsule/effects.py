@@ -11,6 +11,11 @@ friction law while sliding (Ff = -sign(Vc) Pf phi(|Vc|) + Fdrag) *and* the
 static limits of the stick phase (slip when Fi < -Pf phi_fwd(0) or
 Fi > Pf phi_bwd(0)); the stop guard (Vc reaches 0) is unchanged.
 
+Ranges are where an effect is physical and resolvable: a solenoid's time constant
+below 0.1 ms is no lag at 1 kHz sampling (and only makes the flow stiff), so
+actuator_lag searches tau_a in [0.1 ms, 8 ms] and a fit that ends at 0.1 ms reports
+the effect as absent.
+
 Affine effects (fast exact flows): speed_friction, viscous_drag,
 friction_asymmetry, contact_damping, actuator_lag, solenoid_position,
 spring_preload.  Nonlinear (general integrator): stribeck, cubic_spring.
@@ -114,7 +119,7 @@ LIBRARY = {e.name: e for e in [
                            description="extra damping while in contact with k2 or k3")], ranges={"c_contact": (0.0, 10.0)}, scale={"c_contact": 5.0},
            description="damping while in contact with k2 or k3", family="contact", order=20),
     Effect("actuator_lag", _actuator_lag, parameters=[Parameter("tau_a", 0.0, unit="s", display_unit="ms", bounds=(0, None), strict=False,
-                            description="time constant of the solenoid force (first-order rise and decay)")], ranges={"tau_a": (0.0, 0.008)}, scale={"tau_a": 0.004},
+                            description="time constant of the solenoid force (first-order rise and decay)")], ranges={"tau_a": (1e-4, 0.008)}, scale={"tau_a": 0.004},
            description="first-order rise and decay of the solenoid force (extra state)", family="actuator", order=10),
     Effect("solenoid_position", _solenoid_position, parameters=[Parameter("beta_x", 0.0, unit="1/m", bounds=(None, None),
                            description="Fe = Pd fe (1 + beta_x Xr)")], ranges={"beta_x": (-150.0, 150.0)}, scale={"beta_x": 100.0},
