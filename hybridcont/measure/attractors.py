@@ -55,6 +55,12 @@ class Orbit:
     points: np.ndarray = None
     periods: int = 0
     reached_from: list = field(default_factory=list)
+    kind: str = "steady"  # or "transient": the motion from the record's start, not folded
+    t_rec0: float = 0.0  # transient: the record time of model time 0
+
+    @property
+    def segments(self):
+        return self.steady.segments if self.kind == "steady" else self.sub.segments
 
     @property
     def period_model(self) -> float:
@@ -95,6 +101,36 @@ def steady_orbit(problem, pv, z0, mode0=None, *, max_periods=400, min_periods=8,
     return Orbit(res, sub, steady, k, steady.t_start, np.asarray(steady.z_start, float),
                  np.asarray(steady.z_end, float), problem.seconds(pv), reached,
                  (np.asarray(steady.z_start, float).copy(), mode_seed), label, pts, len(res.poincare_t), [label])
+
+
+def record_transient(problem, pv, prep, *, tolerances=None, max_events=None):
+    """The motion of the model from the record's start (the rig at rest at the drive phase of the
+    record's first sample) over the record, as an Orbit of kind ``transient`` restricted to the
+    steady window (None without a declared rest state)."""
+    import copy
+
+    from ..simulation.simulator import SimulationOptions, SteadyState, simulate
+
+    rs = rest_state(problem, pv, prep.u0) if prep.u0 is not None else None
+    if rs is None:
+        return None
+    sec = problem.seconds(pv)
+    t0 = float(prep.run.t[0])
+    t_end = (prep.t[-1] - t0 + 2 * prep.half + 0.01 * prep.period) / sec
+    rtol, atol, _ = tolerances or DEFAULT_TOLERANCES
+    n_per = (prep.t[-1] - t0) / prep.period + 2
+    opts = SimulationOptions(rtol=rtol, atol=atol, max_events=max_events or int(200 * n_per) + 1000)
+    res = simulate(problem.system, pv, rs[0], mode0=rs[1], t_end=t_end, options=opts)
+    lo = (prep.t[0] - t0 - 2 * prep.half) / sec
+    segs = [sg for sg in res.segments if sg.t1 >= lo]
+    if not segs:
+        raise InputError("the model's motion from the record's start does not reach the steady window")
+    sub = copy.copy(res)
+    sub.segments = segs
+    st = SteadyState(1, math.inf, segs[0].t0, segs[-1].t1, segs, segs[0].z0, segs[-1].z1)
+    return Orbit(res, sub, st, 1, segs[0].t0, np.asarray(segs[0].z0, float), np.asarray(segs[-1].z1, float), sec,
+                 False, ("transient", None), "record start (motion)", None, len(res.poincare_t),
+                 ["record start (motion)"], kind="transient", t_rec0=t0)
 
 
 def rest_state(problem, pv, phase_s):

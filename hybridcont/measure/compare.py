@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .attractors import DEFAULT_TOLERANCES, carry_seed, find_attractors, record_starts, steady_orbit
+from .attractors import DEFAULT_TOLERANCES, carry_seed, find_attractors, record_starts, record_transient, steady_orbit
 from .readout import ChannelTable, DenseOrbit, readout
 
 __all__ = ["PreparedRun", "prepare_run", "predict", "run_errors", "compare_runs", "plot_comparison",
@@ -275,7 +275,7 @@ def dense_orbit(problem, pv, orbit, fs):
     h = 0.25 / fs / orbit.sec
     d = getattr(orbit, "_dense", None)
     if d is None or d[0] != h:
-        orbit._dense = (h, DenseOrbit(problem, pv, orbit.sub, orbit.steady.segments, h))
+        orbit._dense = (h, DenseOrbit(problem, pv, orbit.sub, orbit.segments, h))
     return orbit._dense[1]
 
 
@@ -293,7 +293,7 @@ class _Evaluator:
         mask = np.asarray(problem.system.periodic_mask, bool)
         dz = orbit.z_end - orbit.z_start
         dz[mask] = 0.0
-        self.dz = dz if np.any(dz != 0) else None
+        self.dz = dz if np.any(dz != 0) and orbit.kind == "steady" else None
         self.T = prep.period
         self.P = orbit.k * prep.period
         self.sec = orbit.sec
@@ -301,10 +301,28 @@ class _Evaluator:
         tab = ChannelTable(self.dense, self.ro, pv, self.sources, self.dz)
         self.table = tab if tab.ok else None
 
-    def taus(self, j, delta):
-        u = self.prep.t - self.prep.t_on - delta - j * self.T
+    def tau_of(self, t, j, delta):
+        """Model times (and drift cycles) of record times ``t`` at orbit shift ``j`` (forcing
+        periods) and phase correction ``delta`` (s).  A steady orbit is folded on its period; a
+        transient runs from the record's start (model time 0 at record time ``t_rec0``)."""
+        if self.orbit.kind == "transient":
+            return (t - self.orbit.t_rec0 - delta) / self.sec, np.zeros(len(t))
+        u = t - self.prep.t_on - delta - j * self.T
         cyc = np.floor(u / self.P)
         return self.orbit.t_start + (u - cyc * self.P) / self.sec, cyc
+
+    def taus(self, j, delta):
+        return self.tau_of(self.prep.t, j, delta)
+
+    def record_times(self, tau, j, delta):
+        """Record times (within the window) of model time ``tau`` of the orbit (every period for a
+        steady orbit)."""
+        if self.orbit.kind == "transient":
+            return np.array([self.orbit.t_rec0 + delta + tau * self.sec])
+        ph = (tau - self.orbit.t_start) * self.sec
+        base = self.prep.t_on + delta + j * self.T + ph
+        c = np.arange(-1, int(self.prep.n_periods // self.orbit.k) + 2)
+        return base + c * self.P
 
     def signals(self, tau, cyc, names=None):
         if self.table is not None and (names is None or list(names) == self.sources):
@@ -366,15 +384,20 @@ class _Evaluator:
             delta = new
         return best
 
-    def align(self):
-        """Best (q, j, delta, residuals): a grid over the phase uncertainty, then Gauss-Newton."""
+    def align(self, refine=True):
+        """Best (q, j, delta, residuals): a grid over the phase uncertainty, then Gauss-Newton
+        (``refine``; smoothed residuals do not need it)."""
         half = self.prep.half
-        k = self.orbit.k
+        k = self.orbit.k if self.orbit.kind == "steady" else 1
         if half > 1e-7:
             ng = 9 if half < 0.05 * self.T else max(9, int(math.ceil(4 * half * self.prep.run.sampling_hz)))
             grid = np.linspace(-half, half, ng)
             shifts = [(j, d) for j in range(k) for d in grid]
-            qs = [c[0] for c in self.cost_many(shifts)]
+            cs = self.cost_many(shifts)
+            qs = [c[0] for c in cs]
+            if not refine:
+                i = int(np.argmin(qs))
+                return qs[i], shifts[i][0], shifts[i][1], cs[i][1]
             order = np.argsort(qs)[:2]
             cands = [self.refine(shifts[i][0], shifts[i][1], half) + (shifts[i][0],) for i in order]
             q, d, rs, j = min(cands, key=lambda c: c[0])
@@ -391,7 +414,19 @@ class _Evaluator:
         return vals, rs, modes, tau
 
 
-def predict(problem, pv, prep, orbit, *, detail=False, vector=False) -> dict:
+def smoothed(r, width):
+    """Residual ``r`` low-pass filtered by a Gaussian of ``width`` samples (standard deviation) and
+    rescaled so that white noise keeps its level: E of smoothed residuals is 1 at the noise
+    floor too.  Mistimed impacts and other narrow features stop dominating; the slow part of
+    the error (drift, phase of the motion) remains."""
+    from scipy.ndimage import gaussian_filter1d
+
+    if not width or width <= 0:
+        return r
+    return gaussian_filter1d(r, width, mode="nearest") * math.sqrt(2.0 * math.sqrt(math.pi) * width)
+
+
+def predict(problem, pv, prep, orbit, *, detail=False, vector=False, smooth=None) -> dict:
     """The steady ``orbit`` of the model at ``pv`` evaluated at the prepared run's samples, at the
     best phase: ``q`` (sum of squared normalised residuals), ``E``; with ``vector`` the residual
     vector (each channel divided by its noise floor and by sqrt(number of channels)); with
@@ -399,49 +434,74 @@ def predict(problem, pv, prep, orbit, *, detail=False, vector=False) -> dict:
     m = problem.measurement
     extra = list(m.bins) if detail else []
     ev = _Evaluator(problem, pv, prep, orbit, extra)
-    q, j, d, rs = ev.align()
+    q, j, d, rs = ev.align(refine=not (smooth and vector and not detail))
     nc = len(ev.chans)
     E = math.sqrt(q / (prep.n * nc))
     out = {"q": q, "E": E, "shift": j, "delta": d, "k": orbit.k, "orbit": orbit}
     rc = [c for c in ev.chans if c.rate]
-    if rc:
+    if rc and orbit.kind == "steady":
         ends = ev.ro.at(pv, np.vstack([orbit.z_start, orbit.z_end]), [orbit.seed[1]] * 2,
                         [c.model_source for c in rc])
         out["rates"] = {c.name: float(ends[c.model_source][1] - ends[c.model_source][0]) / orbit.period_s
                         for c in rc}
+    elif rc:  # a transient: the slope of the model channel over the window
+        vals, _, _ = ev.signals(*ev.taus(j, d))
+        out["rates"] = {c.name: float(np.polyfit(prep.t, vals[c.model_source], 1)[0]) for c in rc}
     else:
         out["rates"] = {}
     if vector:
-        out["vector"] = np.concatenate([r * (w / math.sqrt(nc)) for r, w in zip(rs, ev.w)])
+        sw = smooth * prep.run.sampling_hz if smooth else None
+        out["vector"] = np.concatenate([smoothed(r, sw) * (w / math.sqrt(nc)) for r, w in zip(rs, ev.w)])
     if detail:
         vals, rs, modes, tau = ev.detail(j, d, extra)
         out.update(model={c.name: vals[c.model_source] for c in ev.chans}, res={c.name: r for c, r in zip(ev.chans, rs)},
                    modes=modes, tau=tau, coords={b: vals[b] for b in extra}, evaluator=ev)
         events = set(m.impacts.events) if m.impacts is not None else set()
-        out["impacts"] = [((sg.t1 - orbit.t_start) * orbit.sec, sg.exit) for sg in orbit.steady.segments
-                          if sg.exit in events]
+        segs = orbit.steady.segments if orbit.kind == "steady" else orbit.sub.segments
+        imp = [(sg.t1, sg.exit) for sg in segs if sg.exit in events]
+        lo, hi = prep.t[0] - 0.5 * prep.period, prep.t[-1] + 0.5 * prep.period
+        out["impacts"] = [(float(tr), ex) for tau, ex in imp for tr in ev.record_times(tau, j, d) if lo <= tr <= hi]
+        out["impacts_per_period"] = len(imp) / orbit.k if orbit.kind == "steady" else (
+            len(out["impacts"]) / max(1, prep.n_periods))
     return out
 
 
+TRANSIENT_PREFERENCE = 0.98  # the motion from the record's start is used when it fits this much better
+
+
 def match_record(problem, pv, prep, *, phases=0, seed=None, seed_problem=None, tolerances=None, detail=False,
-                 vector=False):
-    """The model's attractors reached from the record's starts (:func:`attractors.record_starts`),
-    each compared with the record; returns (best prediction, info) where info lists the
-    attractors, the one the record is closest to (``matched``) and the one reached from the
-    record's own start (``from_record_start``)."""
-    sd = carry_seed(problem, seed, seed_problem or problem) if seed is not None else None
+                 vector=False, transient=True, smooth=None):
+    """The model's attractors reached from the record's starts (:func:`attractors.record_starts`)
+    and, with ``transient``, the model's motion from the record's own start over the record, each
+    compared with the record.  Returns (best prediction, info): info lists the candidates, the one
+    closest to the record (``matched``) and the attractor reached from the record's start
+    (``from_record_start``).  The motion from the start is chosen only when it fits clearly
+    better than every steady orbit (the window is not yet steady)."""
+    sd = carry_seed(problem, seed, seed_problem or problem) if seed is not None and seed[0] is not None \
+        and not isinstance(seed[0], str) else None
     starts = record_starts(problem, pv, prep, phases=phases, seed=sd)
     atts = find_attractors(problem, pv, starts, tolerances=tolerances)
+    preds = [predict(problem, pv, prep, a, detail=detail, vector=vector, smooth=smooth) for a in atts]
+    if transient:
+        try:
+            tr = record_transient(problem, pv, prep, tolerances=tolerances)
+        except InputError:
+            tr = None
+        if tr is not None:
+            atts.append(tr)
+            preds.append(predict(problem, pv, prep, tr, detail=detail, vector=vector, smooth=smooth))
     if not atts:
         raise InputError(f"{prep.run.source}: the model reached no steady state from any start; check the parameters")
-    preds = [predict(problem, pv, prep, a, detail=detail, vector=vector) for a in atts]
-    i = int(np.argmin([p["q"] for p in preds]))
-    i_rec = next((j for j, a in enumerate(atts) if any(lb in ("record start",) for lb in a.reached_from)), None)
+    steady = [j for j, a in enumerate(atts) if a.kind == "steady"]
+    i = min(steady, key=lambda j: preds[j]["q"]) if steady else len(atts) - 1
+    if atts[-1].kind == "transient" and (not steady or preds[-1]["q"] < TRANSIENT_PREFERENCE * preds[i]["q"]):
+        i = len(atts) - 1
+    i_rec = next((j for j, a in enumerate(atts) if "record start" in a.reached_from), None)
     if i_rec is None:
         i_rec = next((j for j, a in enumerate(atts) if "default start" in a.reached_from), i)
-    info = {"n_found": len(atts), "matched": i, "from_record_start": i_rec,
+    info = {"n_found": len(steady), "matched": i, "from_record_start": i_rec,
             "attractors": [{"k": a.k, "E": p["E"], "reached_from": list(a.reached_from), "steady": bool(a.reached),
-                            "rates": p["rates"]} for a, p in zip(atts, preds)]}
+                            "kind": a.kind, "rates": p["rates"]} for a, p in zip(atts, preds)]}
     return preds[i], info
 
 
@@ -450,14 +510,22 @@ def attractor_note(info, E_floor=1.5) -> str:
     a = info["attractors"]
     i, ir = info["matched"], info["from_record_start"]
     best = a[i]
+    n = info["n_found"]
+    if best["kind"] == "transient":
+        s = (f"the record is not yet steady: the model's motion from the record's start (at rest) explains it "
+             f"best (E = {best['E']:.3g}; the attractor it goes to: E = {a[ir]['E']:.3g})")
+        if best["E"] > E_floor * 2:
+            s = (f"the model has no attractor that matches the record, nor does its motion from the record's start "
+                 f"(best E = {best['E']:.3g}, {n} attractors found)")
+        return s
     lab = (best["reached_from"] or ["?"])[0]
     if i == ir:
-        s = f"the model reaches the attractor closest to the record from the record's start ({len(a)} found)"
+        s = f"the model reaches the attractor closest to the record from the record's start ({n} found)"
     else:
         s = (f"the model has the attractor closest to the record (E = {best['E']:.3g}, reached from the {lab}) but "
-             f"reaches another from the record's start (E = {a[ir]['E']:.3g}); {len(a)} attractors found")
+             f"reaches another from the record's start (E = {a[ir]['E']:.3g}); {n} attractors found")
     if best["E"] > E_floor * 2:
-        s = (f"the model has no attractor that matches the record: the closest of {len(a)} found has "
+        s = (f"the model has no attractor that matches the record: the closest of {n} found has "
              f"E = {best['E']:.3g}" + ("" if i == ir else f" (reached from the {lab}, not from the record's start)"))
     return s
 
@@ -470,34 +538,28 @@ def _impact_timing(prep, pred, problem):
     im = problem.measurement.impacts
     if im is None or not pred["impacts"] or im.channel not in prep.data:
         return None
-    T, fs = prep.period, prep.run.sampling_hz
-    P = pred["k"] * T
+    fs = prep.run.sampling_hz
     win = im.window[1]
-    shifts = []
-    orbit = pred["orbit"]
     ev = pred["evaluator"]
     src = problem.measurement.channel(im.channel).model_source
     data = prep.data[im.channel]
-    for ph, kind in pred["impacts"]:
-        tt = ph + np.linspace(0, im.max_shift, 101)
-        Z, modes = ev.dense.states(orbit.t_start + tt / orbit.sec)
-        amf = ev.ro.at(ev.pv, Z, modes, [src])[src]
+    shifts = []
+    for tc0, kind in pred["impacts"]:
         sgn = float(im.sign.get(kind, 1.0))
-        t_model = tt[int(np.argmax(sgn * amf))]
-        base = prep.t_on + pred.get("delta", 0.0) + pred["shift"] * T
-        for c in range(int(prep.n_periods // pred["k"])):
-            tc = base + c * P + t_model
-            sel = np.abs(prep.t - tc) <= win
-            if sel.sum() < 3:
-                continue
-            a = sgn * data[sel]
-            i = int(np.argmax(a))
-            tm = prep.t[sel][i]
-            if 0 < i < len(a) - 1:
-                den = a[i - 1] - 2 * a[i] + a[i + 1]
-                if den < 0:
-                    tm += 0.5 * (a[i - 1] - a[i + 1]) / den / fs
-            shifts.append(tm - tc)
+        tt = tc0 + np.linspace(0, im.max_shift, 101)
+        vals, _, _ = ev.signals(*ev.tau_of(tt, pred["shift"], pred["delta"]), [src])
+        tc = tt[int(np.argmax(sgn * vals[src]))]
+        sel = np.abs(prep.t - tc) <= win
+        if sel.sum() < 3:
+            continue
+        a = sgn * data[sel]
+        i = int(np.argmax(a))
+        tm = prep.t[sel][i]
+        if 0 < i < len(a) - 1:
+            den = a[i - 1] - 2 * a[i] + a[i + 1]
+            if den < 0:
+                tm += 0.5 * (a[i - 1] - a[i + 1]) / den / fs
+        shifts.append(tm - tc)
     if not shifts:
         return None
     return float(np.mean(np.abs(shifts)))
@@ -548,13 +610,9 @@ def timing_split(prep, pred, cls, q, problem):
         contact |= cls[c]
     if not im.classes:  # instantaneous impacts: the samples nearest to each impact
         fs = prep.run.sampling_hz
-        base = prep.t_on + pred["delta"] + pred["shift"] * prep.period
-        P = pred["k"] * prep.period
-        for ph, _ in pred["impacts"]:
-            tc = base + ph + P * np.arange(-1, int(prep.n_periods // pred["k"]) + 1)
-            idx = np.round((tc - prep.t[0]) * fs).astype(int)
-            idx = idx[(idx >= 0) & (idx < n)]
-            contact[idx] = True
+        idx = np.round((np.array([tc for tc, _ in pred["impacts"]]) - prep.t[0]) * fs).astype(int)
+        idx = idx[(idx >= 0) & (idx < n)]
+        contact[idx] = True
     if not contact.any():
         return q.copy(), np.zeros(n, bool), []
     fs = prep.run.sampling_hz
@@ -575,13 +633,11 @@ def timing_split(prep, pred, cls, q, problem):
             wins.append([a, b])
     shifts = np.arange(-im.max_shift, im.max_shift + 1e-12, im.step)
     idx = np.concatenate([np.arange(a, b) for a, b in wins])
-    orbit, ev = pred["orbit"], pred["evaluator"]
+    ev = pred["evaluator"]
     src = problem.measurement.channel(im.channel).model_source
-    per = orbit.period_model
-    tz = pred["tau"][idx][None, :] + shifts[:, None] / orbit.sec
-    tz = orbit.t_start + np.mod(tz - orbit.t_start, per)
-    Z, modes = ev.dense.states(tz.ravel())
-    am_s = ev.ro.at(ev.pv, Z, modes, [src])[src].reshape(len(shifts), len(idx))
+    tq = (prep.t[idx][None, :] + shifts[:, None]).ravel()
+    vals, _, _ = ev.signals(*ev.tau_of(tq, pred["shift"], pred["delta"]), [src])
+    am_s = vals[src].reshape(len(shifts), len(idx))
     ra = pred["res"][im.channel][idx][None, :] + am_s - pred["model"][im.channel][idx][None, :]
     qs = (ra / prep.sigma[im.channel]) ** 2 / len(prep.channels)
     q_local = q.copy()
@@ -668,7 +724,7 @@ def run_errors(prep: PreparedRun, pred: dict, problem) -> dict:
                   for c in prep.rates},
         "k_data": prep.k, "k_model": pred["k"],
         "impact_timing": _impact_timing(prep, pred, problem),
-        "impacts_per_period_model": len(pred["impacts"]) / pred["k"],
+        "impacts_per_period_model": pred["impacts_per_period"],
         "n_samples": int(prep.n),
         "steady_model": bool(pred["orbit"].reached),
     }

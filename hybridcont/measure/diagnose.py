@@ -28,7 +28,8 @@ import numpy as np
 
 from ..errors import HybridContError, InputError
 from .compare import limit_blas_threads, run_values
-from .fitting import Budget, FitResult, Problems, _E, evaluate_error, fit_base, fit_model, fit_parameters, prepare
+from .fitting import (SMOOTHING, Budget, BudgetExhausted, FitResult, Problems, _E, evaluate_error, fit_base,
+                      fit_continued, fit_model, fit_parameters, prepare)
 
 __all__ = ["diagnose", "fit_effect", "effect_scan", "scan_hint", "DiagnoseSettings"]
 
@@ -42,13 +43,21 @@ NOISE_FLOOR_E = 1.5  # an error below this many noise floors counts as "at the n
 
 
 class DiagnoseSettings:
-    """Work per candidate: ``max_nfev`` least-squares evaluations per refinement, ``seconds``
-    and ``evaluations`` of its budget."""
+    """Work per candidate: ``max_nfev`` least-squares iterations of the last (raw) stage, and its
+    budget: ``screen_evaluations`` for the screening, ``evaluations`` for the continued fit (a
+    quarter of each for slow candidates, non-affine ones of an affine base model), ``seconds``
+    for each phase."""
 
-    def __init__(self, max_nfev=8, seconds=None, evaluations=None):
+    def __init__(self, max_nfev=10, seconds=None, evaluations=None, screen_evaluations=None):
         self.max_nfev = max_nfev
         self.seconds = seconds
-        self.evaluations = evaluations
+        self.evaluations = evaluations if evaluations is not None else CANDIDATE_EVALUATIONS
+        self.screen_evaluations = screen_evaluations if screen_evaluations is not None else SCREEN_EVALUATIONS
+
+
+CANDIDATE_EVALUATIONS = 160  # default budget of a candidate's continued fit (evaluations of the training runs)
+SCREEN_EVALUATIONS = 80  # ... and of its screening
+CANDIDATE_SECONDS = 600.0  # wall-clock safety of each phase of a candidate
 
 
 def _split(n):
@@ -102,59 +111,115 @@ def _absent(eff, values, sigma=None):
     return True
 
 
-def fit_effect(problems, preps, effects, base: FitResult, *, max_nfev=8, progress=None, budget=None,
-               starts_of_base=None) -> FitResult:
-    """Fit base + ``effects`` (the last one new): the new effect's parameters are scanned over their
-    ranges from each base start (``starts_of_base``, default the base fit), the best scan point of
-    each start is refined by least squares, the better fit is kept."""
+def _scan_starts(problems, preps, effects, base_starts, *, budget=None, smooth=SMOOTHING[0], dense=True):
+    """The best (smoothed E, start) of the new effect's scan (the last of ``effects``) from each
+    base start; the better first."""
     lib = problems.library()
-    nm = effects[-1]
-    eff = lib[nm]
+    eff = lib[effects[-1]]
     prob = problems.get(tuple(effects))
-    if not eff.affine:
-        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
-    starts = _effect_starts(eff, n=("dense" if len(eff.parameter_names) == 1 else 3) if eff.affine else 2)
-    sets = starts_of_base or [dict(base.values)]
+    n = ("dense" if len(eff.parameter_names) == 1 else 3) if dense else 2
     bests = []
-    for bv in sets:
+    for bv in base_starts:
         best = None
-        for st in starts:
-            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget)[0]
+        for st in _effect_starts(eff, n=n):
+            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget, smooth=smooth)[0]
             if best is None or E < best[0]:
                 best = (E, {**bv, **st})
         bests.append(best)
-    if not eff.affine:
-        bests = [min(bests, key=lambda b: b[0])]
-    all_free = fit_parameters(prob)
-    free = all_free if eff.affine else all_free[:2]
-    nfev = max_nfev if eff.affine else max(2, max_nfev // 3)
-    f = None
-    for _, st in bests:
-        g = fit_model(problems, preps, tuple(effects), start=st, free=free, max_nfev=nfev, budget=budget,
-                      fixed={k: v for k, v in st.items() if k not in free and k in base.values}, progress=progress)
-        if f is None or g.E < f.E:
-            f = g
-        if g.cut_short:
-            break
-    return f
+    return sorted(bests, key=lambda b: b[0])
 
 
-def _fit_candidate(problems, P_tr, P_va, base, nm, *, settings, base_val=None):
-    """Screening fit of base + ``nm`` on the training runs from two base starts (the base fit and
-    the nominal set: the base fit often drifts to mimic the missing effect), within the
-    candidate's budget."""
+def fit_effect(problems, preps, effects, base: FitResult, *, max_nfev=8, progress=None, budget=None,
+               starts_of_base=None) -> FitResult:
+    """Fit base + ``effects`` (the last one new): the new effect's parameters are scanned over their
+    ranges from each base start (``starts_of_base``, default the base fit) on smoothed residuals,
+    and the fit is continued in smoothing (:func:`fit_continued`) from the best scan point."""
+    from .fitting import STAGE_NFEV
+
+    lib = problems.library()
+    eff = lib[effects[-1]]
+    prob = problems.get(tuple(effects))
+    if not eff.affine and _base_affine(problems):
+        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+    bests = _scan_starts(problems, preps, effects, starts_of_base or [dict(base.values)], budget=budget)
+    nfev = tuple(max(n, max_nfev) if i == len(STAGE_NFEV) - 1 else n for i, n in enumerate(STAGE_NFEV))
+    return fit_continued(problems, preps, tuple(effects), bests[0][1], budget=budget, progress=progress, nfev=nfev)
+
+
+def _base_affine(problems):
+    sys_ = problems.base.system
+    return all(sys_.is_affine(md) for md in sys_.mode_names)
+
+
+def _settings_budget(settings, eff, problems, phase):
+    slow = not eff.affine and _base_affine(problems)
+    n = settings.screen_evaluations if phase == "screen" else settings.evaluations
+    if n is not None and slow:
+        n = max(4, n // 4)
+    return Budget(evaluations=n, seconds=settings.seconds)
+
+
+def _screen_candidate(problems, P_tr, base, nm, settings):
+    """Screening of base + ``nm`` on the training runs, on the most smoothed residuals: the effect's
+    scan from two base starts (the base fit and the nominal set: the base fit often drifts to
+    mimic the missing effect), then the first stage of the continued fit from the better."""
+    lib = problems.library()
+    eff = lib[nm]
+    prob = problems.get((nm,))
+    slow = not eff.affine and _base_affine(problems)
+    if slow:
+        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+    t0 = time.time()
+    budget = _settings_budget(settings, eff, problems, "screen")
+    nominal = run_values(prob, P_tr[0].run)
+    sets = [dict(base.values), {k: nominal[k] for k in base.values}]
+    start, E_s, cut = None, math.inf, False
+    try:
+        bests = _scan_starts(problems, P_tr, (nm,), sets, budget=budget, dense=not slow)
+        start, E_s = bests[0][1], bests[0][0]
+        # both base starts are refined on the smoothed residuals (the better scan point need not lead
+        # to the better basin: from a base fit that mimics the effect it often does not)
+        for E0, st in bests[: 1 if slow else 2]:
+            f = fit_model(problems, P_tr, (nm,), start=st, smooth=SMOOTHING[0], max_nfev=SCREEN_NFEV,
+                          budget=budget)
+            if f.E < E_s:
+                start, E_s = f.values, f.E
+            cut = cut or f.cut_short
+            if cut:
+                break
+    except BudgetExhausted:
+        cut = True
+    return {"name": nm, "start": start, "E_screen": E_s, "cut_short": cut or budget.exhausted,
+            "seconds": time.time() - t0, "evaluations": budget.used}
+
+
+def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_val=None, full=True):
+    """The candidate's fit continued in smoothing from its screening result (``full``), or only
+    the raw error at the screening result (candidates screened out), then its held-out error; a
+    candidate that does not beat the base fit, or whose parameters end where the effect vanishes
+    (absent), falls back to the base fit."""
+    from .fitting import STAGE_NFEV
+
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
     t0 = time.time()
-    budget = Budget(evaluations=settings.evaluations, seconds=settings.seconds)
+    budget = _settings_budget(settings, eff, problems, "full")
     nominal = run_values(prob, P_tr[0].run)
-    sets = [dict(base.values), {k: nominal[k] for k in base.values}]
-    try:
-        f = fit_effect(problems, P_tr, (nm,), base, max_nfev=settings.max_nfev, budget=budget, starts_of_base=sets)
-    except Exception:  # noqa: BLE001 - a budget exhausted in the scan: nothing better than the base
-        f = None
-    cut = budget.exhausted
+    f = None
+    cut = screen.get("cut_short", False)
+    if screen.get("start") is not None:
+        if full:
+            nfev = tuple(max(n, settings.max_nfev) if i == len(STAGE_NFEV) - 1 else n
+                         for i, n in enumerate(STAGE_NFEV))
+            f = fit_continued(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
+                              budget=budget)
+        else:
+            E, chi2, n, _ = evaluate_error(prob, P_tr, screen["start"])
+            names = list(base.names) + list(eff.parameter_names)
+            f = FitResult((nm,), names, dict(screen["start"]), {q: math.nan for q in names}, E, chi2, n, 1, 0.0,
+                          base.base_values)
+        cut = cut or f.cut_short
     absent = f is not None and _absent(eff, f.values)
     if f is None or not f.E < base.E or absent:
         # the effect does not improve on the base fit: its defaults give the base model exactly
@@ -166,40 +231,43 @@ def _fit_candidate(problems, P_tr, P_va, base, nm, *, settings, base_val=None):
     else:
         v = evaluate_error(prob, P_va, f.values)
     return {"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3], "absent": bool(absent),
-            "chi2_all": f.chi2 + v[1], "n_all": f.n + v[2], "cut_short": bool(cut),
+            "chi2_all": f.chi2 + v[1], "n_all": f.n + v[2], "cut_short": bool(cut), "full": bool(full),
+            "E_screen": screen.get("E_screen", math.inf),
             "E_all": _E(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
             "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
-            "sigma": {k: f.sigma.get(k) for k in eff.parameter_names}, "seconds": time.time() - t0,
-            "evaluations": budget.used}
+            "sigma": {k: f.sigma.get(k) for k in eff.parameter_names},
+            "seconds": screen.get("seconds", 0.0) + time.time() - t0,
+            "evaluations": screen.get("evaluations", 0) + budget.used}
 
 
 _JOB = {}
 
 
-def _candidate_job(nm):
+def _job(task):
+    phase, nm = task
     j = _JOB
     try:
-        return _fit_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, settings=j["settings"],
-                              base_val=j.get("base_val"))
+        if phase == "screen":
+            return _screen_candidate(j["problems"], j["P_tr"], j["base"], nm, j["settings"])
+        return _full_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, j["screens"][nm], j["settings"],
+                               base_val=j.get("base_val"), full=nm in j["full"])
     except HybridContError as exc:
-        return {"name": nm, "fit": None, "E_train": math.inf, "E_val": math.inf, "r_val": None, "E_all": math.inf,
-                "bic": math.inf, "parameters": {}, "sigma": {}, "error": str(exc), "seconds": 0.0,
-                "cut_short": False, "absent": False, "evaluations": 0}
+        return {"name": nm, "fit": None, "start": None, "E_screen": math.inf, "E_train": math.inf,
+                "E_val": math.inf, "r_val": None, "E_all": math.inf, "bic": math.inf, "parameters": {},
+                "sigma": {}, "error": str(exc), "seconds": 0.0, "cut_short": False, "absent": False,
+                "evaluations": 0, "full": False}
 
 
-def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progress, base_val=None):
-    """Fit every candidate, on ``workers`` processes (fork: the prepared runs and the problems are
-    inherited); non-affine (slow) candidates first."""
+def _map(tasks, workers, progress, say):
+    """Run ``_job`` on ``tasks`` on ``workers`` processes (fork: the prepared runs and the problems
+    are inherited), reporting each result in order."""
     import os
 
-    lib = problems.library()
-    order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
-    _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, settings=settings, base_val=base_val)
-    rows = {}
+    out = {}
     if workers is None:
-        workers = min(len(order), os.cpu_count() or 1, 2)
+        workers = min(len(tasks), os.cpu_count() or 1, 2)
     ctx = None
-    if workers > 1 and len(order) > 1:
+    if workers > 1 and len(tasks) > 1:
         import multiprocessing as mp
 
         try:
@@ -211,22 +279,53 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
 
         # workers end with this process (SIGINT, SIGTERM, SIGKILL), and with an error here
         with ProcessExecutor(workers, start_method="fork") as ex:
-            futs = {nm: ex.submit(_candidate_job, nm) for nm in order}
-            for nm in order:
-                rows[nm] = futs[nm].result()
+            futs = {t: ex.submit(_job, t) for t in tasks}
+            for t in tasks:
+                out[t[1]] = futs[t].result()
                 if progress:
-                    _say(progress, rows[nm])
+                    say(progress, out[t[1]])
     else:
-        for nm in order:
-            rows[nm] = _candidate_job(nm)
+        for t in tasks:
+            out[t[1]] = _job(t)
             if progress:
-                _say(progress, rows[nm])
-    _JOB.clear()
+                say(progress, out[t[1]])
+    return out
+
+
+SCREEN_NFEV = 4  # least-squares iterations of each screening refinement
+FULL_CANDIDATES = 3  # at most this many candidates' fits are continued to the raw residuals: those whose
+FULL_MARGIN = 1.3  # screening error is within this factor of the best one's (and the library's equivalents)
+
+
+def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progress, base_val=None):
+    """Screen every candidate, then continue the fits of the best ``FULL_CANDIDATES`` (and of those
+    the library declares equivalent to them) to the raw residuals; non-affine (slow) candidates
+    first in each phase."""
+    lib = problems.library()
+    order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
+    _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, settings=settings, base_val=base_val)
+    try:
+        screens = _map([("screen", nm) for nm in order], workers, progress, _say_screen)
+        ranked = sorted(names, key=lambda nm: screens[nm]["E_screen"])
+        e_min = screens[ranked[0]]["E_screen"]
+        full = {nm for nm in ranked[:FULL_CANDIDATES] if screens[nm]["E_screen"] <= FULL_MARGIN * e_min} | {ranked[0]}
+        for nm in list(full):
+            full |= {e for e in lib[nm].equivalent if e in names}
+        _JOB.update(screens=screens, full=full)
+        rows = _map([("full", nm) for nm in order], workers, progress, _say)
+    finally:
+        _JOB.clear()
     return [rows[nm] for nm in names]
 
 
+def _say_screen(progress, r):
+    progress(f"diagnose: {r['name']}: screening E = {r['E_screen']:.3g} (smoothed, training), {r['seconds']:.1f} s"
+             + (" [cut short]" if r.get("cut_short") else "") + (f" [{r['error']}]" if "error" in r else ""))
+
+
 def _say(progress, r):
-    tags = [t for t, on in (("cut short", r.get("cut_short")), ("effect absent", r.get("absent"))) if on]
+    tags = [t for t, on in (("cut short", r.get("cut_short")), ("effect absent", r.get("absent")),
+                            ("screened out", not r.get("full", True))) if on]
     progress(f"diagnose: {r['name']}: E = {r['E_train']:.3g} (training), {r['E_val']:.3g} (validated), "
              f"{r['seconds']:.1f} s" + (f" [{', '.join(tags)}]" if tags else "")
              + (f" [{r['error']}]" if "error" in r else ""))
@@ -301,8 +400,8 @@ def _group(rows, lib):
     return groups
 
 
-def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progress=None, workers=None,
-             candidate_seconds=None, candidate_evaluations=None) -> dict:
+def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, progress=None, workers=None,
+             candidate_seconds=CANDIDATE_SECONDS, candidate_evaluations=None) -> dict:
     """Rank the effects of the problem's library by how well they explain ``runs`` (see module doc).
     ``candidate_seconds`` / ``candidate_evaluations``: the budget of each candidate's fit."""
     limit_blas_threads(1)
@@ -313,6 +412,9 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
         if nm not in lib:
             raise InputError(f"unknown effect '{nm}'; known effects: {', '.join(lib)}")
     settings = DiagnoseSettings(max_nfev, candidate_seconds, candidate_evaluations)
+    if progress:
+        progress(f"diagnose: {len(names)} candidates; budget per candidate {settings.screen_evaluations} + "
+                 f"{settings.evaluations} evaluations (a quarter for slow ones), {settings.seconds:g} s per phase")
     preps = prepare(runs, problems.base, skip)
     tr, va = _split(len(preps))
     P_tr = [preps[i] for i in tr]
@@ -320,7 +422,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
     held_out = [runs[i].name for i in va] if va != tr else []
     t0 = time.time()
     E0 = evaluate_error(problems.base, preps, {})[0]
-    base = fit_base(problems, P_tr, max_nfev=max(max_nfev, 10), progress=progress)
+    base = fit_base(problems, P_tr, progress=progress)
     base_val = evaluate_error(problems.base, P_va, base.values)
     t_base = time.time() - t0
     if progress:
@@ -377,14 +479,17 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
         prob = problems.get((verdict,))
         if not eff.affine:
             prob._hc_tolerances = None
+        slow = not eff.affine and _base_affine(problems)
         f = fit_model(problems, preps, (verdict,), start={**base.values, **best_row["fit"].values},
-                      max_nfev=max_nfev if eff.affine else max(2, max_nfev // 3), progress=progress)
+                      max_nfev=max(2, max_nfev // 3) if slow else max(max_nfev, 15), progress=progress,
+                      budget=Budget(evaluations=settings.evaluations, seconds=settings.seconds))
         timings["final_fit"] = time.time() - t2
         out["final_fit"] = {"effect": verdict, "error_after": f.E, "parameters": f.values, "uncertainty": f.sigma,
                             "cut_short": f.cut_short, "at_bounds": f.at_bounds}
         out["error_after"] = f.E
         out["residual_remains"] = bool(f.E > NOISE_FLOOR_E)
         out["why_not_noise_floor"] = _why(f, preps, problems, verdict) if f.E > NOISE_FLOOR_E else None
+        out["final_fit"]["runs"] = _per_run(problems.get((verdict,)), preps, f.values)
     else:
         out["residual_remains"] = bool(E_all_base > NOISE_FLOOR_E)
         out["error_after"] = E_all_base
@@ -393,14 +498,35 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=8, progr
     return out
 
 
+def _per_run(problem, preps, values):
+    """Per-run error and attractor note of ``problem`` at ``values`` (the closest attractor, from
+    the record's starts)."""
+    from .compare import attractor_note, match_record
+
+    out = {}
+    for prep in preps:
+        pv = problem.pvec(run_values(problem, prep.run, values))
+        try:
+            pred, info = match_record(problem, pv, prep)
+        except HybridContError as exc:
+            out[prep.run.name] = {"E": math.inf, "note": str(exc)}
+            continue
+        out[prep.run.name] = {"E": pred["E"], "note": attractor_note(info)}
+    return out
+
+
 def _why(fit, preps, problems, effect):
     """Why a fit is not at the noise floor: cut short, parameters at their range limits, runs on an
-    attractor the model does not have."""
+    attractor the model does not have (or reaches only from other starts)."""
     reasons = []
     if fit.cut_short:
         reasons.append("the fit was cut short by its budget")
     if fit.at_bounds:
         reasons.append("parameters at the limits of their ranges: " + ", ".join(fit.at_bounds))
+    per = _per_run(problems.get((effect,)), preps, fit.values)
+    bad = [f"{nm} (E = {r['E']:.3g}: {r['note']})" for nm, r in per.items() if r["E"] > 2 * NOISE_FLOOR_E]
+    if bad:
+        reasons.append("runs far from the noise floor: " + "; ".join(bad))
     return "; ".join(reasons) or "no candidate effect explains the rest (another effect, or several, missing)"
 
 

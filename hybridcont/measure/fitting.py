@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import HybridContError, InputError
-from .attractors import DEFAULT_TOLERANCES, steady_orbit
+from .attractors import DEFAULT_TOLERANCES, record_transient, steady_orbit
 from .compare import limit_blas_threads, match_record, predict, prepare_run, run_values
 
 __all__ = ["FitResult", "Budget", "BudgetExhausted", "Problems", "fit_model", "fit_base", "evaluate_error",
@@ -76,6 +76,7 @@ class FitResult:
     cut_short: bool = False
     at_bounds: list = field(default_factory=list)  # fitted parameters that ended at a bound of their range
     note: str = ""
+    stages: list = field(default_factory=list)  # (smoothing, E, evaluations) of a continued fit
 
     @property
     def n_params(self):
@@ -129,7 +130,7 @@ def _seeds(prep):
     return prep.extra.setdefault("seeds", {})
 
 
-def run_prediction(problem, prep, values, *, rematch=False, tolerances=None):
+def run_prediction(problem, prep, values, *, rematch=False, tolerances=None, smooth=None):
     """Prediction of one prepared run at SI ``values``: from the run's seed of this problem, or,
     with ``rematch`` (or without a seed), from the best of the record's starts and the seeds
     known (the seed is then updated)."""
@@ -138,24 +139,31 @@ def run_prediction(problem, prep, values, *, rematch=False, tolerances=None):
     seeds = _seeds(prep)
     sd = seeds.get(id(problem))
     if sd is None or rematch:
-        cand = sd if sd is not None else seeds.get("last", (None, None))[0]
-        src = problem if sd is not None else seeds.get("last", (None, None))[1]
-        pred, _ = match_record(problem, pv, prep, seed=cand, seed_problem=src, tolerances=tol, vector=True)
+        cand = sd if sd is not None and not isinstance(sd[0], str) else seeds.get("steady", (None, None))[0]
+        src = problem if cand is sd else seeds.get("steady", (None, None))[1]
+        pred, _ = match_record(problem, pv, prep, seed=cand, seed_problem=src, tolerances=tol, vector=True,
+                               smooth=smooth)
         seeds[id(problem)] = pred["orbit"].seed
-        seeds["last"] = (pred["orbit"].seed, problem)
+        if pred["orbit"].kind == "steady":
+            seeds["steady"] = (pred["orbit"].seed, problem)
         return pred
-    orbit = steady_orbit(problem, pv, sd[0], sd[1], min_periods=4, tolerances=tol, label="seed")
-    return predict(problem, pv, prep, orbit, vector=True)
+    if isinstance(sd[0], str):  # the record's window is not yet steady: the motion from its start
+        orbit = record_transient(problem, pv, prep, tolerances=tol)
+    else:
+        orbit = steady_orbit(problem, pv, sd[0], sd[1], min_periods=4, tolerances=tol, label="seed")
+    return predict(problem, pv, prep, orbit, vector=True, smooth=smooth)
 
 
-def residuals(problem, preps, values, *, rematch=False, budget=None):
+def residuals(problem, preps, values, *, rematch=False, budget=None, smooth=None):
     """Normalised residual vector of all prepared runs at SI ``values`` (each channel's residual
-    divided by its noise floor and by sqrt(number of channels)), and the number of samples."""
+    divided by its noise floor and by sqrt(number of channels)); ``smooth``: low-pass the
+    residuals (a Gaussian of ``smooth`` x the forcing period, see ``compare.smoothed``)."""
     if budget is not None:
         budget.spend()
     out = []
     for prep in preps:
-        pred = run_prediction(problem, prep, values, rematch=rematch)
+        pred = run_prediction(problem, prep, values, rematch=rematch,
+                              smooth=smooth * prep.period if smooth else None)
         out.append(pred["vector"])
     return np.concatenate(out)
 
@@ -170,11 +178,11 @@ def _E(chi2, n_samples):
     return math.sqrt(chi2 / max(n_samples, 1))
 
 
-def evaluate_error(problem, preps, values, *, rematch=True, budget=None) -> tuple:
+def evaluate_error(problem, preps, values, *, rematch=True, budget=None, smooth=None) -> tuple:
     """(E, chi2, n samples, residual vector) of ``problem`` at SI ``values`` on prepared runs."""
     n = _n_samples(preps)
     try:
-        r = residuals(problem, preps, values, rematch=rematch, budget=budget)
+        r = residuals(problem, preps, values, rematch=rematch, budget=budget, smooth=smooth)
     except HybridContError:
         return math.inf, math.inf, n, None
     chi2 = float(r @ r)
@@ -209,7 +217,7 @@ def _spec(problem, effects, free, nominal, library):
 
 
 def fit_model(problems: Problems, preps, effects=(), *, start=None, free=None, max_nfev=12, fixed=None,
-              progress=None, budget=None, ftol=1e-6) -> FitResult:
+              progress=None, budget=None, ftol=1e-6, smooth=None) -> FitResult:
     """Fit base parameters ``free`` (default: the measurement's fit parameters) plus all parameters
     of ``effects`` on prepared runs, from ``start`` (SI; defaults: the parameter set of the first
     run and the effects' defaults); ``fixed``: SI values held fixed.  Each run follows the
@@ -241,7 +249,7 @@ def fit_model(problems: Problems, preps, effects=(), *, start=None, free=None, m
         if key in cache:
             return cache[key]
         try:
-            r = residuals(prob, preps, values(x), rematch=rematch, budget=budget)
+            r = residuals(prob, preps, values(x), rematch=rematch, budget=budget, smooth=smooth)
             if not np.all(np.isfinite(r)):
                 raise InputError("non-finite residual")
         except HybridContError:
@@ -265,7 +273,7 @@ def fit_model(problems: Problems, preps, effects=(), *, start=None, free=None, m
         cut = True
     x = best[1] if sol is None or best[0] < float(sol.fun @ sol.fun) else sol.x
     r = cache.get(x.tobytes())
-    chi2 = float(r @ r)
+    chi2 = float(r @ r) if r is not None else math.inf
     sig = {nm: math.nan for nm in names}
     if sol is not None and not cut:
         try:
@@ -289,31 +297,66 @@ def prepare(runs, problem, skip):
     return [prepare_run(r, problem, skip=skip) for r in runs]
 
 
+# continuation in smoothing: least squares on residuals low-passed by a Gaussian of these widths
+# (fractions of the forcing period; None: the raw residuals), each stage starting where the last
+# ended.  Mistimed impacts make the raw error flat far from the optimum (the least squares then
+# stop in whatever basin they start in); smoothed, the error falls steadily towards it.  On a
+# hidden actuator lag with the base parameters up to 9 % off, the raw fit stopped at E = 20,
+# the continued fit reached the truth's basin (E = 2 after 150 evaluations, then 1).
+SMOOTHING = (0.3, 0.05, None)
+STAGE_NFEV = (6, 6, 10)
+
+
+def fit_continued(problems, preps, effects, start, *, free=None, smoothing=SMOOTHING, nfev=STAGE_NFEV,
+                  budget=None, progress=None, fixed=None) -> FitResult:
+    """Least squares continued in the smoothing of the residuals (``SMOOTHING``): each stage starts
+    where the last ended; the result's E is that of the raw residuals.  Within ``budget``; a fit
+    that spends it ends with the best point of its current stage (and says it was cut short)."""
+    v = dict(start)
+    stages = []
+    f = None
+    for sm, n in zip(smoothing, nfev):
+        f = fit_model(problems, preps, effects, start=v, free=free, smooth=sm, max_nfev=n, budget=budget,
+                      fixed=fixed)
+        if math.isfinite(f.E):
+            v = f.values
+        stages.append((sm, f.E, f.nfev))
+        if f.cut_short:
+            break
+    if smoothing[len(stages) - 1] is not None:  # ended in a smoothed stage: the raw error of its result
+        E, chi2, n, _ = evaluate_error(problems.get(tuple(effects)), preps, v, rematch=False)
+        f.E, f.chi2, f.values = E, chi2, {**f.values, **v}
+    f.stages = stages
+    if progress:
+        progress(f"fit {'+'.join(effects) or 'base'}: E = {f.E:.3g} x noise floor (stages "
+                 + ", ".join(f"{'raw' if sm is None else sm}: {E:.3g}" for sm, E, _ in stages)
+                 + f"{', cut short' if f.cut_short else ''})")
+    return f
+
+
 BASE_SCAN = (0.92, 1.0, 1.08)  # coarse scan factors on the first two fit parameters
 
 
-def fit_base(problems, preps, *, max_nfev=10, progress=None, budget=None) -> FitResult:
+def fit_base(problems, preps, *, progress=None, budget=None, **_) -> FitResult:
     """Base fit robust to perturbed parameters: a coarse scan of the first two fit parameters
-    around the nominal set, then bounded least squares on all fit parameters from the best."""
+    around the nominal set on the most smoothed residuals, then the fit continued in smoothing
+    from the best scan point."""
     base = problems.base
     free = fit_parameters(base)
     nominal = run_values(base, preps[0].run)
+    pts = [{}]
+    for nm in free[:2]:
+        pts = [{**p, nm: nominal[nm] * f} for p in pts for f in BASE_SCAN]
     best = None
-    scan = free[:2]
-    grids = [[{}]] if not scan else None
-    if scan:
-        pts = [{}]
-        for nm in scan:
-            pts = [{**p, nm: nominal[nm] * f} for p in pts for f in BASE_SCAN]
-        grids = pts
-    for st in grids:
-        E = evaluate_error(base, preps, st)[0]
+    for st in pts:
+        E = evaluate_error(base, preps, st, smooth=SMOOTHING[0], budget=budget)[0]
         if best is None or E < best[0]:
             best = (E, st)
-    if progress and scan:
+    if progress and free:
         progress("base scan: best start " + ", ".join(f"{k}={v:.4g}" for k, v in best[1].items())
-                 + f" (E = {best[0]:.3g})")
-    return fit_model(problems, preps, (), start=best[1], max_nfev=max_nfev, progress=progress, budget=budget)
+                 + f" (E = {best[0]:.3g}, smoothed)")
+    return fit_continued(problems, preps, (), {**{k: nominal[k] for k in free}, **best[1]}, budget=budget,
+                         progress=progress)
 
 
 # --------------------------------------------------------------------------

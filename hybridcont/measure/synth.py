@@ -9,7 +9,8 @@ drive channel is exact.  The rig starts at rest at a random drive phase
 ``settle=SECONDS`` the record starts that much later, and with ``settle="steady"`` once the
 simulated response has reached its periodic steady state (the protocol of an experimenter
 who waits for the rig to settle; near a period doubling the transient can last far longer
-than a record, and a record of it is no steady state that ``compare`` can explain).
+than a record, and a record of it is no steady state that ``compare`` can explain); a settled
+record starts at a random moment within the next forcing period.
 Everything is seeded.
 """
 from __future__ import annotations
@@ -96,6 +97,8 @@ def synthesize_run(problem, values: dict, *, name: str, set_name: str | None = N
     phase = rng.uniform(0, 1) if start_phase is None else float(start_phase)
     z0, u0 = _start(problem, pv, phase * P)
     t_settle, info = _settle_seconds(problem, pv, z0, settle)
+    if t_settle > 0:  # the experimenter starts recording at some moment, not at a drive edge
+        t_settle += rng.uniform(0, P)
     n = int(round(duration * fs))
     t_model = t_settle + np.arange(n) / fs
     opts = SimulationOptions(rtol=1e-10, atol=1e-12)
