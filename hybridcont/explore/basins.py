@@ -345,7 +345,8 @@ def numeric_tables(system, pvec, options=None):
     tab = _mode_tables(system, np.asarray(pvec, float), h_cap)
     if not tab.all_affine:
         raise InputError(f"system {system.name} has non-affine modes or resets; the batch basin kernel needs "
-                         f"exact (affine) flows in every mode")
+                         f"exact (affine) flows in every mode; for this problem compare initial conditions with "
+                         f"'hybridcont sweep' (several --x0)")
     return {"H": tab.H, "PT": tab.PT, "PHI": tab.PHI, "G": tab.G, "NE": tab.NE, "DIRS": tab.DIRS,
             "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
             "gtol": opts.guard_tol, "max_chain": opts.max_chain, "zeno_n": opts.zeno_events,
