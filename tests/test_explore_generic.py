@@ -224,3 +224,44 @@ def test_duffing_sweep_finds_the_hysteresis_window_between_the_auto_folds(tmp_pa
     ms = js["multistable_values"]
     assert ms == pytest.approx([2.1, 2.3, 2.5, 2.7, 2.9, 3.1, 3.3])
     assert 2.0332952689 < min(ms) < 2.0332952689 + 0.2 and 3.3787224302 - 0.2 < max(ms) < 3.3787224302
+
+
+@pytest.mark.slow
+def test_impact_oscillator_regions_by_sign_of_impacts(tmp_path):
+    """plot --regions sign:impacts over the closed-form grazing curve A_g(w) = sqrt((1 - w^2)^2 + (c w)^2)
+    (d = 1): below it the non-impacting orbit exists (the chains in A follow it up from small A), so
+    every sample well below has an attractor without impacts; above it that orbit would cross the
+    stop, so no sample well above has one."""
+    prob = load_problem(IMPACT)
+    vals = prob.parameter_values()
+    w = np.linspace(0.2, 1.41, 30)
+    grazing = lambda x: np.sqrt((1 - x ** 2) ** 2 + (0.1 * x) ** 2)  # noqa: E731
+    h5 = tmp_path / "graze.h5"
+    with h5py.File(h5, "w") as f:  # a two-parameter branch file holding the closed-form curve
+        g = f.create_group("branches/GR")
+        g.attrs.update(parameter="w", unit="", parameters=json.dumps(vals), problem_path=str(IMPACT),
+                       extra_parameters=json.dumps(["A"]), status=1, message="closed-form grazing curve")
+        pts = g.create_group("points")
+        pts["index"], pts["param"], pts["A"] = np.arange(w.size), w, grazing(w)
+        pts["stable"] = np.ones(w.size, np.int8)
+    r = CliRunner().invoke(main, ["plot", str(h5), "--regions", "sign:impacts", "--grid", "3x3", "--xrange", "0.6:1.2",
+                                  "--yrange", "0.05:0.55", "--chains", "y", "--x0", "x1=0", "--region-option",
+                                  "transient=60,max_periods=80", "--quiet", "--json", "--out", str(tmp_path / "r.png")])
+    assert r.exit_code == 0, r.output
+    js = _strict_json(r.stdout)["regions"]
+    assert js["classifiers"]["sign:impacts"]["quantity"] == "impacts"
+    from hybridcont.explore.regions import read_regions
+
+    res = read_regions(h5, "w", "A", problem=prob)
+    codes, names = classify(res, "sign:impacts")
+    checked = 0
+    for iy, A in enumerate(res.ys):
+        for ix, om in enumerate(res.xs):
+            cls = names[codes[iy, ix]] if codes[iy, ix] >= 0 else "unresolved"
+            if A < 0.9 * grazing(om):
+                assert cls in ("impacts = 0", "impacts > 0 or impacts = 0"), (om, A, cls)
+                checked += 1
+            elif A > 1.1 * grazing(om):
+                assert cls in ("impacts > 0", "unresolved"), (om, A, cls)
+                checked += 1
+    assert checked >= 7

@@ -877,8 +877,8 @@ def regions_for_file(path, classifiers, png, *, x=None, y=None, branch=None, gri
     res.path = store
     who = ", ".join(f"{k} = {_show(job.problem, k, v)}" for k, v in job.values.items()
                     if k in job.problem.user_parameters and k not in (job.x, job.y))
-    png, regs = plot_regions(res, classes, png, branches=brs,
-                             title=title or f"{job.problem.name}: regions in ({job.x}, {job.y}) at {who}")
+    title = title or f"{job.problem.name}: regions in ({job.x}, {job.y})" + (f" at {who}" if who else "")
+    png, regs = plot_regions(res, classes, png, branches=brs, title=title)
     out = summary(res, classes, regs)
     out.update(plot=str(png), recomputed=fresh, seconds=time.perf_counter() - t0)
     return out
