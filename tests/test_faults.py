@@ -413,6 +413,10 @@ def test_history_periods_minus_one_stores_the_whole_history(tmp_path):
     (('range = ["69.9 ms", "70.5 ms"]', 'range = ["69.9 mN", "70.5 ms"]'), [], "a force but a time"),
     (('T = "70 ms"', 'T = "80 ms"'), [], "outside the range"),
     (None, ["--out", "UNWRITABLE"], "cannot write"),
+    (('y = ["Tc", "Vavg"]', 'y = ["Tc"]\nregions = ["multistability"]'), [], "two-parameter run"),
+    (('direction = "up"', 'direction = "up"\nextra_parameters = ["D"]\nactive = {fold = 0.0}'),
+     ["--set", "plot.regions=multistability", "--set", "plot.xrange=1kg,2kg"], "a mass but a time"),
+    (('direction = "up"', 'direction = "up"\nextra_parameters = ["D"]'), [], "active condition"),
 ])
 def test_run_is_validated_before_any_work(tmp_path, no_work, edit, extra, needle):
     extra = [str(unwritable_folder(tmp_path) / "x.h5") if a == "UNWRITABLE" else a for a in extra]

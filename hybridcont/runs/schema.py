@@ -574,6 +574,19 @@ def _validate_one(run, problem, where: _Where, produced=()):
 
         for c in [pl["regions"]] if isinstance(pl["regions"], str) else pl["regions"]:
             _wrap(sec("plot"), classifier_for, c, problem)
+        if pl["regions"]:  # the regions plane: the continuation parameter and the first extra one
+            if not extra:
+                raise sec("plot").err("regions need a two-parameter run (continuation.extra_parameters): the plane "
+                                      "is the continuation parameter against the first extra parameter")
+            for key, name in (("xrange", pname), ("yrange", extra[0])):
+                if key in pl:
+                    a, b = (_qty(problem, name, v, sec("plot"), key) for v in pl[key])
+                    if not a < b:
+                        raise sec("plot").err(f"{key} = {_show(pl[key])}: empty or reversed; give [min, max]")
+            ini = pl.get("initial", [])
+            for d in [ini] if isinstance(ini, dict) else ini:
+                _wrap(sec("plot"), problem.initial_state,
+                      {k: (v if isinstance(v, str) else float(v)) for k, v in d.items()}, problem.pvec(values))
     if "options" in pl:
         from ..explore.sweep import SweepSettings
 
