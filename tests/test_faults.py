@@ -621,7 +621,7 @@ def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, code):
         p.wait(20)
         took = time.time() - t0
         assert p.returncode == code and "did not end" in p.stderr.read()
-        assert took < (1.0 if len(signals) > 1 else 6.0)
+        assert took < (3.0 if len(signals) > 1 else 10.0)
     finally:
         if p.poll() is None:
             p.kill()

@@ -293,6 +293,58 @@ def check_count(value, what, minimum=1, *, allow=()):
     return value
 
 
+def executor_options(f):
+    """The --executor, --workers and --scheduler options of the commands that farm out simulations."""
+    f = click.option("--executor", type=click.Choice(["process", "serial", "dask"]), default="process",
+                     show_default=True, help="where the simulations run: local process pool (all cores), this "
+                                             "process, or a Dask cluster")(f)
+    f = click.option("--workers", type=int, default=None, help="processes of the local pool (default: all cores)")(f)
+    f = click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. "
+                                                       "tcp://127.0.0.1:8786")(f)
+    return f
+
+
+def executor_from_options(executor, workers, scheduler):
+    """The executor the --executor, --workers and --scheduler options ask for (checked)."""
+    from ..explore.parallel import make_executor
+
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be at least 1 (got {workers})")
+    if executor != "dask" and scheduler:
+        raise InputError("--scheduler is only used with --executor dask")
+    if executor == "dask" and workers is not None:
+        raise InputError("--workers sets the local pool; a Dask cluster has its own workers")
+    return make_executor(executor, workers=workers, scheduler=scheduler)
+
+
+def option_settings(pairs, cls):
+    """--option NAME=VALUE,... -> dict with values typed like the fields of the settings dataclass ``cls``."""
+    out = {}
+    fields = cls.__dataclass_fields__
+    for k, v in parse_assignments(pairs, "--option").items():
+        if k not in fields:
+            raise InputError(f"--option: unknown setting '{k}'; known: {', '.join(sorted(fields))}")
+        default = fields[k].default
+        try:
+            if isinstance(default, bool):
+                word = v.strip().lower()
+                if word not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+                    raise ValueError(v)
+                out[k] = word in ("1", "true", "yes", "on")
+            elif isinstance(default, int):
+                out[k] = int(v)
+            elif isinstance(default, float):
+                out[k] = float(v)
+            elif isinstance(default, tuple):
+                out[k] = tuple(x for x in v.replace("+", " ").split() if x)
+            else:
+                out[k] = v
+        except ValueError:
+            raise InputError(f"--option {k}={v}: not a valid {type(default).__name__}") from None
+    return out
+
+
+
 # --------------------------------------------------------------------------
 # the group
 # --------------------------------------------------------------------------
@@ -302,10 +354,10 @@ def main():
     """hybridcont: continuation and bifurcation analysis of hybrid dynamical systems."""
 
 
-_EXTRA = {"ignore_unknown_options": True, "allow_extra_args": True}
+EXTRA_ARGS = {"ignore_unknown_options": True, "allow_extra_args": True}
 
 
-@main.command("simulate", context_settings=_EXTRA)
+@main.command("simulate", context_settings=EXTRA_ARGS)
 @click.argument("problem", type=click.Path())
 @click.option("--params", "param_file", type=click.Path(), help="parameter file (TOML) with values and units")
 @click.option("--x0", default=None, help="initial coordinates, e.g. Xr=1mm,Vr=0 (others default, capsule at rest)")

@@ -8,7 +8,9 @@ import click
 import numpy as np
 
 from ..errors import InputError
-from .app import emit_json, guarded
+from ..io.schema import parse_grid
+from .app import (check_data_output, check_plot_output, emit_json, executor_from_options, executor_options, guarded,
+                  info, option_settings, parse_assignments)
 
 
 def register(main):
@@ -34,7 +36,6 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     computed) and a PNG of the branch.
     """
     from ..runs.runfile import load_run, run_continuation
-    from .app import check_plot_output
 
     run = load_run(runfile)
     log = None if quiet else (lambda m: click.echo(m, err=True))
@@ -93,7 +94,7 @@ def _run_file_regions(run, out, png, quiet, log):
         return None
     classes = [want] if isinstance(want, str) else list(want)
     g = pl.get("grid", 12)
-    grid = _grid_arg(g if isinstance(g, (int, str)) else "x".join(str(v) for v in g))
+    grid = parse_grid(g)
     initial = pl.get("initial")
     if isinstance(initial, dict):
         initial = [initial]
@@ -218,17 +219,6 @@ def _range_arg(text, what):
     return parts[0].strip(), parts[1].strip()
 
 
-def _grid_arg(text):
-    t = str(text).lower().replace(" ", "")
-    try:
-        nx, ny = (int(v) for v in t.split("x")) if "x" in t else (int(t), int(t))
-    except ValueError:
-        raise InputError(f"--grid {text}: write N or NXxNY, e.g. --grid 12 or --grid 16x12") from None
-    if nx < 2 or ny < 2 or nx * ny > 10_000:
-        raise InputError(f"--grid {text}: each side needs 2 to 100 samples")
-    return nx, ny
-
-
 def run_regions(file, classifiers, png, *, x=None, y=None, branch=None, grid=(12, 12), xrange=None, yrange=None,
                 initial=None, chains=("x", "y"), options=None, store=None, recompute=False, executor=None,
                 quiet=False, vtol=None, log=None):
@@ -243,8 +233,6 @@ def run_regions(file, classifiers, png, *, x=None, y=None, branch=None, grid=(12
 
 
 def _region_options(f):
-    from .explore import _executor_options
-
     opts = [
         click.option("--regions", "regions", multiple=True,
                      help="classify the plane bounded by the curves by simulation and label its regions: "
@@ -269,7 +257,7 @@ def _region_options(f):
     ]
     for o in reversed(opts):
         f = o(f)
-    return _executor_options(f)
+    return executor_options(f)
 
 
 @click.command("plot")
@@ -298,7 +286,6 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
     """
     from ..io.hdf5 import read_branches
     from ..plot.figures import plot_branch_file, plot_phase_portraits, plot_profiles
-    from .app import check_plot_output
 
     # checked before the work: the file's branches have points, the PNG paths can be written
     read_branches(file, branch, nonempty=True)
@@ -306,24 +293,20 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
     derived = (["_phase"] if phase else []) + (["_profile"] if profiles else [])
     check_plot_output(png, "--out", derived=derived)
     if regions:  # the sampling is stored in --regions-file, or in FILE itself
-        from .app import check_data_output
-
         check_data_output(regions_file or file, "--regions-file" if regions_file else "FILE")
     outs = []
     result = {}
     if regions:
         from ..explore.sweep import SweepSettings
-        from .app import info, parse_assignments
-        from .explore import _make_executor, _settings_overrides
 
         if len(ys) > 1:
             raise InputError("with --regions give at most one --y (the plane's second parameter)")
         ch = tuple(c for c in chains.replace(" ", "").split(",") if c and c != "none")
-        opts = _settings_overrides(region_options, SweepSettings)
-        ex = _make_executor(executor, workers, scheduler)
+        opts = option_settings(region_options, SweepSettings)
+        ex = executor_from_options(executor, workers, scheduler)
         try:
             summ = run_regions(file, list(regions), png, x=x, y=ys[0] if ys else None, branch=branch,
-                               grid=_grid_arg(grid), xrange=_range_arg(xrange, "--xrange"),
+                               grid=parse_grid(grid, "--grid"), xrange=_range_arg(xrange, "--xrange"),
                                yrange=_range_arg(yrange, "--yrange"),
                                initial=[parse_assignments(v, "--x0") for v in x0s] or None, chains=ch, options=opts,
                                store=regions_file, recompute=recompute, executor=ex, quiet=quiet or as_json,

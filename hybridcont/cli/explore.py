@@ -7,54 +7,8 @@ import click
 import numpy as np
 
 from ..errors import InputError
-from .app import (_EXTRA, check_data_output, check_plot_output, emit_json, guarded, info, parse_assignments,
-                  parse_extra_args)
-
-
-def _executor_options(f):
-    f = click.option("--executor", type=click.Choice(["process", "serial", "dask"]), default="process",
-                     show_default=True, help="where the simulations run: local process pool (all cores), this "
-                                             "process, or a Dask cluster")(f)
-    f = click.option("--workers", type=int, default=None, help="processes of the local pool (default: all cores)")(f)
-    f = click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. "
-                                                       "tcp://127.0.0.1:8786")(f)
-    return f
-
-
-def _make_executor(executor, workers, scheduler):
-    from ..explore.parallel import make_executor
-
-    if workers is not None and workers < 1:
-        raise InputError(f"--workers must be at least 1 (got {workers})")
-    if executor != "dask" and scheduler:
-        raise InputError("--scheduler is only used with --executor dask")
-    if executor == "dask" and workers is not None:
-        raise InputError("--workers sets the local pool; a Dask cluster has its own workers")
-    return make_executor(executor, workers=workers, scheduler=scheduler)
-
-
-def _settings_overrides(pairs, cls):
-    """--set-option NAME=VALUE pairs -> dict with values typed like the dataclass defaults."""
-    out = {}
-    fields = cls.__dataclass_fields__
-    for k, v in parse_assignments(pairs, "--option").items():
-        if k not in fields:
-            raise InputError(f"--option: unknown setting '{k}'; known: {', '.join(sorted(fields))}")
-        default = fields[k].default
-        try:
-            if isinstance(default, bool):
-                out[k] = v.lower() in ("1", "true", "yes")
-            elif isinstance(default, int):
-                out[k] = int(v)
-            elif isinstance(default, float):
-                out[k] = float(v)
-            elif isinstance(default, tuple):
-                out[k] = tuple(x for x in v.replace("+", " ").split() if x)
-            else:
-                out[k] = v
-        except ValueError:
-            raise InputError(f"--option {k}={v}: not a valid {type(default).__name__}") from None
-    return out
+from .app import (EXTRA_ARGS, check_data_output, check_plot_output, emit_json, executor_from_options, executor_options,
+                  guarded, info, option_settings, parse_assignments, parse_extra_args)
 
 
 def _run_data(ctx, run, problem_path, without_run, kind):
@@ -62,7 +16,7 @@ def _run_data(ctx, run, problem_path, without_run, kind):
     overrides of the basins and sweep commands (the parameter-set word, e.g. --surface,
     replaces the file's set)."""
     from ..model.problem import load_problem, read_toml
-    from ..runs.schema import check_explore_file
+    from ..io.schema import check_explore_file
 
     if run and str(run).startswith("--"):  # no run file: an unknown option was taken for it
         ctx.args.insert(0, run)
@@ -85,7 +39,7 @@ def _run_data(ctx, run, problem_path, without_run, kind):
 
 
 def register(main):
-    @main.command("basins", context_settings=_EXTRA)
+    @main.command("basins", context_settings=EXTRA_ARGS)
     @click.argument("run", type=click.Path(), required=False)
     @click.option("--problem", "problem_path", type=click.Path(), default=None,
                   help="problem folder (instead of, or overriding, the run file's)")
@@ -96,7 +50,7 @@ def register(main):
     @click.option("--out", type=click.Path(), default=None, help="HDF5 file the results stream into")
     @click.option("--resume", is_flag=True, help="continue an interrupted --out file of the same job")
     @click.option("--plot", type=click.Path(), default=None, help="PNG basin map")
-    @_executor_options
+    @executor_options
     @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
     @click.option("--quiet", is_flag=True, help="no progress bar")
     @click.pass_context
@@ -129,14 +83,14 @@ def register(main):
         if fixed:
             data["fixed"] = parse_assignments(fixed, "--fixed")
         job, output = load_basin_run(run, data=data, problem=prob, overrides=overrides,
-                                     settings_overrides=_settings_overrides(options, BasinSettings))
+                                     settings_overrides=option_settings(options, BasinSettings))
         out = out or output.get("out")
         plot = plot or output.get("plot")
         if resume and not out:
             raise InputError("--resume needs --out (or output.out in the run file)")
         check_plot_output(plot)
         check_data_output(out, others=[(plot, "the --plot file")])
-        ex = _make_executor(executor, workers, scheduler)
+        ex = executor_from_options(executor, workers, scheduler)
         info(f"basins: {job.n_points} points ({len(job.x.values)} {job.x.name} x {len(job.y.values)} {job.y.name}) "
              f"on {getattr(ex, 'workers', 1)} {ex.name} worker(s)", quiet or as_json)
         try:
@@ -165,7 +119,7 @@ def register(main):
         if plot:
             click.echo(f"wrote {plot}")
 
-    @main.command("sweep", context_settings=_EXTRA)
+    @main.command("sweep", context_settings=EXTRA_ARGS)
     @click.argument("run", type=click.Path(), required=False)
     @click.option("--problem", "problem_path", type=click.Path(), default=None, help="problem folder")
     @click.option("--parameter", default=None, help="swept parameter, e.g. T")
@@ -183,7 +137,7 @@ def register(main):
     @click.option("--overlay", "overlays", multiple=True, type=click.Path(),
                   help="continuation file(s) whose branches (their monitor of the same name) are drawn under "
                        "the sweep (writes PLOT_overlay.png)")
-    @_executor_options
+    @executor_options
     @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
     @click.option("--quiet", is_flag=True, help="no progress bar")
     @click.pass_context
@@ -216,7 +170,7 @@ def register(main):
         if sw.get("parameter") in overrides:
             overrides.pop(sw["parameter"])
         job, output = load_sweep_run(run, data=data, problem=prob, overrides=overrides,
-                                     settings_overrides=_settings_overrides(options, SweepSettings))
+                                     settings_overrides=option_settings(options, SweepSettings))
         out = out or output.get("out")
         plot = plot or output.get("plot")
         if resume and not out:
@@ -235,7 +189,7 @@ def register(main):
         if overlays and not plot:
             check_plot_output(f"sweep_{job.parameter}_overlay.png", "the overlay plot")
         check_data_output(out, others=[(plot, "the --plot file")], inputs=[(f, "an --overlay file") for f in overlays])
-        ex = _make_executor(executor, workers, scheduler)
+        ex = executor_from_options(executor, workers, scheduler)
         info(f"sweep: {job.parameter} over {job.grid.size} values, {len(job.initial)} initial condition(s), "
              f"chains {', '.join(job.settings.directions) or 'none'}, on {getattr(ex, 'workers', 1)} {ex.name} worker(s)",
              quiet or as_json)

@@ -1125,7 +1125,7 @@ def _open_run(path, data, problem, overrides, keys):
     where = str(path) if path is not None else "run"
     if data is None:
         data = read_toml(path)
-    from ..runs.schema import check_explore_file
+    from ..io.schema import check_explore_file
 
     prob = _problem_from_run(data, path, problem)
     check_explore_file(data, where, kind="basins" if "grid" in keys else "sweep", set_label=prob.set_label)

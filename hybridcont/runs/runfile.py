@@ -18,6 +18,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..model.problem import load_problem, read_toml
+from .layout import SETTINGS_ORBIT as _SETTINGS_ORBIT
+from .layout import expand_branches, output_path, run_settings
+from .layout import resolve_path as _resolve
 
 try:
     import tomllib
@@ -29,15 +32,11 @@ __all__ = ["load_run", "apply_overrides", "ResolvedRun", "prepare_run", "execute
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
 _SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
-_SETTINGS_CORE = {"ds", "ds_min", "ds_max", "max_steps", "newton_tol", "newton_max_iter", "step_grow",
-                  "step_shrink", "fast_iterations", "max_angle", "event_tol", "event_max_iter", "detect_folds"}
-_SETTINGS_ORBIT = {"ntst", "ncol", "adapt_mesh", "max_restarts", "restart_step", "detect_pd", "detect_ns",
-                   "profile_every", "stability_tol", "check_validity"}
 
 
 def load_run(path) -> dict:
     """Read and check a run file; returns the dict with ``_path`` and ``_text`` added."""
-    from .schema import check_run_file
+    from ..io.schema import check_run_file
 
     path = Path(path)
     data = read_toml(path)
@@ -105,11 +104,6 @@ class ResolvedRun:
         self.period_k = period_k
         self.directions = directions
         self.switched_from = switched_from
-
-
-def _resolve(base: Path, p):
-    p = Path(str(p))
-    return p if p.is_absolute() else (base / p)
 
 
 def _display_value(problem, pname, v):
@@ -199,46 +193,6 @@ def prepare_run(run: dict, *, out=None, log=None) -> ResolvedRun:
         directions = "one"
     return ResolvedRun(run, prob, values, pvec, pname, bounds, start, settings, orbit_settings, events, extra,
                        active, out_path, name, plot_y, period_k, directions, switched_from)
-
-
-def run_settings(run: dict, direction=1):
-    """(ContinuationSettings, OrbitSettings) of a run's ``[settings]`` (with the run files'
-    defaults); both check their values."""
-    from ..core.continuation import ContinuationSettings
-    from ..orbits.driver import OrbitSettings
-
-    sset = dict(run.get("settings", {}))
-    unknown = set(sset) - _SETTINGS_CORE - _SETTINGS_ORBIT
-    if unknown:
-        raise InputError(f"run file: unknown setting(s) {', '.join(sorted(unknown))}; allowed: "
-                         f"{', '.join(sorted(_SETTINGS_CORE | _SETTINGS_ORBIT))}")
-    core = {k: v for k, v in sset.items() if k in _SETTINGS_CORE}
-    core.setdefault("ds", 0.05)
-    core.setdefault("ds_min", 1e-9)
-    core.setdefault("ds_max", 0.5)
-    core.setdefault("max_steps", 400)
-    core.setdefault("newton_max_iter", 15)
-    settings = ContinuationSettings(direction=direction, **core)
-    orbit_settings = OrbitSettings(**{k: v for k, v in sset.items() if k in _SETTINGS_ORBIT})
-    return settings, orbit_settings
-
-
-def output_path(run: dict, out=None) -> Path:
-    """The output file of a run: ``out`` (from --out, relative to the current folder) or the run
-    file's ``out`` (relative to the run file)."""
-    if out is None and run.get("out") is None:
-        raise InputError("no output file: give out = \"FILE.h5\" in the run file or --out FILE.h5")
-    if out is not None:
-        return _resolve(Path.cwd(), out)
-    return _resolve(Path(run.get("_path", ".")).parent, run["out"])
-
-
-def start_file(run: dict) -> Path | None:
-    """The file a run starts from (``[start] file``), or None."""
-    st = run.get("start", {})
-    if not isinstance(st, dict) or "file" not in st:
-        return None
-    return _resolve(Path(run.get("_path", ".")).parent, st["file"])
 
 
 def _start(run, prob, pvec, base, log, fixed_names=()):
@@ -343,34 +297,6 @@ def _start_from_file(st, prob, pvec, base, fixed_names=()):
         where = f"PD of the period-{k} branch {br['name']} at {q:.9g}"
         return (bvp2, U2, pv, t0, k2, f"the period-{k2} branch emanates from the {where}")
     return (bvp, U, pv)
-
-
-def _merge(base, over):
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def expand_branches(run: dict) -> list:
-    """A run file with ``[[branches]]`` tables is several runs into one file: each table
-    overrides the top-level values (name, start, continuation.direction, ...); a branch's own
-    ``switch`` replaces the top-level one."""
-    items = run.get("branches")
-    if not items:
-        return [run]
-    if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
-        raise InputError("run file: [[branches]] must be a list of tables")
-    base = {k: v for k, v in run.items() if k != "branches"}
-    out = []
-    for i, it in enumerate(items):
-        r = _merge({k: v for k, v in base.items() if not ("switch" in it and k == "switch")}, it)
-        r.setdefault("name", f"{base.get('name', 'branch')}_{i}")
-        out.append(r)
-    return out
 
 
 def _switch_specs(run: dict) -> list:
