@@ -724,9 +724,7 @@ def _canonical(items, counts, problem):
     heads = {i: hq.headline_of(problem, items[i].summary) for i in found}
     names = hq.quantity_names(problem, [heads[i][0] for i in found])
     scales = hq.scales_of([heads[i][0] for i in found], names)
-    units = {}
-    for i in found:
-        units.update({k: v for k, v in heads[i][1].items() if k not in units})
+    units = hq.merge_units(heads[i][1] for i in found)
 
     def key(i):
         a = items[i]

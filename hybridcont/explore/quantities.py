@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 __all__ = ["headline_of", "quantity_names", "same_quantities", "canonical_key", "json_safe", "quantity_label",
-           "columns", "encode", "decode"]
+           "scales_of", "merge_units", "object_array", "columns", "encode", "decode", "write_columns", "read_names"]
 
 
 def _number(v):
@@ -62,6 +62,21 @@ def quantity_names(problem, headlines=()) -> list:
             if k not in out:
                 out.append(k)
     return out
+
+
+def merge_units(unit_dicts) -> dict:
+    """One unit per quantity from several summaries' unit dicts (the first one reported wins)."""
+    out = {}
+    for u in unit_dicts:
+        out.update({k: v for k, v in (u or {}).items() if k not in out})
+    return out
+
+
+def object_array(items):
+    """A 1-D numpy object array of ``items`` (e.g. one headline dict per record)."""
+    arr = np.empty(len(items), dtype=object)
+    arr[:] = items
+    return arr
 
 
 def same_quantities(a: dict, b: dict, tol: float) -> bool:

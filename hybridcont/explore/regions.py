@@ -472,10 +472,8 @@ def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> 
     recs = {c: np.array([r[c] for r in rows], dtype=np.int64) for c in _COLS_INT if c != "attractor"}
     for c in _COLS_STR:
         recs[c] = np.array([str(r[c]) for r in rows], dtype=object)
-    recs["headline"] = _objects([dict(r["headline"]) for r in rows])
-    units = {}
-    for r in rows:
-        units.update({k: v for k, v in r.get("units", {}).items() if k not in units})
+    recs["headline"] = hq.object_array([dict(r["headline"]) for r in rows])
+    units = hq.merge_units(r.get("units") for r in rows)
     names = hq.quantity_names(prob, recs["headline"])
     recs["z"] = np.array([r["z"] for r in rows], float).reshape(len(rows), prob.system.n)
     recs["attractor"] = np.full(len(rows), -1, dtype=np.int64)
@@ -491,11 +489,6 @@ def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> 
                         recs, atts, n_unres, attrs=job.attrs(), quantities=names,
                         quantity_units={n: units.get(n, "") for n in names}, problem=prob)
 
-
-def _objects(items):
-    arr = np.empty(len(items), dtype=object)
-    arr[:] = items
-    return arr
 
 
 # --------------------------------------------------------------------------
@@ -594,7 +587,7 @@ def read_regions(path, x, y, *, expect: dict | None = None, problem=None):
         recs = {c: rg[c][()] for c in _COLS_INT + ("z",)}
         for c in _COLS_STR:
             recs[c] = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in rg[c][()]], dtype=object)
-        recs["headline"] = _objects([hq.decode(v) for v in recs["headline"]])
+        recs["headline"] = hq.object_array([hq.decode(v) for v in recs["headline"]])
         names, qunits = hq.read_names(rg["quantities"])
     units = {k: tuple(v) for k, v in json.loads(attrs["units"]).items()}
     atts, n_unres = _attractor_lists(recs, xs.size, ys.size)

@@ -391,9 +391,7 @@ def _cell(rec, c):
 def _merge_units(g, recs):
     """Add the units the records' summaries report to the group's ``units`` attribute."""
     units = _units_attr(g)
-    new = dict(units)
-    for r in recs:
-        new.update({k: v for k, v in r.get("units", {}).items() if k not in new})
+    new = hq.merge_units([units] + [r.get("units") for r in recs])
     if new != units:
         g.attrs["units"] = json.dumps(new)
 
@@ -412,14 +410,8 @@ def _read_records(g):
         if c in rg:
             out[c] = np.array([_s(x) for x in rg[c][()]], dtype=object)
     if "headline" in out:
-        out["headline"] = _objects([hq.decode(x) for x in out["headline"]])
+        out["headline"] = hq.object_array([hq.decode(x) for x in out["headline"]])
     return out
-
-
-def _objects(items):
-    arr = np.empty(len(items), dtype=object)
-    arr[:] = items
-    return arr
 
 
 def _s(b):
@@ -645,9 +637,7 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
         units = _units_attr(g)
     else:
         records = _records_from(all_recs, prob.system.n)
-        units = {}
-        for r in all_recs:
-            units.update({k: v for k, v in r.get("units", {}).items() if k not in units})
+        units = hq.merge_units(r.get("units") for r in all_recs)
     records = _dedupe(records)
     mask = np.asarray(prob.system.periodic_mask, bool)
     records["attractor"] = _label_attractors(records, asc, mask, s, prob, base, job.parameter)
@@ -671,7 +661,7 @@ def _records_from(recs, n):
            for c in _COLS_NUM}
     for c in _COLS_STR:
         out[c] = np.array([str(r[c]) for r in recs], dtype=object)
-    out["headline"] = _objects([dict(r["headline"]) for r in recs])
+    out["headline"] = hq.object_array([dict(r["headline"]) for r in recs])
     out["z"] = np.array([r["z"] for r in recs], float).reshape(len(recs), n)
     return out
 
