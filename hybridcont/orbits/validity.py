@@ -10,8 +10,9 @@ hybrid system (see :mod:`hybridcont.orbits.driver`).
 
 The guards are evaluated on a fixed fine grid of each segment (8 points per mesh interval):
 the interpolation from the basis points to it is computed once per mesh, the guards of a mode
-in one buffered CasADi call; only a maximum close to zero is refined, on the collocation
-polynomial.
+in one buffered CasADi call, and the tests of all exits of a segment at once.  Only a maximum
+close to zero is refined: by a safeguarded Newton iteration on the collocation polynomial, with
+the first two derivatives of the (deflated) guard from one compiled call per iterate.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from .bvp import _exit_index, exit_chain
-from .collocation import lagrange_matrix
+from .collocation import _lagrange_coefficients, collocation_scheme, lagrange_matrix
 from .compiled import Buffered, cached_function
 from .labels import Change
 
@@ -43,6 +44,7 @@ class ValidityTests:
         self.fine = []
         self._interp = []  # per segment: (B, idx) of the interpolation to the fine grid
         self._gfuns = []
+        self._seg = []  # per segment: (labels of its guard tests, directions, index of the terminal exit)
         self.tests = []
         for i, sg in enumerate(bvp.signature):
             c = bvp.colls[i]
@@ -51,11 +53,14 @@ class ValidityTests:
             self._interp.append(_interpolation(c, tau))
             self._gfuns.append(_guard_grid_functions(sys_, sg.mode, len(tau)))
             term = _exit_index(sys_, sg.mode, sg.exit)
+            exits = sys_.mode(sg.mode).exits
             self.tests.append((Change.duration(i), "duration", i, None, False, False))
-            for k, ex in enumerate(sys_.mode(sg.mode).exits):
+            for k, ex in enumerate(exits):
                 self.tests.append((Change.guard(ex.name, i), "guard", i, k, None, k == term))
             for j, (m, e) in enumerate(sg.via):
                 self.tests.append((Change.visit(j, i), "via", i, (m, e), False, False))
+            self._seg.append(([Change.guard(ex.name, i) for ex in exits],
+                              np.array([float(ex.direction) for ex in exits]), term))
         self.labels = [t[0] for t in self.tests]
         self._by_label = {t[0]: t for t in self.tests}
         self.entry = {}  # (segment, exit) -> order of the known zero of the guard at the segment start
@@ -77,18 +82,23 @@ class ValidityTests:
                 self.entry[(i, k)] = order
 
     def values(self, U, p, data, labels=None) -> dict:
-        """Test values at (U, p) from the point's compiled outputs ``data``."""
+        """Test values at (U, p) from the point's compiled outputs ``data`` (the guard tests of a
+        segment are computed together: asking for one gives all of its segment)."""
         bvp = self.bvp
         parts = data.get("parts") or bvp.unpack(U)
-        total = float(sum(abs(T) for _, T in parts))
+        total = None
         out = {}
         for label in (self.labels if labels is None else labels):
-            _, kind, i, k, _, term = self._by_label[label]
+            if label in out:
+                continue
+            _, kind, i, k, _, _ = self._by_label[label]
             X, T = parts[i]
             if kind == "duration":
                 out[label] = T
             elif kind == "guard":
-                out[label] = self._excursion(i, k, X, T, p, term, data, total)
+                if total is None:
+                    total = float(sum(abs(T_) for _, T_ in parts))
+                out.update(zip(self._seg[i][0], self._excursions(i, X, T, p, data, total)))
             else:
                 out[label] = self._via(bvp.signature[i], k, X, p)
         return out
@@ -124,51 +134,53 @@ class ValidityTests:
             r = grids[i] = (G, dg2[:, 0], dg2[:, 1], ddg2.reshape(2, ne).T[:, 0])
         return r
 
-    def _excursion(self, i, k, X, T, p, terminal, data, total):
-        """max over the segment of the signed guard (firing side positive), deflated at known zeros."""
+    def _excursions(self, i, X, T, p, data, total):
+        """Per exit of segment i: max over the segment of the signed guard (firing side
+        positive), deflated at the known zeros, normalised for short segments."""
         sys_ = self.system
         sg = self.bvp.signature[i]
-        ex = sys_.mode(sg.mode).exits[k]
         c = self.bvp.colls[i]
         tau = self.fine[i]
+        _, direction, term = self._seg[i]
         G, dG0, dG1, ddG0 = self.guards(i, X, p, data)
-        g = G[k]
-        dg0, dg1 = dG0[k] * T, dG1[k] * T  # d/dtau
-        ddg0 = ddG0[k] * T * T
-        s = ex.direction if ex.direction != 0 else (-1.0 if g[len(g) // 2] > 0 else 1.0)
-        phi = s * g
-        entry = self.entry.get((i, k), 0)
-        div = np.ones_like(tau)
-        if entry:
-            div = div * tau ** entry
-        if terminal:
-            div = div * (1.0 - tau)
+        ne, K = G.shape
+        mid = G[:, K // 2]
+        s = np.where(direction != 0, direction, np.where(mid > 0, -1.0, 1.0))
+        phi = s[:, None] * G
+        entry = np.array([self.entry.get((i, k), 0) for k in range(ne)], dtype=int)
+        terminal = np.arange(ne) == term
+        div = np.ones((ne, K))
+        for e in (1, 2):
+            div[entry == e] = tau ** e
+        div[terminal] *= 1.0 - tau
         with np.errstate(divide="ignore", invalid="ignore"):
             psi = phi / div
         # limits at the known zeros (the other factor of div is 1 there)
-        if entry == 1:
-            psi[0] = s * dg0
-        elif entry == 2:
-            psi[0] = 0.5 * s * ddg0
-        if terminal:
-            psi[-1] = -s * dg1
-        if (entry or terminal) and abs(T) <= 1e-4 * total:
+        psi[entry == 1, 0] = (s * dG0 * T)[entry == 1]
+        psi[entry == 2, 0] = (0.5 * s * ddG0 * T * T)[entry == 2]
+        psi[term, -1] = -s[term] * dG1[term] * T
+        deflated = (entry > 0) | terminal
+        if np.any(deflated) and abs(T) <= 1e-4 * total:
             # with known zeros divided out, a sample of a just-inserted short segment whose guard
             # value is at the rounding level of the states says nothing (the profile scales like
             # T^order): the analytic limits at the ends and the resolved samples decide
             noise = 1e3 * np.finfo(float).eps * (1.0 + float(np.max(np.abs(X))))
-            unresolved = np.abs(phi) <= noise
-            unresolved[0] &= not entry
-            unresolved[-1] &= not terminal
+            unresolved = (np.abs(phi) <= noise) & deflated[:, None]
+            unresolved[:, 0] &= entry == 0
+            unresolved[:, -1] &= ~terminal
             psi[unresolved] = -np.inf
-        j = int(np.nanargmax(psi))
-        best = float(psi[j])
-        if 0 < j < len(tau) - 1 and abs(best) < 0.05 * (1.0 + float(np.max(np.abs(phi)))):
-            best = max(best, refine_max(sys_, c, X, p, sg.mode, k, s, tau[j - 1], tau[j + 1], entry, terminal)[1])
+        with np.errstate(invalid="ignore"):
+            j = np.argmax(np.where(np.isnan(psi), -np.inf, psi), axis=1)
+        best = psi[np.arange(ne), j].astype(float)
+        scale = 1.0 + np.max(np.abs(phi), axis=1)
+        for k in np.flatnonzero((j > 0) & (j < K - 1) & (np.abs(best) < 0.05 * scale)):
+            v = refine_max(sys_, c, X, p, sg.mode, int(k), float(s[k]), tau[j[k] - 1], tau[j[k] + 1],
+                           int(entry[k]), bool(terminal[k]), start=tau[j[k]])[1]
+            best[k] = max(best[k], v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
-        order = entry + (1 if terminal else 0)
-        return best / max(abs(T), 1e-300) ** order if order else best
+        order = entry + terminal
+        return [float(b / max(abs(T), 1e-300) ** o if o else b) for b, o in zip(best, order)]
 
 
 def _interpolation(c, tau):
@@ -192,18 +204,68 @@ def _guard_grid_functions(system, mode, K):
     return cached_function(system, ("validity:guards", mode, K), build)
 
 
-def refine_max(system, c, X, p, mode, k, s, a, b, entry=0, terminal=False, xatol=1e-12):
+def _polynomial_guard_function(system, mode, ncol):
+    """Buffered CasADi Function (basis states of one mesh interval, s, h, tau0, e, t, p) ->
+    (psi, dpsi/dtau, d2psi/dtau2) for all exit guards of ``mode`` along the interval's collocation
+    polynomial x(s) at tau = tau0 + h s, deflated: psi = g(x) / (tau^e (1 - tau)^t)."""
+    def build():
+        Sym = ca.SX if isinstance(system.z, ca.SX) else ca.MX
+        n = system.n
+        C = _lagrange_coefficients(collocation_scheme(ncol).nodes)  # monomial coefficients of the basis
+        Xl = Sym.sym("X", n * (ncol + 1))
+        s, h, tau0, e, t = (Sym.sym(nm) for nm in ("s", "h", "tau0", "e", "t"))
+        p = Sym.sym("p", system.p.shape[0])
+        powers = ca.vertcat(*[s ** d for d in range(ncol + 1)])
+        basis = ca.mtimes(ca.DM(C.T), powers)  # l_i(s)
+        x = ca.mtimes(ca.reshape(Xl, n, ncol + 1), basis)
+        gexpr = ca.Function("g", [system.z, system.p], [system.guard_function(mode)(system.z, system.p)[0]])
+        tau = tau0 + h * s
+        psi = gexpr(x, p) / (tau ** e * (1 - tau) ** t)
+        d1 = ca.jacobian(psi, s) / h
+        d2 = ca.jacobian(d1, s) / h
+        return Buffered(ca.Function("gpoly", [Xl, s, h, tau0, e, t, p], [psi, d1, d2]))
+
+    return cached_function(system, ("validity:poly", mode, ncol), build)
+
+
+def refine_max(system, c, X, p, mode, k, s, a, b, entry=0, terminal=False, xatol=1e-13, start=None):
     """(tau*, value): the maximum on [a, b] of the signed guard s g_k along the collocation
-    polynomial of segment states X, divided by tau^entry (1 - tau)^terminal (bounded Brent)."""
-    from scipy.optimize import minimize_scalar
+    polynomial of segment states X, divided by tau^entry (1 - tau)^terminal: Newton's method on
+    the derivative (exact first and second derivatives along the polynomial), kept inside the
+    bracket that the sign of the derivative narrows, bisection where a Newton step leaves it.
+    Only interior points are evaluated (the deflation vanishes at the segment's ends)."""
+    f = _polynomial_guard_function(system, mode, c.ncol)
+    Xv = np.asarray(X, dtype=float).reshape(-1, c.n) if np.ndim(X) == 1 else np.asarray(X, dtype=float)
+    mesh, hs = c.mesh, c.h
+    e, t = float(entry), 1.0 if terminal else 0.0
 
-    gf = system.guard_function(mode)
+    def ev(x):
+        j = int(np.clip(np.searchsorted(mesh, x, side="right") - 1, 0, c.ntst - 1))
+        h = hs[j]
+        v, d1, d2 = f(Xv[j * c.ncol:(j + 1) * c.ncol + 1].ravel(), (x - mesh[j]) / h, h, mesh[j], e, t, p)
+        return s * v[k], s * d1[k], s * d2[k]
 
-    def neg(t):
-        z = c.evaluate(X, [t])[0]
-        v = s * float(np.array(gf(z, p)[0]).ravel()[k])
-        d = (t ** entry if entry else 1.0) * ((1.0 - t) if terminal else 1.0)
-        return -v / d
-
-    r = minimize_scalar(neg, bounds=(a, b), method="bounded", options={"xatol": xatol})
-    return float(r.x), -float(r.fun)
+    lo, hi = float(a), float(b)
+    x = 0.5 * (lo + hi) if start is None else float(start)
+    best_x, best_v = x, -np.inf
+    for _ in range(40):
+        v, d1, d2 = ev(x)
+        if v > best_v:
+            best_x, best_v = x, v
+        if d1 > 0:
+            lo = x
+        elif d1 < 0:
+            hi = x
+        else:
+            break
+        xn = x - d1 / d2 if d2 < 0 else np.nan
+        if not lo < xn < hi:
+            xn = 0.5 * (lo + hi)
+        if abs(xn - x) <= xatol or hi - lo <= xatol:
+            if xn != x:
+                v, _, _ = ev(xn)
+                if v > best_v:
+                    best_x, best_v = xn, v
+            break
+        x = xn
+    return float(best_x), float(best_v)

@@ -1,0 +1,65 @@
+"""Tests of hybridcont.orbits.validity: the refined maximum of a (deflated) guard along a
+segment's collocation polynomial against a dense evaluation of the same polynomial (an
+independent computation through SegmentCollocation.evaluate and a bounded Brent search)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from hybridcont.orbits.collocation import SegmentCollocation
+from hybridcont.orbits.validity import refine_max
+from reference_problems import threshold_oscillator
+
+
+def _segment(ntst=6, ncol=4, mesh=None):
+    sys_ = threshold_oscillator(0.4)
+    c = SegmentCollocation(sys_.rhs_function("below"), sys_.n, ntst=ntst, ncol=ncol, mesh=mesh)
+    return sys_, c
+
+
+def _dense_max(c, X, fun, a, b):
+    """max over [a, b] of fun(tau, x(tau)) along the polynomial: a dense grid, then a bounded
+    Brent search around its best point (tolerance 1e-15)."""
+    t = np.linspace(a, b, 20001)[1:-1]
+    v = fun(t, c.evaluate(X, t))
+    j = int(np.argmax(v))
+    lo, hi = t[max(j - 1, 0)], t[min(j + 1, len(t) - 1)]
+    r = minimize_scalar(lambda s: -fun(np.array([s]), c.evaluate(X, [s]))[0], bounds=(lo, hi), method="bounded",
+                        options={"xatol": 1e-15})
+    return float(r.x), -float(r.fun)
+
+
+@pytest.mark.parametrize("ncol", [3, 4, 6])
+def test_refined_maximum_of_a_guard_matches_a_dense_search_on_a_nonuniform_mesh(ncol):
+    mesh = np.array([0.0, 0.1, 0.25, 0.3, 0.55, 0.8, 1.0])
+    sys_, c = _segment(ntst=6, ncol=ncol, mesh=mesh)
+    tb = c.basis_times()
+    X = np.column_stack([0.35 + 0.05 * np.sin(7.0 * tb + 0.3), np.cos(3.0 * tb)])  # x has a maximum inside
+    p = np.array([0.4])
+    guard = lambda t, Z: Z[:, 0] - 0.4  # noqa: E731  (the guard "level" of mode "below")
+    t_ref, v_ref = _dense_max(c, X, guard, 0.1, 0.3)
+    t_new, v_new = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.1, 0.3, start=0.2)
+    assert abs(v_new - v_ref) <= 5e-14  # two evaluations of the polynomial (Lagrange, monomial): rounding
+    assert abs(t_new - t_ref) <= 1e-6
+    assert v_new >= guard(np.array([0.2]), c.evaluate(X, [0.2]))[0]
+
+
+@pytest.mark.parametrize("entry,terminal", [(1, False), (2, False), (0, True), (1, True)])
+def test_refined_maximum_of_a_deflated_guard(entry, terminal):
+    """Guard with known zeros at the segment's ends divided out: g / (tau^entry (1 - tau)^terminal)."""
+    sys_, c = _segment(ntst=5, ncol=4)
+    tb = c.basis_times()
+    # x - 0.4 = tau^entry (1 - tau)^terminal (a + b sin(4 tau)) - a small negative offset inside
+    fac = tb ** entry * (1.0 - tb) ** (1 if terminal else 0)
+    x = 0.4 + fac * (-0.2 + 0.15 * np.sin(4.0 * tb))
+    X = np.column_stack([x, np.ones_like(tb)])
+    p = np.array([0.4])
+
+    def defl(t, Z):
+        return (Z[:, 0] - 0.4) / (t ** entry * (1.0 - t) ** (1 if terminal else 0))
+
+    t_ref, v_ref = _dense_max(c, X, defl, 0.2, 0.6)
+    t_new, v_new = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.2, 0.6, entry, terminal, start=0.4)
+    assert abs(v_new - v_ref) <= 1e-13
+    assert abs(t_new - t_ref) <= 1e-5
