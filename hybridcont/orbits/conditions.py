@@ -94,7 +94,7 @@ class Conditions:
             X, _ = parts[i]
             c = bvp.colls[i]
             tau = sp.validity_tests.fine[i]
-            phi = sgn * sp.validity_tests.guards(i, X, p, data)[0][k]
+            phi = sgn * sp.validity_tests.guards(i, U, p, data)[0][k]
             j = int(np.argmax(phi))
             t_star, val = refine_max(sys_, c, X, p, sg.mode, k, sgn, tau[max(j - 1, 0)], tau[min(j + 1, len(tau) - 1)],
                                      xatol=1e-13)

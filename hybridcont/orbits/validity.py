@@ -34,36 +34,43 @@ class ValidityTests:
 
     ``tests``: ``(label, kind, segment, exit index | via, None, terminal?)`` per test;
     :meth:`set_reference` reads which guards vanish at the segment starts of a solution;
-    :meth:`values` evaluates all tests (or the ``labels`` asked) from a point's compiled
-    outputs."""
+    :meth:`values` evaluates all tests of a point from one compiled call (the guards of every
+    segment on its fine grid, their derivatives at the segment ends, the guards of the
+    zero-duration visits) and one vectorised pass over the grids."""
 
     def __init__(self, bvp):
         self.bvp = bvp
         self.system = bvp.system
         sys_ = self.system
         self.fine = []
-        self._interp = []  # per segment: (B, idx) of the interpolation to the fine grid
-        self._gfuns = []
-        self._seg = []  # per segment: (labels of its guard tests, directions, index of the terminal exit)
         self.tests = []
+        rows = []  # per (segment, exit): (segment, exit index, direction, terminal?)
+        self._seg_rows = []  # per segment: slice of its rows
         for i, sg in enumerate(bvp.signature):
             c = bvp.colls[i]
-            tau = np.linspace(0.0, 1.0, FINE_PER_INTERVAL * c.ntst + 1)
-            self.fine.append(tau)
-            self._interp.append(_interpolation(c, tau))
-            self._gfuns.append(_guard_grid_functions(sys_, sg.mode, len(tau)))
+            self.fine.append(np.linspace(0.0, 1.0, FINE_PER_INTERVAL * c.ntst + 1))
             term = _exit_index(sys_, sg.mode, sg.exit)
             exits = sys_.mode(sg.mode).exits
             self.tests.append((Change.duration(i), "duration", i, None, False, False))
+            r0 = len(rows)
             for k, ex in enumerate(exits):
                 self.tests.append((Change.guard(ex.name, i), "guard", i, k, None, k == term))
+                rows.append((i, k, float(ex.direction), k == term))
+            self._seg_rows.append(slice(r0, len(rows)))
             for j, (m, e) in enumerate(sg.via):
                 self.tests.append((Change.visit(j, i), "via", i, (m, e), False, False))
-            self._seg.append(([Change.guard(ex.name, i) for ex in exits],
-                              np.array([float(ex.direction) for ex in exits]), term))
         self.labels = [t[0] for t in self.tests]
         self._by_label = {t[0]: t for t in self.tests}
+        self._rows = rows
+        self._row_seg = np.array([r[0] for r in rows], dtype=int)
+        self._row_dir = np.array([r[2] for r in rows])
+        self._row_term = np.array([r[3] for r in rows], dtype=bool)
+        self._guard_labels = [Change.guard(sys_.mode(bvp.signature[i].mode).exits[k].name, i) for i, k, _, _ in rows]
+        self._via_labels = [t[0] for t in self.tests if t[1] == "via"]
+        self._dur_labels = [(t[0], t[2]) for t in self.tests if t[1] == "duration"]
+        self._fun = None  # the compiled evaluation of all guards of a point, built when first needed
         self.entry = {}  # (segment, exit) -> order of the known zero of the guard at the segment start
+        self._row_entry = np.zeros(len(rows), dtype=int)
 
     def set_reference(self, U, p):
         """Orders of the known zeros of the guards at the segment starts of the solution U."""
@@ -80,107 +87,163 @@ class ValidityTests:
                 if abs(g[k]) <= 1e-7 * scale:
                     order = 1 if abs(dg[k]) > 1e-6 * scale else 2
                 self.entry[(i, k)] = order
+        self._row_entry = np.array([self.entry.get((i, k), 0) for i, k, _, _ in self._rows], dtype=int)
 
-    def values(self, U, p, data, labels=None) -> dict:
-        """Test values at (U, p) from the point's compiled outputs ``data`` (the guard tests of a
-        segment are computed together: asking for one gives all of its segment)."""
-        bvp = self.bvp
-        parts = data.get("parts") or bvp.unpack(U)
-        total = None
-        out = {}
-        for label in (self.labels if labels is None else labels):
-            if label in out:
-                continue
-            _, kind, i, k, _, _ = self._by_label[label]
-            X, T = parts[i]
-            if kind == "duration":
-                out[label] = T
-            elif kind == "guard":
-                if total is None:
-                    total = float(sum(abs(T_) for _, T_ in parts))
-                out.update(zip(self._seg[i][0], self._excursions(i, X, T, p, data, total)))
-            else:
-                out[label] = self._via(bvp.signature[i], k, X, p)
-        return out
+    # ---- evaluation -------------------------------------------------------------------
+    def _compiled(self):
+        if self._fun is None:
+            self._fun = _validity_function(self.bvp, self.fine)
+        return self._fun
 
-    def _via(self, sg, mk, X, p):
-        sys_ = self.system
-        m, e = mk
-        x = X[-1]  # state after the segment's exit and the visits before this one
-        for mm, kk in exit_chain(sys_, sg):
-            if mm == m:
-                break
-            x = np.array(sys_.reset_function(mm, kk)(x, p)).ravel()
-        kk = _exit_index(sys_, m, e)
-        ex = sys_.mode(m).exits[kk]
-        g = float(np.array(sys_.guard_function(m)(x, p)[0]).ravel()[kk])
-        return (ex.direction or 1) * g
-
-    def guards(self, i, X, p, data):
-        """(g on the fine grid, dg at tau = 0, dg at tau = 1, ddg at tau = 0) of segment i at
-        its states X (cached in the point's ``data``)."""
-        grids = data.setdefault("grids", {})
-        r = grids.get(i)
+    def grid(self, U, p, data):
+        """(G, dg0, dg1, ddg0, via): the guards of every (segment, exit) row on its segment's
+        fine grid (rows x K; segments with fewer grid points padded with NaN), their first time
+        derivatives at both ends and second at the start (per unit time), and the signed guards
+        of the zero-duration visits (cached in the point's ``data``)."""
+        r = data.get("validity_grid")
         if r is None:
-            B, idx = self._interp[i]
-            Z = np.einsum("ki,kin->kn", B, X[idx])
-            g_all, g_ends = self._gfuns[i]
-            K = Z.shape[0]
-            (G,) = g_all(Z.ravel(), np.tile(p, K))
-            ne = len(G) // K
-            G = G.reshape(K, ne).T
-            g2, dg2, ddg2 = g_ends(Z[[0, K - 1]].ravel(), np.tile(p, 2))
-            dg2 = dg2.reshape(2, ne).T
-            r = grids[i] = (G, dg2[:, 0], dg2[:, 1], ddg2.reshape(2, ne).T[:, 0])
+            G, ends, via = self._compiled()(U, p)
+            R = len(self._rows)
+            K = max(len(t) for t in self.fine)
+            Gm = np.full((R, K), np.nan)
+            pos = 0
+            for i, sl in enumerate(self._seg_rows):
+                ne, Ki = sl.stop - sl.start, len(self.fine[i])
+                Gm[sl, :Ki] = G[pos:pos + ne * Ki].reshape(Ki, ne).T
+                pos += ne * Ki
+            E = ends.reshape(3, R)
+            r = data["validity_grid"] = (Gm, E[0], E[1], E[2], via)
         return r
 
-    def _excursions(self, i, X, T, p, data, total):
-        """Per exit of segment i: max over the segment of the signed guard (firing side
+    def guards(self, i, U, p, data):
+        """(g on the fine grid, dg at tau = 0, dg at tau = 1, ddg at tau = 0) of segment i's exits."""
+        G, dg0, dg1, ddg0, _ = self.grid(U, p, data)
+        sl = self._seg_rows[i]
+        return G[sl, :len(self.fine[i])], dg0[sl], dg1[sl], ddg0[sl]
+
+    def values(self, U, p, data, labels=None) -> dict:
+        """All test values at (U, p) (``labels`` is accepted for the interface: every test of
+        the point comes from the same call)."""
+        bvp = self.bvp
+        parts = data.get("parts") or bvp.unpack(U)
+        out = {label: parts[i][1] for label, i in self._dur_labels}
+        G, dG0, dG1, ddG0, via = self.grid(U, p, data)
+        if self._rows:
+            out.update(zip(self._guard_labels, self._excursions(parts, p, G, dG0, dG1, ddG0)))
+        out.update(zip(self._via_labels, via.tolist()))
+        return out
+
+    def _excursions(self, parts, p, G, dG0, dG1, ddG0):
+        """Per (segment, exit) row: max over the segment of the signed guard (firing side
         positive), deflated at the known zeros, normalised for short segments."""
-        sys_ = self.system
-        sg = self.bvp.signature[i]
-        c = self.bvp.colls[i]
-        tau = self.fine[i]
-        _, direction, term = self._seg[i]
-        G, dG0, dG1, ddG0 = self.guards(i, X, p, data)
-        ne, K = G.shape
-        mid = G[:, K // 2]
+        R, K = G.shape
+        seg = self._row_seg
+        T = np.array([parts[i][1] for i in range(len(parts))])[seg]
+        total = float(sum(abs(T_) for _, T_ in parts))
+        Kseg = np.array([len(self.fine[i]) for i in seg])
+        mid = G[np.arange(R), Kseg // 2]
+        direction = self._row_dir
         s = np.where(direction != 0, direction, np.where(mid > 0, -1.0, 1.0))
         phi = s[:, None] * G
-        entry = np.array([self.entry.get((i, k), 0) for k in range(ne)], dtype=int)
-        terminal = np.arange(ne) == term
-        div = np.ones((ne, K))
+        entry, terminal = self._row_entry, self._row_term
+        tau = np.full((R, K), np.nan)
+        for i in set(seg.tolist()):
+            tau[seg == i, :len(self.fine[i])] = self.fine[i]
+        div = np.ones((R, K))
         for e in (1, 2):
-            div[entry == e] = tau ** e
-        div[terminal] *= 1.0 - tau
+            div[entry == e] = tau[entry == e] ** e
+        div[terminal] *= 1.0 - tau[terminal]
         with np.errstate(divide="ignore", invalid="ignore"):
             psi = phi / div
+        last = Kseg - 1
         # limits at the known zeros (the other factor of div is 1 there)
         psi[entry == 1, 0] = (s * dG0 * T)[entry == 1]
         psi[entry == 2, 0] = (0.5 * s * ddG0 * T * T)[entry == 2]
-        psi[term, -1] = -s[term] * dG1[term] * T
-        deflated = (entry > 0) | terminal
-        if np.any(deflated) and abs(T) <= 1e-4 * total:
+        psi[terminal, last[terminal]] = (-s * dG1 * T)[terminal]
+        X_abs = {i: float(np.max(np.abs(parts[i][0]))) for i in set(seg.tolist())}
+        short = ((entry > 0) | terminal) & (np.abs(T) <= 1e-4 * total)
+        for r in np.flatnonzero(short):
             # with known zeros divided out, a sample of a just-inserted short segment whose guard
             # value is at the rounding level of the states says nothing (the profile scales like
             # T^order): the analytic limits at the ends and the resolved samples decide
-            noise = 1e3 * np.finfo(float).eps * (1.0 + float(np.max(np.abs(X))))
-            unresolved = (np.abs(phi) <= noise) & deflated[:, None]
-            unresolved[:, 0] &= entry == 0
-            unresolved[:, -1] &= ~terminal
-            psi[unresolved] = -np.inf
+            noise = 1e3 * np.finfo(float).eps * (1.0 + X_abs[seg[r]])
+            unresolved = np.abs(phi[r]) <= noise
+            unresolved[0] &= not entry[r]
+            unresolved[last[r]] &= not terminal[r]
+            psi[r, unresolved] = -np.inf
+        psi[np.isnan(psi)] = -np.inf
+        j = np.argmax(psi, axis=1)
+        best = psi[np.arange(R), j]
         with np.errstate(invalid="ignore"):
-            j = np.argmax(np.where(np.isnan(psi), -np.inf, psi), axis=1)
-        best = psi[np.arange(ne), j].astype(float)
-        scale = 1.0 + np.max(np.abs(phi), axis=1)
-        for k in np.flatnonzero((j > 0) & (j < K - 1) & (np.abs(best) < 0.05 * scale)):
-            v = refine_max(sys_, c, X, p, sg.mode, int(k), float(s[k]), tau[j[k] - 1], tau[j[k] + 1],
-                           int(entry[k]), bool(terminal[k]), start=tau[j[k]])[1]
-            best[k] = max(best[k], v)
+            scale = 1.0 + np.nanmax(np.abs(phi), axis=1)
+        for r in np.flatnonzero((j > 0) & (j < last) & (np.abs(best) < 0.05 * scale)):
+            i, k = self._rows[r][0], self._rows[r][1]
+            c, tf = self.bvp.colls[i], self.fine[i]
+            v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
+                           tf[j[r] - 1], tf[j[r] + 1], int(entry[r]), bool(terminal[r]), start=tf[j[r]])[1]
+            best[r] = max(best[r], v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
         order = entry + terminal
-        return [float(b / max(abs(T), 1e-300) ** o if o else b) for b, o in zip(best, order)]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            normed = best / np.maximum(np.abs(T), 1e-300) ** order
+        return np.where(order > 0, normed, best).tolist()
+
+
+def _validity_function(bvp, fine):
+    """Buffered CasADi Function (U, p) -> (guards of every segment on its fine grid, per segment
+    ``vec`` of exits x points; [dg at tau = 0; dg at tau = 1; ddg at tau = 0] of all rows; the
+    signed guards of the zero-duration visits).  The interpolation to the fine grids is a fixed
+    sparse matrix per segment; the guard functions of a mode are mapped over the grid."""
+    sys_ = bvp.system
+    n = sys_.n
+    U = ca.MX.sym("U", bvp.n_unknowns)
+    p = ca.MX.sym("p", bvp.np)
+    Gs, d0, d1, dd0, vias = [], [], [], [], []
+    for i, sg in enumerate(bvp.signature):
+        c = bvp.colls[i]
+        a = int(bvp.offsets[i])
+        K = len(fine[i])
+        X = ca.reshape(U[a:a + c.nx], n, c.npts)  # column j: the state at basis point j
+        W = _interpolation_matrix(c, fine[i])
+        Z = ca.mtimes(X, W)  # n x K: the states on the fine grid
+        g_map, g_ends = _guard_grid_functions(sys_, sg.mode, K)
+        if sys_.mode(sg.mode).exits:
+            Gs.append(ca.vec(g_map(Z, p)))
+            _, dg, ddg = g_ends(ca.horzcat(Z[:, 0], Z[:, K - 1]), p)
+            d0.append(dg[:, 0])
+            d1.append(dg[:, 1])
+            dd0.append(ddg[:, 0])
+        x = X[:, c.npts - 1]
+        chain = exit_chain(sys_, sg)
+        for j, (m, e) in enumerate(sg.via):
+            mm, kk = chain[j]
+            x = sys_.reset_function(mm, kk)(x, p)
+            k = _exit_index(sys_, m, e)
+            ex = sys_.mode(m).exits[k]
+            vias.append((ex.direction or 1) * sys_.guard_function(m)(x, p)[0][k])
+    cat = lambda xs: ca.vertcat(*xs) if xs else ca.MX(0, 1)  # noqa: E731
+    f = ca.Function("validity", [U, p], [cat(Gs), ca.vertcat(cat(d0), cat(d1), cat(dd0)), cat(vias)])
+    return Buffered(f)
+
+
+_WEIGHTS = {}
+
+
+def _interpolation_matrix(c, tau):
+    """The (npts x K) CasADi matrix W with states_on_grid = X W (X: n x npts), per mesh."""
+    import scipy.sparse as sps
+
+    key = (c.ncol, c.mesh.tobytes(), len(tau))
+    W = _WEIGHTS.get(key)
+    if W is None:
+        B, idx = _interpolation(c, tau)
+        K, m1 = B.shape
+        W = ca.DM(sps.csc_matrix((B.ravel(), (idx.ravel(), np.repeat(np.arange(K), m1))), shape=(c.npts, K)))
+        if len(_WEIGHTS) > 256:
+            _WEIGHTS.clear()
+        _WEIGHTS[key] = W
+    return W
 
 
 def _interpolation(c, tau):
@@ -194,14 +257,14 @@ def _interpolation(c, tau):
 
 
 def _guard_grid_functions(system, mode, K):
-    """Buffered CasADi Functions of a mode's guards: all exit guards at K states (z_1..z_K, p
-    repeated), and the guards with their first two time derivatives at 2 states."""
+    """CasADi Functions of a mode's guards: all exit guards at K states (an n x K matrix, p
+    shared), and the guards with their first two time derivatives at 2 states."""
     def build():
         gf = system.guard_function(mode)
         g_only = ca.Function("g", [system.z, system.p], [gf(system.z, system.p)[0]])
-        return Buffered(g_only.map(K)), Buffered(gf.map(2))
+        return g_only.map("g_grid", "serial", K, [1], []), gf.map("g_ends", "serial", 2, [1], [])
 
-    return cached_function(system, ("validity:guards", mode, K), build)
+    return cached_function(system, ("validity:grid", mode, K), build)
 
 
 def _polynomial_guard_function(system, mode, ncol):
