@@ -160,22 +160,38 @@ def str_array(items):
     return np.array([str(s).encode("utf-8") for s in items], dtype=h5py.string_dtype("utf-8"))
 
 
-def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype=None, attrs=None):
-    """Append ``rows`` (array whose first axis is the row) to a resizable dataset, creating it."""
+def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype=None, attrs=None, cache=None):
+    """Append ``rows`` (array whose first axis is the row) to a resizable dataset, creating it.
+
+    The rows are written by one hyperslab write of the low-level API (h5py's ``__setitem__``
+    costs ten times more per call); ``cache``, a dict kept by the caller, saves the dataset's
+    lookup in the group on later calls."""
     rows = np.asarray(rows) if dtype is None or dtype is not str else rows
     if dtype is str:
         rows = str_array(np.atleast_1d(rows))
     else:
         rows = np.atleast_1d(np.asarray(rows, dtype=dtype))
-    if name not in group:
-        ds = group.create_dataset(name, shape=(0,) + rows.shape[1:], maxshape=(None,) + rows.shape[1:],
-                                  dtype=rows.dtype, chunks=True)
-        for k, v in (attrs or {}).items():
-            ds.attrs[k] = v
-    ds = group[name]
-    n0 = ds.shape[0]
-    ds.resize(n0 + rows.shape[0], axis=0)
-    ds[n0:] = rows
+    key = (group.name, name)
+    ds = cache.get(key) if cache is not None else None
+    if ds is None:
+        if name not in group:
+            ds = group.create_dataset(name, shape=(0,) + rows.shape[1:], maxshape=(None,) + rows.shape[1:],
+                                      dtype=rows.dtype, chunks=True)
+            for k, v in (attrs or {}).items():
+                ds.attrs[k] = v
+        ds = group[name]
+        if cache is not None:
+            cache[key] = ds
+    dsid = ds.id
+    n0 = dsid.shape[0]
+    shape = (n0 + rows.shape[0],) + tuple(dsid.shape[1:])
+    if rows.shape[0]:
+        dsid.set_extent(shape)
+        fspace = dsid.get_space()
+        fspace.select_hyperslab((n0,) + (0,) * (len(shape) - 1), (rows.shape[0],) + shape[1:])
+        mtype = h5py.h5t.py_create(rows.dtype) if rows.dtype == object else None
+        dsid.write(h5py.h5s.create_simple((rows.shape[0],) + shape[1:]), fspace,
+                   np.ascontiguousarray(rows.reshape((rows.shape[0],) + shape[1:])), mtype=mtype)
     if flush:
         group.file.flush()
     return ds
@@ -294,36 +310,46 @@ class BranchWriter:
             self.g.attrs[k] = v if isinstance(v, (str, int, float)) else _json(v)
         self.n_mu = n_mu
         self.n_sig = 0
+        self._ds = {}  # the datasets appended to, by (group, name)
         f.flush()
 
+    def _group(self, name):
+        g = self._ds.get(name)
+        if g is None:
+            g = self._ds[name] = self.g.require_group(name)
+        return g
+
     def point(self, op, branch):
-        g = self.g.require_group("points")
+        g = self._group("points")
         while self.n_sig < len(branch.signatures):
-            append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False)
+            append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False,
+                        cache=self._ds)
             bvps = getattr(branch, "bvps", ())
             self._monitor_units(getattr(bvps[self.n_sig], "monitor_units", None) if self.n_sig < len(bvps) else None)
             self.n_sig += 1
         mu = np.full(self.n_mu, np.nan + 0j, dtype=complex)
         m = np.asarray(op.multipliers)[: self.n_mu]
         mu[: len(m)] = m
-        append_rows(g, "index", [op.index], dtype=np.int64, flush=False)
-        append_rows(g, "param", [op.param], dtype=float, flush=False)
-        append_rows(g, "stable", [int(op.stable)], dtype=np.int8, flush=False)
-        append_rows(g, "n_unstable", [int(np.sum(np.abs(m) > 1 + 1e-7))], dtype=np.int32, flush=False)
-        append_rows(g, "mu_max", [float(np.max(np.abs(m))) if len(m) else 0.0], dtype=float, flush=False)
-        append_rows(g, "signature", [op.signature_id], dtype=np.int32, flush=False)
-        append_rows(g, "label", [op.label or ""], dtype=str, flush=False)
-        append_rows(g, "multipliers", mu[None, :], flush=False)
+        append_rows(g, "index", [op.index], dtype=np.int64, flush=False, cache=self._ds)
+        append_rows(g, "param", [op.param], dtype=float, flush=False, cache=self._ds)
+        append_rows(g, "stable", [int(op.stable)], dtype=np.int8, flush=False, cache=self._ds)
+        append_rows(g, "n_unstable", [int(np.sum(np.abs(m) > 1 + 1e-7))], dtype=np.int32, flush=False,
+                    cache=self._ds)
+        append_rows(g, "mu_max", [float(np.max(np.abs(m))) if len(m) else 0.0], dtype=float, flush=False,
+                    cache=self._ds)
+        append_rows(g, "signature", [op.signature_id], dtype=np.int32, flush=False, cache=self._ds)
+        append_rows(g, "label", [op.label or ""], dtype=str, flush=False, cache=self._ds)
+        append_rows(g, "multipliers", mu[None, :], flush=False, cache=self._ds)
         for k, v in op.monitors.items():
-            append_rows(g, k, [float(v)], dtype=float, flush=False)
+            append_rows(g, k, [float(v)], dtype=float, flush=False, cache=self._ds)
         if op.label:
-            s = self.g.require_group("special")
-            append_rows(s, "index", [op.index], dtype=np.int64, flush=False)
-            append_rows(s, "label", [op.label], dtype=str, flush=False)
-            append_rows(s, "info", [op.info], dtype=str, flush=False)
-            append_rows(s, "param", [op.param], dtype=float, flush=False)
+            s = self._group("special")
+            append_rows(s, "index", [op.index], dtype=np.int64, flush=False, cache=self._ds)
+            append_rows(s, "label", [op.label], dtype=str, flush=False, cache=self._ds)
+            append_rows(s, "info", [op.info], dtype=str, flush=False, cache=self._ds)
+            append_rows(s, "param", [op.param], dtype=float, flush=False, cache=self._ds)
             for k, v in op.monitors.items():
-                append_rows(s, k, [float(v)], dtype=float, flush=False)
+                append_rows(s, k, [float(v)], dtype=float, flush=False, cache=self._ds)
         if op.U is not None:
             self.profile(op, branch)
         self.f.flush()
