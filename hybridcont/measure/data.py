@@ -417,9 +417,9 @@ def write_run(folder, run: Run):
 
 def write_dataset_h5(path, runs):
     """Write ``runs`` into one HDF5 dataset file (``/runs/NAME/{t, channels}``, attribute ``meta``)."""
-    import h5py
+    from ..io.hdf5 import write_output
 
-    with h5py.File(path, "w") as f:
+    def fill(f):
         g = f.create_group("runs")
         for r in runs:
             h = g.create_group(r.name)
@@ -427,4 +427,5 @@ def write_dataset_h5(path, runs):
             for c, v in r.channels.items():
                 h.create_dataset(c, data=v)
             h.attrs["meta"] = json.dumps(r.sidecar())
-    return Path(path)
+
+    return write_output(path, fill)  # a whole file or none (tmp + rename)

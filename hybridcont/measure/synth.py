@@ -160,12 +160,14 @@ def synthesize_dataset(problem_path, folder, conditions, *, effects=(), paramete
                 st += " (no steady state reached)"
             cs = ", ".join(f"{k}={_show(prob, k, v)}" for k, v in r.conditions.items())
             progress(f"synth: wrote {r.name} ({cs}{st})")
-    with open(Path(folder) / "truth.json", "w") as fh:
-        json.dump({"effects": [e if isinstance(e, str) else e.name for e in effects],
-                   "parameters": {k: float(v) for k, v in (parameters or {}).items()},
-                   "set": set_name, "seed": seed, "settle": settle,
-                   "settle_s": {r.name: r.meta.get("settle_s", 0.0) for r in runs},
-                   "start_phase_s": {r.name: r.meta.get("start_phase_s", 0.0) for r in runs}}, fh, indent=2)
+    from ..io.outputs import write_text_atomic
+
+    write_text_atomic(Path(folder) / "truth.json", json.dumps(
+        {"effects": [e if isinstance(e, str) else e.name for e in effects],
+         "parameters": {k: float(v) for k, v in (parameters or {}).items()},
+         "set": set_name, "seed": seed, "settle": settle,
+         "settle_s": {r.name: r.meta.get("settle_s", 0.0) for r in runs},
+         "start_phase_s": {r.name: r.meta.get("start_phase_s", 0.0) for r in runs}}, indent=2))
     return runs
 
 
