@@ -27,9 +27,10 @@ def _printed_points(text):
     return [(int(m.group(1)), float(m.group(2))) for m in map(POINT.match, text.splitlines()) if m]
 
 
-def kill_runs(tmp_path, kills, seed=12, duration=None):
-    """Run the continuation ``kills`` times, SIGKILL each at a random moment; returns a list of
-    (seconds, points printed, points in the file or None, readable, lost) per run."""
+def kill_runs(tmp_path, kills, seed=12, duration=None, signals=(signal.SIGKILL,)):
+    """Run the continuation ``kills`` times, send each one of ``signals`` (in turn) at a random
+    moment; returns a list of (seconds, points printed, points in the file or None, readable,
+    lost, exit status) per run, the duration of a whole run and the files left beside."""
     from hybridcont.errors import InputError
     from hybridcont.io.hdf5 import list_branches, read_branch
 
@@ -54,7 +55,7 @@ def kill_runs(tmp_path, kills, seed=12, duration=None):
             try:
                 p.wait(timeout=at)
             except subprocess.TimeoutExpired:
-                p.send_signal(signal.SIGKILL)
+                p.send_signal(signals[k % len(signals)])
                 p.wait(timeout=60)
         printed = _printed_points((tmp_path / "err.txt").read_text())
         stored, readable, lost = None, True, 0
@@ -72,7 +73,7 @@ def kill_runs(tmp_path, kills, seed=12, duration=None):
                 readable = False
         elif printed:
             lost = len(printed)
-        rows.append((at, len(printed), stored, readable, lost))
+        rows.append((at, len(printed), stored, readable, lost, p.returncode))
     leftovers = [f for f in os.listdir(tmp_path) if f not in ("out.h5", "run.toml", "err.txt")]
     return rows, duration, leftovers
 
@@ -90,3 +91,21 @@ def test_sigkill_at_30_random_moments_loses_no_printed_point(tmp_path):
     # at most the temporary of the last kill is left, hidden beside the output
     assert all(f.startswith(".out.h5.") and ".tmp" in f for f in leftovers) and len(leftovers) <= 1
     assert np.isfinite(duration)
+
+
+@pytest.mark.slow
+def test_sigint_and_sigterm_close_the_file_with_every_point(tmp_path):
+    """Ctrl-C and SIGTERM at random moments: exit 130 / 143 (or 0 when the run had ended), the
+    file readable with every printed point, and an interrupted branch says so."""
+    from hybridcont.io.hdf5 import read_branch
+
+    rows, duration, leftovers = kill_runs(tmp_path, 6, seed=5, signals=(signal.SIGINT, signal.SIGTERM))
+    print(f"\nsignals: 6 runs; exit statuses {[r[5] for r in rows]}; points printed {[r[1] for r in rows]}, "
+          f"lost {sum(r[4] for r in rows)}")
+    assert all(r[3] for r in rows) and sum(r[4] for r in rows) == 0
+    assert all(r[5] in (0, 130, 143) for r in rows), rows
+    assert not leftovers, leftovers  # a clean end removes its temporaries
+    last = rows[-1]
+    if last[5] in (130, 143) and last[2]:
+        br = read_branch(tmp_path / "out.h5", "killed")
+        assert "interrupt" in br["attrs"]["message"].lower()

@@ -137,15 +137,23 @@ def lock_output(path, *, what: str = "--out") -> str:
     """Take the exclusive lock of output ``path`` (re-entrant within a process).
 
     Raises :class:`OutputLockedError` when another process holds it; the output itself is
-    never opened here.  Returns the key to give :func:`release_output`."""
-    import fcntl
-
+    never opened here.  Returns the key to give :func:`release_output`.  (Without ``fcntl``,
+    i.e. on Windows, outputs are not locked.)"""
     key = _key(path)
     held = _HELD.get(key)
     if held is not None:
         held[1] += 1
         return key
-    lf = _lock_dir() / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".lock")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        _HELD[key] = [None, 1, None]
+        return key
+    try:
+        lf = _lock_dir() / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".lock")
+    except OSError as exc:
+        raise InputError(f"{what} {path}: cannot create the lock folder in {tempfile.gettempdir()} ({exc}); set "
+                         f"TMPDIR to a writable folder") from None
     for _ in range(20):  # the lock file may be unlinked by its holder between open and flock
         fd = os.open(lf, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o600)
         try:
@@ -184,6 +192,8 @@ def release_output(path_or_key) -> None:
     if held[1] > 0:
         return
     fd, _, lf = _HELD.pop(key)
+    if fd is None:  # pragma: no cover - no locking on this system
+        return
     with contextlib.suppress(OSError):
         os.unlink(lf)  # while still holding it: a waiting process re-checks the inode
     with contextlib.suppress(OSError):
@@ -209,7 +219,13 @@ def _release_all():
         release_output(key)
 
 
-def _forget_in_child():  # a forked worker must not release its parent's locks at its exit
+def _forget_in_child():
+    """A forked worker drops its copies of the lock descriptors (the parent's keep the locks) and
+    never releases (unlinks) its parent's locks."""
+    for fd, _, _ in _HELD.values():
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
     _HELD.clear()
 
 
