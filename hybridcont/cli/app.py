@@ -26,7 +26,8 @@ import numpy as np
 from .. import __version__
 from ..errors import HybridContError, InputError
 
-_COMMAND_MODULES: list[str] = ["hybridcont.cli.continuation", "hybridcont.cli.explore", "hybridcont.cli.measure"]
+_COMMAND_MODULES: list[str] = ["hybridcont.cli.continuation", "hybridcont.cli.explore", "hybridcont.cli.measure",
+                               "hybridcont.cli.campaign"]
 
 
 # --------------------------------------------------------------------------

@@ -541,6 +541,10 @@ class _Tracer:
         label, info, change = _label(sp, pt)
         if change is not None and (self._is_muted(pt, sp, muted) or self._listed(change, float(pt.u[-sp.nf]))):
             label, info, change = None, "", None
+        if label == Kind.PD and len(mu) and float(np.min(np.abs(np.asarray(mu) + 1.0))) > 1e-3:
+            # the PD test changed sign through infinity (multipliers blow up as an impact velocity
+            # vanishes near a grazing), not through -1: not a period doubling
+            label, info = None, ""
         if is_start and self.switched_from is not None:
             label, info = Kind.BP, f"branch point: {self.switched_from}"
         elif label == Kind.SN and self.switched_from is not None and self._at_switch_start(pt):

@@ -210,8 +210,8 @@ def _start(run, prob, pvec, base, log, fixed_names=()):
     periods = int(st.get("periods", 300))
     if log:
         log(f"simulating {periods} periods from the start state to reach the orbit")
-    res = simulate(prob.system, pvec, z0, periods=periods,
-                   options=SimulationOptions(max_period=int(st.get("max_period", 8))))
+    opts = SimulationOptions(max_period=int(st.get("max_period", 8)))
+    res = settle(prob, pvec, simulate(prob.system, pvec, z0, periods=periods, options=opts), periods, opts)
     if res.steady is None:
         raise InputError(f"start: the simulation from x0 reached no periodic steady state in {periods} periods "
                          f"({res.message}); change start.x0 or start.periods")
@@ -219,6 +219,31 @@ def _start(run, prob, pvec, base, log, fixed_names=()):
         sm = prob.summarize(res.steady, pvec)
         log(f"start orbit: period {res.steady.k}; " + sm.get("description", "") +
             f"; {len(sm['mode_sequence'])} modes")
+    return res
+
+
+def settle(prob, pvec, res, periods, options, rounds=5):
+    """A steady state of period k whose Poincare samples nearly repeat after a divisor d of k as
+    well is, as a rule, a period-d orbit approached with alternating deviations (a multiplier near
+    -1: the samples two periods apart agree long before neighbouring ones do).  Simulate on from
+    the end state while that mismatch keeps falling; a genuine period-k orbit keeps it."""
+    from ..simulation.simulator import simulate
+
+    per = prob.system.periodic_mask
+    last = None
+    for _ in range(rounds):
+        stt = res.steady
+        if stt is None or stt.k == 1:
+            return res
+        P = np.asarray(res.poincare_z)[:, per]
+        scale = 1.0 + float(np.max(np.abs(P[-1])))
+        mism = [float(np.max(np.abs(P[-1] - P[-1 - d]))) / scale for d in range(1, stt.k)
+                if stt.k % d == 0 and len(P) > d]
+        m = min(mism) if mism else math.inf
+        if m > 1e-4 or (last is not None and m > 0.5 * last):
+            return res
+        last = m
+        res = simulate(prob.system, pvec, res.z_final, periods=periods, mode0=res.mode_final, options=options)
     return res
 
 

@@ -1,0 +1,312 @@
+"""The restart strategy (hybridcont.orbits.restarts) on synthetic corners with exact answers.
+
+Small hybrid systems, each built so that one kind of mode-sequence change happens at a known
+parameter value and the orbits on both sides are known in closed form:
+
+* **a swap of two events**: two switches at the phases ``pa`` and ``pb`` of the forcing; as
+  ``pa`` passes ``pb = 3`` their order is exchanged;
+* **a visit that starts to last**: entering mode ``a`` with ``x`` already above its exit guard
+  ``x = c`` is a zero-duration visit; once ``x`` enters below ``c`` the visit lasts;
+* **a double grazing**: the forced oscillator x'' + c x' + x = F cos(t) between two stops at
+  x = +-1 touches both at once when its amplitude F / c reaches 1;
+* **a change exactly at the Poincare section**: the first switch of the period moves through the
+  section (``pa`` through 0): the first segment becomes a zero-duration visit attached to the
+  section's transition.
+
+In the switching systems ``x' = -x + u(mode)``, so the periodic orbit is the fixed point of an
+explicit affine map.  Each test traces the branch through the change with
+:func:`~hybridcont.orbits.driver.continue_orbits` and checks where the change is located, the
+new signature, that the branch goes on in the direction of travel (no turn-back) and the orbit
+beyond the change against the closed form (the oscillator: against simulation).  Two tests call
+:func:`~hybridcont.orbits.restarts.restart` directly: with the simulation reading disabled the
+swap is still found among the local changes, and with every candidate refused the refusal
+names the parameter value, the signatures tried and why each was refused.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hybridcont import Parameter, SystemBuilder
+from hybridcont.core.continuation import ContinuationSettings, HookAction, PseudoArclength, iterate
+from hybridcont.model.problem import Problem
+from hybridcont.orbits import restarts
+from hybridcont.orbits.bvp import HybridOrbitBVP
+from hybridcont.orbits.driver import continue_orbits
+from hybridcont.orbits.labels import Change
+from hybridcont.orbits.signature import OrbitSettings, SignatureProblem
+from hybridcont.simulation.simulator import SimulationOptions, simulate
+
+TWO_PI = 2 * math.pi
+OS = OrbitSettings(ntst=10, ncol=4)  # collocation error of the exponentials below 1e-10
+
+
+def _settings(direction=1, **kw):
+    base = dict(ds=0.1, ds_max=0.3, max_steps=100, direction=direction)
+    base.update(kw)
+    return ContinuationSettings(**base)
+
+
+# --------------------------------------------------------------------------
+# synthetic systems and their closed forms
+# --------------------------------------------------------------------------
+SWITCH_U = {"n": 0.0, "a": 1.0, "b": 2.0, "ab": 3.0}
+
+
+def switches(pa=1.0, pb=3.0):
+    """x' = -x + u(mode), th' = 1: switch A on at th = pa, switch B on at th = pb, both off at the
+    section th = 2 pi (th -> th - 2 pi).  Modes n, a, b, ab with u = 0, 1, 2, 3."""
+    b = SystemBuilder("switches")
+    x, th = b.states("x th")
+    b.parameters(Parameter("pa", pa), Parameter("pb", pb))
+    pa_, pb_ = b._psyms
+    for m, u in SWITCH_U.items():
+        b.mode(m, [-x + u, 1])
+    b.guard("ga", th - pa_)
+    b.guard("gb", th - pb_)
+    b.guard("period", th - TWO_PI)
+    b.transition("ga", direction=+1, source="n", target="a", name="a_on")
+    b.transition("gb", direction=+1, source="n", target="b", name="b_on")
+    b.transition("gb", direction=+1, source="a", target="ab", name="b_on")
+    b.transition("ga", direction=+1, source="b", target="ab", name="a_on")
+    for m in SWITCH_U:
+        b.transition("period", direction=+1, source=m, target="n", reset={"th": th - TWO_PI}, name="period")
+    b.poincare_section("period")
+    b.forcing_period(TWO_PI)
+    return Problem(b.build(), name="switches", time_unit=1.0)
+
+
+def switches_x0(pa, pb):
+    """x at the section of the periodic orbit: the fixed point of the affine map over one period."""
+    events = sorted([(max(pa, 0.0), "a"), (pb, "b")])
+    on, t, x = set(), 0.0, 0.0
+    for te, which in events + [(TWO_PI, None)]:
+        u = SWITCH_U["".join(sorted(on)) or "n"] if on else 0.0
+        x = u + (x - u) * math.exp(-(te - t))
+        t = te
+        if which:
+            on.add(which)
+    return x / (1.0 - math.exp(-TWO_PI))  # x_N = alpha x_0 + beta with alpha = e^{-2 pi}
+
+
+def visit(pa=0.3, c=0.5):
+    """x' = -x + u: u = 0 in n, 2 in a, 1 in w; n -> a at th = pa, a -> w when x reaches c (from
+    below), w -> n at the section th = 2 pi.  Entering a with x > c fires at once (a visit)."""
+    b = SystemBuilder("visit")
+    x, th = b.states("x th")
+    b.parameters(Parameter("pa", pa), Parameter("c", c))
+    pa_, c_ = b._psyms
+    b.mode("n", [-x, 1])
+    b.mode("a", [-x + 2, 1])
+    b.mode("w", [-x + 1, 1])
+    b.guard("ga", th - pa_)
+    b.guard("up", x - c_)
+    b.guard("period", th - TWO_PI)
+    b.transition("ga", direction=+1, source="n", target="a", name="a_on")
+    b.transition("up", direction=+1, source="a", target="w", name="up")
+    for m in ("n", "a", "w"):
+        b.transition("period", direction=+1, source=m, target="n", reset={"th": th - TWO_PI}, name="period")
+    b.poincare_section("period")
+    b.forcing_period(TWO_PI)
+    return Problem(b.build(), name="visit", time_unit=1.0)
+
+
+def visit_change(c=0.5):
+    """pa where the visit of a starts to last: x(pa) = c on the orbit with the visit,
+    x0 e^{-pa} = c with x0 = 1 + (c - 1) e^{-(2 pi - pa)}."""
+    from scipy.optimize import brentq
+
+    return brentq(lambda pa: (1 + (c - 1) * math.exp(-(TWO_PI - pa))) * math.exp(-pa) - c, 0.01, 3.0, xtol=1e-15)
+
+
+def visit_x0(pa, c=0.5):
+    """x at the section of the periodic orbit (fixed-point iteration of the contraction)."""
+    x0 = 1.0
+    for _ in range(200):
+        xa = x0 * math.exp(-pa)
+        if xa >= c:
+            x0 = 1 + (xa - 1) * math.exp(-(TWO_PI - pa))
+        else:
+            ta = math.log((2 - xa) / (2 - c))
+            x0 = 1 + (c - 1) * math.exp(-(TWO_PI - pa - ta))
+    return x0
+
+
+def stops(F=0.1, c=0.2, e=0.5):
+    """x'' + c x' + x = F cos(th), th' = 1, stops at x = 1 and x = -1 with restitution e; the free
+    orbit x = (F / c) sin(th) touches both stops at once when F = c."""
+    import casadi as ca
+
+    b = SystemBuilder("stops")
+    x, v, th = b.states("x v th")
+    b.parameters(Parameter("F", F), Parameter("c", c), Parameter("e", e))
+    F_, c_, e_ = b._psyms
+    b.mode("free", [v, -x - c_ * v + F_ * ca.cos(th), 1])
+    b.guard("hi", x - 1)
+    b.guard("lo", x + 1)
+    b.guard("period", th - TWO_PI)
+    b.transition("hi", direction=+1, source="free", target="free", reset={"v": -e_ * v}, name="hi")
+    b.transition("lo", direction=-1, source="free", target="free", reset={"v": -e_ * v}, name="lo")
+    b.transition("period", direction=+1, source="free", target="free", reset={"th": th - TWO_PI}, name="period")
+    b.poincare_section("period")
+    b.forcing_period(TWO_PI)
+    return Problem(b.build(), name="stops", time_unit=1.0)
+
+
+def _start(problem, pvec, z0, mode0):
+    res = simulate(problem.system, pvec, z0, periods=80, mode0=mode0,
+                   options=SimulationOptions(stop_at_steady=True, min_periods=5, steady_tol=1e-12))
+    assert res.steady is not None and res.steady.k == 1
+    return res
+
+
+def _x0_on(branch, q, parameter_index=0):
+    """x at the section on the branch point nearest to q with a stored profile, and its q."""
+    pts = [p for p in branch.points if p.U is not None]
+    op = min(pts, key=lambda p: abs(p.param - q))
+    return branch.bvps[op.signature_id].unpack(op.U)[0][0][0][0], op.param
+
+
+def _monotone(branch):
+    q = branch.params
+    return np.all(np.diff(q) >= -1e-12) or np.all(np.diff(q) <= 1e-12)
+
+
+# --------------------------------------------------------------------------
+# traced through the change
+# --------------------------------------------------------------------------
+def test_swap_of_two_events():
+    P = switches()
+    pv = np.array([1.0, 3.0])
+    br = continue_orbits(P, pv, _start(P, pv, [0.5, 0.0], "n"), parameter="pa", settings=_settings(),
+                         orbit_settings=OS, bounds=(0.5, 5.0))
+    sigs = [s.describe() for s in br.signatures]
+    assert sigs == ["n --a_on | a --b_on | ab --period", "n --b_on | b --a_on | ab --period"]
+    ch = [s for s in br.special if s.change is not None]
+    assert len(ch) == 1 and ch[0].param == pytest.approx(3.0, abs=1e-9)  # where pa = pb
+    assert _monotone(br) and br.params[-1] == pytest.approx(5.0)  # on in the direction of travel
+    for q in (2.0, 4.0, 4.8):
+        x0, qq = _x0_on(br, q)
+        assert x0 == pytest.approx(switches_x0(qq, 3.0), abs=1e-9)
+
+
+def test_visit_that_starts_to_last():
+    P = visit()
+    pv = np.array([0.3, 0.5])
+    br = continue_orbits(P, pv, _start(P, pv, [0.9, 0.0], "n"), parameter="pa", settings=_settings(),
+                         orbit_settings=OS, bounds=(0.3, 2.0))
+    sigs = [s.describe() for s in br.signatures]
+    assert sigs[0] == "n --a_on -> [a] up | w --period"
+    assert sigs[-1] == "n --a_on | a --up | w --period"
+    ch = [s for s in br.special if s.change is not None]
+    assert ch and ch[0].change.kind == "visit"
+    assert ch[0].param == pytest.approx(visit_change(), abs=1e-9)
+    assert _monotone(br) and br.params[-1] == pytest.approx(2.0)
+    for q in (0.5, 1.2, 1.9):
+        x0, qq = _x0_on(br, q)
+        assert x0 == pytest.approx(visit_x0(qq), abs=1e-9)
+
+
+def test_double_grazing():
+    from hybridcont.orbits.bvp import SegmentSpec, Signature
+
+    P = stops(F=0.18)
+    pv = np.array([0.18, 0.2, 0.5])
+    # the start: the free orbit x = (F / c) sin(th) in closed form (one segment, free --period)
+    bvp = HybridOrbitBVP(P.system, Signature([SegmentSpec("free", "period")]), ntst=8, ncol=4)
+    th = TWO_PI * bvp.colls[0].basis_times()
+    X = np.column_stack([0.9 * np.sin(th), 0.9 * np.cos(th), th])
+    br = continue_orbits(P, pv, (bvp, bvp.pack([(X, TWO_PI)])), parameter="F", settings=_settings(ds=0.02, ds_max=0.05),
+                         orbit_settings=OrbitSettings(ntst=8, ncol=4), bounds=(0.18, 0.22))
+    grazings = [s for s in br.special if s.label == "GR"]
+    assert grazings and grazings[0].param == pytest.approx(0.2, abs=1e-8)  # amplitude F / c = 1
+    last = br.signatures[br.points[-1].signature_id]
+    exits = [sg.exit for sg in last] + [e for sg in last for _, e in sg.via]
+    assert exits.count("hi") == 1 and exits.count("lo") == 1  # both stops hit once per period
+    # the impacting orbits: below the grazing to their fold (the square-root branch of a grazing
+    # bifurcation), then up to the range end; never the free orbit again
+    after = br.points[grazings[0].index + 1:]
+    assert all(len(br.signatures[p.signature_id]) == 3 for p in after)
+    folds = [s for s in br.special if s.label == "SN"]
+    assert len(folds) == 1 and 0.19 < folds[0].param < 0.2
+    assert not any(s.label == "PD" for s in br.special)  # the PD test's sign change through infinity is no PD
+    assert br.params[-1] == pytest.approx(0.22)
+    # beyond the grazing the orbit is what a simulation from it keeps: period 1, same impacts
+    op = [p for p in br.points if p.U is not None and p.param > 0.205][0]
+    bvp = br.bvps[op.signature_id]
+    z = bvp.unpack(op.U)[0][0][0]
+    res = simulate(P.system, op.pvec, z, periods=8, mode0="free", options=SimulationOptions(steady_tol=1e-8))
+    assert res.steady is not None and res.steady.k == 1
+    assert np.max(np.abs(res.poincare_z[-1][:2] - z[:2])) < 1e-7
+    assert sorted(s.exit for s in res.steady.segments) == sorted(exits)
+
+
+def test_change_exactly_at_the_poincare_section():
+    P = switches()
+    pv = np.array([1.0, 3.0])
+    br = continue_orbits(P, pv, _start(P, pv, [0.5, 0.0], "n"), parameter="pa", settings=_settings(direction=-1),
+                         orbit_settings=OS, bounds=(-1.0, 1.0))
+    sigs = [s.describe() for s in br.signatures]
+    assert sigs[0] == "n --a_on | a --b_on | ab --period"
+    assert sigs[-1] == "a --b_on | ab --period -> [n] a_on"  # the first switch is now at the section
+    ch = [s for s in br.special if s.change is not None]
+    assert ch and ch[0].param == pytest.approx(0.0, abs=1e-9)
+    assert _monotone(br) and br.params[-1] == pytest.approx(-1.0)
+    for q in (0.5, -0.5):
+        x0, qq = _x0_on(br, q)
+        assert x0 == pytest.approx(switches_x0(qq, 3.0), abs=1e-9)
+
+
+# --------------------------------------------------------------------------
+# the restart on its own
+# --------------------------------------------------------------------------
+def _located(problem, pv, parameter, q_range, settings):
+    """The first located change of the start orbit's signature: (LocatedChange input, sp)."""
+    res = _start(problem, pv, [0.5, 0.0], "n")
+    bvp, U0 = HybridOrbitBVP.from_simulation(res, ntst=OS.ntst, ncol=OS.ncol)
+    U = bvp.solve(U0, pv)
+    sp = SignatureProblem(problem, bvp, pv, [parameter], [1.0], OS)
+    sp.set_reference(U, pv)
+    st = settings.replace(bounds={parameter: q_range}, direction_monitor=parameter, detect_branch_points=False)
+    hook = (lambda pt: HookAction.RESTART if isinstance(pt.label, Change) else None)
+    pts = list(iterate(sp.continuation_problem(), PseudoArclength(), st, sp.join(U, pv),
+                       test_functions=sp.test_functions(), callback=hook))
+    pt = pts[-1]
+    assert isinstance(pt.label, Change)
+    return restarts.LocatedChange(problem, sp, pt, pt.label, OS, 1, None, None, pts[-2]), sp
+
+
+def test_swap_found_among_local_changes_without_simulation(monkeypatch):
+    P = switches()
+    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings())
+    assert lc.param == pytest.approx(3.0, abs=1e-9)
+    monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
+    res = restarts.restart(lc, restarts.BranchMemory())
+    assert isinstance(res, restarts.Restart), getattr(res, "message", res)
+    assert res.bvp.signature.describe() == "n --b_on | b --a_on | ab --period"
+    assert res.tangent[-1] > 0  # on in the direction of travel: pa increasing
+    pv = res.p
+    assert res.bvp.unpack(res.U)[0][0][0][0] == pytest.approx(switches_x0(float(pv[0]), 3.0), abs=1e-8)
+
+
+def test_refusal_names_parameter_signatures_and_reasons(monkeypatch):
+    P = switches()
+    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings())
+    monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
+    import hybridcont.orbits.neighbours as nb
+
+    orig = nb.neighbour_candidates
+
+    def demotions_only(problem, bvp_old, U_old, p, index, **kw):
+        # only segments turned into zero-duration visits (and compositions of those): none is a
+        # valid orbit beyond the swap, each must be refused for a stated reason
+        return [c for c in orig(problem, bvp_old, U_old, p, index, **kw) if c[0].startswith("demote")]
+
+    monkeypatch.setattr(nb, "neighbour_candidates", demotions_only)
+    res = restarts.restart(lc, restarts.BranchMemory())
+    assert isinstance(res, restarts.Refusal)
+    assert "pa = 3" in res.message and "simulation disabled" in res.message
+    assert res.tried and all(why for _, _, why in res.tried)
+    assert any("|" in sig for sig, _, _ in res.tried)  # signatures named
