@@ -234,7 +234,7 @@ class Checker:
         if len(sweep) < 3 or any(kk is None for _, kk, _ in sweep[:-1]):
             return False, "no steady state inside"
         (_, k1, v1), (_, k2, v2) = sweep[-3], sweep[-2]
-        q3, k3, v3 = sweep[-1]
+        _, k3, v3 = sweep[-1]
         if label == "SN":
             # inside, the attractor approaches the fold's orbit (like the square root of the distance);
             # past it, it is another attractor: much farther from the fold's orbit than the last one inside
