@@ -309,4 +309,4 @@ def test_refusal_names_parameter_signatures_and_reasons(monkeypatch):
     assert isinstance(res, restarts.Refusal)
     assert "pa = 3" in res.message and "simulation disabled" in res.message
     assert res.tried and all(why for _, _, why in res.tried)
-    assert any("|" in sig for sig, _, _ in res.tried)  # signatures named
+    assert any("=>" in sig for sig, _, _ in res.tried)  # the signatures named by what changes

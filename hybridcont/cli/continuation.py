@@ -77,6 +77,8 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
             click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
             for line in _coverage_lines(summary["coverage"], c.parameter, b.unit):
                 click.echo(line)
+            for note in b.notes:
+                click.echo(f"  note: {note}")
             for s in summary["special_points"]:
                 click.echo(f"  {s['label']:3s} {c.parameter} = {s['param']:.9g} {s['unit']}  {s['info']}")
         click.echo(f"wrote {cr.out}" + (f" and {png}" if png else "") + (f" and {regions['plot']}" if regions else ""))
@@ -119,6 +121,7 @@ def _branch_summary(branch, cr, png):
         "special_points": [{"label": str(s.label), "index": s.index, "param": s.param, "unit": branch.unit,
                             "info": s.info, "stable": bool(s.stable), "monitors": s.monitors} for s in branch.special],
         "coverage": branch.coverage,
+        "notes": list(branch.notes),
     }
 
 

@@ -48,7 +48,8 @@ from ..simulation.simulator import SimulationOptions, simulate
 from ..status import Status
 from .bvp import HybridOrbitBVP
 from .labels import Change, Kind
-from .restarts import BranchMemory, FalseAlarm, LocatedChange, Refusal, forcing_periods, orbit_coordinates, restart
+from .restarts import (BranchMemory, FalseAlarm, Joins, LocatedChange, Refusal, forcing_periods, orbit_coordinates,
+                       restart)
 from .signature import OrbitSettings, SignatureProblem
 from .switching import fold_sides, pd_emanation, period_doubling_start
 
@@ -114,6 +115,7 @@ class OrbitBranch:
     message: str = ""
     ends: list = field(default_factory=list)  # BranchEnd per direction traced
     bounds: tuple = (-math.inf, math.inf)
+    notes: list = field(default_factory=list)  # what the run adds (e.g. a switch skipped for want of a PD)
 
     def monitor(self, name):
         return np.array([p.monitors[name] for p in self.points])
@@ -320,6 +322,8 @@ class _Tracer:
     # ---- one direction ----------------------------------------------------------------
     def _half(self, h, sign, bvp, U, p, tangent_hint):
         hs = _HalfState(h)
+        if h:
+            self.memory.new_piece(half=h)
         steps_left = self.settings.max_steps
         restarts = 0
         muted = None  # (change, orbit coordinates, parameter) of a false alarm: not reported again there
@@ -368,6 +372,12 @@ class _Tracer:
             if isinstance(res, Refusal):
                 self._flush(hs)
                 return _HalfEnd(Status.NO_CONTINUATION, res.message)
+            if isinstance(res, Joins):
+                self._flush(hs)
+                self._closed = self._closed or hs.h == 0 and res.piece == 0
+                return _HalfEnd(Status.CLOSED, f"the branch is closed: beyond {located.label.special} at "
+                                               f"{self.parameter} = {float(located.u[-sp.nf]):.9g} it runs along "
+                                               f"points computed before ({res.how})")
             if isinstance(res, FalseAlarm):
                 if self.log:
                     self.log(f"no mode-sequence change beyond {located.label}; going on")
@@ -377,6 +387,7 @@ class _Tracer:
                 self._flush(hs)
                 continue
             muted = None
+            self.memory.new_piece()
             self._flush(hs, turns=None if res.tangent is None else float(np.sign(res.tangent[-sp.nf])))
             bvp, U, p = res.bvp, res.U, res.p
             tangent_hint = res.tangent

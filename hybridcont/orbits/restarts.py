@@ -8,6 +8,8 @@ and the :class:`BranchMemory` of the branch so far; its output is one of
 
 * :class:`Restart` - the new signature's BVP, its first point (converged just beyond the change)
   and the tangent that continues the branch in the direction of travel;
+* :class:`Joins` - the continuation beyond the change runs along points the branch computed
+  before (an earlier piece, or the other direction from the start): the branch is closed;
 * :class:`FalseAlarm` - beyond the point the mode sequence is unchanged: go on with the old
   signature from a point just beyond (the test that fired is muted near that point);
 * :class:`Refusal` - nothing works: a message naming the parameter value, every signature tried
@@ -32,10 +34,12 @@ on in the direction of travel: its orientation is chosen by a trial step each wa
 which it stays valid wins; ties go to the way whose motion - measured on the main parameter, the
 monitors and the state at the Poincare section, a representation that does not depend on the
 signature - agrees with the motion that brought the branch to the change).  A candidate is
-refused if that trial step lands on computed points (it runs back along the branch: the angle
-between its motion and the nearest stretch of the branch so far is small), if it returns to a
-signature already left at this point, or if it was already taken from this point and the branch
-came back to the same change (so a branch can neither turn back nor loop).
+refused if that trial step runs back along the points just computed (the angle between its
+motion and the nearest stretch of the branch is small and that stretch is the piece that led
+here: a turn-back), if it returns to a signature already left at this point, or if it was already
+taken from this point and the branch came back to the same change (so a branch can neither turn
+back nor loop).  If the nearest stretch belongs to an earlier piece (or the other direction), the
+branch has come round to points it computed before: :class:`Joins`.
 """
 from __future__ import annotations
 
@@ -51,8 +55,8 @@ from .bvp import HybridOrbitBVP, exit_chain, signature_from_steady
 from .labels import Change
 from .signature import GR_TOL, SignatureProblem
 
-__all__ = ["LocatedChange", "BranchMemory", "Restart", "FalseAlarm", "Refusal", "restart", "forcing_periods",
-           "one_period", "step_beyond", "orbit_coordinates"]
+__all__ = ["LocatedChange", "BranchMemory", "Restart", "Joins", "FalseAlarm", "Refusal", "restart", "forcing_periods",
+           "one_period", "step_beyond", "orbit_coordinates", "signature_change"]
 
 _FACTORS = (1.0, 10.0, 100.0, 1e3, 1e4)
 RETRACE_SIN = 0.2  # a trial step within ~11.5 degrees of the branch so far runs back along it
@@ -94,6 +98,19 @@ class Restart:
 
 
 @dataclass
+class Joins:
+    """The continuation beyond the change runs along points the branch computed before (an
+    earlier piece, or the other direction): the branch is closed there."""
+
+    bvp: HybridOrbitBVP
+    U: np.ndarray
+    p: np.ndarray
+    piece: int
+    how: str
+    tried: list = field(default_factory=list)
+
+
+@dataclass
 class FalseAlarm:
     U: np.ndarray
     p: np.ndarray
@@ -129,18 +146,28 @@ def _monitors_of(bvp, U, p, sp):
 
 class BranchMemory:
     """What a branch has computed: its points in orbit coordinates (a polyline, for the re-trace
-    test), the changes handled at each location and the options taken there."""
+    test) with the piece each belongs to, and the changes handled at each location with the
+    options taken there (per direction of the branch)."""
 
     def __init__(self):
         self.points = []  # orbit coordinates of every recorded point, in order of computation
+        self.pieces = []  # piece number of every point
         self.breaks = set()  # indices i where points[i-1] -> points[i] is not a stretch of branch
-        self.sites = []  # [coordinates, parameter, set of signatures left, set of options taken]
+        self.sites = []  # [coordinates, parameter, half, signatures left, options taken]
+        self.piece = 0  # the piece being traced (a new one after every restart with a new signature)
+        self.half = 0  # the direction being traced
 
     # ---- points ---------------------------------------------------------------
     def add(self, e, *, new_stretch=False):
         if new_stretch and self.points:
             self.breaks.add(len(self.points))
         self.points.append(np.asarray(e, float))
+        self.pieces.append(self.piece)
+
+    def new_piece(self, *, half=None):
+        self.piece += 1
+        if half is not None:
+            self.half = half
 
     def scale(self, extra=()) -> np.ndarray:
         pts = list(self.points) + [np.asarray(x, float) for x in extra]
@@ -152,19 +179,19 @@ class BranchMemory:
         s = self.scale((a, b)) if s is None else s
         return float(np.linalg.norm((np.asarray(a) - np.asarray(b)) / s))
 
-    def retraces(self, probe, origin) -> bool:
-        """True if the step origin -> probe runs back along the branch computed so far: the
-        distance from probe to the polyline of computed points is small against the step."""
+    def retraces(self, probe, origin):
+        """The piece whose points the step origin -> probe runs back along (the distance from
+        probe to the polyline of computed points is small against the step), or None."""
         if len(self.points) < 2:
-            return False
+            return None
         s = self.scale((probe, origin))
         P = np.asarray(probe, float) / s
         O = np.asarray(origin, float) / s
         step = float(np.linalg.norm(P - O))
         if not step > 0:
-            return False
+            return None
         A = np.array(self.points) / s
-        d = math.inf
+        best, piece = math.inf, None
         for i in range(1, len(A)):
             if i in self.breaks:
                 continue
@@ -172,17 +199,19 @@ class BranchMemory:
             ab = b - a
             L2 = float(ab @ ab)
             t = 0.0 if L2 == 0 else float(np.clip((P - a) @ ab / L2, 0.0, 1.0))
-            d = min(d, float(np.linalg.norm(P - (a + t * ab))))
-        return d < RETRACE_SIN * step
+            d = float(np.linalg.norm(P - (a + t * ab)))
+            if d < best:
+                best, piece = d, self.pieces[i]
+        return piece if best < RETRACE_SIN * step else None
 
     # ---- changes ----------------------------------------------------------------
     def site(self, e, q):
-        """The record of the change location at orbit coordinates ``e`` (parameter ``q``),
-        created if new: ``[e, q, signatures left here, options taken here]``."""
+        """The record of the change location at orbit coordinates ``e`` (parameter ``q``) in the
+        direction being traced, created if new: ``[e, q, half, signatures left, options taken]``."""
         for rec in self.sites:
-            if abs(rec[1] - q) <= 1e-7 * (1.0 + abs(q)) and self.distance(rec[0], e) <= 1e-5:
+            if rec[2] == self.half and abs(rec[1] - q) <= 1e-7 * (1.0 + abs(q)) and self.distance(rec[0], e) <= 1e-5:
                 return rec
-        rec = [np.asarray(e, float), float(q), set(), set()]
+        rec = [np.asarray(e, float), float(q), self.half, set(), set()]
         self.sites.append(rec)
         return rec
 
@@ -550,7 +579,8 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     U_s, p_s = sp.split(lc.point.u)
     origin = orbit_coordinates(sp.bvp, U_s, p_s, dict(lc.point.monitors))
     site = memory.site(origin, lc.param)
-    site[2].add(tuple(sp.bvp.signature))
+    left, taken = site[3], site[4]
+    left.add(tuple(sp.bvp.signature))
     mon_old = dict(lc.point.monitors)
     tried = []
     same = []
@@ -560,9 +590,9 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     def judge(how, cand):
         """None if ``cand`` is acceptable, else the reason it is not; sets the tangent."""
         key = tuple(cand[0].signature)
-        if key in site[2]:
+        if key in left:
             return "returns to a sequence left at this point"
-        if key in site[3]:
+        if key in taken:
             return "already taken from this point, and the branch came back to this change"
         why = _implausible(lc.problem, cand, sp, os_, mon_old)
         if why:
@@ -580,9 +610,12 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         if sp.nf == 1:
             tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
                                     origin)
-        if probe is not None and memory.retraces(probe, origin):
-            return None, "runs back along computed points of the branch"
-        site[3].add(tuple(bvp.signature))
+        piece = memory.retraces(probe, origin) if probe is not None else None
+        if piece is not None and piece == memory.piece:
+            return None, "runs back along the points just computed (a turn-back)"
+        taken.add(tuple(bvp.signature))
+        if piece is not None:  # it goes on along an earlier part of the branch: the branch is closed
+            return Joins(bvp, U, p, piece, how, tried), None
         return Restart(bvp, U, p, tangent, k_new, how, tried), None
 
     def consider(gen):
@@ -593,7 +626,7 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
                 res, why = accept(how, cand)
                 if res is not None:
                     return res
-            tried.append((cand[0].signature.describe() if cand is not None else "-", how, why))
+            tried.append((signature_change(sp.bvp.signature, cand[0].signature) if cand is not None else "-", how, why))
         return None
 
     res = consider(_simulated_candidates(lc, step, same))
@@ -605,8 +638,8 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
     if res is not None:
         return res
-    if same and ("false alarm",) not in site[3]:
-        site[3].add(("false alarm",))
+    if same and ("false alarm",) not in taken:
+        taken.add(("false alarm",))
         return FalseAlarm(*same[0], tried)
     if not neighbours_done:
         res = consider(_neighbour_candidates(lc, step))
@@ -620,6 +653,21 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             log(f"new mode sequence at a corner of the hybrid structure ({res.how}) at {lc.change}")
         return res
     return Refusal(_refusal_message(lc, tried), tried)
+
+
+def signature_change(old, new) -> str:
+    """The part of signature ``new`` that differs from ``old``: ``segments i-j: A | B -> C``."""
+    a, b = list(old), list(new)
+    i = 0
+    while i < min(len(a), len(b)) and a[i] == b[i]:
+        i += 1
+    j = 0
+    while j < min(len(a), len(b)) - i and a[len(a) - 1 - j] == b[len(b) - 1 - j]:
+        j += 1
+    left = " | ".join(sg.label() for sg in a[i:len(a) - j]) or "(nothing)"
+    right = " | ".join(sg.label() for sg in b[i:len(b) - j]) or "(nothing)"
+    where = f"segment {i}" if len(a) - j - i <= 1 else f"segments {i}-{len(a) - j - 1}"
+    return f"{where}: {left} => {right}"
 
 
 def _refusal_message(lc, tried):

@@ -140,7 +140,7 @@ def _summary(rr, br):
     for s in br.special:
         labels[str(s.label)] = labels.get(str(s.label), 0) + 1
     return {"name": rr.name, "status": int(br.status), "message": br.message, "points": len(br.points),
-            "special": labels, "coverage": br.coverage}
+            "special": labels, "coverage": br.coverage, "notes": list(br.notes)}
 
 
 def run_campaign(run, vary, *, overrides=(), out, executor=None, log=None, progress=True, command=None) -> list:

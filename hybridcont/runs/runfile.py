@@ -410,7 +410,8 @@ def run_continuation(run, *, overrides=(), out=None, log=None, command=None, che
 def _run_branches(run, out, log, command) -> list:
     """Every branch of a run file: the ``[[branches]]`` (or the run itself) and, after each, its
     switches.  Returns ``[(ResolvedRun, OrbitBranch)]`` in order of computation.  A switch whose
-    branch has no PD to switch at is an InputError naming the branch."""
+    branch has no such PD is skipped (with the rest of its chain): the branch's ``notes`` say so,
+    with its coverage, so that a PD the run should have met is told from one that is not there."""
     done = []
     for sub in expand_branches(run):
         if log and "branches" in run:
@@ -419,10 +420,19 @@ def _run_branches(run, out, log, command) -> list:
         done.append((rr, execute_run(rr, log=log, command=command, append=bool(done))))
         branch = done[-1][1]
         for follow in switch_runs(sub, rr.out):
-            if not any(s.label == "PD" for s in branch.special):
-                raise InputError(f"[switch]: the branch {done[-1][0].name} has no period-doubling point to switch at "
-                                 f"({len(branch.points)} points, {done[-1][0].parameter} "
-                                 f"{_span(branch)}; {branch.message})")
+            pds = [s for s in branch.special if s.label == "PD"]
+            want = int(follow["start"].get("occurrence", 1))
+            if not pds or ("param" not in follow["start"] and want > len(pds)):
+                cov = branch.coverage
+                how = ", ".join(f"{e['direction']}: {e['reason']}" for e in cov["ends"])
+                note = (f"switch to {follow['name']} skipped: the branch {done[-1][0].name} has "
+                        f"{len(pds) or 'no'} period-doubling point{'s' if len(pds) != 1 else ''}"
+                        f"{f' (occurrence {want} asked)' if pds else ''} in {done[-1][0].parameter} {_span(branch)} "
+                        f"({'complete' if cov['complete'] else 'incomplete'}: {how})")
+                branch.notes.append(note)
+                if log:
+                    log(note)
+                break  # the rest of the chain starts from the branch that is not there
             if log:
                 log(f"switching to the period-doubled branch {follow['name']} at a PD of {done[-1][0].name}")
             rr = prepare_run(follow, out=str(rr.out), log=log)
