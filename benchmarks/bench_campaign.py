@@ -79,9 +79,9 @@ def _attractor(problem, pvec, z0, mode0, periods, kmax):
                 float(np.max(np.abs(P[-1] - P[-1 - d]))) / scale < 1e-5]
         if not near:
             break
-        res = simulate(problem.system, pvec, res.z_final, periods=periods, mode0=res.mode_final,
-                       options=SimulationOptions(max_period=kmax, steady_tol=1e-11, stop_at_steady=True,
-                                                 min_periods=min(periods, 200)))
+        # no early stop: a steady-state test would fire again on the alternating approach
+        res = simulate(problem.system, pvec, res.z_final, periods=min(periods, 5000), mode0=res.mode_final,
+                       options=SimulationOptions(max_period=kmax, steady_tol=1e-9))
     if res.steady is None:
         return None, None, res
     return res.steady.k, float(problem.summarize(res.steady, pvec)["Vavg"]), res

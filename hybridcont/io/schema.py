@@ -120,6 +120,7 @@ START = {
     "x0": Key(TABLE, "initial coordinates, simulated to the steady state", values=Key(QUANTITY),
               example='x0 = {Xr = "1 mm"}'),
     "periods": Key(INT, "forcing periods simulated from x0", **_POSINT),
+    "mode": Key(STR, "initial mode of the simulation from x0 (when the state alone does not tell)"),
     "max_period": Key(INT, "largest period k looked for", **_POSINT),
     "file": Key(STR, "start from a stored point (continuation file) or an attractor (basin file)"),
     "branch": Key(STR, "branch of the start file"),

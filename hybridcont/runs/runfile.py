@@ -211,7 +211,10 @@ def _start(run, prob, pvec, base, log, fixed_names=()):
     if log:
         log(f"simulating {periods} periods from the start state to reach the orbit")
     opts = SimulationOptions(max_period=int(st.get("max_period", 8)))
-    res = settle(prob, pvec, simulate(prob.system, pvec, z0, periods=periods, options=opts), periods, opts)
+    mode0 = st.get("mode")
+    if mode0 is not None and mode0 not in prob.system.mode_names:
+        raise InputError(f"start.mode = {mode0!r}: no such mode; modes: {', '.join(prob.system.mode_names)}")
+    res = settle(prob, pvec, simulate(prob.system, pvec, z0, periods=periods, mode0=mode0, options=opts), periods, opts)
     if res.steady is None:
         raise InputError(f"start: the simulation from x0 reached no periodic steady state in {periods} periods "
                          f"({res.message}); change start.x0 or start.periods")

@@ -214,6 +214,8 @@ def _validate_one(run, problem, where: Where, produced=()):
         x0 = st.get("x0", {})
         _wrap(sw, problem.initial_state, {k: (v if isinstance(v, str) else float(v)) for k, v in x0.items()},
               problem.pvec(values))
+        if "mode" in st and st["mode"] not in problem.system.mode_names:
+            raise sw.err(f"mode = {show_value(st['mode'])}: no such mode; modes: {', '.join(problem.system.mode_names)}")
         v0 = from_si(values[pname], q.shown_unit)
         if not lo <= v0 <= hi:
             raise w.err(f"the start value {pname} = {v0:g} {q.shown_unit} lies outside the range [{lo:g}, {hi:g}]; "
