@@ -98,6 +98,8 @@ def test_map_reproduces_the_closed_form_period_doubling():
 # --------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cascade(tmp_path_factory):
+    """The whole cascade run file (about 20 s; tests using it are in the slow tier, the chained
+    switches also run in the fast tier: tests/test_run_execution.py)."""
     out = tmp_path_factory.mktemp("cascade") / "cascade.h5"
     return run_continuation(RUN, out=str(out))
 
@@ -106,6 +108,7 @@ def _pds(branch):
     return [s for s in branch.special if s.label == "PD"]
 
 
+@pytest.mark.slow
 def test_four_branches_each_from_the_one_before(cascade):
     names = [rr.name for rr, _ in cascade]
     assert names == ["period1", "period2", "period4", "period8"]
@@ -121,6 +124,7 @@ def test_four_branches_each_from_the_one_before(cascade):
         assert b2.complete, b2.message
 
 
+@pytest.mark.slow
 def test_period_doublings_against_closed_form_and_map(cascade):
     closed = math.sqrt((2 * math.pi * (1 - E)) ** 2 + 4 * (1 + E) ** 2) / GAMMA_PER_A
     a1, a2, a4 = (_pds(b)[0].param for _, b in cascade[:3])
@@ -131,6 +135,7 @@ def test_period_doublings_against_closed_form_and_map(cascade):
     assert 3.0 < (a2 - a1) / (a4 - a2) < 7.0
 
 
+@pytest.mark.slow
 def test_stability_changes_at_each_period_doubling(cascade):
     for _, b in cascade[:3]:
         pd = _pds(b)[0]
@@ -139,6 +144,7 @@ def test_stability_changes_at_each_period_doubling(cascade):
         assert before[-1].stable and not after[0].stable
 
 
+@pytest.mark.slow
 def test_period_doublings_say_where_the_new_branch_emanates(cascade):
     """Each PD reports the side of the period-2k branch and its stability there; the map says
     the same: just above each doubling its attractor is the period-2k orbit (supercritical)."""

@@ -197,7 +197,8 @@ def test_switches_per_branch_and_chained(tmp_path):
 def test_campaign_writes_a_branch_group_per_run(switches, tmp_path):
     rf = _runfile(switches, tmp_path, cont='range = [1.0, 5.0]\ndirection = "up"')
     out = tmp_path / "camp.h5"
-    res = run("campaign", rf, "--vary", "pb=2.5,3.5", "--out", out, "--executor", "serial", "--json")
+    res = run("campaign", rf, "--vary", "pb=2.5,3.5", "--set", "settings.ntst=6", "--out", out, "--executor",
+              "serial", "--json")
     assert res.exit_code == 0, res.output
     s = json.loads(res.output)
     assert [r["label"] for r in s["runs"]] == ["pb=2.5", "pb=3.5"] and not s["failed"]
