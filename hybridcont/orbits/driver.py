@@ -413,7 +413,7 @@ class _Tracer:
             hs.located = pt
         elif not pt.label:
             hs.before = pt
-        merged = self._merges(sp, pt, op)
+        merged = not (hs.first_piece and pt.index == 0) and self._merges(sp, pt, op)  # a switched start is no merge
         # a fold located right at a mode-sequence change is held back until the restart says
         # whether the branch turns there (else it is the old signature's fold, not the branch's)
         if hs.pending is not None and not (is_change and _same_param(hs.pending[0].param, op.param)):

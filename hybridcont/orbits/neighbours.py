@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bvp import HybridOrbitBVP, SegmentSpec, Signature, _exit_index, exit_chain
+from .bvp import HybridOrbitBVP, SegmentSpec, Signature, exit_chain
 
 __all__ = ["neighbour_candidates"]
 
@@ -42,12 +42,16 @@ def _exit_like(system, mode, template):
     return None
 
 
+def _exit_number(system, mode, name):
+    return [e.name for e in system.mode(mode).exits].index(name)
+
+
 def _exit(system, mode, name):
-    return system.mode(mode).exits[_exit_index(system, mode, name)]
+    return system.mode(mode).exits[_exit_number(system, mode, name)]
 
 
 def _reset(system, mode, name, x, p):
-    k = _exit_index(system, mode, name)
+    k = _exit_number(system, mode, name)
     return np.array(system.reset_function(mode, k)(x, p)).ravel()
 
 

@@ -244,14 +244,14 @@ def one_period(problem, pvec, z0, mode0, k=1):
 def pack_simulated(problem, bvp, res, fake, p):
     """Initial guess of ``bvp`` from the simulated segments of ``fake`` (drift coordinates
     anchored at the first state)."""
-    from ..simulation.simulator import _segment_states
-
-    tab = res._tables()
     parts = []
     segs = [s for s in fake.segments if s.duration > 0]
     for c, seg in zip(bvp.colls, segs):
-        tt = seg.t0 + c.basis_times() * seg.duration
-        Z = _segment_states(problem.system, p, seg, tt, tab if seg.dense is None else None)
+        tau = c.basis_times()
+        Z = np.empty((len(tau), problem.system.n))
+        inner = (tau > 0) & (tau < 1)
+        Z[inner] = res.sample(seg.t0 + tau[inner] * seg.duration)[0]  # dense output of the run
+        Z[tau <= 0], Z[tau >= 1] = seg.z0, seg.z1  # the segment's own end states (an event at each end)
         parts.append((Z, seg.duration))
     drift = ~problem.system.periodic_mask
     off = parts[0][0][0].copy()

@@ -15,6 +15,7 @@ worker and returns the file's bytes, so the workers need no shared file system f
 from __future__ import annotations
 
 import itertools
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,6 +98,10 @@ def _spaced(name, lo, hi, n, problem=None):
     return [f"{v:.10g}{unit}" for v in vals]
 
 
+def _json(obj) -> str:
+    return json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+
+
 def campaign_group_name(branch: str, label: str) -> str:
     return f"{branch}[{label}]".replace("/", "_")
 
@@ -150,14 +155,12 @@ def run_campaign(run, vary, *, overrides=(), out, executor=None, log=None, progr
     import h5py
 
     from ..explore.parallel import make_executor, run_streaming
-    from ..io.hdf5 import _json, append_rows, open_output
-    from ..model.problem import load_problem
-    from .runfile import _resolve, apply_overrides
+    from ..io.hdf5 import append_rows, open_output
+    from .runfile import apply_overrides, run_problem
 
     path = Path(run).resolve()
     data = load_run(path)
-    base = path.parent
-    prob = load_problem(_resolve(base, data["problem"]), **dict(data.get("options", {})))
+    prob = run_problem(data)
     if isinstance(vary, (list, tuple)) and vary and isinstance(vary[0], str):
         vary = parse_vary(vary, prob)
     else:

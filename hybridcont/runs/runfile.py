@@ -27,7 +27,7 @@ try:
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_run", "apply_overrides", "ResolvedRun", "prepare_run", "execute_run", "run_continuation",
+__all__ = ["load_run", "run_problem", "apply_overrides", "ResolvedRun", "prepare_run", "execute_run", "run_continuation",
            "expand_branches", "switch_runs", "switch_run"]
 
 _TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
@@ -104,6 +104,12 @@ class ResolvedRun:
         self.period_k = period_k
         self.directions = directions
         self.switched_from = switched_from
+
+
+def run_problem(run: dict):
+    """The problem a run (as :func:`load_run` returns it) names, loaded with its options."""
+    base = Path(run.get("_path", ".")).parent
+    return load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
 
 
 def _display_value(problem, pname, v):
@@ -397,8 +403,7 @@ def run_continuation(run, *, overrides=(), out=None, log=None, command=None, che
 
     if not isinstance(run, dict):
         run = load_run(run)
-    base = Path(run.get("_path", ".")).parent
-    prob = load_problem(_resolve(base, run["problem"]), **dict(run.get("options", {})))
+    prob = run_problem(run)
     run = apply_overrides(run, overrides, prob)
     locks = held_outputs()
     try:
