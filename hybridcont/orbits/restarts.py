@@ -170,10 +170,13 @@ class BranchMemory:
             self.half = half
 
     def scale(self, extra=()) -> np.ndarray:
+        """Per coordinate: its spread over the branch, at least 1e-6 of its size (a coordinate
+        that does not move along the branch, e.g. the period of a forced orbit, only carries
+        noise and must not weigh in distances)."""
         pts = list(self.points) + [np.asarray(x, float) for x in extra]
         A = np.array(pts)
         spread = np.ptp(A, axis=0) if len(A) > 1 else np.zeros(A.shape[1])
-        return np.maximum(spread, 1e-9 * (1.0 + np.max(np.abs(A), axis=0)))
+        return np.maximum(spread, 1e-6 * (1.0 + np.max(np.abs(A), axis=0)))
 
     def distance(self, a, b, s=None) -> float:
         s = self.scale((a, b)) if s is None else s
