@@ -6,8 +6,7 @@ from pathlib import Path
 
 import click
 
-from .app import emit_json, guarded, info
-from .explore import _executor_options, _make_executor
+from .app import emit_json, executor_from_options, executor_options, guarded, info
 
 
 def register(main):
@@ -21,7 +20,7 @@ def register(main):
 @click.option("--set", "overrides", multiple=True, help="override a run-file value for every run (as for continue)")
 @click.option("--out", type=click.Path(), default=None,
               help="HDF5 file with a branch group per run (default: the run file's out with _campaign)")
-@_executor_options
+@executor_options
 @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
 @click.option("--quiet", is_flag=True, help="no progress bar, no line per run")
 @guarded
@@ -39,7 +38,7 @@ def campaign_cmd(runfile, varies, overrides, out, executor, workers, scheduler, 
     if out is None:
         base = output_path(load_run(runfile))
         out = str(Path(base).with_name(Path(base).stem + "_campaign.h5"))
-    ex = _make_executor(executor, workers, scheduler)
+    ex = executor_from_options(executor, workers, scheduler)
     try:
         runs = run_campaign(runfile, list(varies), overrides=overrides, out=out, executor=ex,
                             log=None if (quiet or as_json) else info, progress=not (quiet or as_json),
