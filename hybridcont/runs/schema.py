@@ -211,6 +211,10 @@ def _validate_one(run, problem, where: Where, produced=()):
         for k in ("label", "index", "occurrence", "branch", "attractor", "switch"):
             if k in st:
                 raise sw.err(f"'{k}' needs a start file (file = \"...\")")
+        if "mode" in st and st["mode"] not in problem.system.mode_names:
+            near = difflib.get_close_matches(str(st["mode"]), problem.system.mode_names, n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise sw.err(f"mode = {show_value(st['mode'])} is not a mode of problem {problem.name}{hint}")
         x0 = st.get("x0", {})
         _wrap(sw, problem.initial_state, {k: (v if isinstance(v, str) else float(v)) for k, v in x0.items()},
               problem.pvec(values))
