@@ -614,6 +614,7 @@ def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, code):
                          text=True, env={**os.environ, "HYBRIDCONT_SIGNAL_GRACE": "1.5"})
     try:
         assert p.stdout.readline().strip() == "running"
+        time.sleep(0.5)  # inside the swallowing loop
         t0 = time.time()
         for s in signals:
             p.send_signal(getattr(signal, s))
