@@ -1,7 +1,9 @@
 """Benchmark: diagnose on 6 runs of 3 s at 1 kHz against the whole effects library.
 
-Target: under 3 minutes on a 2-core machine.  Prints the time per candidate (each candidate's
-own fit; candidates run on two processes, so their sum exceeds the wall time "candidates_wall").
+Target (#11 item 5): under 60 s on a 2-core machine with the same verdict (speed_friction).
+Prints the time and the evaluations of the training runs per candidate (each candidate's own
+screening and continued fit; candidates run on two processes, so their sum exceeds the wall time
+"candidates_wall") and whether it was screened out, cut short or found absent.
     .venv/bin/python benchmarks/bench_diagnose.py [--candidates a,b,...] [--workers N]
 """
 import sys
@@ -35,13 +37,17 @@ def main():
         res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr),
                        workers=workers)
         total = time.time() - t0
-    errs = {r["name"]: r["error_validated"] for r in res["ranked"]}
-    print(f"{'step':20s} {'time':>9s} {'E held-out':>10s}")
+    rows = {r["name"]: r for r in res["ranked"]}
+    print(f"{'step':20s} {'time':>9s} {'evals':>6s} {'E held-out':>10s}  notes")
     for name, t in res["timings_s"].items():
-        e = errs.get(name)
-        print(f"{name:20s} {t:7.1f} s {'' if e is None else f'{e:10.3g}'}")
+        r = rows.get(name)
+        if r is None:
+            print(f"{name:20s} {t:7.1f} s")
+            continue
+        notes = ", ".join(k for k in ("cut_short", "absent") if r.get(k))
+        print(f"{name:20s} {t:7.1f} s {r['evaluations']:6d} {r['error_validated']:10.3g}  {notes}")
     print(f"baseline E {res['baseline_error_fitted']:.3g} (fitted), after {res['error_after']:.3g}")
-    print(f"total {total:.1f} s (target < 180 s); verdict {res['verdict']}")
+    print(f"total {total:.1f} s (target < 60 s); verdict {res['verdict']}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ what the runs resolve), with the uncertain base parameters (mu, k1, k2, k3, c: t
 frees) drawn up to 10 % away from Table 1.  The runs are recorded once the response is steady
 (``settle="steady"``: near a period doubling the transient outlasts a record).  diagnose must
 rank the true effect first (or in the first group of equivalent candidates) and the error must
-fall 5-fold or to within 1.5 x the noise floor; without a hidden effect the verdict is null.
+fall to the noise floor (E <= 1.5); without a hidden effect the verdict is null.
 Data lives in tmp_path (never in git)."""
 import json
 from pathlib import Path
@@ -61,15 +61,15 @@ def _data(tmp_path, effect, seed, duration=2.5, conds=CONDS, spread=0.10):
 
 
 def _check(d, effect):
-    print(f"{effect}: verdict {d['verdict']}, rank 1: {[r['name'] for r in d['ranked'] if r['rank'] == 1]}, "
-          f"E {d['baseline_error_fitted']:.3g} -> {d['error_after']:.3g}, "
+    print(f"TABLE capsule | {effect} | {', '.join(r['name'] for r in d['ranked'] if r['rank'] == 1)} | "
+          f"{d['baseline_error_fitted']:.3g} -> {d['error_after']:.3g} | verdict {d['verdict']} | "
           f"fitted {d.get('final_fit', {}).get('parameters')}")
     first = [r for r in d["ranked"] if r["rank"] == 1]
     names = [r["name"] for r in first]
     assert effect in names, d["ranked"]
     assert d["verdict"] in names
     E0, E1 = d["baseline_error_fitted"], d["error_after"]
-    assert E1 <= E0 / 5 or E1 <= 1.5, (E0, E1)
+    assert E1 <= 1.5, (E0, E1, d.get("why_not_noise_floor"))  # at the noise floor
 
 
 # fast tier (a smoke test; the slow tier below is the acceptance test): 4 short runs (3 training,
@@ -112,7 +112,8 @@ def test_hidden_effect_library(tmp_path, effect, seed):
 def test_null_verdict_library(tmp_path):
     folder = _data(tmp_path, None, 12)
     d = diagnose(CAPSULE, read_dataset(folder, PROBLEM), candidates=CANDIDATES)
-    print(f"null: verdict {d['verdict']}, E fitted {d['baseline_error_fitted']:.3g}, {d['message']}")
+    print(f"TABLE capsule | none | {', '.join(r['name'] for r in d['ranked'] if r['rank'] == 1)} | "
+          f"{d['baseline_error_fitted']:.3g} -> {d['error_after']:.3g} | verdict {d['verdict']} | {d['message']}")
     assert d["verdict"] is None, d["message"]
 
 

@@ -480,6 +480,8 @@ def match_record(problem, pv, prep, *, phases=0, seed=None, seed_problem=None, t
     sd = carry_seed(problem, seed, seed_problem or problem) if seed is not None and seed[0] is not None \
         and not isinstance(seed[0], str) else None
     starts = record_starts(problem, pv, prep, phases=phases, seed=sd)
+    if sd is not None and not transient:  # a slow model follows the seed alone (no transients from rest)
+        starts = starts[:1]
     atts = find_attractors(problem, pv, starts, tolerances=tolerances)
     preds = [predict(problem, pv, prep, a, detail=detail, vector=vector, smooth=smooth) for a in atts]
     if transient:

@@ -53,6 +53,7 @@ class DiagnoseSettings:
         self.seconds = seconds
         self.evaluations = evaluations if evaluations is not None else CANDIDATE_EVALUATIONS
         self.screen_evaluations = screen_evaluations if screen_evaluations is not None else SCREEN_EVALUATIONS
+        self.base_smooth = math.inf  # the base fit's error on the most smoothed residuals
 
 
 CANDIDATE_EVALUATIONS = 160  # default budget of a candidate's continued fit (evaluations of the training runs)
@@ -122,7 +123,8 @@ def _scan_starts(problems, preps, effects, base_starts, *, budget=None, smooth=S
     for bv in base_starts:
         best = None
         for st in _effect_starts(eff, n=n):
-            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget, smooth=smooth)[0]
+            # seeded (the attractor matched at the scan's first point): a rematch costs several starts
+            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget, smooth=smooth, rematch=False)[0]
             if best is None or E < best[0]:
                 best = (E, {**bv, **st})
         bests.append(best)
@@ -141,6 +143,7 @@ def fit_effect(problems, preps, effects, base: FitResult, *, max_nfev=8, progres
     prob = problems.get(tuple(effects))
     if not eff.affine and _base_affine(problems):
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+        prob._hc_slow = True
     bests = _scan_starts(problems, preps, effects, starts_of_base or [dict(base.values)], budget=budget)
     nfev = tuple(max(n, max_nfev) if i == len(STAGE_NFEV) - 1 else n for i, n in enumerate(STAGE_NFEV))
     return fit_continued(problems, preps, tuple(effects), bests[0][1], budget=budget, progress=progress, nfev=nfev)
@@ -167,21 +170,30 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     eff = lib[nm]
     prob = problems.get((nm,))
     slow = not eff.affine and _base_affine(problems)
-    if slow:
+    if slow:  # the general integrator on an affine base: looser tolerances, steady orbits only
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+        prob._hc_slow = True
     t0 = time.time()
     budget = _settings_budget(settings, eff, problems, "screen")
     nominal = run_values(prob, P_tr[0].run)
     sets = [dict(base.values), {k: nominal[k] for k in base.values}]
     start, E_s, cut = None, math.inf, False
     try:
-        bests = _scan_starts(problems, P_tr, (nm,), sets, budget=budget, dense=not slow)
-        start, E_s = bests[0][1], bests[0][0]
-        # both base starts are refined on the smoothed residuals (the better scan point need not lead
-        # to the better basin: from a base fit that mimics the effect it often does not)
-        for E0, st in bests[: 1 if slow else 2]:
-            f = fit_model(problems, P_tr, (nm,), start=st, smooth=SMOOTHING[0], max_nfev=SCREEN_NFEV,
-                          budget=budget)
+        if slow:  # a 2-point scan from the base fit; refined only when it beats the base model
+            bests = _scan_starts(problems, P_tr, (nm,), sets[:1], budget=budget, dense=False)
+            start, E_s = bests[0][1], bests[0][0]
+            refine = bests[:1] if E_s < SLOW_PROMISE * settings.base_smooth else []
+        else:
+            bests = _scan_starts(problems, P_tr, (nm,), sets, budget=budget)
+            start, E_s = bests[0][1], bests[0][0]
+            # both base starts are refined on the smoothed residuals (the better scan point need not
+            # lead to the better basin: from a base fit that mimics the effect it often does not)
+            refine = bests[:2]
+        for E0, st in refine:
+            f = fit_model(problems, P_tr, (nm,), start=st, smooth=SMOOTHING[0],
+                          max_nfev=max(2, SCREEN_NFEV // 2) if slow else SCREEN_NFEV, budget=budget,
+                          free=fit_parameters(prob)[:2] if slow else None,
+                          fixed={k: v for k, v in st.items() if k in base.values} if slow else None)
             if f.E < E_s:
                 start, E_s = f.values, f.E
             cut = cut or f.cut_short
@@ -194,10 +206,9 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
 
 
 def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_val=None, full=True):
-    """The candidate's fit continued in smoothing from its screening result (``full``), or only
-    the raw error at the screening result (candidates screened out), then its held-out error; a
-    candidate that does not beat the base fit, or whose parameters end where the effect vanishes
-    (absent), falls back to the base fit."""
+    """The candidate's fit continued in smoothing from its screening result (``full``), then its
+    held-out error.  A candidate screened out, one that does not beat the base fit, or one whose
+    parameters end where the effect vanishes (absent), falls back to the base fit."""
     from .fitting import STAGE_NFEV
 
     lib = problems.library()
@@ -214,12 +225,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
                          for i, n in enumerate(STAGE_NFEV))
             f = fit_continued(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
                               budget=budget)
-        else:
-            E, chi2, n, _ = evaluate_error(prob, P_tr, screen["start"])
-            names = list(base.names) + list(eff.parameter_names)
-            f = FitResult((nm,), names, dict(screen["start"]), {q: math.nan for q in names}, E, chi2, n, 1, 0.0,
-                          base.base_values)
-        cut = cut or f.cut_short
+        cut = cut or (f.cut_short if f is not None else False)
     absent = f is not None and _absent(eff, f.values)
     if f is None or not f.E < base.E or absent:
         # the effect does not improve on the base fit: its defaults give the base model exactly
@@ -293,6 +299,7 @@ def _map(tasks, workers, progress, say):
 
 
 SCREEN_NFEV = 4  # least-squares iterations of each screening refinement
+SLOW_PROMISE = 0.9  # a slow candidate is refined only when its scan beats the base model's smoothed error this much
 FULL_CANDIDATES = 3  # at most this many candidates' fits are continued to the raw residuals: those whose
 FULL_MARGIN = 1.3  # screening error is within this factor of the best one's (and the library's equivalents)
 
@@ -303,6 +310,12 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
     first in each phase."""
     lib = problems.library()
     order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
+    if _base_affine(problems):  # set before forking: both phases' workers inherit it
+        for nm in names:
+            if not lib[nm].affine:
+                prob = problems.get((nm,))
+                prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+                prob._hc_slow = True
     _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, settings=settings, base_val=base_val)
     try:
         screens = _map([("screen", nm) for nm in order], workers, progress, _say_screen)
@@ -428,6 +441,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
     if progress:
         progress(f"diagnose: base model E = {E0:.3g} (nominal), {base.E:.3g} fitted (training), "
                  f"{base_val[0]:.3g} validated ({t_base:.1f} s)")
+    settings.base_smooth = evaluate_error(problems.base, P_tr, base.values, smooth=SMOOTHING[0], rematch=False)[0]
     for nm in names:  # build the candidate problems once, before forking
         problems.get((nm,))
     t1 = time.time()

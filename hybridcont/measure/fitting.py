@@ -141,8 +141,9 @@ def run_prediction(problem, prep, values, *, rematch=False, tolerances=None, smo
     if sd is None or rematch:
         cand = sd if sd is not None and not isinstance(sd[0], str) else seeds.get("steady", (None, None))[0]
         src = problem if cand is sd else seeds.get("steady", (None, None))[1]
+        # a slow model (general integrator) is not run over whole records: steady orbits only
         pred, _ = match_record(problem, pv, prep, seed=cand, seed_problem=src, tolerances=tol, vector=True,
-                               smooth=smooth)
+                               smooth=smooth, transient=not getattr(problem, "_hc_slow", False))
         seeds[id(problem)] = pred["orbit"].seed
         if pred["orbit"].kind == "steady":
             seeds["steady"] = (pred["orbit"].seed, problem)
@@ -348,8 +349,8 @@ def fit_base(problems, preps, *, progress=None, budget=None, **_) -> FitResult:
     for nm in free[:2]:
         pts = [{**p, nm: nominal[nm] * f} for p in pts for f in BASE_SCAN]
     best = None
-    for st in pts:
-        E = evaluate_error(base, preps, st, smooth=SMOOTHING[0], budget=budget)[0]
+    for i, st in enumerate(pts):
+        E = evaluate_error(base, preps, st, smooth=SMOOTHING[0], budget=budget, rematch=i == 0)[0]
         if best is None or E < best[0]:
             best = (E, st)
     if progress and free:

@@ -7,8 +7,6 @@ a matrix product; other quantities go through mapped CasADi functions.
 """
 from __future__ import annotations
 
-import math
-
 import casadi as ca
 import numpy as np
 
@@ -171,42 +169,55 @@ class DenseOrbit:
             segs = list(segments[:1])
         self.t0 = np.array([sg.t0 for sg in segs])
         self.modes = np.array([sg.mode for sg in segs], dtype=object)
-        nodes = []
-        budget = self.MAX_NODES
-        for j, sg in enumerate(segs):
-            dur = sg.t1 - sg.t0
-            loc = self._local_nodes(sys_, sg, pv, dur, h, max(2, budget // max(1, len(segs) - j)))
-            budget -= len(loc)
-            nodes.append(sg.t0 + loc)
-        self.n = np.array([len(x) for x in nodes])
-        self.off = np.concatenate([[0], np.cumsum(self.n)[:-1]])
-        T = np.concatenate(nodes)
-        self.T = T
+        info = {md: self._mode_info(sys_, md, pv, h) for md in set(self.modes.tolist())}
+        dur = np.array([sg.t1 - sg.t0 for sg in segs])
+        hs = np.array([info[md][0] for md in self.modes])
+        n = np.maximum(2, np.ceil(dur / hs).astype(np.int64) + 1)
+        if n.sum() > self.MAX_NODES:  # a cap: coarser nodes rather than unbounded work
+            n = np.maximum(2, (n * (self.MAX_NODES / n.sum())).astype(np.int64))
+        off = np.concatenate([[0], np.cumsum(n)[:-1]])
+        k = np.arange(int(n.sum())) - np.repeat(off, n)
+        T = np.repeat(self.t0, n) + k * np.repeat(dur / (n - 1), n)
+        extra = [(j, info[md][1]) for j, md in enumerate(self.modes) if info[md][1] is not None and
+                 info[md][1][0] < dur[j]]
+        if extra:  # fine nodes where fast decaying modes are excited (a segment's start)
+            parts = []
+            for j in range(len(segs)):
+                loc = T[off[j]:off[j] + n[j]] - self.t0[j]
+                fx = next((f for jj, f in extra if jj == j), None)
+                if fx is not None:
+                    add = np.arange(0.0, min(dur[j], fx[1]), fx[0])[: self.MAX_NODES // 4]
+                    loc = np.unique(np.concatenate([loc, add]))
+                parts.append(self.t0[j] + loc)
+            n = np.array([len(x) for x in parts])
+            off = np.concatenate([[0], np.cumsum(n)[:-1]])
+            T = np.concatenate(parts)
+        self.n, self.off, self.T = n, off, T
         Z = np.empty((len(T), sys_.n))
         D = np.empty_like(Z)
+        last = off + n - 1
         inner = np.ones(len(T), bool)
-        inner[self.off + self.n - 1] = False
-        Zi, _ = sub.sample(T[inner])
-        Z[inner] = Zi
-        for j, sg in enumerate(segs):
-            a, b = self.off[j], self.off[j] + self.n[j]
-            Z[b - 1] = sg.z1
-            if sys_.is_affine(sg.mode):
-                A, bb, _, _ = sys_.affine_numeric(sg.mode, pv)
-                D[a:b] = Z[a:b] @ A.T + bb[None, :]
+        inner[last] = False
+        Z[inner] = sub.sample(T[inner])[0]
+        Z[last] = np.array([sg.z1 for sg in segs])
+        owner = np.repeat(np.arange(len(segs)), n)
+        for md in info:
+            sel = np.nonzero(self.modes[owner] == md)[0]
+            if sys_.is_affine(md):
+                A, bb, _, _ = sys_.affine_numeric(md, pv)
+                D[sel] = Z[sel] @ A.T + bb[None, :]
             else:
-                F = sys_.rhs_function(sg.mode).map(b - a)
-                D[a:b] = np.array(F(Z[a:b].T, np.tile(pv[:, None], (1, b - a)))).reshape(sys_.n, -1).T
+                F = sys_.rhs_function(md).map(len(sel))
+                D[sel] = np.array(F(Z[sel].T, np.tile(pv[:, None], (1, len(sel))))).reshape(sys_.n, -1).T
         self.Z, self.D = Z, D
-        hn = np.diff(T)
-        self.hn = np.append(hn, 1.0)
+        self.hn = np.append(np.diff(T), 1.0)
 
     @staticmethod
-    def _local_nodes(sys_, sg, pv, dur, h, cap):
-        hs = h
-        fast = None
-        if sys_.is_affine(sg.mode):
-            A = sys_.affine_numeric(sg.mode, pv)[0]
+    def _mode_info(sys_, mode, pv, h):
+        """(node spacing, (fine spacing, duration) of the fast decaying part or None) of a mode."""
+        hs, fast = h, None
+        if sys_.is_affine(mode):
+            A = sys_.affine_numeric(mode, pv)[0]
             if A.size:
                 ev = np.linalg.eigvals(A)
                 dec = ev.real < -3.0 / h
@@ -216,13 +227,7 @@ class DenseOrbit:
                 if np.any(dec):
                     f = ev[dec]
                     fast = (0.3 / float(np.max(np.abs(f))), 30.0 / float(np.min(-f.real)))
-        n = max(2, int(math.ceil(dur / hs)) + 1)
-        loc = np.linspace(0.0, dur, min(n, cap))
-        if fast is not None and fast[0] < dur:
-            tf = min(dur, fast[1])
-            extra = np.arange(0.0, tf, fast[0])[: max(0, cap - len(loc))]
-            loc = np.unique(np.concatenate([loc, extra]))
-        return loc
+        return hs, fast
 
     def states(self, t):
         """(Z, modes) at model times ``t``."""
