@@ -42,7 +42,7 @@ def _truth(effect, seed, spread=0.10):
     return p
 
 
-def _data(tmp_path, effect, seed, conds=CONDS, duration=60.0, spread=0.10):
+def _data(tmp_path, effect, seed, conds=CONDS, duration=None, spread=0.10):
     folder = tmp_path / (effect or "null")
     truth = _truth(effect, seed, spread)
     synthesize_dataset(OSC, folder, conds, effects=[effect] if effect else [], parameters=truth, duration=duration,
@@ -115,7 +115,7 @@ def test_cli_loop_oscillator(tmp_path):
     runner = CliRunner()
     out = tmp_path / "d"
     r = runner.invoke(main, ["synth", OSC, "--out", str(out), "--effect", "forcing_lag", "--set", "phi_f=0.4",
-                             "--runs", "A=1,w=1;A=0.8,w=1.2", "--duration", "60", "--settle", "steady", "--quiet"])
+                             "--runs", "A=1,w=1;A=0.8,w=1.2", "--settle", "steady", "--quiet"])
     assert r.exit_code == 0, r.output
     r = runner.invoke(main, ["compare", OSC, "--data", str(out), "--json", "--quiet"])
     assert r.exit_code == 0, r.output

@@ -156,10 +156,14 @@ def _edge_phase(t, x, edges, period, fs):
 
 def _lsq_phase(t, x, signal, params, period, fs):
     """Phase origin from a continuous drive channel: least squares of x ~ a + b signal(t - t_on)."""
-    def cost(t_on):
+    x0 = x - x.mean()
+
+    def cost(t_on):  # the gain must be positive (a sinusoid half a period off fits with a negative one)
         s = np.asarray(signal(np.mod(t - t_on, period), params), float)
         A = np.column_stack([np.ones_like(s), s])
         c, *_ = np.linalg.lstsq(A, x, rcond=None)
+        if c[1] <= 0:
+            return float(x0 @ x0), c[1]
         r = x - A @ c
         return float(r @ r), c[1]
 
