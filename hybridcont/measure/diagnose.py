@@ -28,8 +28,8 @@ import numpy as np
 
 from ..errors import HybridContError, InputError
 from .compare import limit_blas_threads, run_values
-from .fitting import (SMOOTHING, Budget, BudgetExhausted, FitResult, Problems, _E, evaluate_error, fit_base,
-                      fit_continued, fit_model, fit_parameters, prepare)
+from .fitting import (NOISE_FLOOR_E, SMOOTHING, Budget, BudgetExhausted, FitResult, Problems, _E, evaluate_error,
+                      fit_base, fit_continued, fit_cycles, fit_model, fit_parameters, prepare)
 
 __all__ = ["diagnose", "fit_effect", "effect_scan", "scan_hint", "DiagnoseSettings"]
 
@@ -39,7 +39,6 @@ FIT_TOLERANCES_NONAFFINE = (1e-5, 1e-7, 1e-5)
 # the fit's basin around the true value is narrow (impacts move with the effect parameter), so
 # the scan is dense; each point costs one evaluation of the training runs
 EFFECT_SCAN_DENSE = (0.05, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
-NOISE_FLOOR_E = 1.5  # an error below this many noise floors counts as "at the noise floor"
 
 
 class DiagnoseSettings:
@@ -223,8 +222,8 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
         if full:
             nfev = tuple(max(n, settings.max_nfev) if i == len(STAGE_NFEV) - 1 else n
                          for i, n in enumerate(STAGE_NFEV))
-            f = fit_continued(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
-                              budget=budget)
+            f = fit_cycles(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
+                           budget=budget)
         cut = cut or (f.cut_short if f is not None else False)
     absent = f is not None and _absent(eff, f.values)
     if f is None or not f.E < base.E or absent:
@@ -494,9 +493,17 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
         if not eff.affine:
             prob._hc_tolerances = None
         slow = not eff.affine and _base_affine(problems)
-        f = fit_model(problems, preps, (verdict,), start={**base.values, **best_row["fit"].values},
-                      max_nfev=max(2, max_nfev // 3) if slow else max(max_nfev, 15), progress=progress,
-                      budget=Budget(evaluations=settings.evaluations, seconds=settings.seconds))
+        start = {**base.values, **best_row["fit"].values}
+        budget = Budget(evaluations=settings.evaluations, seconds=settings.seconds)
+        if slow:
+            f = fit_model(problems, preps, (verdict,), start=start, max_nfev=max(2, max_nfev // 3), progress=progress,
+                          budget=budget)
+        else:  # raw least squares on all runs, then more cycles of the continued fit while above the floor
+            f = fit_model(problems, preps, (verdict,), start=start, max_nfev=max(max_nfev, 15), progress=progress,
+                          budget=budget)
+            if f.E > NOISE_FLOOR_E and not f.cut_short:
+                g = fit_cycles(problems, preps, (verdict,), f.values, budget=budget, progress=progress)
+                f = g if g.E < f.E else f
         timings["final_fit"] = time.time() - t2
         out["final_fit"] = {"effect": verdict, "error_after": f.E, "parameters": f.values, "uncertainty": f.sigma,
                             "cut_short": f.cut_short, "at_bounds": f.at_bounds}

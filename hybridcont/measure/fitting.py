@@ -335,6 +335,33 @@ def fit_continued(problems, preps, effects, start, *, free=None, smoothing=SMOOT
     return f
 
 
+NOISE_FLOOR_E = 1.5  # an error below this many noise floors counts as "at the noise floor"
+CYCLE_GAIN = 0.9  # another cycle of the continued fit only while each lowers E by at least 10 %
+
+
+def fit_cycles(problems, preps, effects, start, *, max_cycles=3, budget=None, progress=None, smoothing=SMOOTHING,
+               nfev=STAGE_NFEV) -> FitResult:
+    """The continued fit (:func:`fit_continued`) repeated from its own result while the error is
+    above the noise floor and each cycle lowers it by at least 10 % (within ``budget``): raw least
+    squares stop in a valley's local minimum, and smoothing the residuals again lets the fit move
+    along it (a second harmonic of the oscillator's drive hidden with the stiffness 10 % off: one
+    cycle E = 3.5, two 2.2)."""
+    f = fit_continued(problems, preps, effects, start, budget=budget, smoothing=smoothing, nfev=nfev,
+                      progress=progress)
+    cycles = 1
+    while f.E > NOISE_FLOOR_E and cycles < max_cycles and not f.cut_short:
+        g = fit_continued(problems, preps, effects, f.values, budget=budget, progress=progress)
+        cycles += 1
+        better = g.E < CYCLE_GAIN * f.E
+        if g.E < f.E:
+            g.stages = f.stages + g.stages
+            f = g
+        if not better:
+            break
+    f.note = f"{cycles} cycle(s) of the continued fit"
+    return f
+
+
 BASE_SCAN = (0.92, 1.0, 1.08)  # coarse scan factors on the first two fit parameters
 
 
@@ -356,8 +383,8 @@ def fit_base(problems, preps, *, progress=None, budget=None, **_) -> FitResult:
     if progress and free:
         progress("base scan: best start " + ", ".join(f"{k}={v:.4g}" for k, v in best[1].items())
                  + f" (E = {best[0]:.3g}, smoothed)")
-    return fit_continued(problems, preps, (), {**{k: nominal[k] for k in free}, **best[1]}, budget=budget,
-                         progress=progress)
+    return fit_cycles(problems, preps, (), {**{k: nominal[k] for k in free}, **best[1]}, budget=budget,
+                      progress=progress)
 
 
 # --------------------------------------------------------------------------
