@@ -227,3 +227,57 @@ def test_no_capsule_names_in_the_generic_measure_code():
             if re.search(rf"\b{re.escape(w)}\b", text):
                 found.append((f, w))
     assert not found, found
+
+
+CAPSULE = ROOT / "problems" / "capsule"
+BISTABLE = {"Pd": 0.1833, "T": 0.06, "D": 0.5}  # from the drive's switch-on the capsule progresses at
+# 1.99 mm/s; from rest a sixth of a period later it stays put (0 mm/s): two attractors
+
+
+def _synth_run(tmp_path, name, start_phase, settle):
+    from hybridcont.measure.data import write_run
+    from hybridcont.measure.synth import synthesize_run
+
+    prob = load_problem(CAPSULE)
+    vals = prob.parameter_values("aluminium", BISTABLE)
+    r = synthesize_run(prob, vals, name=name, set_name="aluminium", duration=2.0, rng=3, start_phase=start_phase,
+                       settle=settle)
+    write_run(tmp_path, r)
+    return r
+
+
+def test_compare_finds_the_attractor_the_record_is_on(tmp_path):
+    """A record that starts at rest a sixth of a period after switch-on sits on the stationary
+    attractor; the model's default start reaches the progressing one (E far above 1 against the
+    record), the record's own start reaches the record's attractor (E = 1)."""
+    prob = load_problem(CAPSULE)
+    _synth_run(tmp_path, "rest", 1 / 6, 0)
+    rep = compare_runs(prob, read_dataset(tmp_path, prob), {}, phases=0)
+    e = rep["runs"][0]
+    info = e["attractor"]
+    atts = info["attractors"]
+    dflt = next(a for a in atts if "default start" in a["reached_from"])
+    assert e["E"] < 1.15 and dflt["E"] > 5, (e["E"], atts)
+    assert abs(e["rates"]["Vavg"]["data"]) < 2e-5 and abs(dflt["rates"]["Vavg"] - 1.99e-3) < 2e-5
+    assert "from the record's start" in info["note"] or "not yet steady" in info["note"]
+
+
+def test_compare_says_when_the_start_reaches_another_attractor(tmp_path):
+    """The rig started at switch-on (progressing attractor) and the record began later: from rest at
+    the record's first drive phase the model reaches the stationary attractor instead.  compare
+    matches the progressing one (E = 1, reached from the default start) and says the model reaches
+    another from the record's start."""
+    prob = load_problem(CAPSULE)
+    for k in range(30):  # the first record (deterministic) whose start phase leads to the other attractor
+        d = tmp_path / f"r{k}"
+        r = _synth_run(d, "late", 0.0, 0.3 + 0.013 * k)
+        rep = compare_runs(prob, [read_dataset(d, prob)[0]], {}, phases=0)
+        info = rep["runs"][0]["attractor"]
+        if info["matched"] != info["from_record_start"]:
+            break
+    else:
+        pytest.fail("no record start phase reaches the other attractor")
+    atts = info["attractors"]
+    assert rep["runs"][0]["E"] < 1.15 and atts[info["from_record_start"]]["E"] > 5
+    assert "but reaches another from the record's start" in info["note"], info["note"]
+    assert r.meta["settle_s"] > 0

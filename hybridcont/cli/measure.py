@@ -211,9 +211,8 @@ def register(main):
         sig = ", ".join(f"sigma_{c.name} = {_shown(tot['noise_floor']['sigma'][c.name], c.shown_unit):.2g} "
                         f"{c.shown_unit}".rstrip() for c in chans)
         click.echo(f"total: E = {tot['E']:.3g} x noise floor ({sig}); {tot['hint']}")
-        for e in rep["runs"]:
-            if e["attractor"]["matched"] != e["attractor"]["from_record_start"] or \
-                    e["attractor"]["attractors"][e["attractor"]["matched"]]["E"] > 3.0:
+        for e in rep["runs"]:  # the runs whose attractor is not the one the model reaches from their start
+            if e["attractor"]["matched"] != e["attractor"]["from_record_start"]:
                 click.echo(f"  {e['run']}: {e['attractor']['note']}")
         click.echo(f"{'class':24s} {'residual':>9s} {'local':>9s} {'time':>7s}")
         for c, v in tot["shares"].items():

@@ -507,7 +507,8 @@ def match_record(problem, pv, prep, *, phases=0, seed=None, seed_problem=None, t
         i_rec = next((j for j, a in enumerate(atts) if "default start" in a.reached_from), i)
     info = {"n_found": len(steady), "matched": i, "from_record_start": i_rec,
             "attractors": [{"k": a.k, "E": p["E"], "reached_from": list(a.reached_from), "steady": bool(a.reached),
-                            "kind": a.kind, "rates": p["rates"]} for a, p in zip(atts, preds)]}
+                            "kind": a.kind, "rates": {problem.measurement.channel(c).rate: v for c, v in p["rates"].items()}}
+                           for a, p in zip(atts, preds)]}
     return preds[i], info
 
 
