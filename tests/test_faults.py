@@ -626,3 +626,14 @@ def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, code):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_json_output_has_no_nan():
+    """--json of every command: NaN and infinities are null (JSON has no NaN)."""
+    from hybridcont.cli.app import json_safe
+
+    obj = {"a": float("nan"), "b": np.array([1.0, np.inf]), "c": np.float64(2.5), "d": (1, np.int64(3)),
+           "e": np.bool_(True), "f": {"g": -np.inf, 3: Path("x")}}
+    text = json.dumps(json_safe(obj), allow_nan=False)
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2.5, "d": [1, 3], "e": True,
+                                "f": {"g": None, "3": "x"}}

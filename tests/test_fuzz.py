@@ -84,6 +84,8 @@ def check_cli(kind, args, folder, inputs=()):
         err = res.stderr.strip()
         assert len(err.splitlines()) == 1 and err.startswith("error: "), err
     assert "Traceback" not in res.stderr
+    if code == 0 and "--json" in [str(a) for a in args]:  # strict JSON: no NaN, no Infinity
+        json.loads(res.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the --json output"))
     assert_no_half_written(folder, inputs)
     return res
 
@@ -336,7 +338,7 @@ def _simulate_case(args):
     with tempfile.TemporaryDirectory(prefix="hc-fuzz-") as d:
         d = Path(d)
         check_cli("problem parameters (simulate)",
-                  ["simulate", CAPSULE, "--periods", "3", "--quiet", "--out", d / "s.h5", *args], d)
+                  ["simulate", CAPSULE, "--periods", "3", "--quiet", "--json", "--out", d / "s.h5", *args], d)
 
 
 @settings(max_examples=12, **FAST)

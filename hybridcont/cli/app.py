@@ -219,17 +219,31 @@ def load_problem_arg(path):
     return load_problem(path)
 
 
-def emit_json(obj):
-    def default(o):
-        if isinstance(o, (np.floating, np.integer)):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, Path):
-            return str(o)
-        return str(o)
+def json_safe(obj):
+    """``obj`` with numpy scalars and arrays as Python numbers and lists, paths as strings, and
+    every NaN or infinity as None (JSON has no NaN: ``null`` is what other tools read)."""
+    if isinstance(obj, dict):
+        return {str(k) if not isinstance(k, (str, int, float, bool)) and k is not None else k: json_safe(v)
+                for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer, int)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if obj is None or isinstance(obj, str):
+        return obj
+    return str(obj)
 
-    click.echo(json.dumps(obj, indent=2, default=default))
+
+def emit_json(obj):
+    """Print ``obj`` as JSON on stdout (NaN and infinities as null)."""
+    click.echo(json.dumps(json_safe(obj), indent=2, allow_nan=False))
 
 
 def display_parameters(problem, values):
