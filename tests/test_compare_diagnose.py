@@ -141,6 +141,13 @@ def test_cli_synth_compare_fit(tmp_path):
     r = runner.invoke(main, ["compare", CAPSULE, "--data", str(out), "--params", str(pf), "--json", "--quiet"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["total"]["E"] < 2.0
+    # diagnose through the CLI (default budgets); on two short runs the refitted base model already
+    # reaches the noise floor, and speed_friction's fit finds the hidden alpha_v = 8
+    r = runner.invoke(main, ["diagnose", CAPSULE, "--data", str(out), "--candidate", "speed_friction", "--quiet",
+                             "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["ranked"][0]["name"] == "speed_friction" and abs(d["ranked"][0]["parameters"]["alpha_v"] - 8) < 1.5
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -49,14 +49,14 @@ class DiagnoseSettings:
 
     def __init__(self, max_nfev=10, seconds=None, evaluations=None, screen_evaluations=None):
         self.max_nfev = max_nfev
-        self.seconds = seconds
+        self.seconds = seconds if seconds is not None else CANDIDATE_SECONDS
         self.evaluations = evaluations if evaluations is not None else CANDIDATE_EVALUATIONS
         self.screen_evaluations = screen_evaluations if screen_evaluations is not None else SCREEN_EVALUATIONS
         self.base_smooth = math.inf  # the base fit's error on the most smoothed residuals
 
 
 CANDIDATE_EVALUATIONS = 160  # default budget of a candidate's continued fit (evaluations of the training runs)
-SCREEN_EVALUATIONS = 80  # ... and of its screening
+SCREEN_EVALUATIONS = 100  # ... and of its screening (two-sided scans from two starts and two refinements fit)
 CANDIDATE_SECONDS = 600.0  # wall-clock safety of each phase of a candidate
 
 
