@@ -28,8 +28,6 @@ a problem whose deficit is not zero.  Residual and exact sparse Jacobians
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
 
@@ -37,135 +35,11 @@ from ..core.newton import newton
 from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
 from .collocation import SegmentCollocation
+from .compiled import MonitorContext, SignatureEvaluator
+from .sequences import (SegmentSpec, Signature, exit_chain, exit_index, projection_function,  # noqa: F401
+                        signature_from_steady)
 
 __all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
-
-
-@dataclass(frozen=True)
-class SegmentSpec:
-    """One segment: ``mode`` until its exit ``exit`` fires; ``via`` lists the
-    ``(mode, exit)`` pairs of zero-duration visits passed through afterwards."""
-
-    mode: str
-    exit: str
-    via: tuple = ()
-
-    def label(self):
-        v = "".join(f" -> [{m}] {e}" for m, e in self.via)
-        return f"{self.mode} --{self.exit}{v}"
-
-
-class Signature(tuple):
-    """A cyclic sequence of :class:`SegmentSpec`."""
-
-    def __new__(cls, items):
-        return super().__new__(cls, tuple(items))
-
-    @property
-    def modes(self):
-        return [s.mode for s in self]
-
-    def describe(self):
-        return " | ".join(s.label() for s in self)
-
-    def validate(self, system: HybridSystem):
-        if not self:
-            raise ProblemDefinitionError("a periodic orbit needs at least one segment")
-        for i, sg in enumerate(self):
-            tgt = _chain_target(system, sg)
-            nxt = self[(i + 1) % len(self)].mode
-            if tgt != nxt:
-                raise ProblemDefinitionError(f"signature of {system.name}: segment {i} ({sg.label()}) leads to mode "
-                                             f"{tgt}, but the next segment is in mode {nxt}")
-        return self
-
-
-def _exit_index(system, mode, exit_name):
-    names = [e.name for e in system.mode(mode).exits]
-    if exit_name not in names:
-        raise ProblemDefinitionError(f"mode {mode} of {system.name} has no exit '{exit_name}'; its exits: {', '.join(names)}")
-    return names.index(exit_name)
-
-
-def exit_chain(system, sg: SegmentSpec):
-    """The transitions ending a segment: [(mode, exit index)] of its exit, then of each
-    zero-duration visit; their resets compose to the segment's reset."""
-    return [(sg.mode, _exit_index(system, sg.mode, sg.exit))] + [(m, _exit_index(system, m, e)) for m, e in sg.via]
-
-
-def _chain_target(system, sg: SegmentSpec):
-    tgt = None
-    for m, k in exit_chain(system, sg):
-        if tgt is not None and m != tgt:
-            raise ProblemDefinitionError(f"segment {sg.label()}: zero-duration visit of {m} does not follow {tgt}")
-        tgt = system.mode(m).exits[k].target
-    return tgt
-
-
-def signature_from_steady(system: HybridSystem, steady) -> tuple[Signature, list]:
-    """Signature and per-segment (t0, t1) of a simulated periodic steady state.
-
-    Zero-duration segments become ``via`` entries of the preceding segment; a
-    zero-duration segment at the very start is attached to the last one."""
-    segs = [s for s in steady.segments]
-    if not segs:
-        raise InputError("the steady state has no recorded segments; simulate with record=True")
-    specs, times = [], []
-    pending_via = []
-    for s in segs:
-        if s.exit is None:
-            raise InputError("the steady state ends inside a segment; simulate whole periods")
-        if s.duration <= 0.0:
-            if specs:
-                m, e, via = specs[-1]
-                specs[-1] = (m, e, via + ((s.mode, s.exit),))
-            else:
-                pending_via.append((s.mode, s.exit))
-            continue
-        specs.append((s.mode, s.exit, ()))
-        times.append((s.t0, s.t1))
-    if pending_via:
-        m, e, via = specs[-1]
-        specs[-1] = (m, e, via + tuple(pending_via))
-    sig = Signature(SegmentSpec(m, e, via) for m, e, via in specs)
-    return sig.validate(system), times
-
-
-class MonitorContext:
-    """Symbolic access to a BVP's unknowns, for monitor functions:
-    ``param(name)``, ``start(i)``, ``end(i)``, ``T(i)``, ``total_time``,
-    ``values(i)`` (``n x npts`` basis values), ``index(state)``, ``modes``."""
-
-    def __init__(self, bvp, U, p):
-        self.bvp = bvp
-        self.system = bvp.system
-        self.U = U
-        self.p = p
-        self.modes = bvp.signature.modes
-        self.S = bvp.S
-
-    def param(self, name):
-        return self.p[self.system.parameter_names.index(name)]
-
-    def index(self, state):
-        return self.system.state_index(state)
-
-    def values(self, i):
-        return self.bvp._X(self.U, i)
-
-    def start(self, i):
-        return self.values(i)[:, 0]
-
-    def end(self, i):
-        X = self.values(i)
-        return X[:, X.shape[1] - 1]
-
-    def T(self, i):
-        return self.bvp._T(self.U, i)
-
-    @property
-    def total_time(self):
-        return sum(self.T(i) for i in range(self.S))
 
 
 class HybridOrbitBVP:
@@ -223,7 +97,6 @@ class HybridOrbitBVP:
     def _build(self, monitors):
         """The compiled evaluation (:mod:`hybridcont.orbits.compiled`) from cached blocks; the
         symbolic residual (for second derivatives) is built only when a condition needs it."""
-        from .compiled import SignatureEvaluator
 
         self.compiled = SignatureEvaluator(self, monitors)
         self.n_equations = self.compiled.n_equations
@@ -254,7 +127,7 @@ class HybridOrbitBVP:
             T = self._T(U, i)
             eqs.append(c.residual(ca.vec(X), T, p))
             xe = X[:, c.npts - 1]
-            k = _exit_index(sys_, sg.mode, sg.exit)
+            k = exit_index(sys_, sg.mode, sg.exit)
             g = ca.Function("g", [sys_.z, sys_.p], [sys_.mode(sg.mode).exits[k].expr])
             eqs.append(g(xe, p))
             xp = xe
@@ -428,26 +301,6 @@ def _sample_in_segment(result, t0, t1, tt):
     return _segment_states(result.system, result.pvec, seg, tt, result._tables() if seg.dense is None else None)
 
 
-
-
-def projection_function(system: HybridSystem, mode: str):
-    """Function (z, p) -> z projected onto the mode's equality constraints h(z, p) = 0
-    (one Gauss-Newton step ``z - H^T (H H^T)^-1 h``: exact for linear constraints such
-    as the capsule's vc = 0), or None if the mode has none.  Applied at the entry of a
-    sticking segment, it removes the neutral direction off the constraint (the flow's
-    state dimension drops while stuck)."""
-    m = system.mode(mode)
-    if not m.domain_eq:
-        return None
-    key = ("proj", mode)
-    f = system._fun_cache.get(key)
-    if f is None:
-        h = ca.vertcat(*m.domain_eq)
-        H = ca.jacobian(h, system.z)
-        zp = system.z - ca.mtimes(H.T, ca.solve(ca.mtimes(H, H.T), h))
-        f = ca.Function("proj_" + "".join(ch if ch.isalnum() else "_" for ch in mode).replace("__", "_"), [system.z, system.p], [zp])
-        system._fun_cache[key] = f
-    return f
 
 
 def _coll_cache(system, mode, f, n, ntst, ncol, mesh):

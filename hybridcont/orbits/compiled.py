@@ -26,7 +26,9 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["SignatureEvaluator", "CscLayout", "Buffered", "cached_function"]
+from .sequences import exit_chain, exit_index, projection_function
+
+__all__ = ["SignatureEvaluator", "MonitorContext", "CscLayout", "Buffered", "cached_function"]
 
 def _sym(system):
     return ca.SX if isinstance(system.z, ca.SX) else ca.MX
@@ -84,13 +86,11 @@ def collocation_block(system, mode: str, c) -> _Coll:
 def boundary_block(system, sg, next_mode: str, wrap: bool) -> _Boundary:
     """Event and continuity conditions at the end of segment spec ``sg`` (see
     :mod:`hybridcont.orbits.bvp`); ``wrap``: the cycle closes here (drift rows anchored)."""
-    from .bvp import _exit_index, exit_chain, projection_function
-
     def build():
         Sym = _sym(system)
         n, npar = system.n, system.p.shape[0]
         xe, xs, p = Sym.sym("xe", n), Sym.sym("xs", n), Sym.sym("p", npar)
-        k = _exit_index(system, sg.mode, sg.exit)
+        k = exit_index(system, sg.mode, sg.exit)
         gfun = ca.Function("g", [system.z, system.p], [system.mode(sg.mode).exits[k].expr])
         g = gfun(xe, p)
         xp = xe
@@ -115,6 +115,43 @@ def boundary_block(system, sg, next_mode: str, wrap: bool) -> _Boundary:
         return _Boundary(fr, fj, _pattern(Je), _pattern(Js), _pattern(Jp), ff)
 
     return cached_function(system, ("compiled:bc", sg, next_mode, bool(wrap)), build)
+
+
+class MonitorContext:
+    """Symbolic access to a BVP's unknowns, for monitor functions:
+    ``param(name)``, ``start(i)``, ``end(i)``, ``T(i)``, ``total_time``,
+    ``values(i)`` (``n x npts`` basis values), ``index(state)``, ``modes``."""
+
+    def __init__(self, bvp, U, p):
+        self.bvp = bvp
+        self.system = bvp.system
+        self.U = U
+        self.p = p
+        self.modes = bvp.signature.modes
+        self.S = bvp.S
+
+    def param(self, name):
+        return self.p[self.system.parameter_names.index(name)]
+
+    def index(self, state):
+        return self.system.state_index(state)
+
+    def values(self, i):
+        return self.bvp._X(self.U, i)
+
+    def start(self, i):
+        return self.values(i)[:, 0]
+
+    def end(self, i):
+        X = self.values(i)
+        return X[:, X.shape[1] - 1]
+
+    def T(self, i):
+        return self.bvp._T(self.U, i)
+
+    @property
+    def total_time(self):
+        return sum(self.T(i) for i in range(self.S))
 
 
 class Buffered:
@@ -225,8 +262,6 @@ class SignatureEvaluator:
         self.pjac_cols = np.concatenate(pcol)
 
     def _monitor_function(self, bvp, monitors_fn):
-        from .bvp import MonitorContext
-
         N, npar = self.N, self.np
         for Sym in (_sym(self.system), ca.MX):
             try:

@@ -24,9 +24,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
-from .bvp import HybridOrbitBVP, _exit_index, exit_chain, projection_function
+from .bvp import HybridOrbitBVP
+from .sequences import exit_chain, exit_index, projection_function
 
-__all__ = ["monodromy", "floquet_multipliers", "saltation_matrix"]
+__all__ = ["monodromy", "floquet_multipliers", "saltation_matrix", "all_affine"]
 
 
 def _fn(system, key, build):
@@ -68,7 +69,7 @@ def _composite_reset(system, sg, x, pvec, next_mode):
 
 def saltation_matrix(system, sg, x_minus, pvec, next_mode):
     """Saltation matrix of the event ending segment spec ``sg`` at state ``x_minus``."""
-    k = _exit_index(system, sg.mode, sg.exit)
+    k = exit_index(system, sg.mode, sg.exit)
     gfun = _fn(system, ("guard_grad", sg.mode, k), lambda: ca.Function(
         "hg", [system.z, system.p], [ca.jacobian(system.mode(sg.mode).exits[k].expr, system.z)]))
     hx = np.array(gfun(x_minus, pvec)).ravel()
@@ -105,7 +106,8 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     return sol[-n:, :]
 
 
-def _all_affine(bvp):
+def all_affine(bvp):
+    """True if every mode the orbit visits is affine (transfer matrices are matrix exponentials)."""
     return all(bvp.system.is_affine(m) for m in bvp.signature.modes)
 
 
@@ -114,8 +116,8 @@ def monodromy(bvp: HybridOrbitBVP, U, pvec, data=None) -> np.ndarray:
     outputs of the compiled evaluation (``data``: the point's, evaluated if not given)."""
     system = bvp.system
     pvec = np.asarray(pvec, float)
-    if data is None or (not _all_affine(bvp) and "jnz" not in data):
-        data = bvp.point_data(U, pvec) if _all_affine(bvp) else bvp._full(U, pvec)
+    if data is None or (not all_affine(bvp) and "jnz" not in data):
+        data = bvp.point_data(U, pvec) if all_affine(bvp) else bvp._full(U, pvec)
     M = np.eye(system.n)
     durations = bvp.durations(U)
     for i in range(bvp.S):

@@ -14,7 +14,7 @@ from ..core.continuation import ContinuationProblem, Monitor, TestFunction
 from ..errors import InputError
 from .bvp import HybridOrbitBVP
 from .conditions import Conditions
-from .floquet import _all_affine, floquet_multipliers
+from .floquet import all_affine, floquet_multipliers
 from .validity import ValidityTests
 
 __all__ = ["OrbitSettings", "SignatureProblem", "GR_TOL"]
@@ -188,7 +188,7 @@ class SignatureProblem:
         mu = d.get("mu")
         if mu is None:
             U, p = self.split(u)
-            data = self.full(u) if not _all_affine(self.bvp) else self.point(u)
+            data = self.full(u) if not all_affine(self.bvp) else self.point(u)
             mu = d["mu"] = floquet_multipliers(self.bvp, U, p, data=data)
         return mu
 

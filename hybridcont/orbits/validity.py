@@ -19,7 +19,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .bvp import _exit_index, exit_chain
+from .sequences import exit_chain, exit_index
 from .collocation import _lagrange_coefficients, collocation_scheme, lagrange_matrix
 from .compiled import Buffered, cached_function
 from .labels import Change
@@ -49,7 +49,7 @@ class ValidityTests:
         for i, sg in enumerate(bvp.signature):
             c = bvp.colls[i]
             self.fine.append(np.linspace(0.0, 1.0, FINE_PER_INTERVAL * c.ntst + 1))
-            term = _exit_index(sys_, sg.mode, sg.exit)
+            term = exit_index(sys_, sg.mode, sg.exit)
             exits = sys_.mode(sg.mode).exits
             self.tests.append((Change.duration(i), "duration", i, None, False, False))
             r0 = len(rows)
@@ -219,7 +219,7 @@ def _validity_function(bvp, fine):
         for j, (m, e) in enumerate(sg.via):
             mm, kk = chain[j]
             x = sys_.reset_function(mm, kk)(x, p)
-            k = _exit_index(sys_, m, e)
+            k = exit_index(sys_, m, e)
             ex = sys_.mode(m).exits[k]
             vias.append((ex.direction or 1) * sys_.guard_function(m)(x, p)[0][k])
     cat = lambda xs: ca.vertcat(*xs) if xs else ca.MX(0, 1)  # noqa: E731
