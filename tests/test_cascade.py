@@ -127,10 +127,11 @@ def test_four_branches_each_from_the_one_before(cascade):
 @pytest.mark.slow
 def test_period_doublings_against_closed_form_and_map(cascade):
     closed = math.sqrt((2 * math.pi * (1 - E)) ** 2 + 4 * (1 + E) ** 2) / GAMMA_PER_A
-    a1, a2, a4 = (_pds(b)[0].param for _, b in cascade[:3])
+    a1, a2, a4, a8 = (_pds(b)[0].param for _, b in cascade)
     assert a1 == pytest.approx(closed, abs=1e-9)
     assert a2 == pytest.approx(map_period_doubling(2, 4.62) / GAMMA_PER_A, abs=1e-8)
     assert a4 == pytest.approx(map_period_doubling(4, 4.672) / GAMMA_PER_A, abs=1e-8)
+    assert a8 == pytest.approx(map_period_doubling(8, 4.6815) / GAMMA_PER_A, abs=1e-8)  # the period-8 branch's PD
     # Feigenbaum-like shrinking of the intervals between doublings
     assert 3.0 < (a2 - a1) / (a4 - a2) < 7.0
 
