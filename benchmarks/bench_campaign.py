@@ -21,8 +21,9 @@ continuation's own numbers are what is checked, never what checks):
   no jump and are not counted;
 * **period doublings**: the same kind of sweep from the stable side across each PD: period k
   inside, not period k past it (period 2k for a supercritical PD);
-* **no re-tracing**: no branch comes back to a point it had left (parameter and monitors, to
-  1e-7 of their ranges, after moving more than 1e-5 away).
+* **no re-tracing**: no branch runs along a stretch it computed before (two consecutive points,
+  apart, both on earlier stretches of the branch, to 1e-7 of the ranges of the parameter and the
+  monitors; the two ends of a closed branch may meet).
 
 Prints a table (amplitude, special points, coverage, checks passed) and the fraction of runs that
 pass (all branches reach an end and every check passes).  ``--json`` writes the table as JSON.
@@ -256,22 +257,35 @@ class Checker:
         return True, ""
 
     def retrace(self):
-        """(1, 1) if no two non-neighbouring points coincide, else (0, 1)."""
+        """(1, 1) if the branch never runs along a stretch it computed before, else (0, 1): two
+        consecutive points both on an earlier stretch (the ends of a closed branch may meet)."""
         keys = ["param"] + [k for k in self.pts if k not in ("index", "param", "stable", "n_unstable", "mu_max",
                                                              "signature", "label", "multipliers", "period")]
         A = np.column_stack([np.asarray(self.pts[k], float) for k in keys])
         rng = np.ptp(A, axis=0)
         A = A / np.where(rng > 0, rng, 1.0)
         n = len(A)
+
+        def on_earlier(j):
+            """Index of an earlier stretch (i, i+1), i + 1 < j - 1, that point j lies on (to 1e-7)."""
+            P = A[j]
+            for i in range(j - 2):
+                a, b = A[i], A[i + 1]
+                ab = b - a
+                L2 = float(ab @ ab)
+                t = 0.0 if L2 == 0 else float(np.clip((P - a) @ ab / L2, 0.0, 1.0))
+                if np.max(np.abs(P - (a + t * ab))) < 1e-7:
+                    return i
+            return None
+
         bad = []
-        for i in range(n):
-            d = np.max(np.abs(A[i + 1:] - A[i]), axis=1)
-            # a later point on top of point i after the branch had left it (points crawling through
-            # a narrow stretch one after the other are not a re-trace)
-            left = np.maximum.accumulate(d) > 1e-5
-            hit = np.nonzero((d < 1e-7) & left)[0]
-            if len(hit):
-                bad.append((i, i + 1 + int(hit[0])))
+        prev = None
+        for j in range(n):
+            hit = on_earlier(j)
+            step = float(np.max(np.abs(A[j] - A[j - 1]))) if j else 0.0
+            if hit is not None and prev is not None and step > 1e-7:  # a stretch, not a single point
+                bad.append((hit, j))
+            prev = hit
         if bad:
             i, j = bad[0]
             self.notes.append(f"re-traces its points: #{i} and #{j} at {self.parameter} = {self.q[i]:.9g} "

@@ -330,11 +330,11 @@ class _Tracer:
         while True:
             sp = self._signature_problem(bvp, U, p)
             sid = self._signature_id(bvp)
+            self.memory.set_signature(bvp.signature)
             if self.log:
                 self.log(f"signature {sid}: {len(bvp.signature)} segments: {bvp.signature.describe()}")
             try:
-                run = self._iterate(sp, U, p, sign, tangent_hint, steps_left, muted)
-                first = [next(run)]
+                run, first = self._first_steps(hs, sp, U, p, sign, tangent_hint, steps_left, muted)
             except StopIteration:
                 first, run = [], None
             except ConvergenceError as exc:
@@ -405,6 +405,7 @@ class _Tracer:
         is_change = isinstance(pt.label, Change) and not self._is_muted(pt, sp, muted)
         op = self._record(sp, pt, sid, hs.h, hs.first_piece and pt.index == 0, muted)
         e = self._coordinates(sp, pt)
+        joined = self.memory.runs_into(e, hs.prev_e) if hs.prev_e is not None and pt.index > 0 else None
         self.memory.add(e)
         if hs.prev_e is not None and pt.index > 0:
             hs.travel = e - hs.prev_e
@@ -434,6 +435,10 @@ class _Tracer:
             return _HalfEnd(Status.MERGED,
                             f"the period-{self.k_per} orbit has become the lower-period orbit traversed "
                             f"repeatedly at BP ({self.parameter} = {op.param:.9g}): the branch ends there")
+        if joined is not None:
+            self._closed = self._closed or (hs.h == 0 and joined == 0)
+            return _HalfEnd(Status.CLOSED, f"the branch is closed: at {self.parameter} = {op.param:.9g} it runs into "
+                                           f"points it computed before")
         if hs.h == 0 and self._returns_to_start(hs.h, op, e):
             self._closed = True
             return _HalfEnd(Status.CLOSED, f"the branch returned to its start at {self.parameter} = "
@@ -491,10 +496,36 @@ class _Tracer:
         self.branch.bvps.append(bvp)
         return len(self.branch.signatures) - 1
 
-    def _iterate(self, sp, U, p, sign, tangent_hint, steps_left, muted):
+    def _first_steps(self, hs, sp, U, p, sign, tangent_hint, steps_left, muted):
+        """The core run of a piece and its first points.  The first step from the start of a
+        direction must move the main parameter that way (or locate the fold or change that turns
+        it): a first step that comes back across the start - an event closer to the start than one
+        step, jumped over - is taken again with a tenth of the step, down to ds_min."""
+        ds = self.settings.ds
+        while True:
+            run = self._iterate(sp, U, p, sign, tangent_hint, steps_left, muted, ds=ds)
+            head = [next(run)]
+            if not hs.first_piece or tangent_hint is not None or len(self.params) > 1:
+                return run, head
+            try:
+                head.append(next(run))
+            except StopIteration:
+                return run, head
+            q0, q1 = float(head[0].u[-sp.nf]), float(head[1].u[-sp.nf])
+            lab = head[1].label
+            turned = isinstance(lab, Change) or (bool(lab) and str(lab).startswith("FP"))
+            if (q1 - q0) * sign > 0 or turned or ds * 0.1 < self.settings.ds_min:
+                return run, head
+            ds *= 0.1
+            if self.log:
+                self.log(f"the first step from the start came back across it: again with ds = {ds:.3g}")
+
+    def _iterate(self, sp, U, p, sign, tangent_hint, steps_left, muted, ds=None):
         cp = sp.continuation_problem()
+        ds = self.settings.ds if ds is None else ds
         st = self.settings.replace(bounds=self.core_bounds, direction=int(sign), direction_monitor=self.parameter,
-                                   max_steps=max(1, steps_left), detect_branch_points=False,
+                                   max_steps=max(1, steps_left), detect_branch_points=False, ds=ds,
+                                   ds_min=min(self.settings.ds_min, ds),
                                    fold_monitors=() if sp.fold_condition else (self.parameter,))  # fold curve: CP
 
         def hook(pt):

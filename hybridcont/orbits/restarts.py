@@ -35,11 +35,13 @@ which it stays valid wins; ties go to the way whose motion - measured on the mai
 monitors and the state at the Poincare section, a representation that does not depend on the
 signature - agrees with the motion that brought the branch to the change).  A candidate is
 refused if that trial step runs back along the points just computed (the angle between its
-motion and the nearest stretch of the branch is small and that stretch is the piece that led
-here: a turn-back), if it returns to a signature already left at this point, or if it was already
+motion and the nearest stretch of the branch is small, that stretch is the piece that led here
+and has the candidate's signature: a turn-back), if it returns to a signature already left at this point, or if it was already
 taken from this point and the branch came back to the same change (so a branch can neither turn
-back nor loop).  If the nearest stretch belongs to an earlier piece (or the other direction), the
-branch has come round to points it computed before: :class:`Joins`.
+back nor loop).  If the nearest stretch belongs to an earlier piece of the same signature (or
+the other direction), the branch has come round to points it computed before: :class:`Joins`.
+Close to points of another signature is no re-trace (near a grazing two sequences' orbits are
+tangent to each other, yet different orbits).
 """
 from __future__ import annotations
 
@@ -156,6 +158,7 @@ class BranchMemory:
         self.sites = []  # [coordinates, parameter, half, signatures left, options taken]
         self.piece = 0  # the piece being traced (a new one after every restart with a new signature)
         self.half = 0  # the direction being traced
+        self.signature_of = {}  # piece -> its signature (tuple)
 
     # ---- points ---------------------------------------------------------------
     def add(self, e, *, new_stretch=False):
@@ -164,10 +167,16 @@ class BranchMemory:
         self.points.append(np.asarray(e, float))
         self.pieces.append(self.piece)
 
-    def new_piece(self, *, half=None):
+    def new_piece(self, *, half=None, signature=None):
         self.piece += 1
         if half is not None:
             self.half = half
+        if signature is not None:
+            self.signature_of[self.piece] = tuple(signature)
+
+    def set_signature(self, signature):
+        """The signature of the piece being traced (set when a piece starts)."""
+        self.signature_of.setdefault(self.piece, tuple(signature))
 
     def scale(self, extra=()) -> np.ndarray:
         """Per coordinate: its spread over the branch, at least 1e-6 of its size (a coordinate
@@ -206,6 +215,27 @@ class BranchMemory:
             if d < best:
                 best, piece = d, self.pieces[i]
         return piece if best < RETRACE_SIN * step else None
+
+    def runs_into(self, e, prev) -> int | None:
+        """The earlier piece (of the signature being traced, not the current piece) on whose
+        computed stretch the step prev -> e has landed, or None: a branch that reaches points
+        it computed before is closed there."""
+        sig = self.signature_of.get(self.piece)
+        idx = [i for i in range(1, len(self.points)) if i not in self.breaks and self.pieces[i] != self.piece
+               and self.pieces[i - 1] == self.pieces[i] and self.signature_of.get(self.pieces[i]) == sig]
+        if not idx or sig is None:
+            return None
+        s = self.scale((e, prev))
+        P, Q = np.asarray(e, float) / s, np.asarray(prev, float) / s
+        step = float(np.linalg.norm(P - Q))
+        A = np.array(self.points) / s
+        a, b = A[np.array(idx) - 1], A[np.array(idx)]
+        ab = b - a
+        L2 = np.einsum("ij,ij->i", ab, ab)
+        t = np.clip(np.einsum("ij,ij->i", P - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+        d = np.linalg.norm(P - (a + t[:, None] * ab), axis=1)
+        k = int(np.argmin(d))
+        return self.pieces[idx[k]] if d[k] < min(0.05 * step, 1e-6) else None
 
     # ---- changes ----------------------------------------------------------------
     def site(self, e, q):
@@ -346,14 +376,15 @@ def _solve_holding_duration(bvp, U0, p, ip, k):
 # --------------------------------------------------------------------------
 # acceptance tests
 # --------------------------------------------------------------------------
-def _implausible(problem, cand, sp_old, orbit_settings, mon_old):
+def _implausible(problem, cand, sp_old, orbit_settings, mon_old, period_k=1):
     """Why a converged candidate is not the continuation of the old orbit (None if it is): it
-    must be a neighbour of the old signature (at most two segments more or fewer), continue the
+    must be a neighbour of the old signature (at most two segments more or fewer per forcing
+    period of the orbit: an event may appear in each of them at once), continue the
     old orbit (monitors and free parameters close to their values at the change) and pass its own
     validity tests with a margin (positive durations, zero-duration visits that fire clearly, no
     guard on its firing side inside a segment long enough for the sign to mean something)."""
     bvp, U, p, _ = cand
-    if abs(len(bvp.signature) - len(sp_old.bvp.signature)) > 2:
+    if abs(len(bvp.signature) - len(sp_old.bvp.signature)) > 2 * max(1, int(period_k)):
         return f"{len(bvp.signature)} segments against {len(sp_old.bvp.signature)}: not one local change away"
     sp = SignatureProblem(problem, bvp, p, sp_old.params, sp_old.factors, orbit_settings)
     sp.set_reference(U, p)
@@ -597,7 +628,7 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             return "returns to a sequence left at this point"
         if key in taken:
             return "already taken from this point, and the branch came back to this change"
-        why = _implausible(lc.problem, cand, sp, os_, mon_old)
+        why = _implausible(lc.problem, cand, sp, os_, mon_old, lc.period_k)
         if why:
             return why
         return None
@@ -614,6 +645,8 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
                                     origin)
         piece = memory.retraces(probe, origin) if probe is not None else None
+        if piece is not None and memory.signature_of.get(piece) not in (None, tuple(bvp.signature)):
+            piece = None  # close to computed points of another sequence: other orbits, not a re-trace
         if piece is not None and piece == memory.piece:
             return None, "runs back along the points just computed (a turn-back)"
         taken.add(tuple(bvp.signature))
