@@ -298,11 +298,10 @@ class _Tracer:
                 t_start = self._first_tangent
             q_end = self.branch.points[self.halves[h][-1]].param if self.halves[h] else float("nan")
             self.branch.ends.append(BranchEnd(int(sign), end.status, q_end, end.message))
-        self._finish(len(signs))
+        self._finish()
         return self.branch
 
-
-    def _finish(self, n_dirs):
+    def _finish(self):
         br = self.branch
         failed = [e for e in br.ends if not e.reached]
         worst = failed[0] if failed else (br.ends[0] if br.ends else None)
@@ -317,7 +316,6 @@ class _Tracer:
             for j, op in enumerate(br.points):
                 op.index = j
             br.special = [op for op in br.points if op.label is not None]
-        self.order = [int(i) for i in (list(reversed(self.halves[1])) + self.halves[0])]
 
     # ---- one direction ----------------------------------------------------------------
     def _half(self, h, sign, bvp, U, p, tangent_hint):
@@ -439,7 +437,7 @@ class _Tracer:
             self._closed = self._closed or (hs.h == 0 and joined == 0)
             return _HalfEnd(Status.CLOSED, f"the branch is closed: at {self.parameter} = {op.param:.9g} it runs into "
                                            f"points it computed before")
-        if hs.h == 0 and self._returns_to_start(hs.h, op, e):
+        if hs.h == 0 and len(self.halves[0]) >= 4 and self.memory.on_first_stretch(e, self.memory.points[-2]):
             self._closed = True
             return _HalfEnd(Status.CLOSED, f"the branch returned to its start at {self.parameter} = "
                                            f"{op.param:.9g}: it is closed")
@@ -560,20 +558,6 @@ class _Tracer:
             return False
         op.label, op.info = Kind.BP, f"the period-{self.k_per} orbit merges with the lower-period orbit (its PD)"
         return True
-
-    def _returns_to_start(self, h, op, e):
-        """True if the branch has come back to its start (a closed branch)."""
-        idx = self.halves[h]
-        if len(idx) < 4 or len(self.memory.points) < 4:
-            return False
-        e0 = self.memory.points[0]
-        e1 = self.memory.points[1]
-        s = self.memory.scale()
-        d_step = float(np.linalg.norm((e - self.memory.points[-2]) / s))
-        a, b, P = e0 / s, e1 / s, e / s
-        ab = b - a
-        t = float(np.clip((P - a) @ ab / max(float(ab @ ab), 1e-300), 0.0, 1.0))
-        return float(np.linalg.norm(P - (a + t * ab))) < 0.2 * max(d_step, 1e-12) and t < 1.0
 
     # ---- recording -------------------------------------------------------------------
     def _record(self, sp, pt, sid, h, is_start, muted):

@@ -191,51 +191,57 @@ class BranchMemory:
         s = self.scale((a, b)) if s is None else s
         return float(np.linalg.norm((np.asarray(a) - np.asarray(b)) / s))
 
-    def retraces(self, probe, origin):
-        """The piece whose points the step origin -> probe runs back along (the distance from
-        probe to the polyline of computed points is small against the step), or None."""
-        if len(self.points) < 2:
-            return None
-        s = self.scale((probe, origin))
-        P = np.asarray(probe, float) / s
-        O = np.asarray(origin, float) / s
-        step = float(np.linalg.norm(P - O))
-        if not step > 0:
-            return None
-        A = np.array(self.points) / s
-        best, piece = math.inf, None
-        for i in range(1, len(A)):
-            if i in self.breaks:
-                continue
-            a, b = A[i - 1], A[i]
-            ab = b - a
-            L2 = float(ab @ ab)
-            t = 0.0 if L2 == 0 else float(np.clip((P - a) @ ab / L2, 0.0, 1.0))
-            d = float(np.linalg.norm(P - (a + t * ab)))
-            if d < best:
-                best, piece = d, self.pieces[i]
-        return piece if best < RETRACE_SIN * step else None
+    def _segments(self, keep):
+        """Indices i of the stretches points[i-1] -> points[i] for which keep(i) holds."""
+        return [i for i in range(1, len(self.points)) if i not in self.breaks and keep(i)]
 
-    def runs_into(self, e, prev) -> int | None:
-        """The earlier piece (of the signature being traced, not the current piece) on whose
-        computed stretch the step prev -> e has landed, or None: a branch that reaches points
-        it computed before is closed there."""
-        sig = self.signature_of.get(self.piece)
-        idx = [i for i in range(1, len(self.points)) if i not in self.breaks and self.pieces[i] != self.piece
-               and self.pieces[i - 1] == self.pieces[i] and self.signature_of.get(self.pieces[i]) == sig]
-        if not idx or sig is None:
-            return None
-        s = self.scale((e, prev))
-        P, Q = np.asarray(e, float) / s, np.asarray(prev, float) / s
-        step = float(np.linalg.norm(P - Q))
+    def nearest(self, e, extra, idx):
+        """(distance, stretch index) of the stretch of ``idx`` nearest to the point ``e``, all in
+        scaled coordinates (scale from the branch and the points ``extra``); (inf, None) if none."""
+        if not idx:
+            return math.inf, None
+        s = self.scale(extra)
         A = np.array(self.points) / s
+        P = np.asarray(e, float) / s
         a, b = A[np.array(idx) - 1], A[np.array(idx)]
         ab = b - a
         L2 = np.einsum("ij,ij->i", ab, ab)
         t = np.clip(np.einsum("ij,ij->i", P - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
         d = np.linalg.norm(P - (a + t[:, None] * ab), axis=1)
         k = int(np.argmin(d))
-        return self.pieces[idx[k]] if d[k] < min(0.05 * step, 1e-6) else None
+        return float(d[k]), idx[k]
+
+    def step_length(self, a, b, extra=()):
+        s = self.scale((a, b) + tuple(extra))
+        return float(np.linalg.norm((np.asarray(a, float) - np.asarray(b, float)) / s))
+
+    def retraces(self, probe, origin):
+        """The piece whose points the step origin -> probe runs back along (the distance from
+        probe to the polyline of computed points is small against the step), or None."""
+        step = self.step_length(probe, origin)
+        if len(self.points) < 2 or not step > 0:
+            return None
+        d, i = self.nearest(probe, (probe, origin), self._segments(lambda i: True))
+        return self.pieces[i] if i is not None and d < RETRACE_SIN * step else None
+
+    def runs_into(self, e, prev) -> int | None:
+        """The earlier piece (of the signature being traced, not the current piece) on whose
+        computed stretch the step prev -> e has landed, or None: a branch that reaches points
+        it computed before is closed there."""
+        sig = self.signature_of.get(self.piece)
+        if sig is None:
+            return None
+        idx = self._segments(lambda i: self.pieces[i] != self.piece and self.pieces[i - 1] == self.pieces[i]
+                             and self.signature_of.get(self.pieces[i]) == sig)
+        d, i = self.nearest(e, (e, prev), idx)
+        return self.pieces[i] if i is not None and d < min(0.05 * self.step_length(e, prev), 1e-6) else None
+
+    def on_first_stretch(self, e, prev) -> bool:
+        """True if the step prev -> e has come back onto the branch's first stretch (its start)."""
+        if len(self.points) < 4:
+            return False
+        d, _ = self.nearest(e, (e, prev), [1])
+        return d < 0.2 * max(self.step_length(e, prev), 1e-12)
 
     # ---- changes ----------------------------------------------------------------
     def site(self, e, q):
