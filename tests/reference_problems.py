@@ -182,3 +182,46 @@ def impact_oscillator(**kw):
     b.poincare_section("phase")
     b.forcing_period(2 * ca.pi / w)
     return b.build()
+
+
+# --------------------------------------------------------------------------
+# switches at two phases of the forcing: swaps and changes at the section (restart tests)
+# --------------------------------------------------------------------------
+SWITCH_U = {"n": 0.0, "a": 1.0, "b": 2.0, "ab": 3.0}
+
+
+def switches_system(pa=1.0, pb=3.0):
+    """x' = -x + u(mode), th' = 1: switch A on at th = pa, switch B on at th = pb, both off at the
+    section th = 2 pi (th -> th - 2 pi).  Modes n, a, b, ab with u = 0, 1, 2, 3.  As pa passes pb
+    the two switches change order; as pa passes 0 the first switch moves through the section
+    (tests/test_restarts.py); the periodic orbit is known in closed form (:func:`switches_x0`)."""
+    b = SystemBuilder("switches")
+    x, th = b.states("x th")
+    pa_, pb_ = b.parameters(Parameter("pa", pa), Parameter("pb", pb))
+    for m, u in SWITCH_U.items():
+        b.mode(m, [-x + u, 1])
+    b.guard("ga", th - pa_)
+    b.guard("gb", th - pb_)
+    b.guard("period", th - 2 * math.pi)
+    b.transition("ga", direction=+1, source="n", target="a", name="a_on")
+    b.transition("gb", direction=+1, source="n", target="b", name="b_on")
+    b.transition("gb", direction=+1, source="a", target="ab", name="b_on")
+    b.transition("ga", direction=+1, source="b", target="ab", name="a_on")
+    for m in SWITCH_U:
+        b.transition("period", direction=+1, source=m, target="n", reset={"th": th - 2 * math.pi}, name="period")
+    b.poincare_section("period")
+    b.forcing_period(2 * math.pi)
+    return b.build()
+
+
+def switches_x0(pa, pb):
+    """x at the section of the periodic orbit: the fixed point of the affine map over one period."""
+    events = sorted([(max(pa, 0.0), "a"), (pb, "b")])
+    on, t, x = set(), 0.0, 0.0
+    for te, which in events + [(2 * math.pi, None)]:
+        u = SWITCH_U["".join(sorted(on)) or "n"] if on else 0.0
+        x = u + (x - u) * math.exp(-(te - t))
+        t = te
+        if which:
+            on.add(which)
+    return x / (1.0 - math.exp(-2 * math.pi))  # x_N = alpha x_0 + beta with alpha = e^{-2 pi}

@@ -38,6 +38,7 @@ from hybridcont.orbits.driver import continue_orbits
 from hybridcont.orbits.labels import Change
 from hybridcont.orbits.signature import OrbitSettings, SignatureProblem
 from hybridcont.simulation.simulator import SimulationOptions, simulate
+from reference_problems import switches_system, switches_x0
 
 TWO_PI = 2 * math.pi
 OS = OrbitSettings(ntst=10, ncol=4)  # collocation error of the exponentials below 1e-10
@@ -52,43 +53,9 @@ def _settings(direction=1, **kw):
 # --------------------------------------------------------------------------
 # synthetic systems and their closed forms
 # --------------------------------------------------------------------------
-SWITCH_U = {"n": 0.0, "a": 1.0, "b": 2.0, "ab": 3.0}
-
-
-def switches(pa=1.0, pb=3.0):
-    """x' = -x + u(mode), th' = 1: switch A on at th = pa, switch B on at th = pb, both off at the
-    section th = 2 pi (th -> th - 2 pi).  Modes n, a, b, ab with u = 0, 1, 2, 3."""
-    b = SystemBuilder("switches")
-    x, th = b.states("x th")
-    b.parameters(Parameter("pa", pa), Parameter("pb", pb))
-    pa_, pb_ = b._psyms
-    for m, u in SWITCH_U.items():
-        b.mode(m, [-x + u, 1])
-    b.guard("ga", th - pa_)
-    b.guard("gb", th - pb_)
-    b.guard("period", th - TWO_PI)
-    b.transition("ga", direction=+1, source="n", target="a", name="a_on")
-    b.transition("gb", direction=+1, source="n", target="b", name="b_on")
-    b.transition("gb", direction=+1, source="a", target="ab", name="b_on")
-    b.transition("ga", direction=+1, source="b", target="ab", name="a_on")
-    for m in SWITCH_U:
-        b.transition("period", direction=+1, source=m, target="n", reset={"th": th - TWO_PI}, name="period")
-    b.poincare_section("period")
-    b.forcing_period(TWO_PI)
-    return Problem(b.build(), name="switches", time_unit=1.0)
-
-
-def switches_x0(pa, pb):
-    """x at the section of the periodic orbit: the fixed point of the affine map over one period."""
-    events = sorted([(max(pa, 0.0), "a"), (pb, "b")])
-    on, t, x = set(), 0.0, 0.0
-    for te, which in events + [(TWO_PI, None)]:
-        u = SWITCH_U["".join(sorted(on)) or "n"] if on else 0.0
-        x = u + (x - u) * math.exp(-(te - t))
-        t = te
-        if which:
-            on.add(which)
-    return x / (1.0 - math.exp(-TWO_PI))  # x_N = alpha x_0 + beta with alpha = e^{-2 pi}
+def switches():
+    """The switching system of tests/reference_problems.py (switches at phases pa, pb)."""
+    return Problem(switches_system(), name="switches", time_unit=1.0)
 
 
 def visit(pa=0.3, c=0.5):
@@ -96,8 +63,7 @@ def visit(pa=0.3, c=0.5):
     below), w -> n at the section th = 2 pi.  Entering a with x > c fires at once (a visit)."""
     b = SystemBuilder("visit")
     x, th = b.states("x th")
-    b.parameters(Parameter("pa", pa), Parameter("c", c))
-    pa_, c_ = b._psyms
+    pa_, c_ = b.parameters(Parameter("pa", pa), Parameter("c", c))
     b.mode("n", [-x, 1])
     b.mode("a", [-x + 2, 1])
     b.mode("w", [-x + 1, 1])
@@ -141,8 +107,7 @@ def stops(F=0.1, c=0.2, e=0.5):
 
     b = SystemBuilder("stops")
     x, v, th = b.states("x v th")
-    b.parameters(Parameter("F", F), Parameter("c", c), Parameter("e", e))
-    F_, c_, e_ = b._psyms
+    F_, c_, e_ = b.parameters(Parameter("F", F), Parameter("c", c), Parameter("e", e))
     b.mode("free", [v, -x - c_ * v + F_ * ca.cos(th), 1])
     b.guard("hi", x - 1)
     b.guard("lo", x + 1)
@@ -169,6 +134,11 @@ def _x0_on(branch, q, parameter_index=0):
     return branch.bvps[op.signature_id].unpack(op.U)[0][0][0][0], op.param
 
 
+def _trace(P, pv, z0, mode0, parameter, bounds, **kw):
+    return continue_orbits(P, pv, _start(P, pv, z0, mode0), parameter=parameter, settings=_settings(**kw),
+                           orbit_settings=OS, bounds=bounds)
+
+
 def _monotone(branch):
     q = branch.params
     return np.all(np.diff(q) >= -1e-12) or np.all(np.diff(q) <= 1e-12)
@@ -178,10 +148,7 @@ def _monotone(branch):
 # traced through the change
 # --------------------------------------------------------------------------
 def test_swap_of_two_events():
-    P = switches()
-    pv = np.array([1.0, 3.0])
-    br = continue_orbits(P, pv, _start(P, pv, [0.5, 0.0], "n"), parameter="pa", settings=_settings(),
-                         orbit_settings=OS, bounds=(0.5, 5.0))
+    br = _trace(switches(), np.array([1.0, 3.0]), [0.5, 0.0], "n", "pa", (0.5, 5.0))
     sigs = [s.describe() for s in br.signatures]
     assert sigs == ["n --a_on | a --b_on | ab --period", "n --b_on | b --a_on | ab --period"]
     ch = [s for s in br.special if s.change is not None]
@@ -193,10 +160,7 @@ def test_swap_of_two_events():
 
 
 def test_visit_that_starts_to_last():
-    P = visit()
-    pv = np.array([0.3, 0.5])
-    br = continue_orbits(P, pv, _start(P, pv, [0.9, 0.0], "n"), parameter="pa", settings=_settings(),
-                         orbit_settings=OS, bounds=(0.3, 2.0))
+    br = _trace(visit(), np.array([0.3, 0.5]), [0.9, 0.0], "n", "pa", (0.3, 2.0))
     sigs = [s.describe() for s in br.signatures]
     assert sigs[0] == "n --a_on -> [a] up | w --period"
     assert sigs[-1] == "n --a_on | a --up | w --period"
@@ -244,10 +208,7 @@ def test_double_grazing():
 
 
 def test_change_exactly_at_the_poincare_section():
-    P = switches()
-    pv = np.array([1.0, 3.0])
-    br = continue_orbits(P, pv, _start(P, pv, [0.5, 0.0], "n"), parameter="pa", settings=_settings(direction=-1),
-                         orbit_settings=OS, bounds=(-1.0, 1.0))
+    br = _trace(switches(), np.array([1.0, 3.0]), [0.5, 0.0], "n", "pa", (-1.0, 1.0), direction=-1)
     sigs = [s.describe() for s in br.signatures]
     assert sigs[0] == "n --a_on | a --b_on | ab --period"
     assert sigs[-1] == "a --b_on | ab --period -> [n] a_on"  # the first switch is now at the section

@@ -3,7 +3,8 @@ exit status 3 for a failed branch, per-branch and chained switches, campaigns.
 
 The problem is a small switching system written as a problem folder (as a user would, from the
 README): x' = -x + u(mode), switches on at the phases pa and pb of the forcing, off at the
-section; its periodic orbit is the fixed point of an explicit affine map (see test_restarts.py).
+section; its periodic orbit is the fixed point of an explicit affine map
+(reference_problems.switches_x0).
 Switch chains use the bouncing ball's cascade (problems/bouncing_ball).
 """
 from __future__ import annotations
@@ -20,6 +21,7 @@ from click.testing import CliRunner
 
 from hybridcont.cli.app import main
 from hybridcont.io.hdf5 import read_branch, read_profile
+from reference_problems import switches_x0
 
 ROOT = Path(__file__).resolve().parents[1]
 BALL = ROOT / "problems" / "bouncing_ball"
@@ -53,19 +55,6 @@ def build_problem(**options):
     coords = {"x": Coordinate("x", x), "th": Coordinate("th", th)}
     return Problem(system, name="switches", coordinates=coords, initial_coordinates=("x", "th"), time_unit=1.0)
 '''
-
-
-def _x0(pa, pb=3.0):
-    """x at the section of the periodic orbit (fixed point of the affine map of one period)."""
-    events = sorted([(pa, "a"), (pb, "b")])
-    on, t, x = set(), 0.0, 0.0
-    for te, which in events + [(2 * math.pi, None)]:
-        u = {"": 0.0, "a": 1.0, "b": 2.0, "ab": 3.0}["".join(sorted(on))]
-        x = u + (x - u) * math.exp(-(te - t))
-        t = te
-        if which:
-            on.add(which)
-    return x / (1.0 - math.exp(-2 * math.pi))
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +112,7 @@ def test_both_directions_stored_along_the_arclength(switches, tmp_path):
     for i in br["profiles"]:  # every stored profile is the orbit of its point
         prof = read_profile(tmp_path / "br.h5", br["name"], i)
         assert prof["param"] == pytest.approx(q[i], abs=1e-12)
-        assert prof["segments"][0][0][0] == pytest.approx(_x0(q[i]), abs=1e-9)
+        assert prof["segments"][0][0][0] == pytest.approx(switches_x0(q[i], 3.0), abs=1e-9)
     # info shows the coverage of the branch
     res = run("info", tmp_path / "br.h5")
     assert res.exit_code == 0 and "coverage: pa 1..5" in res.output and "up   end: range" in res.output
