@@ -52,6 +52,8 @@ import numpy as np
 from ..errors import InputError, ProblemDefinitionError
 
 __all__ = [
+    "FlowStructure",
+    "ModeFlow",
     "Parameter",
     "State",
     "ModeLevels",
@@ -328,6 +330,25 @@ class HybridSystem:
             return None
         return self._fun(("period",), lambda: ca.Function("period", [self.p], [self.period]))
 
+    def flow_structure(self) -> "FlowStructure":
+        """How each mode's flow can be computed, read from its CasADi expressions (cached).
+
+        The sines and cosines in the vector fields and guards whose arguments ``a(z, p)``
+        are affine in the states (a forcing phase, an embedded time) are replaced by the
+        states ``u = cos a``, ``v = sin a`` of linear oscillators appended to the state
+        (``u' = -a' v``, ``v' = a' u``, valid in every mode where ``a' = da/dt`` does not
+        depend on the states).  A mode is then ``"exact"`` when its extended field is affine
+        in the extended state and its guards are linear in it (a matrix-exponential flow),
+        ``"curved"`` when the extended field is affine but a guard is not (the guards are
+        evaluated on the exact flow), and ``"series"`` otherwise (a general field: Taylor
+        series integration).  See :class:`FlowStructure`."""
+        key = ("flow_structure",)
+        fs = self._fun_cache.get(key)
+        if fs is None:
+            fs = _flow_structure(self)
+            self._fun_cache[key] = fs
+        return fs
+
     def is_affine(self, mode: str) -> bool:
         """True if the mode's vector field is affine in z and all its guards are linear in z."""
         key = ("affine", mode)
@@ -426,6 +447,91 @@ class HybridSystem:
             ex = ", ".join(f"{e.name}->{e.target}" for e in m.exits)
             lines.append(f"  {m.name}: {ex}")
         return "\n".join(lines)
+
+
+@dataclass
+class ModeFlow:
+    """Flow of one mode in the extended state (see :meth:`HybridSystem.flow_structure`).
+
+    ``kind`` is ``"exact"``, ``"curved"`` or ``"series"``; for the first two ``rhs`` is the
+    extended vector field (affine in ``FlowStructure.z_ext``); for ``"exact"`` ``guards``
+    are the exit guards in the extended state (linear in it)."""
+
+    kind: str
+    rhs: ca.SX | None = None
+    guards: ca.SX | None = None
+
+
+@dataclass
+class FlowStructure:
+    """The oscillators of a system and the flow of each mode.
+
+    ``phases`` are the arguments a_j(z, p) of the sinusoids replaced by oscillator states;
+    the extended state is ``z_ext = (z, u_1, v_1, ..., u_K, v_K)`` with u_j = cos a_j,
+    v_j = sin a_j, and ``oscillator_states`` gives them from z (an SX column of length 2K).
+    ``modes`` maps mode name -> :class:`ModeFlow`."""
+
+    phases: list
+    z_ext: ca.SX
+    oscillator_states: ca.SX
+    modes: dict
+
+    @property
+    def n_oscillators(self) -> int:
+        return len(self.phases)
+
+
+def _flow_structure(system) -> FlowStructure:
+    from .expressions import is_affine_in, replay, sinusoid_arguments
+
+    z, p = system.z, system.p
+    parts = []
+    for m in system.modes.values():
+        parts.append(m.rhs)
+        parts += [e.expr for e in m.exits]
+    found = sinusoid_arguments(ca.vertcat(*parts), z, p) if parts else []
+    phases = [a for a in found if is_affine_in(a, z)]
+    K = len(phases)
+    osc = ca.SX.sym("osc", 2 * K)
+    z_ext = ca.vertcat(z, osc)
+    osc_states = ca.vertcat(*[f(a) for a in phases for f in (ca.cos, ca.sin)]) if K else ca.SX(0, 1)
+
+    def substituting(good):
+        def hook(op, args):
+            if op in (ca.OP_SIN, ca.OP_COS):
+                for j in good:
+                    if ca.is_equal(args[0], phases[j], 50):
+                        return osc[2 * j] if op == ca.OP_COS else osc[2 * j + 1]
+            return None
+        return hook
+
+    modes = {}
+    for nm, m in system.modes.items():
+        rates = [ca.jtimes(a, z, m.rhs) for a in phases]
+        good = [j for j in range(K) if not ca.depends_on(rates[j], z)]
+        hook = substituting(good)
+        rhs_x = replay(m.rhs, [z, p], [z, p], hook) if K else m.rhs
+        if not is_affine_in(rhs_x, z_ext):
+            modes[nm] = ModeFlow("series")
+            continue
+        rows = []
+        for j in range(K):
+            if j in good:
+                rows += [-rates[j] * osc[2 * j + 1], rates[j] * osc[2 * j]]
+            else:
+                # the mode does not use this oscillator: it stays put (it is set afresh on entry to a mode)
+                rows += [ca.SX(0), ca.SX(0)]
+        rhs_ext = ca.vertcat(rhs_x, *rows)
+        if m.exits:
+            g = ca.vertcat(*[e.expr for e in m.exits])
+            g_x = replay(g, [z, p], [z, p], hook) if K else g
+        else:
+            g_x = ca.SX(0, 1)
+        if is_affine_in(g_x, z_ext):
+            modes[nm] = ModeFlow("exact", rhs_ext, g_x)
+        else:
+            modes[nm] = ModeFlow("curved", rhs_ext, None)
+    return FlowStructure(phases, z_ext, osc_states, modes)
 
 
 def firing_index(g, dg, ddg, dirs, tol, scale):

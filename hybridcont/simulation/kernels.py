@@ -1,6 +1,12 @@
-"""Compiled kernels of the exact-flow simulator (numba).
+"""Compiled kernels of the simulator (numba): exact flows, Taylor series, the event loop.
 
-Mode data are stacked arrays indexed by mode number ``q``:
+Modes are of three compiled kinds (``SR[0][q]``): ``KIND_EXACT`` (the flow of an affine
+field, possibly extended by linear oscillators, with guards linear in the extended
+state), ``KIND_CURVED`` (the same flow, guards evaluated on it by their Taylor program)
+and ``KIND_SERIES`` (general fields: Taylor series of the field's program, see
+:mod:`.series`).  Mode data are stacked arrays indexed by mode number ``q``, passed as
+two tuples ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN)`` and ``SR`` (see
+:meth:`hybridcont.simulation.simulator.ModeTables.kernel_tables`):
 
 - ``H[q]``: grid step of the mode (model time units);
 - ``PT[q, j]``: Taylor matrices ``(M h)^j / j!`` of the augmented matrix
@@ -19,14 +25,19 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from . import series
+
 NSUB = 16
+KIND_EXACT, KIND_CURVED, KIND_SERIES = 0, 1, 2
+END_SLACK = 1e-14  # relative: events this close beyond the final time still count (at the final time)
 
 # status codes of run_kernel.  ST_FULL and ST_BUDGET: call again (a buffer is full, or the
 # call's step budget is spent: the kernel returns to Python in bounded chunks so that
 # signals - Ctrl-C, SIGTERM - are handled); ST_STEPS / ST_PEREVENTS: more grid steps /
-# events within one forcing period than the bound allows (the caller raises).
+# events within one forcing period than the bound allows; ST_FAIL: the state stopped being
+# finite (the caller raises).
 ST_TIME, ST_PERIODS, ST_STEADY, ST_FULL, ST_CHAIN, ST_WINDOW, ST_EVENTS = 0, 1, 2, 3, 4, 5, 6
-ST_BUDGET, ST_STEPS, ST_PEREVENTS = 7, 8, 9
+ST_BUDGET, ST_STEPS, ST_PEREVENTS, ST_FAIL = 7, 8, 9, 10
 
 # layout of the int64 work array of run_kernel (kept across calls)
 WK_STEPS, WK_EVENTS, WK_RESUME, WK_CALL = 0, 1, 2, 3
@@ -163,12 +174,70 @@ def taylor_eval(PTq, w, tau, out):
 
 
 @njit(cache=True)
-def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps):
-    """Advance mode q from augmented state w0 by at most t_rem, taking at most max_steps grid steps.
+def _guard_tau(c, m1, d, deflated, lim, gtol):
+    """First tau in (0, lim] where the guard with local Taylor coefficients c[:m1] (crossing
+    direction d) fires, or -1.  c is signed in place.  ``deflated``: the guard is zero at
+    tau = 0 (just crossed) and its root there is divided out."""
+    if deflated:
+        sg = float(d)
+        if d == 0:
+            sg = 1.0
+            for j in range(1, m1):
+                if c[j] != 0.0:
+                    sg = -1.0 if c[j] > 0 else 1.0
+                    break
+        for j in range(m1 - 1):
+            c[j] = sg * c[j + 1]
+        c[m1 - 1] = 0.0
+        # the immediate-firing check said this guard does not fire now: a slope towards
+        # the firing side below its tolerance must not make a root at tau = 0 (it would
+        # chatter with the reverse transition)
+        if c[0] > 0.0:
+            c[0] = 0.0
+    else:
+        sg = float(d)
+        if d == 0:
+            sg = -1.0 if c[0] > 0 else 1.0
+        for j in range(m1):
+            c[j] *= sg
+    bound = c[0]
+    for j in range(1, m1):
+        bound += abs(c[j])
+    if bound < -gtol:
+        return -1.0
+    return scan_poly(c, m1, lim, gtol)
+
+
+@njit(cache=True)
+def _prg(SR):
+    return (SR[9], SR[10], SR[11], SR[12], SR[13], SR[14], SR[15], SR[16], SR[17], SR[18], SR[19], SR[20])
+
+
+@njit(cache=True)
+def _guard_series_exact(q, w, PTq, pid, n, SR, Zs, W, OUT):
+    """Taylor coefficients (local time tau of the grid step) of the guards of an exact-flow
+    mode with curved guards: the exact state polynomial pushed through the guard program."""
+    m1 = PTq.shape[0]
+    n1 = w.shape[0]
+    for j in range(m1):
+        for r in range(n):
+            s = 0.0
+            for k in range(n1):
+                s += PTq[j, r, k] * w[k]
+            Zs[r, j] = s
+    prg = _prg(SR)
+    series.prog_eval(pid, m1 - 1, False, 0, Zs, SR[7], W, OUT, *prg)
+
+
+@njit(cache=True)
+def advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
+    """Advance exact-flow mode q from augmented state w0 by at most t_rem, taking at most
+    max_steps grid steps.
 
     Returns (dt, exit index, grid steps taken); the end state is written to w_out.  The exit
     index is -1 when t_rem is reached without an event, -2 when max_steps grid steps were
     taken first (continue from w_out with deflate all False)."""
+    H, PT, PHI, G, NE, DIRS = EX[0], EX[1], EX[2], EX[3], EX[4], EX[5]
     h = H[q]
     ne = NE[q]
     m1 = PT.shape[1]
@@ -176,6 +245,12 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_ste
     w = w0.copy()
     wn = np.empty(n1)
     c = np.empty(m1)
+    pid = SR[2][q]
+    n = SR[5]
+    curved = pid >= 0
+    Zs = np.empty((n, m1))
+    W = np.empty((SR[21] if curved else 1, m1))
+    OUT = np.empty((max(ne, 1), m1))
     t_done = 0.0
     first = True
     steps = 0
@@ -185,44 +260,20 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_ste
             tmax = (t_rem - t_done) / h
         best_tau = -1.0
         best_i = -1
+        if curved and ne > 0:
+            _guard_series_exact(q, w, PT[q], pid, n, SR, Zs, W, OUT)
         for i in range(ne):
-            # signed coefficients
-            for j in range(m1):
-                s = 0.0
-                for k in range(n1):
-                    s += G[q, i, j, k] * w[k]
-                c[j] = s
-            d = DIRS[q, i]
-            if first and deflate[i]:
-                # divide out the root at tau = 0 of the guard just crossed
-                sg = float(d)
-                if d == 0:
-                    sg = 1.0
-                    for j in range(1, m1):
-                        if c[j] != 0.0:
-                            sg = -1.0 if c[j] > 0 else 1.0
-                            break
-                for j in range(m1 - 1):
-                    c[j] = sg * c[j + 1]
-                c[m1 - 1] = 0.0
-                # the immediate-firing check said this guard does not fire now: a
-                # slope towards the firing side below its tolerance must not make a
-                # root at tau = 0 (it would chatter with the reverse transition)
-                if c[0] > 0.0:
-                    c[0] = 0.0
-            else:
-                sg = float(d)
-                if d == 0:
-                    sg = -1.0 if c[0] > 0 else 1.0
+            if curved:
                 for j in range(m1):
-                    c[j] *= sg
-            bound = c[0]
-            for j in range(1, m1):
-                bound += abs(c[j])
-            if bound < -gtol:
-                continue
+                    c[j] = OUT[i, j]
+            else:
+                for j in range(m1):
+                    s = 0.0
+                    for k in range(n1):
+                        s += G[q, i, j, k] * w[k]
+                    c[j] = s
             lim = tmax if best_tau < 0 else min(tmax, best_tau)
-            tau = scan_poly(c, m1, lim, gtol)
+            tau = _guard_tau(c, m1, DIRS[q, i], first and deflate[i], lim, gtol)
             if tau >= 0.0 and (best_tau < 0.0 or tau < best_tau):
                 best_tau = tau
                 best_i = i
@@ -247,34 +298,127 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_ste
 
 
 @njit(cache=True)
-def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
-    """Exit of mode q that fires at once at augmented state w (-1 if none); also marks in
-    deflate_out the guards that are zero to rounding (to be deflated)."""
+def _series_step(Z, OUT, n, ne, m, z, hmax):
+    """Jorba-Zou step size: the last two terms of the state and guard series below TAYLOR_TOL (relative)."""
+    zs = 1.0
+    for i in range(n):
+        zs = max(zs, abs(z[i]))
+    h = np.inf
+    for k in range(m - 1, m + 1):
+        nk = 0.0
+        for i in range(n):
+            nk = max(nk, abs(Z[i, k]))
+        if nk > 0.0:
+            h = min(h, (series.TAYLOR_TOL * zs / nk) ** (1.0 / k))
+        for i in range(ne):
+            gk = abs(OUT[n + i, k])
+            if gk > 0.0:
+                h = min(h, (series.TAYLOR_TOL * max(zs, abs(OUT[n + i, 0])) / gk) ** (1.0 / k))
+    return min(h, hmax)
+
+
+@njit(cache=True)
+def _series_eval(Z, n, m, s, out):
+    for i in range(n):
+        acc = 0.0
+        for k in range(m, -1, -1):
+            acc = acc * s + Z[i, k]
+        out[i] = acc
+
+
+@njit(cache=True)
+def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
+    """Advance general mode q (Taylor series of its program) from w0 by at most t_rem; same
+    returns as :func:`advance`, plus exit index -3 when the state stops being finite."""
+    NE, DIRS = EX[4], EX[5]
     ne = NE[q]
-    n1 = w.shape[0]
-    h = H[q]
-    scale = 1.0
-    for k in range(n1 - 1):
-        scale = max(scale, 1.0 + abs(w[k]))
-    tol = gtol_rel * scale
+    n = SR[5]
+    pid = SR[1][q]
+    m = series.TAYLOR_DEGREE
+    m1 = m + 1
+    Z = np.zeros((n, m1))
+    W = np.zeros((SR[21], m1))
+    OUT = np.zeros((n + ne, m1))
+    c = np.empty(m1)
+    z = w0[:n].copy()
+    zn = np.empty(n)
+    prg = _prg(SR)
+    w_out[:] = w0
+    t_done = 0.0
+    first = True
+    steps = 0
+    while True:
+        for i in range(n):
+            Z[i, 0] = z[i]
+        series.prog_eval(pid, m, True, n, Z, SR[7], W, OUT, *prg)
+        h = _series_step(Z, OUT, n, ne, m, z, SR[8])
+        if not (h > 0.0 and h < np.inf):
+            for i in range(n):
+                w_out[i] = z[i]
+            return t_done, -3, steps
+        last = False
+        if t_rem - t_done <= h:
+            h = t_rem - t_done
+            last = True
+        best_tau = -1.0
+        best_i = -1
+        for i in range(ne):
+            hk = 1.0
+            for k in range(m1):
+                c[k] = OUT[n + i, k] * hk
+                hk *= h
+            lim = 1.0 if best_tau < 0 else best_tau
+            tau = _guard_tau(c, m1, DIRS[q, i], first and deflate[i], lim, gtol)
+            if tau >= 0.0 and (best_tau < 0.0 or tau < best_tau):
+                best_tau = tau
+                best_i = i
+        if best_i >= 0:
+            _series_eval(Z, n, m, best_tau * h, zn)
+            for i in range(n):
+                w_out[i] = zn[i]
+            return t_done + best_tau * h, best_i, steps
+        _series_eval(Z, n, m, h, zn)
+        for i in range(n):
+            if not np.isfinite(zn[i]):
+                for r in range(n):
+                    w_out[r] = z[r]
+                return t_done, -3, steps
+            z[i] = zn[i]
+        steps += 1
+        first = False
+        if last:
+            for i in range(n):
+                w_out[i] = z[i]
+            return t_rem, -1, steps
+        t_done += h
+        if steps >= max_steps:
+            for i in range(n):
+                w_out[i] = z[i]
+            return t_done, -2, steps
+
+
+@njit(cache=True)
+def advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
+    if SR[0][q] == KIND_SERIES:
+        return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps)
+    return advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps)
+
+
+@njit(cache=True)
+def _firing_from(GC, ne, h, DIRSq, tol, deflate_out):
+    """Exit that fires at once from guard coefficients GC[i, 0..2] in local time tau = t / h."""
     best = -1
     best_v = 0.0
     for i in range(ne):
-        g = 0.0
-        g1 = 0.0
-        g2 = 0.0
-        for k in range(n1):
-            g += G[q, i, 0, k] * w[k]
-            g1 += G[q, i, 1, k] * w[k]
-            g2 += G[q, i, 2, k] * w[k]
-        dg = g1 / h
-        ddg = 2.0 * g2 / (h * h)
+        g = GC[i, 0]
+        dg = GC[i, 1] / h
+        ddg = 2.0 * GC[i, 2] / (h * h)
         # a guard zero to rounding (e.g. the one just crossed) is deflated by advance(); its
         # firing must then be decided as if it were exactly zero - by its derivatives - or a
         # residue of 1e-9 on either side makes two reverse transitions chatter at one instant
         zero = abs(g) <= 1e3 * tol
         deflate_out[i] = zero
-        d = DIRS[q, i]
+        d = DIRSq[i]
         for sidx in range(2):
             if d != 0 and sidx == 1:
                 break
@@ -292,6 +436,110 @@ def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
                 best = i
                 best_v = score
     return best
+
+
+@njit(cache=True)
+def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
+    """Exit of exact-flow mode q (linear guards) that fires at once at augmented state w (-1 if
+    none); also marks in deflate_out the guards that are zero to rounding (to be deflated)."""
+    ne = NE[q]
+    n1 = w.shape[0]
+    scale = 1.0
+    for k in range(n1 - 1):
+        scale = max(scale, 1.0 + abs(w[k]))
+    GC = np.empty((max(ne, 1), 3))
+    for i in range(ne):
+        for j in range(3):
+            s = 0.0
+            for k in range(n1):
+                s += G[q, i, j, k] * w[k]
+            GC[i, j] = s
+    return _firing_from(GC, ne, H[q], DIRS[q], gtol_rel * scale, deflate_out)
+
+
+@njit(cache=True)
+def firing_any(q, w, gtol_rel, EX, SR, deflate_out):
+    """:func:`firing` for a mode of any kind (the guard series of curved or general modes)."""
+    H, PT, G, NE, DIRS = EX[0], EX[1], EX[3], EX[4], EX[5]
+    kind = SR[0][q]
+    if kind == KIND_EXACT:
+        return firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out)
+    ne = NE[q]
+    if ne == 0:
+        return -1
+    n1 = w.shape[0]
+    n = SR[5]
+    scale = 1.0
+    for k in range(n1 - 1):
+        scale = max(scale, 1.0 + abs(w[k]))
+    m1 = PT.shape[1]
+    W = np.empty((SR[21], m1))
+    GC = np.empty((ne, 3))
+    if kind == KIND_CURVED:
+        Zs = np.empty((n, m1))
+        OUT = np.empty((ne, m1))
+        _guard_series_exact(q, w, PT[q], SR[2][q], n, SR, Zs, W, OUT)
+        for i in range(ne):
+            for j in range(3):
+                GC[i, j] = OUT[i, j]
+        return _firing_from(GC, ne, H[q], DIRS[q], gtol_rel * scale, deflate_out)
+    Z = np.zeros((n, m1))
+    OUT = np.zeros((n + ne, m1))
+    for i in range(n):
+        Z[i, 0] = w[i]
+    prg = _prg(SR)
+    series.prog_eval(SR[1][q], 2, True, n, Z, SR[7], W, OUT, *prg)
+    for i in range(ne):
+        for j in range(3):
+            GC[i, j] = OUT[n + i, j]
+    return _firing_from(GC, ne, 1.0, DIRS[q], gtol_rel * scale, deflate_out)
+
+
+@njit(cache=True)
+def reset_any(q, i, w, wr, EX, SR):
+    """State after exit i of mode q: the affine reset R[q, i] or the reset program; then the
+    oscillator states of the extended state are set from the new state (cos, sin of their phases)."""
+    R = EX[7]
+    n1 = w.shape[0]
+    n = SR[5]
+    pid = SR[3][q, i]
+    if pid < 0:
+        for r in range(n1):
+            acc = 0.0
+            for k in range(n1):
+                acc += R[q, i, r, k] * w[k]
+            wr[r] = acc
+    else:
+        Z = np.empty((n, 1))
+        for r in range(n):
+            Z[r, 0] = w[r]
+        W = np.empty((SR[21], 1))
+        OUT = np.empty((n, 1))
+        prg = _prg(SR)
+        series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
+        for r in range(n):
+            wr[r] = OUT[r, 0]
+    wr[n1 - 1] = 1.0
+    augment(wr, SR)
+
+
+@njit(cache=True)
+def augment(w, SR):
+    """Set the oscillator entries w[n:n+2K] = (cos a_j, sin a_j) of the extended state from w[:n]."""
+    pid = SR[4][0]
+    if pid < 0:
+        return
+    n = SR[5]
+    Z = np.empty((n, 1))
+    for r in range(n):
+        Z[r, 0] = w[r]
+    no = SR[20][pid]
+    W = np.empty((SR[21], 1))
+    OUT = np.empty((no, 1))
+    prg = _prg(SR)
+    series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
+    for r in range(no):
+        w[n + r] = OUT[r, 0]
 
 
 @njit(cache=True)
@@ -318,15 +566,16 @@ def _steady_check(PZ, npz, mask, kmax, tol):
 
 
 @njit(cache=True, inline="always")
-def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R, POIN, deflate, wr, record,
+def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr, record,
                SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
     """Transitions that fire at once at time t (recorded as zero-duration segments); w is
     updated in place.  Returns (ok, q, nseg, npz, nev); ok is False after more than
     max_chain of them (Zeno)."""
+    TGT, POIN = EX[6], EX[8]
     n1 = w.shape[0]
     chain = 0
     while True:
-        i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
+        i = firing_any(q, w, gtol_rel, EX, SR, deflate)
         if i < 0:
             return True, q, nseg, npz, nev
         chain += 1
@@ -340,13 +589,8 @@ def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT
             SEG_Z1[nseg, :] = w[: n1 - 1]
             SEG_X[nseg] = i
             nseg += 1
-        for r in range(n1):
-            acc = 0.0
-            for k in range(n1):
-                acc += R[q, i, r, k] * w[k]
-            wr[r] = acc
+        reset_any(q, i, w, wr, EX, SR)
         w[:] = wr
-        w[n1 - 1] = 1.0
         nev += 1
         if POIN[q, i]:
             PZ[npz, :] = w[: n1 - 1]
@@ -357,25 +601,28 @@ def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT
 
 
 @njit(cache=True)
-def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
-               H, PT, PHI, G, NE, DIRS, TGT, R, POIN,
+def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX, SR,
                gtol_rel, max_chain, zeno_n, zeno_window,
                stop_steady, steady_tol, kmax, min_periods, mask,
                record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG,
                max_steps_call, max_steps_period, max_events_period, WORK, PEND):
-    """Event loop over affine modes with affine resets.
+    """Event loop over modes of every compiled kind (exact flows, exact flows with curved
+    guards, Taylor series), resets affine or compiled.
 
-    Returns (status, q, t, n_segments, n_poincare, n_events); the final augmented
-    state is left in ``w``.  Stops at t_stop, after max_periods Poincare samples
-    (counting from n_poin0), at a confirmed steady state, when a buffer is full
-    (ST_FULL: call again), after max_steps_call grid steps (ST_BUDGET: call again; the
-    segment in progress is continued), on more than max_steps_period grid steps or
-    max_events_period events since the last Poincare sample (ST_STEPS, ST_PEREVENTS),
-    or on Zeno behaviour.
+    ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN)`` are the mode tables and ``SR`` the
+    series tables (:meth:`hybridcont.simulation.simulator.ModeTables.kernel_tables`).
+    Returns (status, q, t, n_segments, n_poincare, n_events); the final augmented state
+    is left in ``w``.  Stops at t_stop, after max_periods Poincare samples (counting from
+    n_poin0), at a confirmed steady state, when a buffer is full (ST_FULL: call again),
+    after max_steps_call steps (ST_BUDGET: call again; the segment in progress is
+    continued), on more than max_steps_period steps or max_events_period events since
+    the last Poincare sample (ST_STEPS, ST_PEREVENTS), when the state stops being finite
+    (ST_FAIL), or on Zeno behaviour.
 
-    ``WORK`` (int64, kept across calls): [WK_STEPS] grid steps and [WK_EVENTS] events
-    since the last Poincare sample, [WK_RESUME] 1 if a segment is in progress (started at
-    time PEND[0] from state PEND[1:]), [WK_CALL] grid steps of this call (output)."""
+    ``WORK`` (int64, kept across calls): [WK_STEPS] steps and [WK_EVENTS] events since the
+    last Poincare sample, [WK_RESUME] 1 if a segment is in progress (started at time
+    PEND[0] from state PEND[1:]), [WK_CALL] steps of this call (output)."""
+    G, TGT, POIN = EX[3], EX[6], EX[8]
     n1 = w.shape[0]
     ne_max = G.shape[1]
     cap_seg = SEG_Q.shape[0]
@@ -400,9 +647,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
         seg_z0[:] = PEND[1:]
     else:
         # immediate transitions at the initial state
-        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
-                                           POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
-                                           PT_SEG)
+        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
         if not ok:
             return ST_CHAIN, q, t, nseg, npz, nev
         seg_t0 = t
@@ -423,13 +669,14 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
         for k in range(n1 - 1):
             scale = max(scale, 1.0 + abs(w[k]))
         budget = min(max_steps_call - steps_call, max_steps_period + 1 - WORK[WK_STEPS])
-        dt, i, ns = advance(q, w, t_stop - t, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end,
-                            max(budget, 1))
+        # an event at the final time to rounding belongs to the run: look a few ulps beyond it
+        dt, i, ns = advance_any(q, w, t_stop - t + END_SLACK * max(1.0, abs(t_stop)), deflate, gtol_rel * scale,
+                                EX, SR, w_end, max(budget, 1))
         steps_call += ns
         WORK[WK_CALL] = steps_call
         WORK[WK_STEPS] += ns
-        if i == -2:
-            # step budget spent inside the segment: keep its start, continue on the next call
+        if i <= -2:
+            # step budget spent inside the segment (or the state blew up): keep its start
             t = t + dt
             w[:] = w_end
             PEND[0] = seg_t0
@@ -437,11 +684,13 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
             WORK[WK_RESUME] = 1
             for k in range(ne_max):
                 deflate[k] = False
+            if i == -3:
+                return ST_FAIL, q, t, nseg, npz, nev
             if WORK[WK_STEPS] > max_steps_period:
                 return ST_STEPS, q, t, nseg, npz, nev
             return ST_BUDGET, q, t, nseg, npz, nev
         WORK[WK_RESUME] = 0
-        t1 = t + dt if i >= 0 else t_stop
+        t1 = min(t + dt, t_stop) if i >= 0 else t_stop
         if record:
             SEG_Q[nseg] = q
             SEG_T[nseg, 0] = seg_t0
@@ -454,13 +703,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
         if i < 0:
             w[:] = w_end
             return ST_TIME, q, t, nseg, npz, nev
-        for r in range(n1):
-            s = 0.0
-            for k in range(n1):
-                s += R[q, i, r, k] * w_end[k]
-            wr[r] = s
+        reset_any(q, i, w_end, wr, EX, SR)
         w[:] = wr
-        w[n1 - 1] = 1.0
         nev += 1
         ring[nring % zeno_n] = t
         nring += 1
@@ -484,9 +728,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
                     return ST_STEADY, q, t, nseg, npz, nev
         # immediate transitions
         nev_before = nev
-        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, H, G, NE, DIRS, TGT, R,
-                                           POIN, deflate, wr, record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T,
-                                           PT_SEG)
+        ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
         if npz > npz_before + (1 if poin else 0):
             WORK[WK_STEPS] = 0
             WORK[WK_EVENTS] = 0
@@ -501,7 +744,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0,
 
 @njit(cache=True)
 def sample_segment(q, w0, dts, H, PT, PHI, out):
-    """States at local times dts (sorted, >= 0) of affine mode q from augmented w0 -> out rows."""
+    """States at local times dts (sorted, >= 0) of exact-flow mode q from augmented w0 -> out rows."""
     h = H[q]
     n1 = w0.shape[0]
     w = w0.copy()
@@ -522,4 +765,43 @@ def sample_segment(q, w0, dts, H, PT, PHI, out):
         if tau < 0.0:
             tau = 0.0
         taylor_eval(PT[q], w, tau, tmp)
-        out[idx, :] = tmp[: n1 - 1]
+        out[idx, :] = tmp[: out.shape[1]]
+
+
+@njit(cache=True)
+def sample_series(q, z0, dts, EX, SR, out):
+    """States at local times dts (sorted, >= 0) of general mode q from state z0: the same
+    Taylor steps as :func:`taylor_advance` (so the same trajectory), evaluated in between."""
+    n = SR[5]
+    pid = SR[1][q]
+    ne = EX[4][q]
+    m = series.TAYLOR_DEGREE
+    m1 = m + 1
+    Z = np.zeros((n, m1))
+    W = np.zeros((SR[21], m1))
+    OUT = np.zeros((n + ne, m1))
+    z = z0[:n].copy()
+    zn = np.empty(n)
+    prg = _prg(SR)
+    t_k = 0.0
+    h = -1.0
+    idx = 0
+    nd = dts.shape[0]
+    while idx < nd:
+        for i in range(n):
+            Z[i, 0] = z[i]
+        series.prog_eval(pid, m, True, n, Z, SR[7], W, OUT, *prg)
+        h = _series_step(Z, OUT, n, ne, m, z, SR[8])
+        if not (h > 0.0 and h < np.inf):
+            for r in range(idx, nd):
+                for i in range(n):
+                    out[r, i] = np.nan
+            return
+        while idx < nd and dts[idx] - t_k <= h:
+            _series_eval(Z, n, m, max(dts[idx] - t_k, 0.0), zn)
+            for i in range(n):
+                out[idx, i] = zn[i]
+            idx += 1
+        _series_eval(Z, n, m, h, zn)
+        z[:] = zn
+        t_k += h

@@ -62,6 +62,11 @@ class SimulationOptions:
     max_period``); with ``stop_at_steady`` the run stops once it has been
     confirmed (two repetitions) after at least ``min_periods`` periods.
 
+    ``general`` chooses the integrator of modes without an exact flow: ``"taylor"``
+    (compiled Taylor series, see :mod:`.series`; the default) or ``"dop853"`` (scipy's
+    DOP853 with a CasADi call per stage, tolerances ``rtol``/``atol``: the slow reference
+    path, also the one taken by operations the Taylor interpreter does not know).
+
     ``max_steps_per_period`` and ``max_events_per_period`` bound the work between two
     Poincare samples (for a system without a section: in the whole run); beyond them
     :func:`simulate` raises :class:`~hybridcont.errors.SimulationLimitError` (a forcing
@@ -83,6 +88,7 @@ class SimulationOptions:
     max_step: float = math.inf
     max_steps_per_period: int = 5_000_000
     max_events_per_period: int = 1_000_000
+    general: str = "taylor"
 
     def __post_init__(self):
         for name in ("max_events", "max_chain", "zeno_events", "max_period", "min_periods", "max_steps_per_period",
@@ -92,6 +98,8 @@ class SimulationOptions:
         for name in ("zeno_window", "rtol", "atol", "steady_tol", "guard_tol", "max_step"):
             if not getattr(self, name) > 0:
                 raise InputError(f"simulation option {name} must be positive")
+        if self.general not in ("taylor", "dop853"):
+            raise InputError(f"simulation option general must be 'taylor' or 'dop853' (got {self.general!r})")
 
 
 @dataclass
@@ -173,9 +181,8 @@ class SimulationResult:
         return Z, modes
 
     def _tables(self):
-        pf = self.system.period_function()
-        h_cap = min(self.options.max_step, 0.5 * float(pf(self.pvec)) if pf is not None else 1.0)
-        return _mode_tables(self.system, self.pvec, h_cap)
+        return _mode_tables(self.system, self.pvec, _h_cap(self.system, self.pvec, self.options),
+                            self.options.general == "dop853")
 
     def outputs(self, t):
         """Named outputs of the system at times ``t``: dict name -> array."""
@@ -217,20 +224,110 @@ def _taylor_step(M, h_cap):
     return min(h, h_cap)
 
 
-class ModeTables:
-    """Stacked numeric data of every mode at one parameter vector (see :mod:`._flowkernels`).
+KIND_CODES = {"exact": 0, "curved": 1, "series": 2}
 
-    ``affine[q]`` tells whether mode q has an exact flow; ``reset_affine[q, i]``
-    whether the reset of exit i is affine (then ``R[q, i]`` holds it)."""
 
-    def __init__(self, system: HybridSystem, pvec, h_cap):
+class _Programs:
+    """The parameter-independent part of the tables: the Taylor programs of a system's
+    curved guards, general fields, nonlinear resets and oscillator states (built once)."""
+
+    def __init__(self, system, legacy):
         import casadi as ca
 
+        from .programs import ProgramSet, UnsupportedOperation
+
+        fs = system.flow_structure()
+        self.structure = fs
+        self.K = 0 if legacy else fs.n_oscillators
+        names = system.mode_names
+        nq = len(names)
+        ne_max = max(1, max(len(system.modes[nm].exits) for nm in names))
+        self.kind = []
+        self.pid_flow = np.full(nq, -1, dtype=np.int64)
+        self.pid_guard = np.full(nq, -1, dtype=np.int64)
+        self.pid_reset = np.full((nq, ne_max), -1, dtype=np.int64)
+        self.pid_osc = np.full(1, -1, dtype=np.int64)
+        self.reset_jac = {}
+        ps = ProgramSet()
+        z, p = system.z, system.p
+        for q, nm in enumerate(names):
+            md = system.modes[nm]
+            kind = ("exact" if system.is_affine(nm) else "fallback") if legacy else fs.modes[nm].kind
+            guards = ca.vertcat(*[e.expr for e in md.exits]) if md.exits else ca.SX(0, 1)
+            try:
+                if kind == "curved":
+                    self.pid_guard[q] = ps.add(guards, z, p)
+                elif kind == "series":
+                    self.pid_flow[q] = ps.add(ca.vertcat(md.rhs, guards), z, p)
+            except UnsupportedOperation:
+                kind = "fallback"
+            self.kind.append(kind)
+            for i, e in enumerate(md.exits):
+                if e.reset is None:
+                    continue
+                J = ca.jacobian(e.reset, z)
+                if not ca.depends_on(J, z):
+                    self.reset_jac[(q, i)] = ca.Function("R", [p], [ca.densify(J), ca.substitute(e.reset, z, ca.DM.zeros(system.n))])
+                elif not legacy:
+                    try:
+                        self.pid_reset[q, i] = ps.add(e.reset, z, p)
+                    except UnsupportedOperation:
+                        self.kind[q] = "fallback"
+        if self.K:
+            self.pid_osc[0] = ps.add(fs.oscillator_states, z, p)
+        self.programs = ps.arrays()
+        self.max_length = ps.max_length
+        self.compiled = "fallback" not in self.kind and not (legacy and any(
+            e.reset is not None and (q, i) not in self.reset_jac
+            for q, nm in enumerate(names) for i, e in enumerate(system.modes[nm].exits)))
+        self.ext_functions = {}
+        for q, nm in enumerate(names):
+            if self.kind[q] in ("exact", "curved"):
+                mf = fs.modes[nm]
+                if not legacy:
+                    zx = fs.z_ext
+                    zero = ca.DM.zeros(zx.shape[0])
+                    A = ca.jacobian(mf.rhs, zx)
+                    b = ca.substitute(mf.rhs, zx, zero)
+                    g = mf.guards if mf.guards is not None else ca.SX(0, 1)
+                    C = ca.jacobian(g, zx)
+                    d = ca.substitute(g, zx, zero)
+                    self.ext_functions[q] = ca.Function("abx", [p], [ca.densify(A), ca.densify(b), ca.densify(C),
+                                                                    ca.densify(d)])
+
+
+def _programs(system, legacy=False):
+    key = ("_programs", legacy)
+    pr = system._fun_cache.get(key)
+    if pr is None:
+        pr = _Programs(system, legacy)
+        system._fun_cache[key] = pr
+    return pr
+
+
+class ModeTables:
+    """Stacked numeric data of every mode at one parameter vector (see :mod:`.kernels`).
+
+    ``kind[q]`` is the mode's flow ("exact", "curved", "series", or "fallback": scipy's
+    DOP853 with CasADi calls, for operations the Taylor interpreter does not know);
+    ``compiled`` tells whether the whole event loop runs in the kernels.  The kernels work
+    on the extended state ``w = (z, oscillator states, 1)`` of length ``n_ext + 1``.
+    With ``legacy`` the modes that are not affine in the original state take the DOP853
+    path (the simulator before the compiled general flows; kept for comparison)."""
+
+    def __init__(self, system: HybridSystem, pvec, h_cap, legacy=False):
+        from . import kernels as fk
+
+        pr = _programs(system, legacy)
         self.names = system.mode_names
         self.index = {nm: k for k, nm in enumerate(self.names)}
+        self.kind = list(pr.kind)
+        self.compiled = pr.compiled
         nq = len(self.names)
         n = system.n
-        n1 = n + 1
+        self.n = n
+        self.n_ext = n + 2 * pr.K
+        n1 = self.n_ext + 1
         m1 = _TAYLOR_DEGREE + 1
         ne_max = max(1, max(len(system.modes[nm].exits) for nm in self.names))
         self.H = np.ones(nq)
@@ -242,8 +339,8 @@ class ModeTables:
         self.TGT = np.zeros((nq, ne_max), dtype=np.int64)
         self.R = np.zeros((nq, ne_max, n1, n1))
         self.POIN = np.zeros((nq, ne_max), dtype=np.bool_)
-        self.affine = np.zeros(nq, dtype=bool)
-        self.reset_affine = np.zeros((nq, ne_max), dtype=bool)
+        self.KIND = np.array([KIND_CODES.get(k, -1) for k in self.kind], dtype=np.int64)
+        self.affine = np.array([k in ("exact", "curved") for k in self.kind])
         for q, nm in enumerate(self.names):
             md = system.modes[nm]
             ne = len(md.exits)
@@ -252,23 +349,22 @@ class ModeTables:
                 self.DIRS[q, i] = e.direction
                 self.TGT[q, i] = self.index[e.target]
                 self.POIN[q, i] = e.name == system.poincare
-                if e.reset is None:
-                    self.R[q, i] = np.eye(n1)
-                    self.reset_affine[q, i] = True
-                elif not ca.depends_on(ca.jacobian(e.reset, system.z), system.z):
-                    Rf = ca.Function("R", [system.z, system.p], [ca.jacobian(e.reset, system.z), e.reset])
-                    J, r0 = Rf(np.zeros(n), pvec)
+                self.R[q, i] = np.eye(n1)
+                if (q, i) in pr.reset_jac:
+                    J, r0 = pr.reset_jac[(q, i)](pvec)
                     self.R[q, i, :n, :n] = np.array(J)
-                    self.R[q, i, :n, n] = np.array(r0).ravel()
-                    self.R[q, i, n, n] = 1.0
-                    self.reset_affine[q, i] = True
-            if not system.is_affine(nm):
+                    self.R[q, i, :n, n1 - 1] = np.array(r0).ravel()
+            if not self.affine[q]:
                 continue
-            self.affine[q] = True
-            A, b, C, d = system.affine_numeric(nm, pvec)
+            if q in pr.ext_functions:
+                A, b, C, d = (np.array(x) for x in pr.ext_functions[q](pvec))
+                b, d = b.ravel(), d.ravel()
+                C = C.reshape(-1, self.n_ext)
+            else:
+                A, b, C, d = system.affine_numeric(nm, pvec)
             M = np.zeros((n1, n1))
-            M[:n, :n] = A
-            M[:n, n] = b
+            M[:-1, :-1] = A
+            M[:-1, -1] = b
             h = _taylor_step(M, h_cap)
             self.H[q] = h
             Mh = M * h
@@ -276,23 +372,42 @@ class ModeTables:
             for j in range(1, m1):
                 self.PT[q, j] = self.PT[q, j - 1] @ Mh / j
             self.PHI[q] = sla.expm(Mh)
-            if ne:
+            if ne and self.kind[q] == "exact":
                 Cg = np.hstack([C, d[:, None]])
                 self.G[q, :ne] = np.einsum("ik,jkl->ijl", Cg, self.PT[q])
-        self.all_affine = bool(np.all(self.affine) and np.all(self.reset_affine[np.arange(ne_max)[None, :] < self.NE[:, None]]))
+        self.mask = np.concatenate([system.periodic_mask, np.zeros(self.n_ext - n, dtype=bool)])
+        self.P = np.asarray(pvec, float).copy()
+        self.h_cap = float(h_cap)
+        self._sr = (self.KIND, pr.pid_flow, pr.pid_guard, pr.pid_reset, pr.pid_osc, n, pr.K, self.P,
+                    float(h_cap) if math.isfinite(h_cap) else 1e300) + tuple(pr.programs) + (int(pr.max_length),)
+        self.all_affine = bool(self.compiled and pr.K == 0 and all(k == "exact" for k in self.kind)
+                               and np.all(pr.pid_reset < 0))
+        self._fk = fk
+
+    def kernel_tables(self):
+        """(EX, SR): the tuples the kernels take (see :mod:`.kernels`)."""
+        return ((self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS, self.TGT, self.R, self.POIN), self._sr)
 
     def kernel_args(self):
         return (self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS)
 
+    def augment(self, z):
+        """The kernels' extended state (z, oscillator states, 1) of a state z."""
+        w = np.zeros(self.n_ext + 1)
+        w[:self.n] = z
+        w[-1] = 1.0
+        self._fk.augment(w, self._sr)
+        return w
 
-def _mode_tables(system, pvec, h_cap):
+
+def _mode_tables(system, pvec, h_cap, legacy=False):
     cache = system._fun_cache.setdefault("_tables", {})
-    key = (pvec.tobytes(), h_cap)
+    key = (pvec.tobytes(), h_cap, legacy)
     tab = cache.get(key)
     if tab is None:
         if len(cache) > 256:
             cache.clear()
-        tab = ModeTables(system, pvec, h_cap)
+        tab = ModeTables(system, pvec, h_cap, legacy)
         cache[key] = tab
     return tab
 
@@ -408,8 +523,13 @@ def _segment_states(system, pvec, seg: Segment, t, tab=None):
 
         order = np.argsort(t)
         out = np.empty((t.size, system.n))
-        fk.sample_segment(tab.index[seg.mode], np.append(seg.z0, 1.0), np.ascontiguousarray(t[order] - seg.t0),
-                          tab.H, tab.PT, tab.PHI, out)
+        q = tab.index[seg.mode]
+        dts = np.ascontiguousarray(t[order] - seg.t0)
+        if tab.kind[q] == "series":
+            EX, SR = tab.kernel_tables()
+            fk.sample_series(q, np.asarray(seg.z0, float), dts, EX, SR, out)
+        else:
+            fk.sample_segment(q, tab.augment(seg.z0), dts, tab.H, tab.PT, tab.PHI, out)
         res = np.empty_like(out)
         res[order] = out
         return res
@@ -472,11 +592,9 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
         raise InputError(f"system {system.name} has no Poincare section, so 'periods' has no meaning; give t_end instead")
     mode = mode0 if mode0 is not None else system.infer_mode(z, pvec)
     system.mode(mode)
-    pf = system.period_function()
-    h_cap = min(opts.max_step, 0.5 * float(pf(pvec)) if pf is not None else 1.0)
-    tab = _mode_tables(system, pvec, h_cap)
+    tab = _mode_tables(system, pvec, _h_cap(system, pvec, opts), opts.general == "dop853")
     t_stop = t0 + t_end if math.isfinite(t_end) else math.inf
-    if tab.all_affine:
+    if tab.compiled:
         run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts, progress)
     else:
         run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts, progress)
@@ -499,21 +617,29 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
     return res
 
 
+def _h_cap(system, pvec, opts):
+    """Largest step of the exact-flow grids and of Taylor steps: half a forcing period (or one time unit)."""
+    pf = system.period_function()
+    return min(opts.max_step, 0.5 * float(pf(pvec)) if pf is not None else 1.0)
+
+
 def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=None):
     from . import kernels as fk
 
     n = system.n
-    w = np.append(z, 1.0)
+    nx = tab.n_ext
+    w = tab.augment(z)
     names = tab.names
-    mask = system.periodic_mask
+    mask = tab.mask
+    EX, SR = tab.kernel_tables()
     cap_seg = 4096 if opts.record else 1
     cap_p = 1024
     SEG_Q = np.empty(cap_seg, dtype=np.int64)
     SEG_T = np.empty((cap_seg, 2))
-    SEG_Z0 = np.empty((cap_seg, n))
-    SEG_Z1 = np.empty((cap_seg, n))
+    SEG_Z0 = np.empty((cap_seg, nx))
+    SEG_Z1 = np.empty((cap_seg, nx))
     SEG_X = np.empty(cap_seg, dtype=np.int64)
-    PZ = np.empty((cap_p, n))
+    PZ = np.empty((cap_p, nx))
     PT_T = np.empty(cap_p)
     PT_SEG = np.empty(cap_p, dtype=np.int64)
     segments, pt, pz, pseg = [], [], [], []
@@ -521,7 +647,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
     max_periods = -1 if periods is None else int(periods)
     seg_offset = 0
     WORK = np.zeros(4, dtype=np.int64)
-    PEND = np.empty(n + 1)
+    PEND = np.empty(nx + 1)
     steps_period, events_period = _work_bounds(system, opts)
     while True:
         # keep the Poincare history needed for steady-state checks at the start of the buffer
@@ -532,8 +658,8 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
         done_periods = len(pt)
         mp = -1 if max_periods < 0 else max(0, max_periods - done_periods)
         st, q, t, nseg, npz, n_events = fk.run_kernel(
-            q, w, t, t_stop, mp, npz0, opts.max_events, n_events, tab.H, tab.PT, tab.PHI, tab.G, tab.NE,
-            tab.DIRS, tab.TGT, tab.R, tab.POIN, opts.guard_tol, opts.max_chain, opts.zeno_events,
+            q, w, t, t_stop, mp, npz0, opts.max_events, n_events, EX, SR, opts.guard_tol, opts.max_chain,
+            opts.zeno_events,
             opts.zeno_window, opts.stop_at_steady, opts.steady_tol, opts.max_period,
             max(0, opts.min_periods - done_periods), mask, opts.record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X,
             PZ, PT_T, PT_SEG, CHUNK_STEPS, steps_period, events_period, WORK, PEND)
@@ -542,7 +668,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
             for k in range(nseg):
                 nm = names[SEG_Q[k]]
                 xi = SEG_X[k]
-                segments.append(Segment(nm, SEG_T[k, 0], SEG_T[k, 1], SEG_Z0[k].copy(), SEG_Z1[k].copy(),
+                segments.append(Segment(nm, SEG_T[k, 0], SEG_T[k, 1], SEG_Z0[k, :n].copy(), SEG_Z1[k, :n].copy(),
                                         exits[nm].exits[xi].name if xi >= 0 else None))
         for k in range(npz0, npz):
             pt.append(PT_T[k])
@@ -565,6 +691,9 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
         raise ZenoError(*_zeno_message(deque(ev), mode, "?"))
     if st in (fk.ST_STEPS, fk.ST_PEREVENTS):
         raise _limit_error(system, pvec, opts, st == fk.ST_STEPS, mode, t)
+    if st == fk.ST_FAIL:
+        raise _blowup_error(mode, t)
+    pz = [x[:n] for x in pz]
     status, message = {fk.ST_TIME: (0, "reached the final time"),
                        fk.ST_PERIODS: (0, f"simulated {periods} periods"),
                        fk.ST_STEADY: (1, "periodic steady state reached"),
@@ -573,9 +702,12 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
 
 
 def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=None):
-    """Event loop for systems with non-affine modes or resets (affine modes still use the exact flow)."""
+    """Event loop for systems with modes the kernels cannot integrate (operations the Taylor
+    interpreter does not know, or ``general="dop853"``): those take scipy's DOP853, the
+    others still use the compiled flows."""
     from . import kernels as fk
 
+    EX, SR = tab.kernel_tables()
     segments, pt, pz, pseg = [], [], [], []
     recent = deque(maxlen=opts.zeno_events)
     n_events = 0
@@ -590,8 +722,8 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         q = tab.index[md]
         ne = len(dirs_of[md])
         dfl = np.zeros(max(ne, 1), dtype=np.bool_)
-        if tab.affine[q]:
-            i = fk.firing(q, np.append(zz, 1.0), gt, tab.H, tab.G, tab.NE, tab.DIRS, dfl)
+        if tab.KIND[q] >= 0:
+            i = fk.firing_any(q, tab.augment(zz), gt, EX, SR, dfl)
             return (None if i < 0 else int(i)), dfl
         if not ne:
             return None, dfl
@@ -637,27 +769,31 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         q = tab.index[mode]
         dirs = dirs_of[mode]
         dense = None
-        if tab.affine[q]:
-            w_end = np.empty(system.n + 1)
-            scale = 1.0 + float(np.max(np.abs(z)))
-            w_cur, dfl, dt = np.append(z, 1.0), deflate, 0.0
+        if tab.KIND[q] >= 0:
+            w_cur = tab.augment(z)
+            w_end = np.empty_like(w_cur)
+            scale = float(np.max(1.0 + np.abs(w_cur[:-1])))
+            dfl, dt = deflate, 0.0
             while True:
                 budget = max(1, min(CHUNK_STEPS, steps_period + 1 - work[0]))
-                dt_k, ei, ns = fk.advance(q, w_cur, t_stop - t - dt, dfl, gt * scale, *tab.kernel_args(), w_end,
-                                          budget)
+                slack = fk.END_SLACK * max(1.0, abs(t_stop)) if math.isfinite(t_stop) else 0.0
+                dt_k, ei, ns = fk.advance_any(q, w_cur, t_stop - t - dt + slack, dfl, gt * scale, EX, SR, w_end,
+                                              budget)
                 dt += dt_k
                 work[0] += ns
+                if ei == -3:
+                    raise _blowup_error(mode, t + dt)
                 if ei != -2:
                     break
                 if work[0] > steps_period:
                     raise _limit_error(system, pvec, opts, True, mode, t + dt)
                 w_cur, dfl = w_end.copy(), np.zeros_like(deflate)
-            z1 = w_end[:-1]
+            z1 = w_end[:system.n]
             ei = None if ei < 0 else int(ei)
         else:
             dt, ei, z1, dense = _advance_general(system, mode, pvec, z, t, t_stop - t, dirs, deflate[:len(dirs)], opts,
                                                  work, lambda tt: _limit_error(system, pvec, opts, True, mode, tt))
-        t1 = t + dt if ei is not None else (t_stop if math.isfinite(t_stop) else t + dt)
+        t1 = min(t + dt, t_stop) if ei is not None else (t_stop if math.isfinite(t_stop) else t + dt)
         if opts.record:
             segments.append(Segment(mode, t, t1, z.copy(), np.asarray(z1, float).copy(),
                                     system.modes[mode].exits[ei].name if ei is not None else None, dense))
@@ -713,6 +849,11 @@ def _limit_error(system, pvec, opts, steps, mode, t):
         cause = f"the motion switches modes ever faster{per}"
         fix = "check the guards and resets, or raise SimulationOptions.max_events_per_period"
     return SimulationLimitError(f"simulation stopped at t = {t:.6g} in mode {mode}: {what}; {cause}; {fix}")
+
+
+def _blowup_error(mode, t):
+    return InputError(f"the state stopped being finite at t = {t:.6g} in mode {mode} (the solution blows up, or the "
+                      f"vector field is undefined there); check the model and its parameters")
 
 
 def _apply_reset(system, mode, i, z, pvec):
