@@ -225,3 +225,90 @@ def switches_x0(pa, pb):
         if which:
             on.add(which)
     return x / (1.0 - math.exp(-2 * math.pi))  # x_N = alpha x_0 + beta with alpha = e^{-2 pi}
+
+
+# --------------------------------------------------------------------------
+# off the plain exact-flow path: a sinusoidal boundary, a curved stop
+# --------------------------------------------------------------------------
+MOVING_STOP_DEFAULTS = dict(A=0.8, c=0.1, k=1.0, w=0.9, d=1.0, e=0.7, a=0.2)
+
+
+def moving_stop_oscillator(**kw):
+    """The impact oscillator of :func:`impact_oscillator` against a stop that moves
+    sinusoidally with the forcing (a sinusoidal boundary): the stop is at d + a sin x3, the
+    impact fires when x1 - d - a sin x3 reaches zero from below, and the velocity relative
+    to the stop (vs = a w cos x3) is reversed and scaled: x2 -> vs - e (x2 - vs)."""
+    p = dict(MOVING_STOP_DEFAULTS, **kw)
+    b = SystemBuilder("moving_stop_oscillator")
+    x1, x2, x3 = b.states("x1 x2 x3")
+    A, c, k, w, d, e, a = b.parameters(*[Parameter(nm, p[nm]) for nm in ("A", "c", "k", "w", "d", "e", "a")])
+    b.mode("free", [x2, A * ca.cos(x3) - c * x2 - k * x1, w])
+    vs = a * w * ca.cos(x3)
+    b.guard("wall", x1 - d - a * ca.sin(x3))
+    b.guard("phase", x3 - ca.pi)
+    b.transition("wall", direction=+1, source="free", target="free", reset={"x2": vs - e * (x2 - vs)}, name="impact")
+    b.transition("phase", direction=+1, source="free", target="free", reset={"x3": x3 - 2 * ca.pi}, name="phase")
+    b.poincare_section("phase")
+    b.forcing_period(2 * ca.pi / w)
+    return b.build()
+
+
+CIRCULAR_STOP_DEFAULTS = dict(A=0.4, c=0.1, kx=1.0, ky=1.3, w=0.9, R=1.0, e=0.8)
+
+
+def circular_stop_oscillator(**kw):
+    """A planar oscillator (stiffnesses kx, ky, damping c) driven by a rotating force of
+    amplitude A inside a circular stop of radius R (a curved guard): the impact fires when
+    x^2 + y^2 - R^2 reaches zero from below, and the normal velocity is reversed and scaled
+    by e (v -> v - (1 + e) (v . n) n, n = (x, y) / |(x, y)|); phase reset at ph = pi."""
+    p = dict(CIRCULAR_STOP_DEFAULTS, **kw)
+    b = SystemBuilder("circular_stop_oscillator")
+    x, vx, y, vy, ph = b.states("x vx y vy ph")
+    A, c, kx, ky, w, R, e = b.parameters(*[Parameter(nm, p[nm]) for nm in ("A", "c", "kx", "ky", "w", "R", "e")])
+    b.mode("free", [vx, A * ca.cos(ph) - c * vx - kx * x, vy, A * ca.sin(ph) - c * vy - ky * y, w])
+    r = ca.sqrt(x ** 2 + y ** 2)
+    nx, ny = x / r, y / r
+    vn = vx * nx + vy * ny
+    b.guard("wall", x ** 2 + y ** 2 - R ** 2)
+    b.guard("phase", ph - ca.pi)
+    b.transition("wall", direction=+1, source="free", target="free",
+                 reset={"vx": vx - (1 + e) * vn * nx, "vy": vy - (1 + e) * vn * ny}, name="impact")
+    b.transition("phase", direction=+1, source="free", target="free", reset={"ph": ph - 2 * ca.pi}, name="phase")
+    b.poincare_section("phase")
+    b.forcing_period(2 * ca.pi / w)
+    return b.build()
+
+
+def ivp_events(system, pvec, z0, t_end, *, rtol=1e-13, atol=1e-15, mode=None):
+    """Event-driven reference simulation with scipy's solve_ivp (DOP853, terminal events),
+    mode by mode, from the system's CasADi functions: list of (time, transition name) and
+    the list of states just after each event."""
+    from scipy.integrate import solve_ivp
+
+    pvec = np.asarray(pvec, float)
+    mode = mode or system.infer_mode(np.asarray(z0, float), pvec)
+    t, z = 0.0, np.array(z0, float)
+    events, states = [], []
+    while t < t_end:
+        f = system.rhs_function(mode)
+        exits = system.modes[mode].exits
+        evs = []
+        for i, ex in enumerate(exits):
+            g = ca.Function("g", [system.z, system.p], [ex.expr])
+
+            def ev(tt, yy, g=g):
+                return float(g(yy, pvec))
+            ev.terminal, ev.direction = True, ex.direction
+            evs.append(ev)
+        sol = solve_ivp(lambda tt, yy: np.array(f(yy, pvec)).ravel(), (t, t_end), z, method="DOP853", rtol=rtol,
+                        atol=atol, events=evs)
+        hits = [(te[0], i) for i, te in enumerate(sol.t_events) if len(te) and te[0] > t]
+        if not hits:
+            break
+        t, i = min(hits)
+        y = sol.y_events[i][0]
+        z = np.array(system.reset_function(mode, i)(y, pvec)).ravel()
+        events.append((t, exits[i].name))
+        states.append(z.copy())
+        mode = exits[i].target
+    return events, states

@@ -22,27 +22,34 @@ from hybridcont.errors import HybridContError, SimulationLimitError
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def long_period_system():
-    """Forced harmonic oscillator whose forcing period (2 pi / omega ~ 6e29) dwarfs its own time scale (1)."""
-    return rp.forced_harmonic(omega=1e-29, affine=True)
+def long_period(kind, omega):
+    """A forced oscillator whose forcing period 2 pi / omega may dwarf its own time scale (1):
+    exact flow ("exact"), exact flow with an oscillator for cos(omega s) ("oscillator"), or the
+    Duffing oscillator on the Taylor-series path ("series")."""
+    if kind == "series":
+        from hybridcont import load_problem
+
+        P = load_problem(ROOT / "problems" / "duffing")
+        return P.system, P.system.param_vector(w=omega), [0.3, 0.0, -np.pi]
+    S = rp.forced_harmonic(omega=omega, affine=kind == "exact")
+    return S, S.param_vector(), [0.3, 0.0, 0.0, 1.0, 0.0] if kind == "exact" else [0.3, 0.0, 0.0]
 
 
-@pytest.mark.parametrize("affine", [True, False])
-def test_steps_per_period_bound_raises(affine):
-    S = rp.forced_harmonic(omega=1e-29, affine=affine)
-    z0 = [0.3, 0.0, 0.0, 1.0, 0.0] if affine else [0.3, 0.0, 0.0]
+@pytest.mark.parametrize("kind", ["exact", "oscillator", "series"])
+def test_steps_per_period_bound_raises(kind):
+    S, pv, z0 = long_period(kind, 1e-29)
     opts = SimulationOptions(max_steps_per_period=2000)
     with pytest.raises(SimulationLimitError) as ei:
-        simulate(S, S.param_vector(), z0, periods=2, options=opts)
+        simulate(S, pv, z0, periods=2, options=opts)
     msg = str(ei.value)
     assert isinstance(ei.value, HybridContError)
     assert "more than 2000 integration steps within one forcing period" in msg and "forcing period 6.28" in msg
     assert len(msg.splitlines()) == 1
     # the bound counts steps between Poincare samples, not in the whole run: an ordinary period is unaffected
-    S1 = rp.forced_harmonic(affine=affine)
-    r = simulate(S1, S1.param_vector(), z0, periods=5, options=SimulationOptions(max_steps_per_period=200))
-    assert len(r.poincare_t) == 5
-    assert np.allclose(r.poincare_t, 2 * np.pi / 1.7 * np.arange(1, 6), rtol=0, atol=1e-9)
+    S1, pv1, z1 = long_period(kind, 1.7)
+    r = simulate(S1, pv1, z1, periods=20, options=SimulationOptions(max_steps_per_period=200))
+    assert len(r.poincare_t) == 20
+    assert np.allclose(r.poincare_t, 2 * np.pi / 1.7 * np.arange(1, 21), rtol=0, atol=1e-9)
 
 
 def test_events_per_period_bound_raises():
@@ -78,24 +85,23 @@ def test_long_segment_split_across_kernel_calls_is_one_segment():
 SCRIPT = textwrap.dedent("""
     import signal, sys, time
     sys.path.insert(0, {tests!r})
-    import reference_problems as rp
+    from test_simulator_bounds import long_period
     from hybridcont import SimulationOptions, simulate
     if {term}:
         signal.signal(signal.SIGTERM, lambda *a: sys.exit(3))
-    S = rp.forced_harmonic(omega=1e-29, affine={affine})
-    z0 = [0.3, 0.0, 0.0, 1.0, 0.0] if {affine} else [0.3, 0.0, 0.0]
+    S, pv, z0 = long_period({kind!r}, 1e-29)
     try:  # compile the kernels first
-        simulate(S, S.param_vector(), z0, periods=1, options=SimulationOptions(max_steps_per_period=20))
+        simulate(S, pv, z0, periods=1, options=SimulationOptions(max_steps_per_period=20))
     except Exception:
         pass
     print("running", flush=True)
-    simulate(S, S.param_vector(), z0, periods=1, options=SimulationOptions(max_steps_per_period=10**15))
+    simulate(S, pv, z0, periods=1, options=SimulationOptions(max_steps_per_period=10**15))
 """)
 
 
-@pytest.mark.parametrize("sig, affine", [(signal.SIGINT, True), (signal.SIGTERM, True)])
-def test_signal_ends_a_run_that_would_never_finish(sig, affine):
-    code = SCRIPT.format(tests=str(ROOT / "tests"), term=sig == signal.SIGTERM, affine=affine)
+@pytest.mark.parametrize("sig, kind", [(signal.SIGINT, "exact"), (signal.SIGTERM, "exact"), (signal.SIGINT, "series")])
+def test_signal_ends_a_run_that_would_never_finish(sig, kind):
+    code = SCRIPT.format(tests=str(ROOT / "tests"), term=sig == signal.SIGTERM, kind=kind)
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
@@ -121,6 +127,7 @@ def test_signal_ends_a_run_that_would_never_finish(sig, affine):
     assert waited < 10, waited
 
 
+@pytest.mark.slow
 def test_cli_long_period_exit_2_one_line():
     """`hybridcont simulate problems/capsule --periods 5 --T 1e30s` ends with exit 2 and one line
     (refused up front by the CLI's validation, or stopped by the step bound)."""

@@ -29,6 +29,7 @@ from . import series
 
 NSUB = 16
 KIND_EXACT, KIND_CURVED, KIND_SERIES = 0, 1, 2
+SERIES_STEP_COST = 20  # a Taylor step counts as this many exact-flow grid steps in a call's budget
 END_SLACK = 1e-14  # relative: events this close beyond the final time still count (at the final time)
 
 # status codes of run_kernel.  ST_FULL and ST_BUDGET: call again (a buffer is full, or the
@@ -565,7 +566,7 @@ def _steady_check(PZ, npz, mask, kmax, tol):
     return -1, 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr, record,
                SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
     """Transitions that fire at once at time t (recorded as zero-duration segments); w is
@@ -668,11 +669,12 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         scale = 1.0
         for k in range(n1 - 1):
             scale = max(scale, 1.0 + abs(w[k]))
-        budget = min(max_steps_call - steps_call, max_steps_period + 1 - WORK[WK_STEPS])
+        cost = SERIES_STEP_COST if SR[0][q] == KIND_SERIES else 1
+        budget = min((max_steps_call - steps_call) // cost, max_steps_period + 1 - WORK[WK_STEPS])
         # an event at the final time to rounding belongs to the run: look a few ulps beyond it
         dt, i, ns = advance_any(q, w, t_stop - t + END_SLACK * max(1.0, abs(t_stop)), deflate, gtol_rel * scale,
                                 EX, SR, w_end, max(budget, 1))
-        steps_call += ns
+        steps_call += ns * cost
         WORK[WK_CALL] = steps_call
         WORK[WK_STEPS] += ns
         if i <= -2:

@@ -775,7 +775,8 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
             scale = float(np.max(1.0 + np.abs(w_cur[:-1])))
             dfl, dt = deflate, 0.0
             while True:
-                budget = max(1, min(CHUNK_STEPS, steps_period + 1 - work[0]))
+                cost = fk.SERIES_STEP_COST if tab.KIND[q] == fk.KIND_SERIES else 1
+                budget = max(1, min(CHUNK_STEPS // cost, steps_period + 1 - work[0]))
                 slack = fk.END_SLACK * max(1.0, abs(t_stop)) if math.isfinite(t_stop) else 0.0
                 dt_k, ei, ns = fk.advance_any(q, w_cur, t_stop - t - dt + slack, dfl, gt * scale, EX, SR, w_end,
                                               budget)
