@@ -174,7 +174,7 @@ def taylor_eval(PTq, w, tau, out):
         tj *= tau
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _guard_tau(c, m1, d, deflated, lim, gtol):
     """First tau in (0, lim] where the guard with local Taylor coefficients c[:m1] (crossing
     direction d) fires, or -1.  c is signed in place.  ``deflated``: the guard is zero at
@@ -215,7 +215,20 @@ def _prg(SR):
 
 
 @njit(cache=True)
-def _guard_series_exact(q, w, PTq, pid, n, SR, Zs, W, OUT):
+def scratch(EX, SR, n1):
+    """Work arrays of the kernels (allocated once per kernel call, not per step or event):
+    (w, wn, c, Z, W, OUT, zn, GC, Z1, W1, OUT1)."""
+    m1 = EX[1].shape[1]
+    ne_max = EX[3].shape[1]
+    n = SR[5]
+    L = SR[21]
+    return (np.empty(n1), np.empty(n1), np.empty(m1), np.zeros((n, m1)), np.zeros((L, m1)),
+            np.zeros((n + ne_max, m1)), np.empty(n), np.empty((ne_max, 3)), np.empty((n, 1)), np.empty((L, 1)),
+            np.empty((max(n, n1), 1)))
+
+
+@njit(cache=True)
+def _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT):
     """Taylor coefficients (local time tau of the grid step) of the guards of an exact-flow
     mode with curved guards: the exact state polynomial pushed through the guard program."""
     m1 = PTq.shape[0]
@@ -226,32 +239,40 @@ def _guard_series_exact(q, w, PTq, pid, n, SR, Zs, W, OUT):
             for k in range(n1):
                 s += PTq[j, r, k] * w[k]
             Zs[r, j] = s
-    prg = _prg(SR)
-    series.prog_eval(pid, m1 - 1, False, 0, Zs, SR[7], W, OUT, *prg)
+    series.prog_eval(pid, m1 - 1, False, 0, Zs, P, W, OUT, *PRG)
 
 
 @njit(cache=True)
-def advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
-    """Advance exact-flow mode q from augmented state w0 by at most t_rem, taking at most
-    max_steps grid steps.
+def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps):
+    """Advance exact-flow mode q (guards linear in the extended state) from augmented state
+    w0 by at most t_rem, taking at most max_steps grid steps.
 
     Returns (dt, exit index, grid steps taken); the end state is written to w_out.  The exit
     index is -1 when t_rem is reached without an event, -2 when max_steps grid steps were
     taken first (continue from w_out with deflate all False)."""
-    H, PT, PHI, G, NE, DIRS = EX[0], EX[1], EX[2], EX[3], EX[4], EX[5]
+    n1 = w0.shape[0]
+    m1 = PT.shape[1]
+    e = np.empty((1, 1))
+    return _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps, -1, 0, H,
+                          (H, H, H, H, H, H, H, H, H, H, H, H), np.empty(n1), np.empty(n1), np.empty(m1), e, e, e)
+
+
+@njit(cache=True)
+def advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
+    """:func:`advance` for a mode whose guards are evaluated by their program on the exact flow."""
+    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], w_out, max_steps,
+                          SR[2][q], SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3], SC[4], SC[5])
+
+
+@njit(cache=True, inline="always")
+def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps, pid, n, P, PRG,
+                   w, wn, c, Zs, W, OUT):
     h = H[q]
     ne = NE[q]
     m1 = PT.shape[1]
     n1 = w0.shape[0]
-    w = w0.copy()
-    wn = np.empty(n1)
-    c = np.empty(m1)
-    pid = SR[2][q]
-    n = SR[5]
+    w[:] = w0
     curved = pid >= 0
-    Zs = np.empty((n, m1))
-    W = np.empty((SR[21] if curved else 1, m1))
-    OUT = np.empty((max(ne, 1), m1))
     t_done = 0.0
     first = True
     steps = 0
@@ -262,7 +283,7 @@ def advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
         best_tau = -1.0
         best_i = -1
         if curved and ne > 0:
-            _guard_series_exact(q, w, PT[q], pid, n, SR, Zs, W, OUT)
+            _guard_series_exact(w, PT[q], pid, n, P, PRG, Zs, W, OUT)
         for i in range(ne):
             if curved:
                 for j in range(m1):
@@ -328,7 +349,7 @@ def _series_eval(Z, n, m, s, out):
 
 
 @njit(cache=True)
-def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
+def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
     """Advance general mode q (Taylor series of its program) from w0 by at most t_rem; same
     returns as :func:`advance`, plus exit index -3 when the state stops being finite."""
     NE, DIRS = EX[4], EX[5]
@@ -337,12 +358,9 @@ def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
     pid = SR[1][q]
     m = series.TAYLOR_DEGREE
     m1 = m + 1
-    Z = np.zeros((n, m1))
-    W = np.zeros((SR[21], m1))
-    OUT = np.zeros((n + ne, m1))
-    c = np.empty(m1)
-    z = w0[:n].copy()
-    zn = np.empty(n)
+    Z, W, OUT, c, zn = SC[3], SC[4], SC[5], SC[2], SC[6]
+    z = SC[0][:n]
+    z[:] = w0[:n]
     prg = _prg(SR)
     w_out[:] = w0
     t_done = 0.0
@@ -398,11 +416,16 @@ def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
             return t_done, -2, steps
 
 
-@njit(cache=True)
-def advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps):
-    if SR[0][q] == KIND_SERIES:
-        return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps)
-    return advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps)
+@njit(cache=True, inline="always")
+def advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
+    """Advance mode q of any compiled kind (see :func:`advance`); SC: :func:`scratch`."""
+    kind = SR[0][q]
+    if kind == KIND_SERIES:
+        return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
+    if kind == KIND_CURVED:
+        return advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
+    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], w_out, max_steps,
+                          -1, SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3], SC[4], SC[5])
 
 
 @njit(cache=True)
@@ -411,32 +434,40 @@ def _firing_from(GC, ne, h, DIRSq, tol, deflate_out):
     best = -1
     best_v = 0.0
     for i in range(ne):
-        g = GC[i, 0]
-        dg = GC[i, 1] / h
-        ddg = 2.0 * GC[i, 2] / (h * h)
-        # a guard zero to rounding (e.g. the one just crossed) is deflated by advance(); its
-        # firing must then be decided as if it were exactly zero - by its derivatives - or a
-        # residue of 1e-9 on either side makes two reverse transitions chatter at one instant
-        zero = abs(g) <= 1e3 * tol
+        v, zero = _fires(GC[i, 0], GC[i, 1] / h, 2.0 * GC[i, 2] / (h * h), DIRSq[i], tol)
         deflate_out[i] = zero
-        d = DIRSq[i]
-        for sidx in range(2):
-            if d != 0 and sidx == 1:
-                break
-            s = float(d) if d != 0 else (1.0 if sidx == 0 else -1.0)
-            v = s * g
-            score = -1.0
-            if v > tol and not (zero and s * dg < -tol):
-                score = v
-            elif v >= -tol or zero:
-                d1 = s * dg
-                d2 = s * ddg
-                if d1 > tol or (abs(d1) <= tol and d2 > tol):
-                    score = 0.0
-            if score >= 0.0 and (best < 0 or score > best_v):
-                best = i
-                best_v = score
+        if v >= 0.0 and (best < 0 or v > best_v):
+            best = i
+            best_v = v
     return best
+
+
+@njit(cache=True)
+def _fires(g, dg, ddg, d, tol):
+    """(score, zero) of a guard with value g and time derivatives dg, ddg, crossing direction d:
+    score >= 0 if it fires at once (its violation, 0 at a touching zero), -1 if not; zero: the
+    guard is zero to rounding."""
+    # a guard zero to rounding (e.g. the one just crossed) is deflated by advance(); its
+    # firing must then be decided as if it were exactly zero - by its derivatives - or a
+    # residue of 1e-9 on either side makes two reverse transitions chatter at one instant
+    zero = abs(g) <= 1e3 * tol
+    best = -1.0
+    for sidx in range(2):
+        if d != 0 and sidx == 1:
+            break
+        s = float(d) if d != 0 else (1.0 if sidx == 0 else -1.0)
+        v = s * g
+        score = -1.0
+        if v > tol and not (zero and s * dg < -tol):
+            score = v
+        elif v >= -tol or zero:
+            d1 = s * dg
+            d2 = s * ddg
+            if d1 > tol or (abs(d1) <= tol and d2 > tol):
+                score = 0.0
+        if score > best:
+            best = score
+    return best, zero
 
 
 @njit(cache=True)
@@ -445,21 +476,31 @@ def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
     none); also marks in deflate_out the guards that are zero to rounding (to be deflated)."""
     ne = NE[q]
     n1 = w.shape[0]
+    h = H[q]
     scale = 1.0
     for k in range(n1 - 1):
         scale = max(scale, 1.0 + abs(w[k]))
-    GC = np.empty((max(ne, 1), 3))
+    tol = gtol_rel * scale
+    best = -1
+    best_v = 0.0
     for i in range(ne):
-        for j in range(3):
-            s = 0.0
-            for k in range(n1):
-                s += G[q, i, j, k] * w[k]
-            GC[i, j] = s
-    return _firing_from(GC, ne, H[q], DIRS[q], gtol_rel * scale, deflate_out)
+        g = 0.0
+        g1 = 0.0
+        g2 = 0.0
+        for k in range(n1):
+            g += G[q, i, 0, k] * w[k]
+            g1 += G[q, i, 1, k] * w[k]
+            g2 += G[q, i, 2, k] * w[k]
+        v, zero = _fires(g, g1 / h, 2.0 * g2 / (h * h), DIRS[q, i], tol)
+        deflate_out[i] = zero
+        if v >= 0.0 and (best < 0 or v > best_v):
+            best = i
+            best_v = v
+    return best
 
 
 @njit(cache=True)
-def firing_any(q, w, gtol_rel, EX, SR, deflate_out):
+def firing_any(q, w, gtol_rel, EX, SR, deflate_out, SC):
     """:func:`firing` for a mode of any kind (the guard series of curved or general modes)."""
     H, PT, G, NE, DIRS = EX[0], EX[1], EX[3], EX[4], EX[5]
     kind = SR[0][q]
@@ -473,19 +514,14 @@ def firing_any(q, w, gtol_rel, EX, SR, deflate_out):
     scale = 1.0
     for k in range(n1 - 1):
         scale = max(scale, 1.0 + abs(w[k]))
-    m1 = PT.shape[1]
-    W = np.empty((SR[21], m1))
-    GC = np.empty((ne, 3))
+    W, GC, Zs, OUT = SC[4], SC[7], SC[3], SC[5]
     if kind == KIND_CURVED:
-        Zs = np.empty((n, m1))
-        OUT = np.empty((ne, m1))
-        _guard_series_exact(q, w, PT[q], SR[2][q], n, SR, Zs, W, OUT)
+        _guard_series_exact(w, PT[q], SR[2][q], n, SR[7], _prg(SR), Zs, W, OUT)
         for i in range(ne):
             for j in range(3):
                 GC[i, j] = OUT[i, j]
         return _firing_from(GC, ne, H[q], DIRS[q], gtol_rel * scale, deflate_out)
-    Z = np.zeros((n, m1))
-    OUT = np.zeros((n + ne, m1))
+    Z = SC[3]
     for i in range(n):
         Z[i, 0] = w[i]
     prg = _prg(SR)
@@ -497,7 +533,7 @@ def firing_any(q, w, gtol_rel, EX, SR, deflate_out):
 
 
 @njit(cache=True)
-def reset_any(q, i, w, wr, EX, SR):
+def reset_any(q, i, w, wr, EX, SR, SC):
     """State after exit i of mode q: the affine reset R[q, i] or the reset program; then the
     oscillator states of the extended state are set from the new state (cos, sin of their phases)."""
     R = EX[7]
@@ -511,32 +547,28 @@ def reset_any(q, i, w, wr, EX, SR):
                 acc += R[q, i, r, k] * w[k]
             wr[r] = acc
     else:
-        Z = np.empty((n, 1))
+        Z, W, OUT = SC[8], SC[9], SC[10]
         for r in range(n):
             Z[r, 0] = w[r]
-        W = np.empty((SR[21], 1))
-        OUT = np.empty((n, 1))
         prg = _prg(SR)
         series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
         for r in range(n):
             wr[r] = OUT[r, 0]
     wr[n1 - 1] = 1.0
-    augment(wr, SR)
+    augment(wr, SR, SC)
 
 
-@njit(cache=True)
-def augment(w, SR):
+@njit(cache=True, inline="always")
+def augment(w, SR, SC):
     """Set the oscillator entries w[n:n+2K] = (cos a_j, sin a_j) of the extended state from w[:n]."""
     pid = SR[4][0]
     if pid < 0:
         return
     n = SR[5]
-    Z = np.empty((n, 1))
+    Z, W, OUT = SC[8], SC[9], SC[10]
     for r in range(n):
         Z[r, 0] = w[r]
     no = SR[20][pid]
-    W = np.empty((SR[21], 1))
-    OUT = np.empty((no, 1))
     prg = _prg(SR)
     series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
     for r in range(no):
@@ -566,17 +598,21 @@ def _steady_check(PZ, npz, mask, kmax, tol):
     return -1, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr, record,
-               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG):
+               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC):
     """Transitions that fire at once at time t (recorded as zero-duration segments); w is
     updated in place.  Returns (ok, q, nseg, npz, nev); ok is False after more than
     max_chain of them (Zeno)."""
-    TGT, POIN = EX[6], EX[8]
+    H, G, NE, DIRS, TGT, R, POIN = EX[0], EX[3], EX[4], EX[5], EX[6], EX[7], EX[8]
+    KIND, PIDR, K = SR[0], SR[3], SR[6]
     n1 = w.shape[0]
     chain = 0
     while True:
-        i = firing_any(q, w, gtol_rel, EX, SR, deflate)
+        if KIND[q] == KIND_EXACT:
+            i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
+        else:
+            i = firing_any(q, w, gtol_rel, EX, SR, deflate, SC)
         if i < 0:
             return True, q, nseg, npz, nev
         chain += 1
@@ -590,7 +626,15 @@ def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr
             SEG_Z1[nseg, :] = w[: n1 - 1]
             SEG_X[nseg] = i
             nseg += 1
-        reset_any(q, i, w, wr, EX, SR)
+        if PIDR[q, i] < 0 and K == 0:
+            for r in range(n1):
+                acc = 0.0
+                for k in range(n1):
+                    acc += R[q, i, r, k] * w[k]
+                wr[r] = acc
+            wr[n1 - 1] = 1.0
+        else:
+            reset_any(q, i, w, wr, EX, SR, SC)
         w[:] = wr
         nev += 1
         if POIN[q, i]:
@@ -623,7 +667,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     ``WORK`` (int64, kept across calls): [WK_STEPS] steps and [WK_EVENTS] events since the
     last Poincare sample, [WK_RESUME] 1 if a segment is in progress (started at time
     PEND[0] from state PEND[1:]), [WK_CALL] steps of this call (output)."""
-    G, TGT, POIN = EX[3], EX[6], EX[8]
+    H, PT, PHI, G, NE, DIRS, TGT, R, POIN = EX
+    KIND, PIDR, K = SR[0], SR[3], SR[6]
     n1 = w.shape[0]
     ne_max = G.shape[1]
     cap_seg = SEG_Q.shape[0]
@@ -637,6 +682,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     w_end = np.empty(n1)
     wr = np.empty(n1)
     seg_z0 = np.empty(n1 - 1)
+    SC = scratch(EX, SR, n1)
     margin = max_chain + 2
     steps_call = 0
     WORK[WK_CALL] = 0
@@ -649,7 +695,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     else:
         # immediate transitions at the initial state
         ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
-                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC)
         if not ok:
             return ST_CHAIN, q, t, nseg, npz, nev
         seg_t0 = t
@@ -672,8 +718,13 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         cost = SERIES_STEP_COST if SR[0][q] == KIND_SERIES else 1
         budget = min((max_steps_call - steps_call) // cost, max_steps_period + 1 - WORK[WK_STEPS])
         # an event at the final time to rounding belongs to the run: look a few ulps beyond it
-        dt, i, ns = advance_any(q, w, t_stop - t + END_SLACK * max(1.0, abs(t_stop)), deflate, gtol_rel * scale,
-                                EX, SR, w_end, max(budget, 1))
+        t_rem = t_stop - t + END_SLACK * max(1.0, abs(t_stop))
+        if KIND[q] == KIND_EXACT:
+            dt, i, ns = _advance_exact(q, w, t_rem, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end,
+                                       max(budget, 1), -1, 0, H, (H, H, H, H, H, H, H, H, H, H, H, H), SC[0], SC[1],
+                                       SC[2], SC[3], SC[4], SC[5])
+        else:
+            dt, i, ns = advance_any(q, w, t_rem, deflate, gtol_rel * scale, EX, SR, w_end, max(budget, 1), SC)
         steps_call += ns * cost
         WORK[WK_CALL] = steps_call
         WORK[WK_STEPS] += ns
@@ -705,7 +756,15 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         if i < 0:
             w[:] = w_end
             return ST_TIME, q, t, nseg, npz, nev
-        reset_any(q, i, w_end, wr, EX, SR)
+        if PIDR[q, i] < 0 and K == 0:
+            for r in range(n1):
+                acc = 0.0
+                for k in range(n1):
+                    acc += R[q, i, r, k] * w_end[k]
+                wr[r] = acc
+            wr[n1 - 1] = 1.0
+        else:
+            reset_any(q, i, w_end, wr, EX, SR, SC)
         w[:] = wr
         nev += 1
         ring[nring % zeno_n] = t
@@ -731,7 +790,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         # immediate transitions
         nev_before = nev
         ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
-                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG)
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC)
         if npz > npz_before + (1 if poin else 0):
             WORK[WK_STEPS] = 0
             WORK[WK_EVENTS] = 0
@@ -781,7 +840,7 @@ def sample_series(q, z0, dts, EX, SR, out):
     m1 = m + 1
     Z = np.zeros((n, m1))
     W = np.zeros((SR[21], m1))
-    OUT = np.zeros((n + ne, m1))
+    OUT = np.zeros((n + EX[3].shape[1], m1))
     z = z0[:n].copy()
     zn = np.empty(n)
     prg = _prg(SR)

@@ -243,6 +243,16 @@ class _Programs:
         nq = len(names)
         ne_max = max(1, max(len(system.modes[nm].exits) for nm in names))
         self.kind = []
+        self.NE = np.array([len(system.modes[nm].exits) for nm in names], dtype=np.int64)
+        self.DIRS = np.zeros((nq, ne_max), dtype=np.int64)
+        self.TGT = np.zeros((nq, ne_max), dtype=np.int64)
+        self.POIN = np.zeros((nq, ne_max), dtype=np.bool_)
+        index = {nm: k for k, nm in enumerate(names)}
+        for q, nm in enumerate(names):
+            for i, e in enumerate(system.modes[nm].exits):
+                self.DIRS[q, i] = e.direction
+                self.TGT[q, i] = index[e.target]
+                self.POIN[q, i] = e.name == system.poincare
         self.pid_flow = np.full(nq, -1, dtype=np.int64)
         self.pid_guard = np.full(nq, -1, dtype=np.int64)
         self.pid_reset = np.full((nq, ne_max), -1, dtype=np.int64)
@@ -267,7 +277,7 @@ class _Programs:
                     continue
                 J = ca.jacobian(e.reset, z)
                 if not ca.depends_on(J, z):
-                    self.reset_jac[(q, i)] = ca.Function("R", [p], [ca.densify(J), ca.substitute(e.reset, z, ca.DM.zeros(system.n))])
+                    self.reset_jac[(q, i)] = (ca.densify(J), ca.densify(ca.substitute(e.reset, z, ca.DM.zeros(system.n))))
                 elif not legacy:
                     try:
                         self.pid_reset[q, i] = ps.add(e.reset, z, p)
@@ -275,25 +285,44 @@ class _Programs:
                         self.kind[q] = "fallback"
         if self.K:
             self.pid_osc[0] = ps.add(fs.oscillator_states, z, p)
+        self.KIND = np.array([KIND_CODES.get(k, -1) for k in self.kind], dtype=np.int64)
         self.programs = ps.arrays()
         self.max_length = ps.max_length
         self.compiled = "fallback" not in self.kind and not (legacy and any(
             e.reset is not None and (q, i) not in self.reset_jac
             for q, nm in enumerate(names) for i, e in enumerate(system.modes[nm].exits)))
-        self.ext_functions = {}
+        # every number the tables need at a parameter vector, from one CasADi call: the
+        # extended (A, b, C, d) of the exact-flow modes and the affine resets (J, r0)
+        outs, self.slots = [], {}
         for q, nm in enumerate(names):
-            if self.kind[q] in ("exact", "curved"):
-                mf = fs.modes[nm]
-                if not legacy:
-                    zx = fs.z_ext
-                    zero = ca.DM.zeros(zx.shape[0])
-                    A = ca.jacobian(mf.rhs, zx)
-                    b = ca.substitute(mf.rhs, zx, zero)
-                    g = mf.guards if mf.guards is not None else ca.SX(0, 1)
-                    C = ca.jacobian(g, zx)
-                    d = ca.substitute(g, zx, zero)
-                    self.ext_functions[q] = ca.Function("abx", [p], [ca.densify(A), ca.densify(b), ca.densify(C),
-                                                                    ca.densify(d)])
+            if self.kind[q] not in ("exact", "curved"):
+                continue
+            if legacy:
+                zx, rhs = z, system.modes[nm].rhs
+                g = ca.vertcat(*[e.expr for e in system.modes[nm].exits]) if system.modes[nm].exits else ca.SX(0, 1)
+            else:
+                zx, rhs, g = fs.z_ext, fs.modes[nm].rhs, fs.modes[nm].guards
+                if g is None:
+                    g = ca.SX(0, 1)
+            zero = ca.DM.zeros(zx.shape[0])
+            self.slots[("mode", q)] = len(outs)
+            outs += [ca.densify(ca.jacobian(rhs, zx)), ca.densify(ca.substitute(rhs, zx, zero)),
+                     ca.densify(ca.jacobian(g, zx)), ca.densify(ca.substitute(g, zx, zero))]
+        for key, (J, r0) in self.reset_jac.items():
+            self.slots[("reset",) + key] = len(outs)
+            outs += [J, r0]
+        # one flat output (column-major blocks): a single conversion to numpy per parameter vector
+        self.shapes = [o.shape for o in outs]
+        self.offsets = np.cumsum([0] + [r * c for r, c in self.shapes])
+        self.numeric = ca.Function("tables", [p], [ca.vertcat(*[ca.vec(o) for o in outs])]) if outs else None
+
+    def values(self, pvec):
+        """The blocks of :attr:`numeric` at ``pvec`` as numpy arrays."""
+        if self.numeric is None:
+            return []
+        flat = np.asarray(self.numeric(pvec)).ravel()
+        return [flat[a:b].reshape(shape, order="F") for a, b, shape in zip(self.offsets[:-1], self.offsets[1:],
+                                                                           self.shapes)]
 
 
 def _programs(system, legacy=False):
@@ -334,47 +363,38 @@ class ModeTables:
         self.PT = np.zeros((nq, m1, n1, n1))
         self.PHI = np.zeros((nq, n1, n1))
         self.G = np.zeros((nq, ne_max, m1, n1))
-        self.NE = np.zeros(nq, dtype=np.int64)
-        self.DIRS = np.zeros((nq, ne_max), dtype=np.int64)
-        self.TGT = np.zeros((nq, ne_max), dtype=np.int64)
-        self.R = np.zeros((nq, ne_max, n1, n1))
-        self.POIN = np.zeros((nq, ne_max), dtype=np.bool_)
-        self.KIND = np.array([KIND_CODES.get(k, -1) for k in self.kind], dtype=np.int64)
+        self.NE, self.DIRS, self.TGT, self.POIN, self.KIND = pr.NE, pr.DIRS, pr.TGT, pr.POIN, pr.KIND
+        self.R = np.repeat(np.repeat(np.eye(n1)[None, None], nq, axis=0), ne_max, axis=1)
         self.affine = np.array([k in ("exact", "curved") for k in self.kind])
+        vals = pr.values(np.asarray(pvec, float))
+        Ms = np.zeros((nq, n1, n1))
+        Cgs = np.zeros((nq, ne_max, n1))
+        nx = self.n_ext if not legacy else n
+        for (q, i) in pr.reset_jac:
+            k = pr.slots[("reset", q, i)]
+            self.R[q, i, :n, :n] = vals[k]
+            self.R[q, i, :n, n1 - 1] = vals[k + 1].ravel()
         for q, nm in enumerate(self.names):
-            md = system.modes[nm]
-            ne = len(md.exits)
-            self.NE[q] = ne
-            for i, e in enumerate(md.exits):
-                self.DIRS[q, i] = e.direction
-                self.TGT[q, i] = self.index[e.target]
-                self.POIN[q, i] = e.name == system.poincare
-                self.R[q, i] = np.eye(n1)
-                if (q, i) in pr.reset_jac:
-                    J, r0 = pr.reset_jac[(q, i)](pvec)
-                    self.R[q, i, :n, :n] = np.array(J)
-                    self.R[q, i, :n, n1 - 1] = np.array(r0).ravel()
+            ne = int(self.NE[q])
             if not self.affine[q]:
                 continue
-            if q in pr.ext_functions:
-                A, b, C, d = (np.array(x) for x in pr.ext_functions[q](pvec))
-                b, d = b.ravel(), d.ravel()
-                C = C.reshape(-1, self.n_ext)
-            else:
-                A, b, C, d = system.affine_numeric(nm, pvec)
+            k = pr.slots[("mode", q)]
+            A, b, C, d = vals[k], vals[k + 1].ravel(), vals[k + 2].reshape(-1, nx), vals[k + 3].ravel()
             M = np.zeros((n1, n1))
             M[:-1, :-1] = A
             M[:-1, -1] = b
-            h = _taylor_step(M, h_cap)
-            self.H[q] = h
-            Mh = M * h
-            self.PT[q, 0] = np.eye(n1)
-            for j in range(1, m1):
-                self.PT[q, j] = self.PT[q, j - 1] @ Mh / j
-            self.PHI[q] = sla.expm(Mh)
+            self.H[q] = _taylor_step(M, h_cap)
+            Ms[q] = M * self.H[q]
             if ne and self.kind[q] == "exact":
-                Cg = np.hstack([C, d[:, None]])
-                self.G[q, :ne] = np.einsum("ik,jkl->ijl", Cg, self.PT[q])
+                Cgs[q, :ne] = np.hstack([C, d[:, None]])
+        # Taylor matrices (M h)^j / j! of all modes at once
+        self.PT[:, 0] = np.eye(n1)
+        for j in range(1, m1):
+            self.PT[:, j] = self.PT[:, j - 1] @ Ms / j
+        # exp(M h): the Taylor sum is exact to rounding by the choice of h (the step of the
+        # grid and the polynomial inside a step are then one and the same flow)
+        self.PHI[:] = self.PT.sum(axis=1)
+        self.G[:] = np.einsum("qik,qjkl->qijl", Cgs, self.PT)
         self.mask = np.concatenate([system.periodic_mask, np.zeros(self.n_ext - n, dtype=bool)])
         self.P = np.asarray(pvec, float).copy()
         self.h_cap = float(h_cap)
@@ -396,7 +416,7 @@ class ModeTables:
         w = np.zeros(self.n_ext + 1)
         w[:self.n] = z
         w[-1] = 1.0
-        self._fk.augment(w, self._sr)
+        self._fk.augment(w, self._sr, self._fk.scratch(*self.kernel_tables(), self.n_ext + 1))
         return w
 
 
@@ -632,6 +652,7 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
     names = tab.names
     mask = tab.mask
     EX, SR = tab.kernel_tables()
+    exit_names = [[e.name for e in system.modes[nm].exits] + [None] for nm in names]  # [-1]: no exit
     cap_seg = 4096 if opts.record else 1
     cap_p = 1024
     SEG_Q = np.empty(cap_seg, dtype=np.int64)
@@ -663,13 +684,11 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
             opts.zeno_window, opts.stop_at_steady, opts.steady_tol, opts.max_period,
             max(0, opts.min_periods - done_periods), mask, opts.record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X,
             PZ, PT_T, PT_SEG, CHUNK_STEPS, steps_period, events_period, WORK, PEND)
-        if opts.record:
-            exits = system.modes
-            for k in range(nseg):
-                nm = names[SEG_Q[k]]
-                xi = SEG_X[k]
-                segments.append(Segment(nm, SEG_T[k, 0], SEG_T[k, 1], SEG_Z0[k, :n].copy(), SEG_Z1[k, :n].copy(),
-                                        exits[nm].exits[xi].name if xi >= 0 else None))
+        if opts.record and nseg:
+            # one copy per kernel call; the segments hold rows of it
+            Z0, Z1, TT = SEG_Z0[:nseg, :n].copy(), SEG_Z1[:nseg, :n].copy(), SEG_T[:nseg].tolist()
+            for k, (qk, xk) in enumerate(zip(SEG_Q[:nseg].tolist(), SEG_X[:nseg].tolist())):
+                segments.append(Segment(names[qk], TT[k][0], TT[k][1], Z0[k], Z1[k], exit_names[qk][xk]))
         for k in range(npz0, npz):
             pt.append(PT_T[k])
             pz.append(PZ[k].copy())
@@ -723,7 +742,7 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
         ne = len(dirs_of[md])
         dfl = np.zeros(max(ne, 1), dtype=np.bool_)
         if tab.KIND[q] >= 0:
-            i = fk.firing_any(q, tab.augment(zz), gt, EX, SR, dfl)
+            i = fk.firing_any(q, tab.augment(zz), gt, EX, SR, dfl, fk.scratch(EX, SR, tab.n_ext + 1))
             return (None if i < 0 else int(i)), dfl
         if not ne:
             return None, dfl
@@ -779,7 +798,7 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
                 budget = max(1, min(CHUNK_STEPS // cost, steps_period + 1 - work[0]))
                 slack = fk.END_SLACK * max(1.0, abs(t_stop)) if math.isfinite(t_stop) else 0.0
                 dt_k, ei, ns = fk.advance_any(q, w_cur, t_stop - t - dt + slack, dfl, gt * scale, EX, SR, w_end,
-                                              budget)
+                                              budget, fk.scratch(EX, SR, tab.n_ext + 1))
                 dt += dt_k
                 work[0] += ns
                 if ei == -3:
