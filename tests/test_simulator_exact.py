@@ -17,7 +17,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from hybridcont import SimulationOptions, ZenoError, load_problem, simulate
+from hybridcont import Parameter, SimulationOptions, SystemBuilder, ZenoError, load_problem, simulate
 from hybridcont.simulation.simulator import flow_exact
 
 import reference_problems as rp
@@ -753,3 +753,46 @@ def test_impact_oscillator_general_path_event_times():
     assert len(ref) > 10 and sum(1 for _, nm in ref if nm == "impact") > 5
     assert [nm for _, nm in got] == [nm for _, nm in ref]
     assert max(abs(a[0] - b[0]) for a, b in zip(got, ref)) < 1e-8
+
+
+# --------------------------------------------------------------------------
+# period detection: a multiplier near -1 is no period doubling
+# --------------------------------------------------------------------------
+def alternating_map(mu, c=0.02):
+    """x -> mu x + c once per unit time (s' = 1, s -> 0 at s = 1): the fixed point c / (1 - mu)
+    is approached with alternating deviations when mu < 0."""
+    b = SystemBuilder("alternating_map")
+    x, s = b.states("x s")
+    m, cc = b.parameters(Parameter("mu", mu), Parameter("c", c))
+    b.mode("run", [0 * x, 1 + 0 * s])
+    b.guard("tick", s - 1)
+    b.transition("tick", direction=1, source="run", target="run", reset={"x": m * x + cc, "s": 0 * s}, name="tick")
+    b.poincare_section("tick")
+    b.forcing_period(1 + 0 * m)
+    return b.build()
+
+
+@pytest.mark.parametrize("mu", [-0.99, -0.9, 0.5])
+def test_slow_alternating_convergence_is_period_one(mu):
+    S = alternating_map(mu)
+    opts = SimulationOptions(stop_at_steady=True, steady_tol=1e-9, min_periods=10)
+    r = simulate(S, S.param_vector(), [0.5, 0.0], periods=20000, options=opts)
+    assert r.steady is not None and r.steady.k == 1, (r.message, r.steady and r.steady.k)
+    xs = 0.02 / (1 - mu)
+    assert abs(r.steady.z_start[0] - xs) < 1e-9 / (1 - abs(mu)) + 1e-12
+    # the same samples read afterwards (detect_period on the Poincare samples): period one as well
+    from hybridcont import detect_period
+
+    k, _ = detect_period(r.poincare_z, tol=1e-9)
+    assert k == 1
+
+
+def test_period_two_orbit_stays_period_two():
+    """Samples alternating between two values are period two, however long they run."""
+    from hybridcont import detect_period
+
+    P = np.array([[0.3 if n % 2 else -0.2, 1.0] for n in range(40)])
+    assert detect_period(P, tol=1e-9)[0] == 2
+    # converging to the 2-cycle with deviations shrinking by 0.5 per period: still period two
+    Q = np.array([[(0.3 if n % 2 else -0.2) + 0.5 ** n, 1.0] for n in range(80)])
+    assert detect_period(Q, tol=1e-9)[0] == 2

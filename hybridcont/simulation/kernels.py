@@ -576,24 +576,31 @@ def augment(w, SR, SC):
 
 
 @njit(cache=True)
+def _mismatch(PZ, a, lag, mask):
+    scale = 1.0
+    e = 0.0
+    for r in range(mask.shape[0]):
+        if mask[r]:
+            scale = max(scale, 1.0 + abs(PZ[a, r]))
+            e = max(e, abs(PZ[a, r] - PZ[a - lag, r]))
+    return e / scale
+
+
+@njit(cache=True)
 def _steady_check(PZ, npz, mask, kmax, tol):
+    """:func:`hybridcont.simulation.simulator.detect_period` on the samples PZ[:npz] (two repeats)."""
     for k in range(1, kmax + 1):
         if npz < 2 * k + 1:
             return -1, 0.0
-        err = 0.0
-        for cidx in range(2):
-            a = npz - 1 - cidx * k
-            b = a - k
-            scale = 1.0
-            for r in range(mask.shape[0]):
-                if mask[r]:
-                    scale = max(scale, 1.0 + abs(PZ[a, r]))
-            e = 0.0
-            for r in range(mask.shape[0]):
-                if mask[r]:
-                    e = max(e, abs(PZ[a, r] - PZ[b, r]))
-            err = max(err, e / scale)
+        err = max(_mismatch(PZ, npz - 1, k, mask), _mismatch(PZ, npz - 1 - k, k, mask))
         if err <= tol:
+            for d in range(1, k):
+                if k % d == 0 and npz >= 3 * d + 1:
+                    m0 = _mismatch(PZ, npz - 1, d, mask)
+                    m1 = _mismatch(PZ, npz - 1 - d, d, mask)
+                    m2 = _mismatch(PZ, npz - 1 - 2 * d, d, mask)
+                    if m1 - m0 > 1e-3 * m1 and m2 - m1 > 1e-3 * m2:
+                        return -1, 0.0
             return k, err
     return -1, 0.0
 

@@ -47,7 +47,7 @@ from ..errors import InputError, SimulationLimitError, ZenoError
 from ..model.system import HybridSystem, firing_index
 
 __all__ = ["SimulationOptions", "Segment", "SimulationResult", "SteadyState", "simulate", "detect_period",
-           "flow_exact"]
+           "flow_exact", "segment_states", "mode_tables"]
 
 _TAYLOR_DEGREE = 20
 _TAYLOR_TOL = 1e-17
@@ -420,6 +420,21 @@ class ModeTables:
         return w
 
 
+def mode_tables(system, pvec, options=None) -> ModeTables:
+    """The kernels' numeric tables of ``system`` at parameter vector ``pvec`` (cached on the
+    system), as :func:`simulate` builds them with ``options``."""
+    opts = options or SimulationOptions()
+    pvec = np.asarray(pvec, float)
+    return _mode_tables(system, pvec, _h_cap(system, pvec, opts), opts.general == "dop853")
+
+
+def segment_states(result, seg, t):
+    """States (len(t) x n) of segment ``seg`` of simulation ``result`` at times ``t`` (clipped to
+    the segment): its exact flow, its Taylor steps taken again, or its DOP853 dense output."""
+    return _segment_states(result.system, result.pvec, seg, np.atleast_1d(np.asarray(t, float)),
+                           result._tables() if seg.dense is None else None)
+
+
 def _mode_tables(system, pvec, h_cap, legacy=False):
     cache = system._fun_cache.setdefault("_tables", {})
     key = (pvec.tobytes(), h_cap, legacy)
@@ -563,7 +578,11 @@ def _segment_states(system, pvec, seg: Segment, t, tab=None):
 def detect_period(P, *, tol, max_period=8, confirm=2):
     """Smallest k <= max_period with |P[-1] - P[-1-k]| <= tol (and ``confirm``-1 earlier repeats).
 
-    ``P`` holds Poincare samples of the periodic states, one per row.
+    ``P`` holds Poincare samples of the periodic states, one per row.  A k is not taken
+    while the lag-d mismatches of a proper divisor d of k still fall steadily (by more than
+    1e-3 of themselves per d samples, twice in a row): the samples are then approaching a
+    period-d orbit with alternating deviations (a multiplier near -1 makes lag-2d samples
+    agree long before lag-d ones), and the run is not steady yet.
     Returns (k, error) or (None, smallest mismatch found)."""
     P = np.asarray(P, float)
     N = len(P)
@@ -573,14 +592,26 @@ def detect_period(P, *, tol, max_period=8, confirm=2):
             break
         err = 0.0
         for c in range(confirm):
-            a = P[N - 1 - c * k]
-            b = P[N - 1 - (c + 1) * k]
-            scale = 1.0 + float(np.max(np.abs(a)))
-            err = max(err, float(np.max(np.abs(a - b))) / scale)
+            err = max(err, _mismatch(P, N - 1 - c * k, k))
         best = min(best, err)
         if err <= tol:
+            if any(_still_falling(P, N, d) for d in range(1, k) if k % d == 0):
+                return None, best
             return k, err
     return None, best
+
+
+def _mismatch(P, i, lag):
+    a, b = P[i], P[i - lag]
+    return float(np.max(np.abs(a - b))) / (1.0 + float(np.max(np.abs(a))))
+
+
+def _still_falling(P, N, d):
+    """True if the lag-d mismatches at the last three lag-d steps fall by more than 1e-3 each."""
+    if N < 3 * d + 1:
+        return False
+    m0, m1, m2 = (_mismatch(P, N - 1 - j * d, d) for j in range(3))
+    return m1 - m0 > 1e-3 * m1 and m2 - m1 > 1e-3 * m2
 
 
 # --------------------------------------------------------------------------
