@@ -486,7 +486,8 @@ def h5_mutation(draw, n_objects):
     return ops
 
 
-def _apply_h5(path, ops):
+def _apply_h5(path, ops, focus=None):
+    """Apply the mutations; ``focus``: mutate only objects whose name contains it (when any does)."""
     for op, i, frac in ops:
         if op in ("truncate_bytes", "junk_bytes"):
             b = bytearray(path.read_bytes())
@@ -496,6 +497,8 @@ def _apply_h5(path, ops):
         try:
             with h5py.File(path, "a") as f:
                 objs = _h5_objects(f)
+                if focus and any(focus in o for o in objs):
+                    objs = [o for o in objs if focus in o]
                 if not objs:
                     continue
                 name = objs[i % len(objs)]
@@ -519,7 +522,7 @@ def _h5_case(source, ops, command):
         d = Path(d)
         p = d / "in.h5"
         p.write_bytes(Path(source).read_bytes())
-        _apply_h5(p, ops)
+        _apply_h5(p, ops, focus="profiles" if command == "start" and ops[0][2] < 0.6 else None)
         if command == "info":
             check_cli("HDF5 inputs (info)", ["info", p, "--json"], d, inputs=[p])
         elif command == "plot":

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -534,11 +535,39 @@ def read_profile(path, branch: str, index: int) -> dict:
             out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
                        (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
             n = len(out["modes"])
-            out["segments"] = [pg[f"seg{i}"][()] for i in range(n)]
+            out["segments"] = [np.asarray(pg[f"seg{i}"][()], float) for i in range(n)]
             out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
-            out["mesh"] = [pg[f"mesh{i}"][()] for i in range(n)] if "mesh0" in pg else None
+            meshes = [f"mesh{i}" in pg for i in range(n)]
+            if any(meshes) and not all(meshes):
+                raise KeyError(f"mesh{meshes.index(False)} missing")
+            out["mesh"] = [np.asarray(pg[f"mesh{i}"][()], float) for i in range(n)] if n and all(meshes) else None
+            _check_profile(out)
     except InputError:
         raise
     except _MALFORMED as exc:
         raise _malformed(path, f"the profile of point {index} of branch {branch}", exc) from None
     return out
+
+
+def _check_profile(prof):
+    """The shape of a stored profile (ValueError naming the first inconsistency)."""
+    n = len(prof["modes"])
+    if n == 0:
+        raise ValueError("no segments")
+    for key in ("exits", "vias", "durations"):
+        if len(prof[key]) != n:
+            raise ValueError(f"{len(prof[key])} {key} for {n} segments")
+    if not all(isinstance(d, (int, float)) and math.isfinite(d) and d >= 0 for d in prof["durations"]):
+        raise ValueError("durations must be finite numbers >= 0")
+    cols = {X.shape[1] if X.ndim == 2 else -1 for X in prof["segments"]}
+    if len(cols) != 1 or -1 in cols or any(len(X) < 2 or not np.all(np.isfinite(X)) for X in prof["segments"]):
+        raise ValueError("segment states must be finite arrays of one width with at least 2 rows")
+    if prof["mesh"] is not None:
+        for X, m in zip(prof["segments"], prof["mesh"]):
+            if m.ndim != 1 or len(m) < 2 or (len(X) - 1) % (len(m) - 1):
+                raise ValueError("a mesh does not fit its segment's states")
+    if not all(isinstance(v, (int, float)) for v in prof.get("parameters", [None])):
+        raise ValueError("parameters must be a list of numbers")
+    if not all(isinstance(v, list) and all(isinstance(x, list) and all(isinstance(y, str) for y in x) for x in v)
+               for v in prof["vias"]):
+        raise ValueError("vias must be lists of lists of transition names")

@@ -3,8 +3,8 @@
 Small pieces of a run file's meaning that both the execution (:mod:`hybridcont.runs.runfile`)
 and the checks before the work (:mod:`hybridcont.runs.schema`) need: each ``[[branches]]`` table
 merged with the top level (:func:`expand_branches`), the output file (:func:`output_path`), the
-start file (:func:`start_file`) and the settings objects with the run files' defaults
-(:func:`run_settings`).
+start file (:func:`start_file`) and its stored point (:func:`stored_start`), and the settings
+objects with the run files' defaults (:func:`run_settings`).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 from ..errors import InputError
 
 __all__ = ["SETTINGS_CORE", "SETTINGS_ORBIT", "resolve_path", "run_settings", "output_path", "start_file",
-           "merge_tables", "expand_branches"]
+           "merge_tables", "expand_branches", "stored_start"]
 
 SETTINGS_CORE = {"ds", "ds_min", "ds_max", "max_steps", "newton_tol", "newton_max_iter", "step_grow",
                  "step_shrink", "fast_iterations", "max_angle", "event_tol", "event_max_iter", "detect_folds"}
@@ -95,3 +95,52 @@ def expand_branches(run: dict) -> list:
         r.setdefault("name", f"{base.get('name', 'branch')}_{i}")
         out.append(r)
     return out
+
+
+def stored_start(st: dict, problem, base: Path):
+    """The point a ``[start]`` table picks in its start file: (path, branch dict, point index,
+    profile), the profile checked against ``problem`` (its states, modes, transitions and
+    parameters).  InputError (one line, naming the file) when the point or its profile is
+    missing or does not fit the problem."""
+    from ..io.hdf5 import read_branch, read_profile
+    from ..model.units import from_si, parse_quantity
+
+    path = resolve_path(base, st["file"])
+    br = read_branch(path, st.get("branch"))
+    label = st.get("label")
+    idx = st.get("index")
+    if idx is None:
+        if label is None:
+            raise InputError("start from a file needs 'label' (e.g. \"GR\") or 'index'")
+        hits = [s for s in br["special"] if s.get("label") == label]
+        if not hits:
+            have = sorted({str(s.get("label")) for s in br["special"]})
+            raise InputError(f"{path}: branch {br['name']} has no special point '{label}'; it has {', '.join(have) or 'none'}")
+        if st.get("param") is not None:  # the point with this label nearest to a parameter value
+            q = st["param"]
+            pname = br["attrs"].get("parameter")
+            if isinstance(q, str) and pname in problem.system.parameter_names:
+                par = problem.system.parameter(pname)
+                q = from_si(parse_quantity(q, par.unit, name="start.param", display_unit=par.shown_unit), par.shown_unit)
+            idx = int(min(hits, key=lambda h: abs(float(h["param"]) - float(q)))["index"])
+        else:
+            n = int(st.get("occurrence", 1))
+            if not 1 <= n <= len(hits):
+                raise InputError(f"{path}: only {len(hits)} point(s) labelled {label} on branch {br['name']}; "
+                                 f"occurrence must be 1..{len(hits)}")
+            idx = int(hits[n - 1]["index"])
+    prof = read_profile(path, br["name"], int(idx))
+    sys_ = problem.system
+    where = f"{path}: the profile of point {idx} of branch {br['name']}"
+    if len(prof.get("parameters", ())) != len(sys_.parameter_names):
+        raise InputError(f"{where} has {len(prof.get('parameters', ()))} parameters; problem {problem.name} has "
+                         f"{len(sys_.parameter_names)}: was it written for another problem?")
+    if prof["segments"][0].shape[1] != sys_.n:
+        raise InputError(f"{where} has {prof['segments'][0].shape[1]} states; problem {problem.name} has {sys_.n}: "
+                         f"was it written for another problem?")
+    for m, e in zip(prof["modes"], prof["exits"]):
+        if m not in sys_.mode_names:
+            raise InputError(f"{where} is in mode '{m}', which problem {problem.name} does not have")
+        if e is not None and e not in [x.name for x in sys_.modes[m].exits]:
+            raise InputError(f"{where} leaves mode {m} by '{e}', which is not one of its transitions")
+    return path, br, int(idx), prof

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import InputError
 from ..model.problem import load_problem, read_toml
 from .layout import SETTINGS_ORBIT as _SETTINGS_ORBIT
-from .layout import expand_branches, output_path, run_settings
+from .layout import expand_branches, output_path, run_settings, stored_start
 from .layout import resolve_path as _resolve
 
 try:
@@ -276,35 +276,16 @@ def _start_from_attractor(st, prob, pvec, base, log):
 
 def _start_from_file(st, prob, pvec, base, fixed_names=()):
     """Start from a labelled point of an earlier continuation file (its stored profile)."""
-    from ..io.hdf5 import read_branch, read_profile
     from ..orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
 
-    path = _resolve(base, st["file"])
-    br = read_branch(path, st.get("branch"))
-    label = st.get("label")
-    idx = st.get("index")
-    if idx is None:
-        if label is None:
-            raise InputError("start from a file needs 'label' (e.g. \"GR\") or 'index'")
-        hits = [s for s in br["special"] if s["label"] == label]
-        if not hits:
-            have = sorted({s["label"] for s in br["special"]})
-            raise InputError(f"{path}: branch {br['name']} has no special point '{label}'; it has {', '.join(have) or 'none'}")
-        if st.get("param") is not None:  # the point with this label nearest to a parameter value
-            q = _display_value(prob, br["attrs"].get("parameter"), st["param"]) if isinstance(st["param"], str) \
-                else float(st["param"])
-            idx = int(min(hits, key=lambda h: abs(float(h["param"]) - q))["index"])
-        else:
-            n = int(st.get("occurrence", 1))
-            if not 1 <= n <= len(hits):
-                raise InputError(f"{path}: only {len(hits)} point(s) labelled {label} on branch {br['name']}; "
-                                 f"occurrence must be 1..{len(hits)}")
-            idx = int(hits[n - 1]["index"])
-    prof = read_profile(path, br["name"], int(idx))
+    path, br, idx, prof = stored_start(st, prob, base)
     sig = Signature(SegmentSpec(m, e, tuple(tuple(v) for v in via)) for m, e, via in
                     zip(prof["modes"], prof["exits"], prof["vias"]))
-    ntst = [len(m) - 1 for m in prof["mesh"]] if prof["mesh"] is not None else 10
-    ncol = [int(round((len(X) - 1) / (len(m) - 1))) for X, m in zip(prof["segments"], prof["mesh"])]
+    if prof["mesh"] is not None:
+        ntst = [len(m) - 1 for m in prof["mesh"]]
+        ncol = [int(round((len(X) - 1) / (len(m) - 1))) for X, m in zip(prof["segments"], prof["mesh"])]
+    else:  # an older file without meshes: uniform meshes of 4 collocation points
+        ntst, ncol = [max(1, (len(X) - 1) // 4) for X in prof["segments"]], 4
     bvp = HybridOrbitBVP(prob.system, sig, ntst=ntst, ncol=ncol, meshes=prof["mesh"],
                          monitors=getattr(prob, "orbit_monitors", None))
     U = bvp.pack(list(zip(prof["segments"], prof["durations"])))

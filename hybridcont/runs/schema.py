@@ -19,6 +19,7 @@ from pathlib import Path
 from ..errors import HybridContError, InputError
 from ..io.schema import (BASINS_RUN, CONTINUATION_RUN, SWEEP_RUN, Key, RunFileError, Where, check_explore_file,
                          check_run_file, parse_grid, show_value, where_file)
+from .layout import expand_branches, output_path, run_settings, start_file, stored_start
 
 __all__ = ["Key", "CONTINUATION_RUN", "BASINS_RUN", "SWEEP_RUN", "RunFileError", "check_run_file",
            "check_explore_file", "validate_run", "check_before_work", "monitor_names"]
@@ -128,8 +129,6 @@ def _resolve(base: Path, p) -> Path:
 
 
 def _check_settings(sset, where):
-    from .layout import run_settings
-
     _wrap(where, run_settings, {"settings": dict(sset)})
 
 
@@ -139,8 +138,6 @@ def validate_run(run: dict, problem, *, path=None, produced=()) -> None:
     Every ``[[branches]]`` table is checked merged with the top level, as it will run, and so is
     the ``[switch]`` follow-up.  ``produced``: files this run writes before a later branch reads
     them (a later branch may start from the run's own output)."""
-    from .layout import expand_branches
-
     file = where_file(path if path is not None else run.get("_file", run.get("_path")))
     check_run_file(run, file, set_label=problem.set_label)
     subs = expand_branches(run)
@@ -207,6 +204,16 @@ def _validate_one(run, problem, where: Where, produced=()):
                          "for a basin file")
         if "label" in st and "index" in st:
             raise sw.err("give label (with occurrence) or index, not both")
+        if f.is_file() and not any(_same(f, p) for p in produced):  # read the start point now, not after work
+            if "attractor" in st:
+                from ..explore.basins import read_basins
+
+                ids = [a.id for a in _wrap(sw, read_basins, f).attractors]
+                if st["attractor"] not in ids:
+                    raise sw.err(f"{f}: no attractor {st['attractor']}; the file holds attractors "
+                                 f"{', '.join(map(str, ids)) or 'none'}")
+            else:
+                _wrap(sw, stored_start, st, problem, base)
     else:
         for k in ("label", "index", "occurrence", "branch", "attractor", "switch"):
             if k in st:
@@ -282,7 +289,6 @@ def check_before_work(run: dict, problem, *, out=None, log=None) -> list:
     from now on (:func:`hybridcont.io.outputs.check_output`), never one of the run's start files.
     Returns the output paths, one per branch."""
     from ..io.outputs import check_output
-    from .layout import expand_branches, output_path, start_file
 
     subs = expand_branches(run)
     outs = [output_path(sub, out) for sub in subs]
