@@ -110,15 +110,14 @@ def test_user_effect(base):
 def test_physical_ranges_and_absent_effects():
     """#14: effects declare where they are physical; a fit that ends at the end of the range where
     the effect vanishes reports it as absent (a lag at its 0.1 ms lower limit is no lag)."""
-    from hybridcont.measure.diagnose import _absent
 
     lib = load_problem(CAPSULE).measurement.effects
     lag = lib["actuator_lag"]
     assert lag.range_of("tau_a") == (1e-4, 0.008) and lag.null_value("tau_a") == 0.0
     assert lag.null_ends() == {"tau_a": 1e-4}
-    assert _absent(lag, {"tau_a": 1.0e-4}) and _absent(lag, {"tau_a": 1.5e-4})
-    assert not _absent(lag, {"tau_a": 2e-3})
+    assert lag.is_absent({"tau_a": 1.0e-4}) and lag.is_absent({"tau_a": 1.5e-4})
+    assert not lag.is_absent({"tau_a": 2e-3})
     sol = lib["solenoid_position"]  # two-sided: absent at the null value inside the range
-    assert _absent(sol, {"beta_x": 0.5}) and not _absent(sol, {"beta_x": 30.0})
+    assert sol.is_absent({"beta_x": 0.5}) and not sol.is_absent({"beta_x": 30.0})
     pre = lib["spring_preload"]  # frees a base parameter: its null is the range's low end
-    assert _absent(pre, {"G1": 0.0}) and not _absent(pre, {"G1": 5e-4})
+    assert pre.is_absent({"G1": 0.0}) and not pre.is_absent({"G1": 5e-4})

@@ -5,7 +5,7 @@
 1. splits the runs into training runs and held-out runs (every third run);
 2. fits the base model on the training runs (:func:`hybridcont.measure.fitting.fit_base`);
 3. fits base + each candidate effect of the problem's library on the training runs
-   (:func:`fit_effect`, within a :class:`~hybridcont.measure.fitting.Budget` per candidate:
+   (:func:`~hybridcont.measure.fitting.fit_effect`, within a :class:`~hybridcont.measure.fitting.Budget` per candidate:
    a candidate that spends it is reported as cut short);
 4. evaluates each on the held-out runs (validated error) and the BIC on the training runs,
    ranks by validated error and groups candidates that give the same model on the data;
@@ -28,18 +28,11 @@ import numpy as np
 
 from ..errors import HybridContError, InputError
 from .compare import limit_blas_threads, run_values
-from .fitting import (NOISE_FLOOR_E, SMOOTHING, Budget, BudgetExhausted, FitResult, Problems, _E, evaluate_error,
-                      fit_base, fit_continued, fit_cycles, fit_model, fit_parameters, prepare)
+from .fitting import (FIT_TOLERANCES_NONAFFINE, NOISE_FLOOR_E, SMOOTHING, Budget, BudgetExhausted, FitResult, Problems,
+                      base_affine, evaluate_error, fit_base, fit_cycles, fit_model,
+                      fit_parameters, normalised_error, prepare, scan_starts)
 
-__all__ = ["diagnose", "fit_effect", "effect_scan", "scan_hint", "DiagnoseSettings"]
-
-# looser tolerances of the general integrator for fits of non-affine candidates (rtol, atol, steady_tol)
-FIT_TOLERANCES_NONAFFINE = (1e-5, 1e-7, 1e-5)
-# scan of a one-parameter effect (fractions of its range; both signs for two-sided ranges):
-# the fit's basin around the true value is narrow (impacts move with the effect parameter), so
-# the scan is dense; each point costs one evaluation of the training runs
-EFFECT_SCAN_DENSE = (0.05, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
-
+__all__ = ["diagnose", "effect_scan", "scan_hint", "DiagnoseSettings"]
 
 class DiagnoseSettings:
     """Work per candidate: ``max_nfev`` least-squares iterations of the last (raw) stage, and its
@@ -68,93 +61,8 @@ def _split(n):
     return train, val
 
 
-def _effect_starts(eff, n=3):
-    """Start values of an effect's parameters: points spread over their ranges, one of them close
-    to the null end (where the effect vanishes: the base fit is there already).
-    ``n``: 2 (non-affine candidates), 3, or ``"dense"`` (EFFECT_SCAN_DENSE)."""
-    names = eff.parameter_names
-    grids = []
-    for q in names:
-        a, b = eff.range_of(q)
-        if a < 0 < b:
-            c, h = 0.5 * (a + b), 0.5 * (b - a)
-            if n == "dense":
-                fr = tuple(-f for f in reversed(EFFECT_SCAN_DENSE)) + EFFECT_SCAN_DENSE
-            else:
-                fr = (-0.5, -0.1, 0.1, 0.5) if n >= 3 else (-0.2, 0.2)
-            g = [c + f * h for f in fr]
-        else:
-            fr = EFFECT_SCAN_DENSE if n == "dense" else ((0.05, 0.3, 0.7) if n >= 3 else (0.05, 0.35))
-            g = [a + f * (b - a) for f in fr]
-        grids.append(g)
-    if len(names) == 1:
-        return [{names[0]: v} for v in grids[0]]
-    # several parameters: the diagonal and anti-diagonal of the grid (few evaluations)
-    m = min(len(g) for g in grids)
-    out = [{q: g[i] for q, g in zip(names, grids)} for i in range(m)]
-    out += [{q: (g[i] if k == 0 else g[m - 1 - i]) for k, (q, g) in enumerate(zip(names, grids))} for i in range(m)
-            if m - 1 - i != i]
-    return out
-
-
-def _absent(eff, values, sigma=None):
-    """True when every parameter of ``eff`` sits at the end of its range where the effect vanishes
-    (within 1 % of the range): the fit found no effect."""
-    ends = eff.null_ends()
-    if not ends:
-        return False
-    for q in eff.parameter_names:
-        a, b = eff.range_of(q)
-        end = ends.get(q)
-        if end is None or abs(values.get(q, end) - end) > 0.01 * (b - a):
-            return False
-    return True
-
-
-def _scan_starts(problems, preps, effects, base_starts, *, budget=None, smooth=SMOOTHING[0], dense=True):
-    """The best (smoothed E, start) of the new effect's scan (the last of ``effects``) from each
-    base start; the better first."""
-    lib = problems.library()
-    eff = lib[effects[-1]]
-    prob = problems.get(tuple(effects))
-    n = ("dense" if len(eff.parameter_names) == 1 else 3) if dense else 2
-    bests = []
-    for bv in base_starts:
-        best = None
-        for st in _effect_starts(eff, n=n):
-            # seeded (the attractor matched at the scan's first point): a rematch costs several starts
-            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget, smooth=smooth, rematch=False)[0]
-            if best is None or E < best[0]:
-                best = (E, {**bv, **st})
-        bests.append(best)
-    return sorted(bests, key=lambda b: b[0])
-
-
-def fit_effect(problems, preps, effects, base: FitResult, *, max_nfev=8, progress=None, budget=None,
-               starts_of_base=None) -> FitResult:
-    """Fit base + ``effects`` (the last one new): the new effect's parameters are scanned over their
-    ranges from each base start (``starts_of_base``, default the base fit) on smoothed residuals,
-    and the fit is continued in smoothing (:func:`fit_continued`) from the best scan point."""
-    from .fitting import STAGE_NFEV
-
-    lib = problems.library()
-    eff = lib[effects[-1]]
-    prob = problems.get(tuple(effects))
-    if not eff.affine and _base_affine(problems):
-        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
-        prob._hc_slow = True
-    bests = _scan_starts(problems, preps, effects, starts_of_base or [dict(base.values)], budget=budget)
-    nfev = tuple(max(n, max_nfev) if i == len(STAGE_NFEV) - 1 else n for i, n in enumerate(STAGE_NFEV))
-    return fit_continued(problems, preps, tuple(effects), bests[0][1], budget=budget, progress=progress, nfev=nfev)
-
-
-def _base_affine(problems):
-    sys_ = problems.base.system
-    return all(sys_.is_affine(md) for md in sys_.mode_names)
-
-
 def _settings_budget(settings, eff, problems, phase):
-    slow = not eff.affine and _base_affine(problems)
+    slow = not eff.affine and base_affine(problems)
     n = settings.screen_evaluations if phase == "screen" else settings.evaluations
     if n is not None and slow:
         n = max(4, n // 4)
@@ -168,7 +76,7 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
-    slow = not eff.affine and _base_affine(problems)
+    slow = not eff.affine and base_affine(problems)
     if slow:  # the general integrator on an affine base: looser tolerances, steady orbits only
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
         prob._hc_slow = True
@@ -179,11 +87,11 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     start, E_s, cut = None, math.inf, False
     try:
         if slow:  # a 2-point scan from the base fit; refined only when it beats the base model
-            bests = _scan_starts(problems, P_tr, (nm,), sets[:1], budget=budget, dense=False)
+            bests = scan_starts(problems, P_tr, (nm,), sets[:1], budget=budget, dense=False)
             start, E_s = bests[0][1], bests[0][0]
             refine = bests[:1] if E_s < SLOW_PROMISE * settings.base_smooth else []
         else:
-            bests = _scan_starts(problems, P_tr, (nm,), sets, budget=budget)
+            bests = scan_starts(problems, P_tr, (nm,), sets, budget=budget)
             start, E_s = bests[0][1], bests[0][0]
             # both base starts are refined on the smoothed residuals (the better scan point need not
             # lead to the better basin: from a base fit that mimics the effect it often does not)
@@ -225,7 +133,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
             f = fit_cycles(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
                            budget=budget)
         cut = cut or (f.cut_short if f is not None else False)
-    absent = f is not None and _absent(eff, f.values)
+    absent = f is not None and eff.is_absent(f.values)
     if f is None or not f.E < base.E or absent:
         # the effect does not improve on the base fit: its defaults give the base model exactly
         vals = {**base.values, **{q: nominal[q] for q in eff.parameter_names}}
@@ -238,7 +146,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
     return {"name": nm, "fit": f, "E_train": f.E, "E_val": v[0], "r_val": v[3], "absent": bool(absent),
             "chi2_all": f.chi2 + v[1], "n_all": f.n + v[2], "cut_short": bool(cut), "full": bool(full),
             "E_screen": screen.get("E_screen", math.inf),
-            "E_all": _E(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
+            "E_all": normalised_error(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
             "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
             "sigma": {k: f.sigma.get(k) for k in eff.parameter_names},
             "seconds": screen.get("seconds", 0.0) + time.time() - t0,
@@ -309,7 +217,7 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
     first in each phase."""
     lib = problems.library()
     order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
-    if _base_affine(problems):  # set before forking: both phases' workers inherit it
+    if base_affine(problems):  # set before forking: both phases' workers inherit it
         for nm in names:
             if not lib[nm].affine:
                 prob = problems.get((nm,))
@@ -349,7 +257,7 @@ def _fallback_to_base(r, eff, base, base_val, nominal):
     r["fit"] = FitResult((r["name"],), names, vals, {q: math.nan for q in names}, base.E, base.chi2, base.n,
                          r["fit"].nfev, r["fit"].seconds, r["fit"].base_values, cut_short=r["fit"].cut_short)
     r.update(E_train=base.E, E_val=base_val[0], r_val=base_val[3], chi2_all=base.chi2 + base_val[1],
-             n_all=base.n + base_val[2], E_all=_E(base.chi2 + base_val[1], base.n + base_val[2]),
+             n_all=base.n + base_val[2], E_all=normalised_error(base.chi2 + base_val[1], base.n + base_val[2]),
              bic=base.bic(), parameters={q: nominal[q] for q in eff.parameter_names},
              sigma={q: math.nan for q in eff.parameter_names})
 
@@ -464,7 +372,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
     if first:  # lowest validated error; on a tie (1 %) the first in library order
         e_min = min(r["error_validated"] for r in first)
         best = next(r for r in first if r["error_validated"] <= 1.01 * e_min)
-    E_all_base = _E(base.chi2 + base_val[1], base.n + base_val[2])
+    E_all_base = normalised_error(base.chi2 + base_val[1], base.n + base_val[2])
     best_row = next((r for r in rows if best and r["name"] == best["name"]), None)
     significant = bool(best and math.isfinite(best["error_validated"]) and E_all_base > NOISE_FLOOR_E
                        and best_row["E_all"] < E_all_base / 1.2 and not best_row.get("absent")
@@ -492,7 +400,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
         prob = problems.get((verdict,))
         if not eff.affine:
             prob._hc_tolerances = None
-        slow = not eff.affine and _base_affine(problems)
+        slow = not eff.affine and base_affine(problems)
         start = {**base.values, **best_row["fit"].values}
         budget = Budget(evaluations=settings.evaluations, seconds=settings.seconds)
         if slow:
@@ -608,10 +516,10 @@ def effect_scan(problem_path, problem, preps, extra=None, *, free=None) -> dict:
 
     rp = proj(r0)
     chi = float(rp @ rp) or 1e-300
-    base_affine = all(problem.system.is_affine(md) for md in problem.system.mode_names)
+    affine_base = all(problem.system.is_affine(md) for md in problem.system.mode_names)
     effects = {}
     for nm, eff in lib.items():
-        if nm in current or (base_affine and not eff.affine) or not eff.family:
+        if nm in current or (affine_base and not eff.affine) or not eff.family:
             continue
         prob = problems.get(tuple(current + [nm]))
         best = None

@@ -31,7 +31,8 @@ from .attractors import DEFAULT_TOLERANCES, record_transient, steady_orbit
 from .compare import limit_blas_threads, match_record, predict, prepare_run, run_values
 
 __all__ = ["FitResult", "Budget", "BudgetExhausted", "Problems", "fit_model", "fit_base", "evaluate_error",
-           "fit_sequence", "write_parameter_file", "problem_with_file", "fit_parameters"]
+           "fit_effect", "fit_sequence", "write_parameter_file", "problem_with_file", "fit_parameters",
+           "normalised_error", "scan_starts", "base_affine"]
 
 
 class BudgetExhausted(Exception):
@@ -173,7 +174,7 @@ def _n_samples(preps):
     return sum(p.n for p in preps)
 
 
-def _E(chi2, n_samples):
+def normalised_error(chi2, n_samples):
     """Combined error in noise floors from the chi2 of the normalised residuals of ``n_samples``
     samples: the E of ``compare`` (1 at the noise floor)."""
     return math.sqrt(chi2 / max(n_samples, 1))
@@ -187,7 +188,7 @@ def evaluate_error(problem, preps, values, *, rematch=True, budget=None, smooth=
     except HybridContError:
         return math.inf, math.inf, n, None
     chi2 = float(r @ r)
-    return _E(chi2, n), chi2, n, r
+    return normalised_error(chi2, n), chi2, n, r
 
 
 # --------------------------------------------------------------------------
@@ -286,7 +287,7 @@ def fit_model(problems: Problems, preps, effects=(), *, start=None, free=None, m
             pass
     span = hi - lo
     at_b = [nm for nm, xi, a, b, w in zip(names, x, lo, hi, span) if xi <= a + 1e-3 * w or xi >= b - 1e-3 * w]
-    res = FitResult(effects, names, values(x), sig, _E(chi2, nsmp), chi2, nsmp,
+    res = FitResult(effects, names, values(x), sig, normalised_error(chi2, nsmp), chi2, nsmp,
                     len(cache), time.time() - t0, nominal, cut_short=cut, at_bounds=at_b)
     if progress:
         progress(f"fit {'+'.join(effects) or 'base'}: E = {res.E:.3g} x noise floor ({res.nfev} evaluations, "
@@ -387,6 +388,83 @@ def fit_base(problems, preps, *, progress=None, budget=None, **_) -> FitResult:
                       progress=progress)
 
 
+# looser tolerances of the general integrator for fits of non-affine candidates (rtol, atol, steady_tol)
+FIT_TOLERANCES_NONAFFINE = (1e-5, 1e-7, 1e-5)
+# scan of a one-parameter effect (fractions of its range; both signs for two-sided ranges):
+# the fit's basin around the true value is narrow (impacts move with the effect parameter), so
+# the scan is dense; each point costs one evaluation of the training runs
+EFFECT_SCAN_DENSE = (0.05, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
+
+
+def _effect_starts(eff, n=3):
+    """Start values of an effect's parameters: points spread over their ranges, one of them close
+    to the null end (where the effect vanishes: the base fit is there already).
+    ``n``: 2 (non-affine candidates), 3, or ``"dense"`` (EFFECT_SCAN_DENSE)."""
+    names = eff.parameter_names
+    grids = []
+    for q in names:
+        a, b = eff.range_of(q)
+        if a < 0 < b:
+            c, h = 0.5 * (a + b), 0.5 * (b - a)
+            if n == "dense":
+                fr = tuple(-f for f in reversed(EFFECT_SCAN_DENSE)) + EFFECT_SCAN_DENSE
+            else:
+                fr = (-0.5, -0.1, 0.1, 0.5) if n >= 3 else (-0.2, 0.2)
+            g = [c + f * h for f in fr]
+        else:
+            fr = EFFECT_SCAN_DENSE if n == "dense" else ((0.05, 0.3, 0.7) if n >= 3 else (0.05, 0.35))
+            g = [a + f * (b - a) for f in fr]
+        grids.append(g)
+    if len(names) == 1:
+        return [{names[0]: v} for v in grids[0]]
+    # several parameters: the diagonal and anti-diagonal of the grid (few evaluations)
+    m = min(len(g) for g in grids)
+    out = [{q: g[i] for q, g in zip(names, grids)} for i in range(m)]
+    out += [{q: (g[i] if k == 0 else g[m - 1 - i]) for k, (q, g) in enumerate(zip(names, grids))} for i in range(m)
+            if m - 1 - i != i]
+    return out
+
+
+def scan_starts(problems, preps, effects, base_starts, *, budget=None, smooth=SMOOTHING[0], dense=True):
+    """The best (smoothed E, start) of the new effect's scan (the last of ``effects``) from each
+    base start; the better first."""
+    lib = problems.library()
+    eff = lib[effects[-1]]
+    prob = problems.get(tuple(effects))
+    n = ("dense" if len(eff.parameter_names) == 1 else 3) if dense else 2
+    bests = []
+    for bv in base_starts:
+        best = None
+        for st in _effect_starts(eff, n=n):
+            # seeded (the attractor matched at the scan's first point): a rematch costs several starts
+            E = evaluate_error(prob, preps, {**bv, **st}, budget=budget, smooth=smooth, rematch=False)[0]
+            if best is None or E < best[0]:
+                best = (E, {**bv, **st})
+        bests.append(best)
+    return sorted(bests, key=lambda b: b[0])
+
+
+def fit_effect(problems, preps, effects, base: FitResult, *, max_nfev=8, progress=None, budget=None,
+               starts_of_base=None) -> FitResult:
+    """Fit base + ``effects`` (the last one new): the new effect's parameters are scanned over their
+    ranges from each base start (``starts_of_base``, default the base fit) on smoothed residuals,
+    and the fit is continued in smoothing (:func:`fit_continued`) from the best scan point."""
+    lib = problems.library()
+    eff = lib[effects[-1]]
+    prob = problems.get(tuple(effects))
+    if not eff.affine and base_affine(problems):
+        prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
+        prob._hc_slow = True
+    bests = scan_starts(problems, preps, effects, starts_of_base or [dict(base.values)], budget=budget)
+    nfev = tuple(max(n, max_nfev) if i == len(STAGE_NFEV) - 1 else n for i, n in enumerate(STAGE_NFEV))
+    return fit_continued(problems, preps, tuple(effects), bests[0][1], budget=budget, progress=progress, nfev=nfev)
+
+
+def base_affine(problems):
+    sys_ = problems.base.system
+    return all(sys_.is_affine(md) for md in sys_.mode_names)
+
+
 # --------------------------------------------------------------------------
 # fit command helpers
 # --------------------------------------------------------------------------
@@ -406,8 +484,6 @@ def fit_sequence(problem_path, runs, effects, *, skip=0.4, max_nfev=15, progress
     cur = []
     for nm in effects:
         cur.append(nm)
-        from .diagnose import fit_effect
-
         f = fit_effect(problems, preps, tuple(cur), f, max_nfev=max_nfev, progress=progress)
         steps.append({"label": "+ " + nm, "E": f.E, "effects": list(cur), "parameters": f.values,
                       "uncertainty": f.sigma, "fit": f})

@@ -94,6 +94,19 @@ class Effect:
             out[q] = min(max(self.null_value(q), a), b)
         return out
 
+    def is_absent(self, values: Mapping[str, float]) -> bool:
+        """True when every parameter sits at the end of its range where the effect vanishes
+        (within 1 % of the range; a parameter missing from ``values`` counts as there): a fit
+        that ends here found no effect ("effect absent")."""
+        ends = self.null_ends()
+        if not ends:
+            return False
+        for q, end in ends.items():
+            a, b = self.range_of(q)
+            if abs(values.get(q, end) - end) > 0.01 * (b - a):
+                return False
+        return True
+
     def scale_of(self, name: str) -> float:
         if name in self.scale:
             return float(self.scale[name])
