@@ -229,6 +229,49 @@ def test_no_capsule_names_in_the_generic_measure_code():
     assert not found, found
 
 
+
+# string literals of the generic package that may equal a capsule name, and why
+GENERIC_LITERALS_ALLOWED = {("orbits/signature.py", "mu")}  # the Floquet multipliers' cache key
+
+
+def _string_literals(tree):
+    """String constants of a module that are not docstrings (keys, defaults, column names)."""
+    import ast
+
+    docs = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docs.add(id(first.value))
+    return [n.value for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs]
+
+
+def test_no_capsule_names_as_literals_in_the_generic_package():
+    """#13: no key, default or column of the generic package (hybridcont/, problems/ excluded) is a
+    capsule name; the names come from the capsule's own declaration (parameters, states, outputs,
+    channels, conditions, effects and their parameters, summary keys, parameter-set word and sets)."""
+    import ast
+
+    prob = load_problem(ROOT / "problems" / "capsule")
+    sys_, m = prob.system, prob.measurement
+    names = {q.name for q in sys_.parameters} | set(sys_.state_names) | set(sys_.output_names)
+    names |= {c.name for c in m.channels} | set(m.conditions) | set(prob.summary_keys)
+    names |= {prob.set_label} | set(prob.parameter_sets) | {"LVDT"}
+    for nm, eff in m.effects.items():
+        names |= {nm, *eff.parameter_names}
+    names = {n for n in names if len(n) >= 2}  # one-letter names (T, D, c, s) are everyone's
+    assert {"xc", "am", "fe", "Pd", "Vavg", "Tc", "surface", "mu", "k1", "tau_a"} <= names
+    found = []
+    for f in sorted((ROOT / "hybridcont").rglob("*.py")):
+        rel = f.relative_to(ROOT / "hybridcont").as_posix()
+        for lit in _string_literals(ast.parse(f.read_text())):
+            if lit in names and (rel, lit) not in GENERIC_LITERALS_ALLOWED:
+                found.append((rel, lit))
+    assert not found, found
+
+
 CAPSULE = ROOT / "problems" / "capsule"
 BISTABLE = {"Pd": 0.1833, "T": 0.06, "D": 0.5}  # from the drive's switch-on the capsule progresses at
 # 1.99 mm/s; from rest a sixth of a period later it stays put (0 mm/s): two attractors

@@ -30,7 +30,7 @@ except ModuleNotFoundError:  # pragma: no cover
 __all__ = ["load_run", "run_problem", "apply_overrides", "ResolvedRun", "prepare_run", "execute_run", "run_continuation",
            "expand_branches", "switch_runs", "switch_run"]
 
-_TOP = {"problem", "set", "surface", "params", "out", "name", "plot", "options"}
+_TOP = {"problem", "set", "params", "out", "name", "plot", "options"}  # and the problem's set word (set_label)
 _SECTIONS = {"fixed", "continuation", "start", "monitors", "settings", "plot", "switch", "branches"}
 
 
@@ -69,7 +69,7 @@ def apply_overrides(run: dict, overrides, problem=None) -> dict:
             if sec not in _SECTIONS:
                 raise InputError(f"--set {key}: unknown section '{sec}'; sections: {', '.join(sorted(_SECTIONS))}")
             run.setdefault(sec, {})[sub] = _parse_literal(val)
-        elif key in _TOP:
+        elif key in _TOP or (problem is not None and key == problem.set_label):
             run[key] = val
         else:
             if problem is not None:
