@@ -18,6 +18,7 @@ from hybridcont.orbits.collocation import (
     casadi_to_csc,
     collocation_scheme,
     gauss_legendre,
+    lagrange_coefficients,
     lagrange_matrix,
     solve_segment_bvp,
     uniform_mesh,
@@ -98,6 +99,10 @@ def test_lagrange_basis_and_derivatives_reproduce_polynomials(ncol):
     np.testing.assert_allclose(sch.D @ y, np.polynomial.polynomial.polyval(sch.z, np.polynomial.polynomial.polyder(c)), atol=1e-11)
     assert np.isclose(sch.Dm @ y, np.prod(np.arange(1, ncol + 1)) * c[-1], rtol=1e-10)
     assert sch.nodes[0] == 0.0 and sch.nodes[-1] == 1.0
+    # monomial coefficients: the interpolant's coefficients are C @ y, i.e. exactly c
+    np.testing.assert_allclose(lagrange_coefficients(sch.nodes) @ y, c, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lagrange_coefficients(sch.nodes, 1) @ y, np.polynomial.polynomial.polyder(c),
+                               rtol=1e-9, atol=1e-9)
 
 
 def test_invalid_configuration_raises_input_error():

@@ -105,6 +105,7 @@ __all__ = [
     "CollocationScheme",
     "gauss_legendre",
     "basis_nodes",
+    "lagrange_coefficients",
     "lagrange_matrix",
     "collocation_scheme",
     "uniform_mesh",
@@ -145,7 +146,7 @@ def basis_nodes(ncol: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, ncol + 1)
 
 
-def _lagrange_coefficients(nodes, derivative: int = 0) -> np.ndarray:
+def lagrange_coefficients(nodes, derivative: int = 0) -> np.ndarray:
     """Monomial coefficients ``C[:, i]`` (lowest degree first) of the Lagrange polynomials of
     ``nodes`` (or of their ``derivative``-th derivatives); computed once per node set."""
     return _basis_coefficients(tuple(float(x) for x in np.asarray(nodes, dtype=float).ravel()), int(derivative))
@@ -175,7 +176,7 @@ def lagrange_matrix(nodes, points, *, derivative: int = 0) -> np.ndarray:
     """
     if derivative < 0:
         raise InputError(f"derivative order must be >= 0, got {derivative}")
-    C = _lagrange_coefficients(nodes, derivative)
+    C = lagrange_coefficients(nodes, derivative)
     pts = np.atleast_1d(np.asarray(points, dtype=float))
     return npoly.polyval(pts, C, tensor=True).T.reshape(pts.size, C.shape[1])
 

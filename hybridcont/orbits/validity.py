@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from .sequences import exit_chain, exit_index
-from .collocation import _lagrange_coefficients, collocation_scheme, lagrange_matrix
+from .collocation import collocation_scheme, lagrange_coefficients, lagrange_matrix
 from .compiled import Buffered, cached_function
 from .labels import Change
 
@@ -274,7 +274,7 @@ def _polynomial_guard_function(system, mode, ncol):
     def build():
         Sym = ca.SX if isinstance(system.z, ca.SX) else ca.MX
         n = system.n
-        C = _lagrange_coefficients(collocation_scheme(ncol).nodes)  # monomial coefficients of the basis
+        C = lagrange_coefficients(collocation_scheme(ncol).nodes)  # monomial coefficients of the basis
         Xl = Sym.sym("X", n * (ncol + 1))
         s, h, tau0, e, t = (Sym.sym(nm) for nm in ("s", "h", "tau0", "e", "t"))
         p = Sym.sym("p", system.p.shape[0])
