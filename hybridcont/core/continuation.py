@@ -182,6 +182,10 @@ STATUS_MESSAGES = {st: st.message for st in (STATUS_RUNNING, STATUS_MAX_STEPS, S
 
 _FAILURE_STATUSES = (STATUS_STEP_TOO_SMALL,)
 
+#: relative distance (max-norm, relative to 1 + |u|) below which the corrector's last
+#: factorization stands for the tangent system at the corrected point (see _Context.reusable)
+REUSE_DISTANCE = 1e-10
+
 
 # --------------------------------------------------------------------------
 # Problem description
@@ -842,18 +846,36 @@ class _Context:
         s = self.settings
         return newton(fun, jac, guess, tol=s.newton_tol, max_iter=s.newton_max_iter)
 
-    def tangent(self, u, c):
+    def reusable(self, res, cg, c):
+        """The corrector's last factorization when it is the tangent system's at ``res.x``: the
+        border row is ``c`` (pseudo-arclength) and the last Newton step, the distance from where
+        that Jacobian was evaluated, is at round-off level (the tangent then agrees with a fresh
+        one to that level)."""
+        x = res.x
+        if res.lu is None or not res.lu_distance <= REUSE_DISTANCE * (1.0 + float(np.max(np.abs(x)))):
+            return None
+        if not np.array_equal(np.asarray(cg(x), dtype=float), np.asarray(c, dtype=float)):
+            return None
+        return res.lu
+
+    def tangent(self, u, c, lu=None):
         """Tangent at ``u`` from ``[A(u); c^T] z = e_N``; returns (t, sign, log|det[A; t^T]|).
 
         ``t = z/|z|`` satisfies ``c . t > 0``; ``det[A; t^T] = det[A; c^T] / (c . t)``
         because the last row enters the determinant linearly and ``t`` spans
-        the null space of ``A``.
+        the null space of ``A``.  ``lu``: a factorization of that matrix already at hand (the
+        corrector's last one, evaluated a negligible distance from ``u``).
         """
-        rows = [self.grad(k, u) for k in self.active] + [np.asarray(c, dtype=float)]
-        M = self._stack(self.problem.jacobian(u), rows)
         rhs = np.zeros(self.N)
         rhs[-1] = 1.0
-        z, lu = _lu_solve(M, rhs)
+        if lu is None:
+            rows = [self.grad(k, u) for k in self.active] + [np.asarray(c, dtype=float)]
+            M = self._stack(self.problem.jacobian(u), rows)
+            z, lu = _lu_solve(M, rhs)
+        else:
+            z = lu.solve(rhs)
+            if not np.all(np.isfinite(z)):
+                raise np.linalg.LinAlgError("linear solve produced non-finite values")
         self._last_lu = lu
         nz = float(np.linalg.norm(z))
         if not nz > 0 or not math.isfinite(nz):
@@ -862,8 +884,8 @@ class _Context:
             return z / nz, 1, math.nan
         return z / nz, lu.sign, lu.logabsdet + math.log(nz)
 
-    def state(self, u, c, iterations=0):
-        t, sign, logdet = self.tangent(u, c)
+    def state(self, u, c, iterations=0, lu=None):
+        t, sign, logdet = self.tangent(u, c, lu)
         return _State(u=np.array(u, dtype=float), t=t, det_sign=sign, det_log=logdet,
                       monitors=self.monitor_values(u), iterations=iterations, lu=self._last_lu,
                       border=np.asarray(c, dtype=float))
@@ -1079,7 +1101,7 @@ class ContinuationRun:
         if not res.converged:
             return None, f"corrector: {res.message}"
         try:
-            b = ctx.state(res.x, a.t, res.iterations)
+            b = ctx.state(res.x, a.t, res.iterations, lu=ctx.reusable(res, cg, a.t))
         except np.linalg.LinAlgError as exc:
             return None, f"tangent: {exc}"
         return b, ""

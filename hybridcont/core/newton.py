@@ -6,6 +6,7 @@ factorised with SuperLU (``scipy.sparse.linalg.splu``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -33,6 +34,11 @@ class NewtonResult:
     step_norm: float
     message: str
     history: list = field(default_factory=list)
+    #: the factorization of the last Newton step's Jacobian (or None) and the max-norm distance
+    #: from the point where it was evaluated to ``x``: a caller that needs the same matrix at
+    #: ``x`` (the continuation's tangent) may reuse it when that distance is negligible
+    lu: object = None
+    lu_distance: float = math.inf
 
 
 def solve_linear(J, rhs):
@@ -43,10 +49,16 @@ def solve_linear(J, rhs):
     the fill of bordered collocation systems low.  Raises
     ``np.linalg.LinAlgError`` if ``J`` is (numerically) singular.
     """
-    dx = factorize(J).solve(np.asarray(rhs, dtype=float))
+    return _factor_solve(J, rhs)[0]
+
+
+def _factor_solve(J, rhs):
+    """(solution, factorization) of ``J dx = rhs``; see :func:`solve_linear`."""
+    lu = factorize(J)
+    dx = lu.solve(np.asarray(rhs, dtype=float))
     if not np.all(np.isfinite(dx)):
         raise np.linalg.LinAlgError("linear solve produced non-finite values")
-    return dx
+    return dx, lu
 
 
 def newton(
@@ -79,7 +91,7 @@ def newton(
         return NewtonResult(x, True, 0, 0, rn, 0.0, "converged", history)
     for it in range(1, max_iter + 1):
         try:
-            dx = solve_linear(jac(x), -r)
+            dx, lu = _factor_solve(jac(x), -r)
         except (np.linalg.LinAlgError, ValueError) as exc:
             return NewtonResult(x, False, 2, it, rn, step, f"singular Jacobian ({exc})", history)
         lam = 1.0
@@ -101,7 +113,7 @@ def newton(
             return NewtonResult(x, False, 3, it, rn, step, "Newton iteration diverged", history)
         scale = 1.0 + float(np.max(np.abs(x))) if x.size else 1.0
         if rn < tol and step <= max(step_tol * scale, 1e3 * np.finfo(float).eps * scale) or rn < tol * 1e-3:
-            return NewtonResult(x, True, 0, it, rn, step, "converged", history)
+            return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
         if rn < tol and it >= 2 and history[-2] < tol:
-            return NewtonResult(x, True, 0, it, rn, step, "converged", history)
+            return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
     return NewtonResult(x, False, 1, max_iter, rn, step, f"no convergence in {max_iter} iterations (residual {rn:.3e})", history)

@@ -35,7 +35,7 @@ from ..core.newton import newton
 from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
 from .collocation import SegmentCollocation
-from .compiled import MonitorContext, SignatureEvaluator
+from .compiled import MonitorContext, SignatureEvaluator, cached_function
 from .sequences import (SegmentSpec, Signature, exit_chain, exit_index, projection_function,  # noqa: F401
                         signature_from_steady)
 
@@ -98,7 +98,16 @@ class HybridOrbitBVP:
         """The compiled evaluation (:mod:`hybridcont.orbits.compiled`) from cached blocks; the
         symbolic residual (for second derivatives) is built only when a condition needs it."""
 
-        self.compiled = SignatureEvaluator(self, monitors)
+        # the evaluator depends only on the signature, each segment's mesh and the monitors: a
+        # signature met again (restarts try candidates, a run traces several pieces) reuses it
+        key = ("compiled:signature", self.signature,
+               tuple((c.ntst, c.ncol, np.asarray(c.h, dtype=float).tobytes()) for c in self.colls), monitors)
+        try:
+            hash(key)
+        except TypeError:  # monitors not hashable: no reuse
+            self.compiled = SignatureEvaluator(self, monitors)
+        else:
+            self.compiled = cached_function(self.system, key, lambda: SignatureEvaluator(self, monitors))
         self.n_equations = self.compiled.n_equations
         if self.n_equations != self.n_unknowns:
             raise ProblemDefinitionError(
