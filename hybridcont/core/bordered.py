@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .linalg import append_columns, augment, factorize
+
 __all__ = ["initial_borders", "bordered_solve"]
 
 
@@ -26,14 +28,21 @@ def initial_borders(J):
 
 def bordered_solve(J, b, c):
     """[J b; c^T 0] [v; g] = [0; 1] and the transposed system: (v, g, w); g = 0 exactly where
-    J is singular, v and w its right and left null vectors there."""
+    J is singular, v and w its right and left null vectors there.  Sparse ``J`` (csc): the
+    bordered matrices of one pattern share index arrays, so their factorizations reuse one
+    column ordering (:func:`hybridcont.core.linalg.factorize`)."""
     import scipy.sparse as sp_
-    import scipy.sparse.linalg as spla
 
     n = J.shape[0]
-    lu = spla.splu(sp_.bmat([[J, sp_.csc_matrix(b[:, None])], [sp_.csr_matrix(c[None, :]), None]], format="csc"))
+    if sp_.issparse(J):
+        J = J if sp_.isspmatrix_csc(J) else sp_.csc_matrix(J)
+        M = augment(append_columns(J, b), np.append(c, 0.0)[None, :])
+    else:
+        M = np.block([[np.asarray(J, dtype=float), np.asarray(b, dtype=float)[:, None]],
+                      [np.asarray(c, dtype=float)[None, :], np.zeros((1, 1))]])
+    lu = factorize(M)
     e = np.zeros(n + 1)
     e[-1] = 1.0
     vg = lu.solve(e)
-    wh = lu.solve(e, trans="T")
+    wh = lu.solve(e, trans=True)
     return vg[:n], float(vg[n]), wh[:n]

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["Factorization", "factorize", "augment", "perm_sign", "LINALG_STATS", "PIVOT_THRESHOLD"]
+__all__ = ["Factorization", "factorize", "augment", "append_columns", "perm_sign", "LINALG_STATS", "PIVOT_THRESHOLD"]
 
 #: cumulative time (s) and count of factorizations and solves, for benchmarks
 #: (reset with ``LINALG_STATS.update(time=0.0, count=0)``)
@@ -60,6 +60,7 @@ class _PatternCache:
 
 _ORDERINGS = _PatternCache()
 _AUGMENTS = _PatternCache()
+_COLUMNS = _PatternCache()
 
 
 class Factorization:
@@ -229,4 +230,27 @@ def augment(J, rows):
     data[pos_R] = rows.T.ravel()
     M = sp.csc_matrix((J.shape[0] + k, J.shape[1]), dtype=float)
     M.data, M.indices, M.indptr = data, indices, indptr
+    return M
+
+
+def append_columns(J, cols):
+    """``[J, cols]`` as csc (``J`` sparse ``(n, N)``, ``cols`` dense ``(n, k)`` or ``(n,)``), the
+    index arrays of the result computed once per pattern of ``J`` and ``k`` (so that
+    :func:`augment` and :func:`factorize` recognise the bordered matrices as one pattern)."""
+    cols = np.asarray(cols, dtype=float)
+    cols = cols[:, None] if cols.ndim == 1 else cols
+    k = cols.shape[1]
+    if not sp.isspmatrix_csc(J) or not J.has_sorted_indices:
+        return sp.hstack([sp.csc_matrix(J), sp.csc_matrix(cols)], format="csc")
+    n, N = J.shape
+    lay = _COLUMNS.get(J, (k,))
+    if lay is None:
+        nnz = J.indptr[-1]
+        indptr = np.concatenate([J.indptr[:N + 1], nnz + n * np.arange(1, k + 1)])
+        indices = np.concatenate([J.indices[:nnz], np.tile(np.arange(n), k)])
+        idx_dtype = np.int32 if indptr[-1] < 2 ** 31 - 1 else np.int64
+        lay = _COLUMNS.put(J, (indices.astype(idx_dtype), indptr.astype(idx_dtype)), (k,))
+    indices, indptr = lay
+    M = sp.csc_matrix((n, N + k), dtype=float)
+    M.data, M.indices, M.indptr = np.concatenate([J.data[:J.indptr[-1]], cols.T.ravel()]), indices, indptr
     return M

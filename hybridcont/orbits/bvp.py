@@ -35,7 +35,7 @@ from ..core.newton import newton
 from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
 from .collocation import SegmentCollocation
-from .compiled import MonitorContext, SignatureEvaluator, cached_function
+from .compiled import Buffered, MonitorContext, SignatureEvaluator, cached_function
 from .sequences import (SegmentSpec, Signature, exit_chain, exit_index, projection_function,  # noqa: F401
                         signature_from_steady)
 
@@ -193,10 +193,10 @@ class HybridOrbitBVP:
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
             sval = ca.dot(ws, ca.jtimes(r, Us, vs))
-            setattr(self, attr, ca.Function(attr.strip("_").lower(), [Us, ps, vs, ws],
-                                            [ca.gradient(sval, Us), ca.gradient(sval, ps)]))
+            f = ca.Function(attr.strip("_").lower(), [Us, ps, vs, ws], [ca.gradient(sval, Us), ca.gradient(sval, ps)])
+            setattr(self, attr, Buffered(_expanded(f)))
         gU, gp = getattr(self, attr)(U, pvec, v, w)
-        return np.array(gU).ravel(), np.array(gp).ravel()
+        return gU, gp
 
     def fold_quadratic(self, U, pvec, v, w):
         """w^T (d^2F/dU^2)[v, v]: at a fold (v, w the right and left null vectors of dF/dU)
@@ -207,8 +207,8 @@ class HybridOrbitBVP:
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
             d2 = ca.jtimes(ca.jtimes(r, Us, vs), Us, vs)
-            self._FQ = ca.Function("foldquad", [Us, ps, vs, ws], [ca.dot(ws, d2)])
-        return float(self._FQ(U, pvec, v, w))
+            self._FQ = Buffered(_expanded(ca.Function("foldquad", [Us, ps, vs, ws], [ca.dot(ws, d2)])))
+        return float(self._FQ(U, pvec, v, w)[0][0])
 
     def residual(self, U, pvec):
         return self.compiled.residual(np.asarray(U, float), np.asarray(pvec, float))
@@ -310,6 +310,15 @@ def _sample_in_segment(result, t0, t1, tt):
     return _segment_states(result.system, result.pvec, seg, tt, result._tables() if seg.dense is None else None)
 
 
+
+
+def _expanded(f):
+    """``f`` as an SX Function when its graph expands (several times faster to evaluate than
+    the MX virtual machine), else ``f``."""
+    try:
+        return f.expand()
+    except RuntimeError:
+        return f
 
 
 def _coll_cache(system, mode, f, n, ntst, ncol, mesh):

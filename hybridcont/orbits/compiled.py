@@ -256,6 +256,7 @@ class SignatureEvaluator:
         self._full = Buffered(ca.Function("sig_full", [U, p], [rj, ca.vertcat(*jnz), ca.vertcat(*jpnz), m, mU, mp, Fq]))
         self._csc_U = CscLayout(np.concatenate(rows), np.concatenate(cols), (row0, N))
         self._csc_p = CscLayout(np.concatenate(prow), np.concatenate(pcol), (row0, npar))
+        self._coll_layouts = {}
         self.jac_rows = np.concatenate(rows)
         self.jac_cols = np.concatenate(cols)
         self.pjac_rows = np.concatenate(prow)
@@ -316,10 +317,21 @@ class SignatureEvaluator:
         G[r, c] = mU
         return G, mp.reshape(self.np, nm).T
 
-    def collocation_jacobian(self, jnz, i) -> sp.csc_matrix:
-        """d(collocation equations of segment i)/d[X_i; T_i] from the nonzeros."""
-        a, b, (r, c), nr, nc = self.coll_slices[i]
-        return sp.csc_matrix((jnz[a:b], (r, c)), shape=(nr, nc))
+    def collocation_jacobian(self, jnz, i) -> tuple:
+        """(d/dx_0, d/dX_rest) of the collocation equations of segment i, as csc matrices from
+        the nonzeros (x_0 the state at the segment's start, X_rest the later basis points; the
+        layouts are computed once per segment, so the matrices of one segment share a pattern)."""
+        lay = self._coll_layouts.get(i)
+        if lay is None:
+            a, b, (r, c), nr, nc = self.coll_slices[i]
+            n, nx = self.system.n, nc - 1
+            first = np.flatnonzero(c < n)
+            rest = np.flatnonzero((c >= n) & (c < nx))
+            lay = self._coll_layouts[i] = (a, b, first, CscLayout(r[first], c[first], (nr, n)),
+                                           rest, CscLayout(r[rest], c[rest] - n, (nr, nx - n)))
+        a, b, first, L0, rest, LR = lay
+        v = jnz[a:b]
+        return L0.matrix(v[first]), LR.matrix(v[rest])
 
     def floquet_parts(self, Fq, i):
         """(Rx, f-, f+, hx) at the end of segment i."""

@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
+from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
 from .sequences import exit_chain, exit_index, projection_function
 
@@ -97,12 +98,9 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     if system.is_affine(sg.mode):
         A = system.affine_numeric(sg.mode, pvec)[0]
         return sla.expm(A * T)
-    import scipy.sparse.linalg as spla
-
     n = system.n
-    c = bvp.colls[i]
-    Jx = bvp.compiled.collocation_jacobian(data["jnz"], i)[:, :c.nx]
-    sol = spla.splu(Jx[:, n:].tocsc()).solve(-Jx[:, :n].toarray())
+    J0, JR = bvp.compiled.collocation_jacobian(data["jnz"], i)
+    sol = factorize(JR).solve(-J0.toarray())
     return sol[-n:, :]
 
 
