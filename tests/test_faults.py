@@ -462,18 +462,21 @@ def test_stream_outputs_are_valid_from_their_creation(tmp_path):
 
 # ---------------------------------------------------------------- row: workers end with their parent
 PARENT = textwrap.dedent('''\
-    import sys, time
+    import glob, os, sys, time
     from hybridcont.explore.parallel import ProcessExecutor
 
-    def spin(x):
+    def spin(folder):
+        open(os.path.join(folder, f"running.{os.getpid()}"), "w").close()
         while True:
             pass
 
     if __name__ == "__main__":
         with ProcessExecutor(2) as ex:
-            futs = [ex.submit(spin, i) for i in range(2)]
-            time.sleep(1.0)
-            print(" ".join(str(p.pid) for p in ex.processes()), flush=True)
+            futs = [ex.submit(spin, os.getcwd()) for i in range(2)]
+            deadline = time.time() + 120  # both workers inside their task (readiness, not a sleep)
+            while len(glob.glob("running.*")) < 2 and time.time() < deadline:
+                time.sleep(0.05)
+            print(" ".join(f.split(".")[1] for f in glob.glob("running.*")), flush=True)
             futs[0].result()
     ''')
 
@@ -505,11 +508,11 @@ def test_pool_workers_end_with_their_parent(tmp_path, signame):
     script.write_text(PARENT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        pids = [int(x) for x in parent.stdout.readline().split()]
+        pids = [int(x) for x in parent.stdout.readline().split()]  # printed once both workers run a task
         assert len(pids) == 2 and all(_alive(p) for p in pids)
         parent.send_signal(getattr(signal, signame))
-        parent.wait(20)
-        assert _wait_dead(pids, 10), f"workers outlived their parent ({signame})"
+        parent.wait(60)  # bounded; the parent ends in about a second when nothing else runs
+        assert _wait_dead(pids, 30), f"workers outlived their parent ({signame})"
     finally:
         if parent.poll() is None:
             parent.kill()
@@ -575,15 +578,25 @@ def test_long_simulation_ends_on_a_signal(signame, code):
     within seconds."""
     import signal
 
+    import re
+    import select
+
     p = subprocess.Popen([sys.executable, "-c", "from hybridcont.cli import main; main()", "simulate", str(CAPSULE),
-                          "--periods", "100000000", "--quiet"], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, text=True)
-    time.sleep(8.0)  # imports, compiled kernels loaded, inside the stepping
-    assert p.poll() is None
-    t0 = time.time()
-    p.send_signal(getattr(signal, signame))
-    p.wait(30)
-    assert time.time() - t0 < 10 and p.returncode == code, (p.returncode, p.stderr.read()[-300:])
+                          "--periods", "100000000"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        seen, deadline = b"", time.time() + 120  # wait for readiness: the progress bar counts periods
+        while not re.search(rb"\| *[1-9][0-9]*/100000000", seen) and time.time() < deadline and p.poll() is None:
+            if select.select([p.stderr], [], [], 1.0)[0]:
+                seen = (seen + os.read(p.stderr.fileno(), 65536))[-4096:]
+        assert p.poll() is None and re.search(rb"\| *[1-9][0-9]*/100000000", seen), seen[-300:]
+        t0 = time.time()
+        p.send_signal(getattr(signal, signame))
+        _, err = p.communicate(timeout=60)  # drains the bar: a full pipe would block the command
+        took = time.time() - t0
+        assert took < 20 and p.returncode == code, (p.returncode, took, err[-300:])
+    finally:
+        if p.poll() is None:
+            p.kill()
 
 
 SWALLOWER = textwrap.dedent('''\
@@ -592,10 +605,14 @@ SWALLOWER = textwrap.dedent('''\
 
     @guarded
     def work():
-        print("running", flush=True)
+        said = False
         while True:
-            try:
-                time.sleep(0.02)
+            try:  # every point a signal can be handled at after "running" lies inside this try
+                if not said:
+                    said = True
+                    print("running", flush=True)
+                while True:
+                    time.sleep(0.02)
             except KeyboardInterrupt:  # lost, as an interruption inside a C extension can be
                 pass
 
@@ -603,26 +620,29 @@ SWALLOWER = textwrap.dedent('''\
     ''')
 
 
-@pytest.mark.parametrize("signals, code", [(["SIGTERM"], 143), (["SIGINT", "SIGINT"], 130)])
-def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, code):
+@pytest.mark.parametrize("signals, grace, code", [(["SIGTERM"], 1.5, 143), (["SIGINT", "SIGINT"], 120, 130)])
+def test_a_lost_interruption_still_ends_the_command(tmp_path, signals, grace, code):
     """If the interruption is swallowed, the command ends anyway: after the grace period
-    (SIGTERM) or at once on a second signal (Ctrl-C twice)."""
+    (SIGTERM; not before it) or at once on a second signal (Ctrl-C twice; long before the grace)."""
     import signal
 
     (tmp_path / "w.py").write_text(SWALLOWER)
     p = subprocess.Popen([sys.executable, str(tmp_path / "w.py")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env={**os.environ, "HYBRIDCONT_SIGNAL_GRACE": "1.5"})
+                         text=True, env={**os.environ, "HYBRIDCONT_SIGNAL_GRACE": str(grace)})
     try:
-        assert p.stdout.readline().strip() == "running"
-        time.sleep(0.5)  # inside the swallowing loop
+        assert p.stdout.readline().strip() == "running"  # inside the swallowing loop from now on
         t0 = time.time()
         for s in signals:
             p.send_signal(getattr(signal, s))
             time.sleep(0.3)
-        p.wait(20)
+        p.wait(60)  # bounded: a second Ctrl-C that did nothing would wait for the 120 s grace
         took = time.time() - t0
-        assert p.returncode == code and "did not end" in p.stderr.read()
-        assert took < (3.0 if len(signals) > 1 else 10.0)
+        err = p.stderr.read()
+        assert p.returncode == code and "did not end" in err, (p.returncode, err[-300:])
+        if len(signals) == 1:
+            assert grace - 0.2 < took < grace + 30
+        else:
+            assert took < 30 < grace
     finally:
         if p.poll() is None:
             p.kill()
