@@ -1,11 +1,15 @@
 """Benchmark: diagnose on 6 runs of 3 s at 1 kHz against the whole effects library.
 
 Target (#11 item 5): under 60 s on a 2-core machine with the same verdict (speed_friction).
-Prints the time and the evaluations of the training runs per candidate (each candidate's own
-screening and continued fit; candidates run on two processes, so their sum exceeds the wall time
-"candidates_wall") and whether it was screened out, cut short or found absent.
+Prints, per step and candidate, the wall time, the processor time (a candidate's on its worker
+process: the work, whatever else loads the machine), the evaluations of the training runs, and
+whether it was screened out, cut short or found absent.  "idle 2-core estimate" is the wall time
+the work needs on two otherwise idle cores: the serial steps' processor time plus the candidates'
+on two workers (the longer of the longest candidate and their sum over the workers).  On a shared machine
+the wall times grow with the load; the processor times do not.
     .venv/bin/python benchmarks/bench_diagnose.py [--candidates a,b,...] [--workers N]
 """
+import os
 import sys
 import tempfile
 import time
@@ -33,22 +37,29 @@ def main():
         synthesize_dataset(CAPSULE, d, CONDS, effects=["speed_friction"], parameters={"alpha_v": 9.0}, duration=3.0,
                            seed=1)
         runs = read_dataset(d, load_problem(CAPSULE))
-        t0 = time.time()
+        t0, load0 = time.time(), os.getloadavg()[0]
         res = diagnose(CAPSULE, runs, candidates=cands, progress=lambda m: print(m, file=sys.stderr),
                        workers=workers)
         total = time.time() - t0
     rows = {r["name"]: r for r in res["ranked"]}
-    print(f"{'step':20s} {'time':>9s} {'evals':>6s} {'E held-out':>10s}  notes")
+    cpu = res["cpu_s"]
+    print(f"{'step':20s} {'wall':>9s} {'cpu':>9s} {'evals':>6s} {'E held-out':>10s}  notes")
     for name, t in res["timings_s"].items():
         r = rows.get(name)
+        c = f"{cpu[name]:7.1f} s" if name in cpu else " " * 9
         if r is None:
-            print(f"{name:20s} {t:7.1f} s")
+            print(f"{name:20s} {t:7.1f} s {c}")
             continue
         notes = ", ".join(k for k in ("cut_short", "absent") if r.get(k))
-        print(f"{name:20s} {t:7.1f} s {r['evaluations']:6d} {r['error_validated']:10.3g}  {notes}")
+        print(f"{name:20s} {t:7.1f} s {c} {r['evaluations']:6d} {r['error_validated']:10.3g}  {notes}")
+    cands = [cpu[r["name"]] for r in res["ranked"]]
+    serial = sum(v for k, v in cpu.items() if k not in rows)
+    nw = workers or 2
     print(f"baseline E {res['baseline_error_fitted']:.3g} (fitted), after {res['error_after']:.3g}")
-    print(f"total {total:.1f} s (target < 60 s); verdict {res['verdict']}")
-
+    print(f"candidates: cpu {sum(cands):.1f} s in all, {sum(cands) / max(len(cands), 1):.1f} s per candidate; "
+          f"serial steps cpu {serial:.1f} s")
+    print(f"total {total:.1f} s wall (load {load0:.1f} -> {os.getloadavg()[0]:.1f}); idle 2-core estimate "
+          f"{serial + max(max(cands, default=0.0), sum(cands) / nw):.1f} s (target < 60 s); verdict {res['verdict']}")
 
 if __name__ == "__main__":
     main()

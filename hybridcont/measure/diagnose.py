@@ -80,7 +80,7 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     if slow:  # the general integrator on an affine base: looser tolerances, steady orbits only
         prob._hc_tolerances = FIT_TOLERANCES_NONAFFINE
         prob._hc_slow = True
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     budget = _settings_budget(settings, eff, problems, "screen")
     nominal = run_values(prob, P_tr[0].run)
     sets = [dict(base.values), {k: nominal[k] for k in base.values}]
@@ -109,7 +109,7 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     except BudgetExhausted:
         cut = True
     return {"name": nm, "start": start, "E_screen": E_s, "cut_short": cut or budget.exhausted,
-            "seconds": time.time() - t0, "evaluations": budget.used}
+            "seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0, "evaluations": budget.used}
 
 
 def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_val=None, full=True):
@@ -121,7 +121,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     budget = _settings_budget(settings, eff, problems, "full")
     nominal = run_values(prob, P_tr[0].run)
     f = None
@@ -150,6 +150,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
             "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
             "sigma": {k: f.sigma.get(k) for k in eff.parameter_names},
             "seconds": screen.get("seconds", 0.0) + time.time() - t0,
+            "cpu_seconds": screen.get("cpu_seconds", 0.0) + time.process_time() - c0,
             "evaluations": screen.get("evaluations", 0) + budget.used}
 
 
@@ -340,11 +341,12 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
     P_tr = [preps[i] for i in tr]
     P_va = [preps[i] for i in va]
     held_out = [runs[i].name for i in va] if va != tr else []
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     E0 = evaluate_error(problems.base, preps, {})[0]
     base = fit_base(problems, P_tr, progress=progress)
     base_val = evaluate_error(problems.base, P_va, base.values)
     t_base = time.time() - t0
+    cpu = {"base": time.process_time() - c0}
     if progress:
         progress(f"diagnose: base model E = {E0:.3g} (nominal), {base.E:.3g} fitted (training), "
                  f"{base_val[0]:.3g} validated ({t_base:.1f} s)")
@@ -356,7 +358,10 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
     timings = {"base": t_base}
     timings.update({r["name"]: r["seconds"] for r in rows})
     timings["candidates_wall"] = time.time() - t1
+    cpu.update({r["name"]: r.get("cpu_seconds", 0.0) for r in rows})
+    c1 = time.process_time()
     base, base_val = _better_base(problems, P_tr, P_va, base, base_val, rows, lib, max_nfev, progress, timings)
+    cpu["base_refit"] = time.process_time() - c1
     groups = _group(rows, lib)
     ranked = []
     for rank, g in enumerate(groups, 1):
@@ -393,9 +398,10 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
         "cut_short": [r["name"] for r in ranked if r["cut_short"]],
         "absent": [r["name"] for r in ranked if r["absent"]],
         "timings_s": timings,
+        "cpu_s": cpu,  # processor time of each step (a candidate's on its worker): the work, whatever the load
     }
     if significant:
-        t2 = time.time()
+        t2, c2 = time.time(), time.process_time()
         eff = lib[verdict]
         prob = problems.get((verdict,))
         if not eff.affine:
@@ -413,6 +419,7 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
                 g = fit_cycles(problems, preps, (verdict,), f.values, budget=budget, progress=progress)
                 f = g if g.E < f.E else f
         timings["final_fit"] = time.time() - t2
+        cpu["final_fit"] = time.process_time() - c2
         out["final_fit"] = {"effect": verdict, "error_after": f.E, "parameters": f.values, "uncertainty": f.sigma,
                             "cut_short": f.cut_short, "at_bounds": f.at_bounds}
         out["error_after"] = f.E

@@ -7,6 +7,8 @@ a matrix product; other quantities go through mapped CasADi functions.
 """
 from __future__ import annotations
 
+import functools
+
 import casadi as ca
 import numpy as np
 
@@ -146,6 +148,24 @@ def readout(problem, sources) -> Readout:
     return r
 
 
+@functools.lru_cache(maxsize=4096)
+def _spectral_spacing(key: bytes, n: int, h: float):
+    """(node spacing, (fine spacing, duration) or None) of an affine mode with matrix ``A`` (its
+    bytes ``key``, n x n): nodes resolve the slow eigenvalues; fast decaying ones (Re < -3/h) get
+    fine nodes at a segment's start.  Cached on the matrix: the runs of a fit share it (their
+    conditions enter the forcing, not A), so each evaluation computes it once per mode."""
+    ev = np.linalg.eigvals(np.frombuffer(key, dtype=float).reshape(n, n))
+    hs, fast = h, None
+    dec = ev.real < -3.0 / h
+    slow = ev[~dec]
+    if slow.size and np.max(np.abs(slow)) > 0:
+        hs = min(h, 0.3 / float(np.max(np.abs(slow))))
+    if np.any(dec):
+        f = ev[dec]
+        fast = (0.3 / float(np.max(np.abs(f))), 30.0 / float(np.min(-f.real)))
+    return hs, fast
+
+
 class DenseOrbit:
     """States of a simulated orbit at many times by cubic Hermite interpolation.
 
@@ -215,19 +235,11 @@ class DenseOrbit:
     @staticmethod
     def _mode_info(sys_, mode, pv, h):
         """(node spacing, (fine spacing, duration) of the fast decaying part or None) of a mode."""
-        hs, fast = h, None
         if sys_.is_affine(mode):
-            A = sys_.affine_numeric(mode, pv)[0]
+            A = np.ascontiguousarray(sys_.affine_numeric(mode, pv)[0], dtype=float)
             if A.size:
-                ev = np.linalg.eigvals(A)
-                dec = ev.real < -3.0 / h
-                slow = ev[~dec]
-                if slow.size and np.max(np.abs(slow)) > 0:
-                    hs = min(h, 0.3 / float(np.max(np.abs(slow))))
-                if np.any(dec):
-                    f = ev[dec]
-                    fast = (0.3 / float(np.max(np.abs(f))), 30.0 / float(np.min(-f.real)))
-        return hs, fast
+                return _spectral_spacing(A.tobytes(), A.shape[0], float(h))
+        return h, None
 
     def states(self, t):
         """(Z, modes) at model times ``t``."""
