@@ -17,7 +17,8 @@
    model does not have).
 
 An effect whose fitted parameters end at the end of their physical range where the effect
-vanishes (``Effect.null_end``) is reported as **absent**.
+vanishes (``Effect.is_absent``), or a screened-out one whose screening found no value of its
+parameters better than the base fit, is reported as **absent**.
 """
 from __future__ import annotations
 
@@ -28,9 +29,9 @@ import numpy as np
 
 from ..errors import HybridContError, InputError
 from .compare import limit_blas_threads, run_values
-from .fitting import (FIT_TOLERANCES_NONAFFINE, NOISE_FLOOR_E, SMOOTHING, Budget, BudgetExhausted, FitResult, Problems,
-                      base_affine, evaluate_error, fit_base, fit_cycles, fit_model,
-                      fit_parameters, normalised_error, prepare, scan_starts)
+from .fitting import (FIT_TOLERANCES_NONAFFINE, NOISE_FLOOR_E, SMOOTHING, STAGE_NFEV, Budget, BudgetExhausted,
+                      FitResult, Problems, base_affine, evaluate_error, fit_base, fit_cycles, fit_model, fit_parameters,
+                      normalised_error, prepare, scan_starts)
 
 __all__ = ["diagnose", "effect_scan", "scan_hint", "DiagnoseSettings"]
 
@@ -116,8 +117,6 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
     """The candidate's fit continued in smoothing from its screening result (``full``), then its
     held-out error.  A candidate screened out, one that does not beat the base fit, or one whose
     parameters end where the effect vanishes (absent), falls back to the base fit."""
-    from .fitting import STAGE_NFEV
-
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
@@ -134,6 +133,9 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
                            budget=budget)
         cut = cut or (f.cut_short if f is not None else False)
     absent = f is not None and eff.is_absent(f.values)
+    if f is None and not cut and math.isfinite(screen.get("E_screen", math.inf)):
+        # screened out: absent when no scanned value of the effect beat its absence (the base fit)
+        absent = screen["E_screen"] >= settings.base_smooth
     if f is None or not f.E < base.E or absent:
         # the effect does not improve on the base fit: its defaults give the base model exactly
         vals = {**base.values, **{q: nominal[q] for q in eff.parameter_names}}
@@ -370,7 +372,8 @@ def diagnose(problem_path, runs, *, candidates=None, skip=0.4, max_nfev=10, prog
                            "bic": r["bic"], "delta_bic": r["bic"] - base.bic(), "parameters": r["parameters"],
                            "uncertainty": r["sigma"], "equivalent": [x["name"] for x in g if x is not r],
                            "cut_short": r.get("cut_short", False), "absent": r.get("absent", False),
-                           "seconds": r["seconds"], "evaluations": r.get("evaluations", 0),
+                           "seconds": r["seconds"], "cpu_seconds": r.get("cpu_seconds", 0.0),
+                           "evaluations": r.get("evaluations", 0),
                            **({"error": r["error"]} if "error" in r else {})})
     first = [r for r in ranked if r["rank"] == 1]
     best = None
