@@ -312,3 +312,33 @@ def ivp_events(system, pvec, z0, t_end, *, rtol=1e-13, atol=1e-15, mode=None):
         states.append(z.copy())
         mode = exits[i].target
     return events, states
+
+
+def fast_relaxation(lam=1e9, th=0.5):
+    """A drive u relaxing at rate lam (x' = u, u' = -lam (u - 1)) in two modes of the same field:
+    'rise' exits when u crosses th upwards into 'hold'; 'hold' exits at x = 1 (the Poincare
+    section) with the reset x -> 0, u -> 0 back into 'rise', so every cycle starts with the
+    fast transient again.  Widely separated time scales for large lam; exact event times in
+    :func:`fast_relaxation_cycle`.  States (x, u)."""
+    b = SystemBuilder("fast_relaxation")
+    x, u = b.states("x u")
+    lp, tp = b.parameters(Parameter("lam", lam, bounds=(0, None)), Parameter("th", th, bounds=(0, 1)))
+    rhs = [u, -lp * (u - 1)]
+    b.mode("rise", rhs)
+    b.mode("hold", rhs)
+    b.guard("level", u - tp)
+    b.guard("end", x - 1)
+    b.transition("level", direction=1, source="rise", target="hold", name="reached")
+    b.transition("end", direction=1, source="hold", target="rise", reset={"x": 0 * x, "u": 0 * u}, name="restart")
+    b.poincare_section("restart")
+    return b.build()
+
+
+def fast_relaxation_cycle(lam=1e9, th=0.5):
+    """(duration of 'rise', length of a cycle) of :func:`fast_relaxation` from x = u = 0:
+    u = 1 - exp(-lam t), x = t - (1 - exp(-lam t)) / lam."""
+    t_rise = -math.log1p(-th) / lam
+    t = 1.0
+    for _ in range(100):  # x(t) = 1: t = 1 + (1 - exp(-lam t)) / lam, a contraction
+        t = 1.0 + -math.expm1(-lam * t) / lam
+    return t_rise, t

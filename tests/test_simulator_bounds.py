@@ -23,15 +23,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def long_period(kind, omega):
-    """A forced oscillator whose forcing period 2 pi / omega may dwarf its own time scale (1):
-    exact flow ("exact"), exact flow with an oscillator for cos(omega s) ("oscillator"), or the
-    Duffing oscillator on the Taylor-series path ("series")."""
+    """A forced undamped oscillator whose forcing period 2 pi / omega may dwarf its own time
+    scale (1): exact flow ("exact"), exact flow with an oscillator for cos(omega s)
+    ("oscillator"), or the Duffing oscillator on the Taylor-series path ("series").  Undamped,
+    so that its oscillation never decays and the slow twin of the exact flow (which follows
+    a damped one's slow manifold in steps of half a forcing period) cannot take over."""
     if kind == "series":
         from hybridcont import load_problem
 
         P = load_problem(ROOT / "problems" / "duffing")
         return P.system, P.system.param_vector(w=omega), [0.3, 0.0, -np.pi]
-    S = rp.forced_harmonic(omega=omega, affine=kind == "exact")
+    S = rp.forced_harmonic(omega=omega, zeta=0.0, affine=kind == "exact")
     return S, S.param_vector(), [0.3, 0.0, 0.0, 1.0, 0.0] if kind == "exact" else [0.3, 0.0, 0.0]
 
 

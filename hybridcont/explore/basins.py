@@ -349,7 +349,7 @@ def numeric_tables(system, pvec, options=None):
                          f"'hybridcont sweep' (several --x0)")
     return {"SR": tab.kernel_tables()[1],
             "H": tab.H, "PT": tab.PT, "PHI": tab.PHI, "G": tab.G, "NE": tab.NE, "DIRS": tab.DIRS,
-            "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
+            "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "SLOW": (tab.HS, tab.PTS, tab.PHIS, tab.GS), "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
             "gtol": opts.guard_tol, "max_chain": opts.max_chain, "zeno_n": opts.zeno_events,
             "zeno_window": opts.zeno_window, "max_steps_per_period": opts.max_steps_per_period,
             "max_events_per_period": opts.max_events_per_period}
@@ -359,7 +359,7 @@ def numeric_tables(system, pvec, options=None):
 # the batch kernel
 # --------------------------------------------------------------------------
 @njit(cache=True)
-def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gtol, max_chain, zeno_n, zeno_window,
+def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, mask, gtol, max_chain, zeno_n, zeno_window,
                      AZ, AID, ANEXT, tol, settle, confirm, max_periods, steady_tol, kmax, min_periods,
                      STATUS, LABEL, NPER, ZF, QF, KOUT, PLAST, i_first, max_steps_call, steps_period, events_period):
     """Classify points i_first, i_first + 1, ... until all are done or max_steps_call grid steps
@@ -402,7 +402,7 @@ def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, mask, gt
         while npz < max_periods:
             while True:
                 st, q, t, nseg, npz_new, nev = fk.run_kernel(
-                    q, w, t, np.inf, 1, npz, big, nev, (H, PT, PHI, G, NE, DIRS, TGT, R, POIN), SR,
+                    q, w, t, np.inf, 1, npz, big, nev, (H, PT, PHI, G, NE, DIRS, TGT, R, POIN) + SLOW, SR,
                     gtol, max_chain, zeno_n, zeno_window, False, steady_tol, kmax, 0, mask,
                     False, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG,
                     big, steps_period, events_period, WORK, PEND)
@@ -513,6 +513,7 @@ def classify_points(tables, Z, Q, known, settings: BasinSettings):
     i = 0
     while i < N:  # the kernel returns every CHUNK_STEPS grid steps (signals are handled in between)
         i = _classify_kernel(Z, Q, t["SR"], t["H"], t["PT"], t["PHI"], t["G"], t["NE"], t["DIRS"], t["TGT"], t["R"], t["POIN"],
+                             t["SLOW"],
                              t["mask"], float(t["gtol"]), int(t["max_chain"]), int(t["zeno_n"]),
                              float(t["zeno_window"]), AZ, AID, ANEXT, float(s.tol), int(s.settle), int(s.confirm),
                              int(s.max_periods), float(s.steady_tol), int(s.max_period), int(s.min_periods),

@@ -5,7 +5,7 @@ field, possibly extended by linear oscillators, with guards linear in the extend
 state), ``KIND_CURVED`` (the same flow, guards evaluated on it by their Taylor program)
 and ``KIND_SERIES`` (general fields: Taylor series of the field's program, see
 :mod:`.series`).  Mode data are stacked arrays indexed by mode number ``q``, passed as
-two tuples ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN)`` and ``SR`` (see
+two tuples ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN, HS, PTS, PHIS, GS)`` and ``SR`` (see
 :meth:`hybridcont.simulation.simulator.ModeTables.kernel_tables`):
 
 - ``H[q]``: grid step of the mode (model time units);
@@ -16,7 +16,11 @@ two tuples ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN)`` and ``SR`` (see
 - ``G[q, i, j] = c_i^T PT[q, j]``: Taylor coefficients of exit guard ``i``;
 - ``NE[q]``, ``DIRS[q, i]``, ``TGT[q, i]``: number of exits, crossing directions
   and target modes; ``R[q, i]``: augmented affine reset; ``POIN[q, i]``: 1 if the
-  exit is the Poincare transition.
+  exit is the Poincare transition;
+- ``HS[q], PTS[q], PHIS[q], GS[q]``: the slow twin of a mode with widely separated time
+  scales (``HS[q] = 0``: none): step, Taylor matrices, step map and guard coefficients of the
+  flow on its slow invariant subspace (``PTS[q, 0]`` is the spectral projector ``P_s``);
+  :func:`advance` takes them once the fast part of the state has decayed to rounding.
 
 See :mod:`hybridcont.simulation.simulator` for the algorithm.
 """
@@ -30,6 +34,7 @@ from . import series
 NSUB = 16
 KIND_EXACT, KIND_CURVED, KIND_SERIES = 0, 1, 2
 SERIES_STEP_COST = 20  # a Taylor step counts as this many exact-flow grid steps in a call's budget
+FAST_NEGLIGIBLE = 64 * 2.220446049250313e-16  # a fast part below this (relative, x ||I - P_s||) is dropped
 END_SLACK = 1e-14  # relative: events this close beyond the final time still count (at the final time)
 
 # status codes of run_kernel.  ST_FULL and ST_BUDGET: call again (a buffer is full, or the
@@ -243,7 +248,7 @@ def _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT):
 
 
 @njit(cache=True)
-def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps):
+def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS, GS, w_out, max_steps):
     """Advance exact-flow mode q (guards linear in the extended state) from augmented state
     w0 by at most t_rem, taking at most max_steps grid steps.
 
@@ -253,21 +258,50 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_ste
     n1 = w0.shape[0]
     m1 = PT.shape[1]
     e = np.empty((1, 1))
-    return _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps, -1, 0, H,
+    return _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS, GS, w_out,
+                          max_steps, -1, 0, H,
                           (H, H, H, H, H, H, H, H, H, H, H, H), np.empty(n1), np.empty(n1), np.empty(m1), e, e, e)
 
 
 @njit(cache=True)
 def advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
     """:func:`advance` for a mode whose guards are evaluated by their program on the exact flow."""
-    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], w_out, max_steps,
-                          SR[2][q], SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3], SC[4], SC[5])
+    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], EX[9], EX[10],
+                          EX[11], EX[12], w_out, max_steps, SR[2][q], SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2],
+                          SC[3], SC[4], SC[5])
 
 
 @njit(cache=True, inline="always")
-def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, max_steps, pid, n, P, PRG,
-                   w, wn, c, Zs, W, OUT):
-    h = H[q]
+def _fast_part_negligible(PSq, w, pfn):
+    """Whether the fast part ``(I - P_s) w`` of w is rounding (P_s = PSq, ||I - P_s|| = pfn)."""
+    n1 = w.shape[0]
+    wmax = 0.0
+    for r in range(n1):
+        wmax = max(wmax, abs(w[r]))
+    fmax = 0.0
+    for r in range(n1):
+        s = w[r]
+        for k in range(n1):
+            s -= PSq[r, k] * w[k]
+        fmax = max(fmax, abs(s))
+    return fmax <= FAST_NEGLIGIBLE * pfn * wmax
+
+
+@njit(cache=True, inline="always")
+def _projector_norm(PSq):
+    n1 = PSq.shape[0]
+    pfn = 0.0
+    for r in range(n1):
+        s = 0.0
+        for k in range(n1):
+            s += abs((1.0 if r == k else 0.0) - PSq[r, k])
+        pfn = max(pfn, s)
+    return max(pfn, 1.0)
+
+
+@njit(cache=True, inline="always")
+def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS, GS, w_out, max_steps,
+                   pid, n, P, PRG, w, wn, c, Zs, W, OUT):
     ne = NE[q]
     m1 = PT.shape[1]
     n1 = w0.shape[0]
@@ -276,14 +310,25 @@ def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, 
     t_done = 0.0
     first = True
     steps = 0
+    # a mode with a slow twin (widely separated time scales, fast part stable) takes the
+    # full grid steps only while the fast part of the state is above rounding, then the slow
+    # twin's steps: the guards' excursion on a step is the slow flow's alone
+    fast = HS[q] > 0.0
+    pfn = _projector_norm(PTS[q, 0]) if fast else 1.0
+    h = H[q]
+    PTq, PHIq, Gq = PT[q], PHI[q], G[q]
     while True:
+        if fast and _fast_part_negligible(PTS[q, 0], w, pfn):
+            fast = False
+            h = HS[q]
+            PTq, PHIq, Gq = PTS[q], PHIS[q], GS[q]
         tmax = 1.0
         if t_rem - t_done < h:
             tmax = (t_rem - t_done) / h
         best_tau = -1.0
         best_i = -1
         if curved and ne > 0:
-            _guard_series_exact(w, PT[q], pid, n, P, PRG, Zs, W, OUT)
+            _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT)
         for i in range(ne):
             if curved:
                 for j in range(m1):
@@ -292,7 +337,7 @@ def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, 
                 for j in range(m1):
                     s = 0.0
                     for k in range(n1):
-                        s += G[q, i, j, k] * w[k]
+                        s += Gq[i, j, k] * w[k]
                     c[j] = s
             lim = tmax if best_tau < 0 else min(tmax, best_tau)
             tau = _guard_tau(c, m1, DIRS[q, i], first and deflate[i], lim, gtol)
@@ -300,15 +345,15 @@ def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, w_out, 
                 best_tau = tau
                 best_i = i
         if best_i >= 0:
-            taylor_eval(PT[q], w, best_tau, w_out)
+            taylor_eval(PTq, w, best_tau, w_out)
             return t_done + best_tau * h, best_i, steps
         if tmax < 1.0 or t_done + h >= t_rem:
-            taylor_eval(PT[q], w, min(tmax, 1.0), w_out)
+            taylor_eval(PTq, w, min(tmax, 1.0), w_out)
             return t_rem, -1, steps
         for r in range(n1):
             s = 0.0
             for k in range(n1):
-                s += PHI[q, r, k] * w[k]
+                s += PHIq[r, k] * w[k]
             wn[r] = s
         w[:] = wn
         t_done += h
@@ -424,8 +469,9 @@ def advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
         return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
     if kind == KIND_CURVED:
         return advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
-    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], w_out, max_steps,
-                          -1, SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3], SC[4], SC[5])
+    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], EX[9], EX[10],
+                          EX[11], EX[12], w_out, max_steps, -1, SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3],
+                          SC[4], SC[5])
 
 
 @njit(cache=True)
@@ -661,7 +707,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     """Event loop over modes of every compiled kind (exact flows, exact flows with curved
     guards, Taylor series), resets affine or compiled.
 
-    ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN)`` are the mode tables and ``SR`` the
+    ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN, HS, PTS, PHIS, GS)`` are the mode tables and ``SR`` the
     series tables (:meth:`hybridcont.simulation.simulator.ModeTables.kernel_tables`).
     Returns (status, q, t, n_segments, n_poincare, n_events); the final augmented state
     is left in ``w``.  Stops at t_stop, after max_periods Poincare samples (counting from
@@ -674,7 +720,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     ``WORK`` (int64, kept across calls): [WK_STEPS] steps and [WK_EVENTS] events since the
     last Poincare sample, [WK_RESUME] 1 if a segment is in progress (started at time
     PEND[0] from state PEND[1:]), [WK_CALL] steps of this call (output)."""
-    H, PT, PHI, G, NE, DIRS, TGT, R, POIN = EX
+    H, PT, PHI, G, NE, DIRS, TGT, R, POIN = EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], EX[6], EX[7], EX[8]
     KIND, PIDR, K = SR[0], SR[3], SR[6]
     n1 = w.shape[0]
     ne_max = G.shape[1]
@@ -727,8 +773,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         # an event at the final time to rounding belongs to the run: look a few ulps beyond it
         t_rem = t_stop - t + END_SLACK * max(1.0, abs(t_stop))
         if KIND[q] == KIND_EXACT:
-            dt, i, ns = _advance_exact(q, w, t_rem, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, w_end,
-                                       max(budget, 1), -1, 0, H, (H, H, H, H, H, H, H, H, H, H, H, H), SC[0], SC[1],
+            dt, i, ns = _advance_exact(q, w, t_rem, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, EX[9], EX[10],
+                                       EX[11], EX[12], w_end, max(budget, 1), -1, 0, H, (H, H, H, H, H, H, H, H, H, H, H, H), SC[0], SC[1],
                                        SC[2], SC[3], SC[4], SC[5])
         else:
             dt, i, ns = advance_any(q, w, t_rem, deflate, gtol_rel * scale, EX, SR, w_end, max(budget, 1), SC)
@@ -811,28 +857,38 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
 
 
 @njit(cache=True)
-def sample_segment(q, w0, dts, H, PT, PHI, out):
-    """States at local times dts (sorted, >= 0) of exact-flow mode q from augmented w0 -> out rows."""
-    h = H[q]
+def sample_segment(q, w0, dts, H, PT, PHI, HS, PTS, PHIS, out):
+    """States at local times dts (sorted, >= 0) of exact-flow mode q from augmented w0 -> out
+    rows: the grid of :func:`advance` (full steps while the fast part lasts, then the slow twin's)."""
     n1 = w0.shape[0]
     w = w0.copy()
     wn = np.empty(n1)
     tmp = np.empty(n1)
-    k = 0
+    fast = HS[q] > 0.0
+    pfn = _projector_norm(PTS[q, 0]) if fast else 1.0
+    h = H[q]
+    PTq, PHIq = PT[q], PHI[q]
+    t_k = 0.0
     for idx in range(dts.shape[0]):
         dt = dts[idx]
-        while dt - k * h > h:
+        while True:
+            if fast and _fast_part_negligible(PTS[q, 0], w, pfn):
+                fast = False
+                h = HS[q]
+                PTq, PHIq = PTS[q], PHIS[q]
+            if dt - t_k <= h:
+                break
             for r in range(n1):
                 s = 0.0
                 for c in range(n1):
-                    s += PHI[q, r, c] * w[c]
+                    s += PHIq[r, c] * w[c]
                 wn[r] = s
             w[:] = wn
-            k += 1
-        tau = (dt - k * h) / h
+            t_k += h
+        tau = (dt - t_k) / h
         if tau < 0.0:
             tau = 0.0
-        taylor_eval(PT[q], w, tau, tmp)
+        taylor_eval(PTq, w, tau, tmp)
         out[idx, :] = tmp[: out.shape[1]]
 
 

@@ -224,6 +224,56 @@ def _taylor_step(M, h_cap):
     return min(h, h_cap)
 
 
+_SPLIT_GAIN = 4.0  # a slow twin is kept when its step is at least this many times the full one
+_SPLIT_MAX_PROJECTOR = 1e6  # ... and its spectral projector is this well conditioned
+
+
+def _slow_split(M, h_full, h_cap):
+    """Slow twin of an affine mode with widely separated time scales: ``(h_s, P_s)`` or None.
+
+    The augmented matrix ``M`` is split at a gap of its spectrum into a slow invariant
+    subspace and a fast one whose eigenvalues are all stable; ``P_s`` is the spectral
+    projector onto the slow part and ``h_s`` the Taylor step of ``M P_s``.  On the slow
+    subspace the flow is exactly ``exp(M t) P_s``, so once the fast part ``(I - P_s) w`` of a
+    state has decayed to rounding (it only decays: the fast eigenvalues are stable, and it
+    stays zero along the flow because the subspaces are invariant), the event search may
+    take the slow steps: the guards' excursion on a step is then the slow flow's alone.
+    The cut is the highest gap whose slow step pays (``h_s >= _SPLIT_GAIN h_full``): only the
+    fastest group is split off, so the slow twin keeps the time scales that the motion
+    resolves (e.g. a contact oscillation) and drops only a fast transient (e.g. a lag)."""
+    n1 = M.shape[0]
+    if not np.all(np.isfinite(M)):
+        return None
+    lam = np.linalg.eigvals(M)
+    mags = np.sort(np.abs(lam))
+    for c in range(n1 - 1, 0, -1):
+        # a cut at a real gap of the moduli (conjugate pairs stay together), every fast
+        # eigenvalue stable; the projector from the ordered real Schur form and a Sylvester
+        # equation (defective slow parts, e.g. the Jordan chains of a free mass, are fine)
+        if mags[c] <= 2.0 * mags[c - 1]:
+            continue
+        cut = math.sqrt(mags[c - 1] * mags[c]) if mags[c - 1] > 0 else 0.5 * mags[c]
+        if np.max(lam[np.abs(lam) > cut].real) >= 0.0:
+            continue
+        try:
+            T, Q, sdim = sla.schur(M, output="real", sort=lambda re, im: math.hypot(re, im) < cut)
+            if sdim != c:
+                continue
+            X = sla.solve_sylvester(T[:c, :c], -T[c:, c:], -T[:c, c:])
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        Ps = np.zeros((n1, n1))
+        Ps[:c, :c] = np.eye(c)
+        Ps[:c, c:] = -X
+        Ps = Q @ Ps @ Q.T
+        if not np.all(np.isfinite(Ps)) or np.max(np.sum(np.abs(np.eye(n1) - Ps), axis=1)) > _SPLIT_MAX_PROJECTOR:
+            continue
+        hs = _taylor_step(M @ Ps, h_cap)
+        if hs >= _SPLIT_GAIN * h_full:
+            return hs, Ps
+    return None
+
+
 KIND_CODES = {"exact": 0, "curved": 1, "series": 2}
 
 
@@ -363,6 +413,11 @@ class ModeTables:
         self.PT = np.zeros((nq, m1, n1, n1))
         self.PHI = np.zeros((nq, n1, n1))
         self.G = np.zeros((nq, ne_max, m1, n1))
+        # slow twins (see _slow_split): HS[q] = 0 where a mode has none
+        self.HS = np.zeros(nq)
+        self.PTS = np.zeros((nq, m1, n1, n1))
+        self.PHIS = np.zeros((nq, n1, n1))
+        self.GS = np.zeros((nq, ne_max, m1, n1))
         self.NE, self.DIRS, self.TGT, self.POIN, self.KIND = pr.NE, pr.DIRS, pr.TGT, pr.POIN, pr.KIND
         self.R = np.repeat(np.repeat(np.eye(n1)[None, None], nq, axis=0), ne_max, axis=1)
         self.affine = np.array([k in ("exact", "curved") for k in self.kind])
@@ -385,6 +440,14 @@ class ModeTables:
             M[:-1, -1] = b
             self.H[q] = _taylor_step(M, h_cap)
             Ms[q] = M * self.H[q]
+            split = _slow_split(M, self.H[q], h_cap)
+            if split is not None:
+                hs, Ps = split
+                self.HS[q] = hs
+                self.PTS[q, 0] = Ps
+                Mh = (M @ Ps) * hs
+                for j in range(1, m1):
+                    self.PTS[q, j] = self.PTS[q, j - 1] @ Mh / j
             if ne and self.kind[q] == "exact":
                 Cgs[q, :ne] = np.hstack([C, d[:, None]])
         # Taylor matrices (M h)^j / j! of all modes at once
@@ -395,6 +458,8 @@ class ModeTables:
         # grid and the polynomial inside a step are then one and the same flow)
         self.PHI[:] = self.PT.sum(axis=1)
         self.G[:] = np.einsum("qik,qjkl->qijl", Cgs, self.PT)
+        self.PHIS[:] = self.PTS.sum(axis=1)
+        self.GS[:] = np.einsum("qik,qjkl->qijl", Cgs, self.PTS)
         self.mask = np.concatenate([system.periodic_mask, np.zeros(self.n_ext - n, dtype=bool)])
         self.P = np.asarray(pvec, float).copy()
         self.h_cap = float(h_cap)
@@ -406,10 +471,11 @@ class ModeTables:
 
     def kernel_tables(self):
         """(EX, SR): the tuples the kernels take (see :mod:`.kernels`)."""
-        return ((self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS, self.TGT, self.R, self.POIN), self._sr)
+        return ((self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS, self.TGT, self.R, self.POIN,
+                 self.HS, self.PTS, self.PHIS, self.GS), self._sr)
 
     def kernel_args(self):
-        return (self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS)
+        return (self.H, self.PT, self.PHI, self.G, self.NE, self.DIRS, self.HS, self.PTS, self.PHIS, self.GS)
 
     def augment(self, z):
         """The kernels' extended state (z, oscillator states, 1) of a state z."""
@@ -564,7 +630,7 @@ def _segment_states(system, pvec, seg: Segment, t, tab=None):
             EX, SR = tab.kernel_tables()
             fk.sample_series(q, np.asarray(seg.z0, float), dts, EX, SR, out)
         else:
-            fk.sample_segment(q, tab.augment(seg.z0), dts, tab.H, tab.PT, tab.PHI, out)
+            fk.sample_segment(q, tab.augment(seg.z0), dts, tab.H, tab.PT, tab.PHI, tab.HS, tab.PTS, tab.PHIS, out)
         res = np.empty_like(out)
         res[order] = out
         return res
