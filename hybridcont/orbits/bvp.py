@@ -300,14 +300,14 @@ def n_rows(c):
 
 def _sample_in_segment(result, t0, t1, tt):
     """Sample the simulated trajectory on [t0, t1] using that segment only."""
-    from ..simulation.simulator import _segment_states
+    from ..simulation.simulator import segment_states
 
     segs = [s for s in result.segments if s.t0 == t0 and s.t1 == t1 and s.duration > 0]
     if not segs:
         Z, _ = result.sample(tt)
         return Z
     seg = segs[-1]
-    return _segment_states(result.system, result.pvec, seg, tt, result._tables() if seg.dense is None else None)
+    return segment_states(result, seg, tt)
 
 
 
