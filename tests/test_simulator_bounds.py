@@ -39,7 +39,7 @@ def long_period(kind, omega):
 
 @pytest.mark.parametrize("kind", ["exact", "oscillator", "series"])
 def test_steps_per_period_bound_raises(kind):
-    S, pv, z0 = long_period(kind, 1e-29)
+    S, pv, z0 = long_period(kind, 1e-9)
     opts = SimulationOptions(max_steps_per_period=2000)
     with pytest.raises(SimulationLimitError) as ei:
         simulate(S, pv, z0, periods=2, options=opts)
@@ -52,6 +52,23 @@ def test_steps_per_period_bound_raises(kind):
     r = simulate(S1, pv1, z1, periods=20, options=SimulationOptions(max_steps_per_period=200))
     assert len(r.poincare_t) == 20
     assert np.allclose(r.poincare_t, 2 * np.pi / 1.7 * np.arange(1, 21), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["exact", "oscillator"])
+def test_unresolvable_forcing_period_refused_up_front(kind):
+    """A forcing period so long that floating-point times at its end are farther apart than the
+    model's fastest grid step (2 pi 1e29 here: spacing ~1e14 > a step of ~1): refused before any
+    stepping, whatever the step bound (a damped oscillator would otherwise follow its slow
+    manifold in steps the times cannot resolve)."""
+    S = rp.forced_harmonic(omega=1e-29, affine=kind == "exact")
+    z0 = [0.3, 0.0, 0.0, 1.0, 0.0] if kind == "exact" else [0.3, 0.0, 0.0]
+    with pytest.raises(SimulationLimitError, match="floating-point numbers are .* apart, coarser than the model's "
+                                                   "fastest time scale") as ei:
+        simulate(S, S.param_vector(), z0, periods=2, options=SimulationOptions(max_steps_per_period=10**15))
+    assert "forcing period of 6.28e+29" in str(ei.value) and len(str(ei.value).splitlines()) == 1
+    # resolvable: runs
+    r = simulate(S, S.param_vector(), z0, t_end=100.0)
+    assert r.t_final == 100.0
 
 
 def test_events_per_period_bound_raises():
@@ -91,7 +108,7 @@ SCRIPT = textwrap.dedent("""
     from hybridcont import SimulationOptions, simulate
     if {term}:
         signal.signal(signal.SIGTERM, lambda *a: sys.exit(3))
-    S, pv, z0 = long_period({kind!r}, 1e-29)
+    S, pv, z0 = long_period({kind!r}, 1e-9)
     try:  # compile the kernels first
         simulate(S, pv, z0, periods=1, options=SimulationOptions(max_steps_per_period=20))
     except Exception:

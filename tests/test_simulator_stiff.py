@@ -111,7 +111,7 @@ def test_actuator_lag_event_times_smooth_in_tau(lag_runs):
 def test_undamped_fast_oscillation_keeps_the_full_grid():
     """A fast part that does not decay (an undamped oscillation) never leaves the event search:
     the step bound then holds (the simulator does not skip a motion it cannot drop)."""
-    S = rp.forced_harmonic(omega=1e-29, zeta=0.0, affine=True)
+    S = rp.forced_harmonic(omega=1e-9, zeta=0.0, affine=True)
     with pytest.raises(SimulationLimitError):
         simulate(S, S.param_vector(), [0.3, 0.0, 0.0, 1.0, 0.0], periods=1,
                  options=SimulationOptions(max_steps_per_period=2000))

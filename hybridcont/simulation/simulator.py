@@ -711,6 +711,7 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
     system.mode(mode)
     tab = _mode_tables(system, pvec, _h_cap(system, pvec, opts), opts.general == "dop853")
     t_stop = t0 + t_end if math.isfinite(t_end) else math.inf
+    _check_time_resolution(system, tab, pvec, t0, t_stop, periods)
     if tab.compiled:
         run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts, progress)
     else:
@@ -945,6 +946,31 @@ def _run_python(system, tab, pvec, z, mode, t, t_stop, periods, opts, progress=N
 
 
 CHUNK_STEPS = 200_000  # grid steps per kernel call: the kernels return to Python this often (signals)
+
+
+def _check_time_resolution(system, tab, pvec, t0, t_stop, periods):
+    """Refuse up front a run whose times cannot be told apart at the model's own time scale:
+    where the spacing of floating-point numbers at the final time exceeds the shortest grid
+    step of the exact-flow modes (e.g. a forcing period of 1e30 s), no step would move the
+    time and no event could be placed (the run would only end at the step bound)."""
+    pf = system.period_function()
+    span = t_stop
+    if not math.isfinite(span):
+        if periods is None or pf is None:
+            return
+        span = t0 + periods * abs(float(pf(pvec)))
+    span = max(abs(t0), abs(span))
+    steps = [tab.H[q] for q in range(len(tab.names)) if tab.affine[q]]
+    if not steps or not math.isfinite(span):
+        return
+    h = min(steps)
+    if np.spacing(span) > h:
+        per = f"a forcing period of {float(pf(pvec)):.3g} time units" if pf is not None else f"a final time of {span:.3g}"
+        raise SimulationLimitError(
+            f"cannot simulate to t = {span:.3g}: at that time floating-point numbers are {np.spacing(span):.3g} "
+            f"apart, coarser than the model's fastest time scale ({h:.3g} time units, mode "
+            f"{tab.names[int(np.argmin(np.where(tab.affine, tab.H, np.inf)))]}); {per} is far beyond the model's "
+            f"time scales: shorten it (check its unit)")
 
 
 def _work_bounds(system, opts):
