@@ -35,7 +35,7 @@ PIVOT_THRESHOLD = 0.1
 class _PatternCache:
     """Small LRU of per-pattern data, keyed by the identity (then the content) of index arrays."""
 
-    def __init__(self, size=16):
+    def __init__(self, size=64):
         self._items = OrderedDict()
         self.size = size
 

@@ -194,7 +194,7 @@ class SignatureEvaluator:
         floq = []
         self.floq_slices = []
         self.wrap_flip = None
-        self.coll_slices = []  # per segment: (start, stop) of its collocation block in the nonzeros, pattern
+        self.coll_slices = []  # per segment: (start, stop) of its collocation block in the nonzeros, the block, shape
         row0 = 0
         nzpos = 0
         fpos = 0
@@ -214,7 +214,7 @@ class SignatureEvaluator:
             cols.append(a + cb.jx[1])
             prow.append(row0 + cb.jp[0])
             pcol.append(cb.jp[1])
-            self.coll_slices.append((nzpos, nzpos + len(cb.jx[0]), cb.jx, c.n_equations, c.nx + 1))
+            self.coll_slices.append((nzpos, nzpos + len(cb.jx[0]), cb, c.n_equations, c.nx + 1))
             nzpos += len(cb.jx[0])
             row0 += c.n_equations
             j = (i + 1) % S
@@ -256,7 +256,6 @@ class SignatureEvaluator:
         self._full = Buffered(ca.Function("sig_full", [U, p], [rj, ca.vertcat(*jnz), ca.vertcat(*jpnz), m, mU, mp, Fq]))
         self._csc_U = CscLayout(np.concatenate(rows), np.concatenate(cols), (row0, N))
         self._csc_p = CscLayout(np.concatenate(prow), np.concatenate(pcol), (row0, npar))
-        self._coll_layouts = {}
         self.jac_rows = np.concatenate(rows)
         self.jac_cols = np.concatenate(cols)
         self.pjac_rows = np.concatenate(prow)
@@ -321,15 +320,16 @@ class SignatureEvaluator:
         """(d/dx_0, d/dX_rest) of the collocation equations of segment i, as csc matrices from
         the nonzeros (x_0 the state at the segment's start, X_rest the later basis points; the
         layouts are computed once per segment, so the matrices of one segment share a pattern)."""
-        lay = self._coll_layouts.get(i)
-        if lay is None:
-            a, b, (r, c), nr, nc = self.coll_slices[i]
+        a, b, block, nr, nc = self.coll_slices[i]
+
+        def build():  # per collocation block (mode, mesh size): segments of one block share arrays
+            r, c = block.jx
             n, nx = self.system.n, nc - 1
             first = np.flatnonzero(c < n)
             rest = np.flatnonzero((c >= n) & (c < nx))
-            lay = self._coll_layouts[i] = (a, b, first, CscLayout(r[first], c[first], (nr, n)),
-                                           rest, CscLayout(r[rest], c[rest] - n, (nr, nx - n)))
-        a, b, first, L0, rest, LR = lay
+            return (first, CscLayout(r[first], c[first], (nr, n)), rest, CscLayout(r[rest], c[rest] - n, (nr, nx - n)))
+
+        first, L0, rest, LR = cached_function(self.system, ("compiled:coll_layout", id(block)), build)
         v = jnz[a:b]
         return L0.matrix(v[first]), LR.matrix(v[rest])
 

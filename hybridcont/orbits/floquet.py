@@ -118,8 +118,13 @@ def monodromy(bvp: HybridOrbitBVP, U, pvec, data=None) -> np.ndarray:
         data = bvp.point_data(U, pvec) if all_affine(bvp) else bvp._full(U, pvec)
     M = np.eye(system.n)
     durations = bvp.durations(U)
+    affine = [i for i in range(bvp.S) if system.is_affine(bvp.signature[i].mode)]
+    if affine:  # the matrix exponentials of all affine segments in one (stacked) call
+        exps = sla.expm(np.stack([system.affine_numeric(bvp.signature[i].mode, pvec)[0] * durations[i]
+                                  for i in affine]))
+        exps = dict(zip(affine, exps))
     for i in range(bvp.S):
-        Phi = _transfer(bvp, durations[i], pvec, i, data)
+        Phi = exps[i] if i in affine else _transfer(bvp, durations[i], pvec, i, data)
         S = _saltation(*bvp.compiled.floquet_parts(data["floquet"], i))
         M = S @ Phi @ M
     return M
