@@ -185,15 +185,22 @@ def main(argv=None):
         "lu_ms_largest": 1e3 * max(c[2] for c in costs.values()),
         "cost_floor_s": floor,
         "ratio_continuation_over_floor": wall / floor,
+        # on a shared machine the process's CPU time is the steadier figure (the floor is a
+        # best-of-15 wall time, close to its CPU time)
+        "ratio_continuation_cpu_over_floor": cpu / floor,
         "wall_per_point_ms": 1e3 * wall / n,
         "special_points": sp,
         "F1_continuation_ms": f1c[0] if f1c else None,
         "F2_continuation_ms": f2c[0] if f2c else None,
     }
     if not args.no_bruteforce:
+        cpu0 = time.process_time()
         t_bf, f1b, f2b, sims = brute_force(args.periods)
+        cpu_bf = time.process_time() - cpu0
         out.update({
             "bruteforce_wall_s": t_bf,
+            "bruteforce_cpu_s": cpu_bf,
+            "ratio_bruteforce_over_continuation_cpu": cpu_bf / cpu,
             "bruteforce_simulations": sims,
             "F1_bruteforce_ms": f1b,
             "F2_bruteforce_ms": f2b,
