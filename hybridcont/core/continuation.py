@@ -184,7 +184,7 @@ _FAILURE_STATUSES = (STATUS_STEP_TOO_SMALL,)
 
 #: relative distance (max-norm, relative to 1 + |u|) below which the corrector's last
 #: factorization stands for the tangent system at the corrected point (see _Context.reusable)
-REUSE_DISTANCE = 1e-10
+REUSE_DISTANCE = 1e-6
 
 
 # --------------------------------------------------------------------------
@@ -844,7 +844,7 @@ class _Context:
 
     def newton(self, fun, jac, guess):
         s = self.settings
-        return newton(fun, jac, guess, tol=s.newton_tol, max_iter=s.newton_max_iter)
+        return newton(fun, jac, guess, tol=s.newton_tol, max_iter=s.newton_max_iter, predict_converged=True)
 
     def reusable(self, res, cg, c):
         """The corrector's last factorization when it is the tangent system's at ``res.x``: the

@@ -71,13 +71,18 @@ def newton(
     max_iter: int = 20,
     divergence_factor: float = 1e8,
     damping: bool = True,
+    predict_converged: bool = False,
 ) -> NewtonResult:
     """Solve ``fun(x) = 0`` by Newton's method.
 
     Convergence is declared when the max-norm of the residual is below ``tol``
     *and* the last Newton step is below ``step_tol * (1 + |x|)`` (or the
     residual is below ``tol`` at the initial guess).  With ``damping`` a
-    step that increases the residual norm is halved up to 8 times.
+    step that increases the residual norm is halved up to 8 times.  With ``predict_converged`` the
+    iteration also stops when the residual is below ``tol`` and the next step, predicted from the
+    quadratic contraction of the last two full steps (``step_k^2 / step_(k-1)``), would be below the
+    step tolerance: the verifying step (and its factorization) is saved; ``lu_distance`` is then
+    the last step.
     """
     x = np.array(x0, dtype=float, copy=True)
     r = np.asarray(fun(x), dtype=float)
@@ -89,6 +94,7 @@ def newton(
         return NewtonResult(x, False, 3, 0, rn, step, "residual is not finite at the initial guess", history)
     if rn < tol * 1e-3:
         return NewtonResult(x, True, 0, 0, rn, 0.0, "converged", history)
+    prev_step = np.inf
     for it in range(1, max_iter + 1):
         try:
             dx, lu = _factor_solve(jac(x), -r)
@@ -116,4 +122,8 @@ def newton(
             return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
         if rn < tol and it >= 2 and history[-2] < tol:
             return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
+        if (predict_converged and rn < tol and lam == 1.0 and prev_step < np.inf and rn <= 1e-2 * history[-2]
+                and step * step <= max(step_tol * scale, 1e3 * np.finfo(float).eps * scale) * prev_step):
+            return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
+        prev_step = step if lam == 1.0 else np.inf
     return NewtonResult(x, False, 1, max_iter, rn, step, f"no convergence in {max_iter} iterations (residual {rn:.3e})", history)
