@@ -63,3 +63,47 @@ def test_refined_maximum_of_a_deflated_guard(entry, terminal):
     t_new, v_new = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.2, 0.6, entry, terminal, start=0.4)
     assert abs(v_new - v_ref) <= 1e-13
     assert abs(t_new - t_ref) <= 1e-5
+
+
+def _clock(a, K, s0):
+    """s' = 1 on [0, 1] (exit "wrap" at s = 1 resets s to 0), with a second exit "probe" whose
+    guard a - K (s - s0)^2 peaks at s = s0 with the value a (firing upwards)."""
+    from hybridcont import Parameter, SystemBuilder
+
+    b = SystemBuilder("clock")
+    s = b.states("s")
+    ap, Kp, s0p = b.parameters(Parameter("a", a), Parameter("K", K), Parameter("s0", s0))
+    b.mode("run", [1.0])
+    b.mode("other", [1.0])
+    b.guard("end", s - 1.0)
+    b.guard("bump", ap - Kp * (s - s0p) ** 2)
+    b.transition("end", direction=+1, source="run", target="run", reset={"s": 0.0}, name="wrap")
+    b.transition("bump", direction=+1, source="run", target="other", name="probe")
+    b.transition("end", direction=+1, source="other", target="run", reset={"s": 0.0}, name="back")
+    return b.build()
+
+
+@pytest.mark.parametrize("a", [-2e-6, 3e-6])
+@pytest.mark.parametrize("at_end", [False, True])
+def test_peak_of_a_guard_just_inside_a_segment_end_is_seen(a, at_end):
+    """A guard whose maximum lies between a segment's end and the nearest point of the fine
+    grid (tau = 0.002 < 1 / (8 ntst)): the test value is the peak a (closed form), not the
+    value at the end a - K s0^2; with a > 0 the orbit is invalid there."""
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.labels import Change
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from hybridcont.orbits.validity import ValidityTests
+
+    s0 = 0.998 if at_end else 0.002
+    sys_ = _clock(a, 10.0, s0)
+    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
+    c = bvp.colls[0]
+    U = bvp.pack([(c.basis_times()[:, None], 1.0)])  # s = tau, T = 1: exact
+    p = np.array([a, 10.0, s0])
+    assert np.max(np.abs(bvp.residual(U, p))) < 1e-12
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, p)
+    v = vt.values(U, p, {})[Change.guard("probe", 0)]
+    assert a - 10.0 * s0 ** 2 < -3e-5 if not at_end else a - 10.0 * (1 - s0) ** 2 < -3e-5  # the end value
+    assert v == pytest.approx(a, abs=1e-12)
+    assert (v > 0) == (a > 0)

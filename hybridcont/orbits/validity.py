@@ -176,11 +176,20 @@ class ValidityTests:
         best = psi[np.arange(R), j]
         with np.errstate(invalid="ignore"):
             scale = 1.0 + np.nanmax(np.abs(phi), axis=1)
-        for r in np.flatnonzero((j > 0) & (j < last) & (np.abs(best) < 0.05 * scale)):
+        # a maximum at an end of the grid whose guard still rises into the segment there has an
+        # interior peak before the first (after the last) grid point: refined like any other
+        # (a grazing just inside a segment's end would otherwise be seen only when the end
+        # value itself crosses zero)
+        rising0 = (j == 0) & (entry == 0) & (s * dG0 > 0)
+        rising1 = (j == last) & ~terminal & (s * dG1 < 0)
+        near = np.abs(best) < 0.05 * scale
+        for r in np.flatnonzero((((j > 0) & (j < last)) | rising0 | rising1) & near):
             i, k = self._rows[r][0], self._rows[r][1]
             c, tf = self.bvp.colls[i], self.fine[i]
+            a, b = tf[max(j[r] - 1, 0)], tf[min(j[r] + 1, last[r])]
             v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
-                           tf[j[r] - 1], tf[j[r] + 1], int(entry[r]), bool(terminal[r]), start=tf[j[r]])[1]
+                           a, b, int(entry[r]), bool(terminal[r]), start=0.5 * (a + b) if rising0[r] or rising1[r]
+                           else tf[j[r]])[1]
             best[r] = max(best[r], v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
