@@ -23,7 +23,9 @@ continuation's own numbers are what is checked, never what checks):
   inside, not period k past it (period 2k for a supercritical PD);
 * **no re-tracing**: no branch runs along a stretch it computed before (two consecutive points,
   apart, both on earlier stretches of the branch, to 1e-7 of the ranges of the parameter and the
-  monitors; the two ends of a closed branch may meet).
+  monitors; the two ends of a closed branch may meet);
+* **no repeats**: no special point listed twice (same label, event and segment at the same
+  parameter value, to 1e-7 of the branch's range).
 
 Prints a table (amplitude, special points, coverage, checks passed) and the fraction of runs that
 pass (all branches reach an end and every check passes).  ``--json`` writes the table as JSON.
@@ -292,6 +294,20 @@ class Checker:
                               f"({len(bad)} such pairs)")
         return (0 if bad else 1), 1
 
+    def repeats(self):
+        """(1, 1) if no special point is listed twice: the same label and description (event,
+        segment) at the same parameter value (to 1e-7 of the branch's range), else (0, 1)."""
+        span = float(np.ptp(self.q)) if len(self.q) > 1 else 1.0
+        seen, twice = [], []
+        for sp in self.br["special"]:
+            key, q = (sp["label"], sp.get("info", "")), float(sp["param"])
+            if any(k == key and abs(q - q0) <= 1e-7 * max(span, 1e-12) for k, q0 in seen):
+                twice.append(f"{key[0]} {key[1]} at {q:.10g}")
+            seen.append((key, q))
+        if twice:
+            self.notes.append("listed twice: " + "; ".join(twice[:3]))
+        return (0 if twice else 1), 1
+
 
 # --------------------------------------------------------------------------
 # the benchmark
@@ -331,7 +347,7 @@ def check_file(problem, out):
             c = Checker(problem, out, nm)
             cov = json.loads(c.br["attrs"].get("coverage", "{}") or "{}")
             row["complete"] &= bool(cov.get("complete"))
-            res = [c.stable_pieces(), c.folds(), c.period_doublings(), c.retrace()]
+            res = [c.stable_pieces(), c.folds(), c.period_doublings(), c.retrace(), c.repeats()]
             p, t = sum(r[0] for r in res), sum(r[1] for r in res)
             row["checks"][0] += p
             row["checks"][1] += t
@@ -339,7 +355,8 @@ def check_file(problem, out):
             for s in c.br["special"]:
                 sp[s["label"]] = sp.get(s["label"], 0) + 1
             row["branches"].append({"name": nm, "special": sp, "coverage": cov,
-                                    "checks": {"stable": res[0], "folds": res[1], "pd": res[2], "retrace": res[3]}})
+                                    "checks": {"stable": res[0], "folds": res[1], "pd": res[2], "retrace": res[3],
+                                               "repeats": res[4]}})
             row["notes"] += [f"{nm}: {n}" for n in c.notes]
         row["pass"] = bool(row["complete"] and row["branches"] and row["checks"][0] == row["checks"][1])
         rows.append(row)
