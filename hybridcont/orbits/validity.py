@@ -183,6 +183,9 @@ class ValidityTests:
         rising0 = (j == 0) & (entry == 0) & (s * dG0 > 0)
         rising1 = (j == last) & ~terminal & (s * dG1 < 0)
         near = np.abs(best) < 0.05 * scale
+        long_ = np.abs(T) > 1e-4 * total  # a just-inserted short segment: its ends decide (see above)
+        rising0 &= long_
+        rising1 &= long_
         for r in np.flatnonzero((((j > 0) & (j < last)) | rising0 | rising1) & near):
             i, k = self._rows[r][0], self._rows[r][1]
             c, tf = self.bvp.colls[i], self.fine[i]
