@@ -271,3 +271,37 @@ def test_refusal_names_parameter_signatures_and_reasons(monkeypatch):
     assert "pa = 3" in res.message and "simulation disabled" in res.message
     assert res.tried and all(why for _, _, why in res.tried)
     assert any("=>" in sig for sig, _, _ in res.tried)  # the signatures named by what changes
+
+
+def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
+    """Where the simulation beyond a located change reads the old sequence: a false alarm (go on
+    with the old sequence), taken once per sequence and test at a point (another test firing at
+    the same point gets its own), and refused where the old sequence beyond the point runs back
+    along the points just computed (its branch folds there: a turn-back, never taken)."""
+    import dataclasses
+
+    P = switches()
+    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings())
+    U_s, p_s = sp.split(lc.point.u)
+    # the simulation reads the old sequence everywhere; no local change is tried
+    monkeypatch.setattr(restarts, "_simulated_signature", lambda problem, sp_, U, p, *a, **k: (sp_.bvp, U, p, 0))
+    import hybridcont.orbits.neighbours as nb
+
+    monkeypatch.setattr(nb, "neighbour_candidates", lambda *a, **k: [])
+    mem = restarts.BranchMemory()
+    assert isinstance(restarts.restart(lc, mem), restarts.FalseAlarm)
+    assert not isinstance(restarts.restart(lc, mem), restarts.FalseAlarm)  # the same test again: not twice
+    other = next(c for c in sp.tests if c[0] != lc.change and c[1] == "guard")[0]
+    assert isinstance(restarts.restart(dataclasses.replace(lc, change=other), mem), restarts.FalseAlarm)
+    # a branch whose computed points run on beyond the change (the old sequence folds back there)
+    origin = restarts.orbit_coordinates(sp.bvp, U_s, p_s, dict(lc.point.monitors))
+    beyond = restarts.step_beyond(sp, sp.continuation_problem(), lc.point, lc.orbit_settings.restart_step)[0]
+    U_b, p_b = sp.split(beyond)
+    probe = restarts.orbit_coordinates(sp.bvp, U_b, p_b, restarts._monitors_of(sp.bvp, U_b, p_b, sp))
+    back = restarts.BranchMemory()
+    back.set_signature(sp.bvp.signature)
+    for e in (origin - (probe - origin), origin + 3 * (probe - origin), origin):
+        back.add(e)
+    res = restarts.restart(lc, back)
+    assert isinstance(res, restarts.Refusal)
+    assert any("turn-back" in why for _, _, why in res.tried)

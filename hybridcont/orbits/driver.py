@@ -244,6 +244,7 @@ class _HalfState:
     before: object = None  # the last regular core point before it
     op_before: object = None  # the last regular OrbitPoint recorded
     pending: tuple | None = None  # (fold OrbitPoint, the regular point before it) held back
+    heading: float = 0.0  # sign of the main parameter's last resolved motion (apart by more than rounding)
     queue: list = field(default_factory=list)
 
 
@@ -421,13 +422,15 @@ class _Tracer:
             op.info = self._pd_info(sp, pt, hs.op_before)
         if op.label == Kind.SN and not merged:
             self._flush(hs)
-            hs.pending = (op, hs.op_before)
+            hs.pending = (op, hs.op_before, hs.heading)
         else:
             if hs.pending is not None:
                 hs.queue.append(op)
             else:
                 self._emit(op)
         if not op.label:
+            if hs.op_before is not None and not _same_param(op.param, hs.op_before.param):
+                hs.heading = float(np.sign(op.param - hs.op_before.param))
             hs.op_before = op
         if merged:
             return _HalfEnd(Status.MERGED,
@@ -448,13 +451,18 @@ class _Tracer:
         direction it had before the fold: ``turns`` is the sign of the main parameter's motion
         after the restart) and the points queued behind it."""
         if hs.pending is not None:
-            op, before = hs.pending
-            if turns is not None and before is not None and turns * (op.param - before.param) > 0:
+            op, before, heading = hs.pending
+            # the motion that led to the fold: from the point before it, or (where that point lies at
+            # the fold itself, at a corner after a false alarm) the last resolved motion
+            if before is not None and not _same_param(op.param, before.param):
+                heading = float(np.sign(op.param - before.param))
+            if turns is not None and before is not None and turns * heading > 0:
                 op.label, op.info = None, ""
                 self.branch.special = [s for s in self.branch.special if s is not op]
             else:
                 after = hs.queue[0] if hs.queue else self.branch.points[-1]
-                op.info = fold_sides(op.param, before, None if after is op else after, self.parameter, self.unit)
+                op.info = fold_sides(op.param, before, None if after is op else after, self.parameter, self.unit,
+                                     side=-heading if heading else None)
             self._emit(op)
             hs.pending = None
         for op in hs.queue:

@@ -11,7 +11,9 @@ and the :class:`BranchMemory` of the branch so far; its output is one of
 * :class:`Joins` - the continuation beyond the change runs along points the branch computed
   before (an earlier piece, or the other direction from the start): the branch is closed;
 * :class:`FalseAlarm` - beyond the point the mode sequence is unchanged: go on with the old
-  signature from a point just beyond (the test that fired is muted near that point);
+  signature from a point just beyond (the test that fired is muted near that point); taken once
+  per sequence and test at a point, and never where the old sequence beyond the point runs back
+  along the points just computed (its branch folds at the change: the other candidates decide);
 * :class:`Refusal` - nothing works: a message naming the parameter value, every signature tried
   and why each was refused.
 
@@ -680,9 +682,16 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
     if res is not None:
         return res
-    if same and ("false alarm",) not in taken:
-        taken.add(("false alarm",))
-        return FalseAlarm(*same[0], tried)
+    alarm = ("false alarm", tuple(sp.bvp.signature), str(lc.change))  # once per sequence and test at a point
+    if same and alarm not in taken:
+        U_b, p_b = same[0]
+        probe = orbit_coordinates(sp.bvp, U_b, p_b, _monitors_of(sp.bvp, U_b, p_b, sp))
+        if memory.retraces(probe, origin) is None:
+            taken.add(alarm)
+            return FalseAlarm(U_b, p_b, tried)
+        # the old sequence beyond the point runs back along the points just computed (the old
+        # sequence's branch folds at the change): no false alarm, the other candidates decide
+        tried.append(("-", "the old sequence beyond the point", "runs back along the points just computed (a turn-back)"))
     if not neighbours_done:
         res = consider(_neighbour_candidates(lc, step))
         if res is not None:

@@ -140,12 +140,13 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
     return side, stable, text
 
 
-def fold_sides(q_fold, before, after, parameter, unit=""):
-    """The side of a fold on which the branch lies (that of the points before and after it) and
-    the stability of the two halves: a one-line description."""
+def fold_sides(q_fold, before, after, parameter, unit="", side=None):
+    """The side of a fold on which the branch lies (that of the points before and after it, or
+    ``side`` = +1/-1 where given) and the stability of the two halves: a one-line description."""
     if before is None or after is None:
         return "fold"
-    side = 1 if before.param > q_fold else -1
+    if side is None:
+        side = 1 if before.param > q_fold else -1
     def word(op):
         n = int(np.sum(np.abs(np.asarray(op.multipliers)) > 1.0 + 1e-7))
         return "stable" if op.stable else f"unstable ({n} multiplier{'s' if n != 1 else ''} outside)"
