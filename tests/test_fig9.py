@@ -87,3 +87,22 @@ def test_fig10_vavg_zero_curve(fig9, tmp_path):
             v = problem.summarize(r.steady, pv)["Vavg"]
             signs.append(np.sign(v) if abs(v) > 1e-6 else 0.0)
         assert signs[0] * signs[1] < 0, (p.param, signs)
+
+
+def test_period2_branch_reaches_its_branch_point_and_no_change_is_listed_twice(fig9):
+    """The period-2 branch goes through the corner at D ~ 0.46499 (where it used to turn back)
+    down to the point where it merges with the period-1 orbit: its BP there is the period-1
+    branch's PD1 (located independently, by the other branch's PD test).  No special point is
+    listed twice (same label and event at the same D, as the corner at D = 0.466537678 once
+    listed one grazing four times)."""
+    _, b1, b2, _ = fig9
+    pd1 = min(s.param for s in _special(b1, "PD"))
+    assert b2.complete, b2.message
+    assert min(s.param for s in _special(b2, "BP")) == pytest.approx(pd1, abs=1e-8)
+    for b in (b1, b2):
+        span = max(p.param for p in b.points) - min(p.param for p in b.points)
+        seen = []
+        for s in b.special:
+            assert not any(l == s.label and i == s.info and abs(q - s.param) <= 1e-7 * span for l, i, q in seen), \
+                (s.label, s.info, s.param)
+            seen.append((s.label, s.info, s.param))
