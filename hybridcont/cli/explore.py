@@ -26,9 +26,9 @@ def _run_data(ctx, run, problem_path, without_run, kind):
     if prob is None and not data:
         raise InputError(f"give a run file (RUN.toml) or {without_run}")
     if prob is None:
-        from ..explore.basins import _problem_from_run
+        from ..explore.basins import problem_from_run
 
-        prob = _problem_from_run(data, run)
+        prob = problem_from_run(data, run)
     check_explore_file(data, run, kind=kind, set_label=prob.set_label)  # before the flags are merged in
     set_name, overrides = parse_extra_args(ctx.args, prob)
     data = dict(data)

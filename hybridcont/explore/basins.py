@@ -72,7 +72,7 @@ from . import quantities as hq
 __all__ = ["BasinSettings", "GridAxis", "BasinJob", "Attractor", "BasinResult", "AttractorSeed",
            "grid_states", "infer_modes", "numeric_tables", "classify_points", "AttractorRegistry",
            "compute_basins", "read_basins", "plot_basins", "attractor_seed", "load_basin_run",
-           "UNRESOLVED", "FAILED"]
+           "UNRESOLVED", "FAILED", "same_cycle", "problem_from_run", "open_run"]
 
 UNRESOLVED = -1
 FAILED = -2
@@ -335,14 +335,13 @@ def _no_exit_fires(Z, H, G, NE, DIRS, tol, out):
 
 def numeric_tables(system, pvec, options=None):
     """The plain-array payload the batch kernel needs (mode tables built once per parameter vector)."""
-    from ..simulation.simulator import SimulationOptions, _mode_tables
+    from ..simulation.simulator import SimulationOptions, mode_tables
 
     opts = options or SimulationOptions()
     pf = system.period_function()
     if pf is None or system.poincare is None:
         raise InputError(f"system {system.name} has no forcing period / Poincare section: basins need one")
-    h_cap = min(opts.max_step, 0.5 * float(pf(pvec)))
-    tab = _mode_tables(system, np.asarray(pvec, float), h_cap)
+    tab = mode_tables(system, np.asarray(pvec, float), opts)
     if not tab.all_affine:
         raise InputError(f"system {system.name} has non-affine modes or resets; the batch basin kernel needs "
                          f"exact (affine) flows in every mode; for this problem compare initial conditions with "
@@ -547,7 +546,8 @@ def _cyclic(seq):
     return s
 
 
-def _same_cycle(a, b):
+def same_cycle(a, b):
+    """True when mode sequences ``a`` and ``b`` are the same cycle (equal up to a rotation)."""
     a, b = _cyclic(a), _cyclic(b)
     if len(a) != len(b):
         return False
@@ -610,7 +610,7 @@ class AttractorRegistry:
     def match(self, cand: _Raw):
         s = self.settings
         for i, a in enumerate(self.items):
-            if a.k != cand.k or not _same_cycle(a.summary.get("mode_sequence", []), cand.summary.get("mode_sequence", [])):
+            if a.k != cand.k or not same_cycle(a.summary.get("mode_sequence", []), cand.summary.get("mode_sequence", [])):
                 continue
             if not hq.same_quantities(hq.headline_of(self.problem, a.summary)[0],
                                       hq.headline_of(self.problem, cand.summary)[0], 1e3 * s.merge_tol):
@@ -1078,7 +1078,9 @@ def plot_basins(result: BasinResult, path, problem=None, *, title: str | None = 
 # --------------------------------------------------------------------------
 # run files
 # --------------------------------------------------------------------------
-def _problem_from_run(data, path, problem=None):
+def problem_from_run(data, path, problem=None):
+    """The problem an explore run file names (its ``problem`` key, resolved next to ``path``),
+    or ``problem`` when given."""
     from ..model.problem import load_problem
 
     if problem is not None:
@@ -1117,7 +1119,7 @@ def _run_values(data, prob, where, overrides=None):
 _BASIN_KEYS = {"problem", "set", "parameters", "grid", "fixed", "settings", "output"}
 
 
-def _open_run(path, data, problem, overrides, keys):
+def open_run(path, data, problem, overrides, keys):
     """Common start of the basin and sweep run files: (where, data, problem, parameter values);
     unknown top-level keys are refused."""
     from ..model.problem import read_toml
@@ -1127,7 +1129,7 @@ def _open_run(path, data, problem, overrides, keys):
         data = read_toml(path)
     from ..io.schema import check_explore_file
 
-    prob = _problem_from_run(data, path, problem)
+    prob = problem_from_run(data, path, problem)
     check_explore_file(data, where, kind="basins" if "grid" in keys else "sweep", set_label=prob.set_label)
     return where, data, prob, _run_values(data, prob, where, overrides)
 
@@ -1154,7 +1156,7 @@ def load_basin_run(path=None, *, data=None, problem=None, overrides=None, settin
         out = "basins_72p2.h5"          # relative to the current directory
         plot = "basins_72p2.png"
     """
-    where, data, prob, values = _open_run(path, data, problem, overrides, _BASIN_KEYS)
+    where, data, prob, values = open_run(path, data, problem, overrides, _BASIN_KEYS)
     grid = data.get("grid")
     if not isinstance(grid, dict) or "x" not in grid or "y" not in grid:
         raise InputError(f"{where}: needs a [grid] table with x = {{name, min, max, n}} and y = {{...}}")

@@ -266,7 +266,7 @@ class RegionJob:
             self.problem.initial_state(ic, pv)  # validates names and units now
 
     def attrs(self):
-        from .sweep import _settings_dict
+        from .sweep import settings_dict
 
         prob = self.problem
         qx, qy = (prob.system.parameter(n) for n in (self.x, self.y))
@@ -276,7 +276,7 @@ class RegionJob:
             "x": self.x, "y": self.y,
             "units": json.dumps({self.x: [qx.unit, qx.shown_unit], self.y: [qy.unit, qy.shown_unit]}),
             "parameters": json.dumps({k: v for k, v in sorted(self.values.items()) if k not in (self.x, self.y)}),
-            "settings": json.dumps(_settings_dict(self.settings), sort_keys=True),
+            "settings": json.dumps(settings_dict(self.settings), sort_keys=True),
             "initial": json.dumps(self.initial, sort_keys=True),
             "chains": json.dumps(list(self.chains)),
         }
@@ -392,12 +392,12 @@ def _group_name(x, y):
 
 def _label_sample(recs, idx, xv, base, job, mask):
     """Attractor numbers of the records ``idx`` of one sample (sweep's merging rules)."""
-    from .sweep import _label_attractors
+    from .sweep import label_attractors
 
     sub = {c: np.asarray(recs[c])[idx] for c in ("status", "k", "mode_sequence", "headline")}
     sub["z"] = np.asarray(recs["z"])[idx]
     sub["value"] = np.full(len(idx), xv)
-    return _label_attractors(sub, [xv], mask, job.settings, job.problem, base, job.x)
+    return label_attractors(sub, [xv], mask, job.settings, job.problem, base, job.x)
 
 
 _COLS_INT = ("ix", "iy", "status", "k", "periods", "attractor")
@@ -407,14 +407,14 @@ _COLS_STR = ("source", "description", "mode_sequence", "headline")
 def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> RegionResult:
     """Simulate every sample of ``job`` (see the module docstring); returns the attractors found."""
     from . import parallel
-    from .sweep import _settings_dict, _sweep_task
+    from .sweep import settings_dict, sweep_task
 
     prob = job.problem
     s = job.settings
     xs, ys = job.xs, job.ys
     nx, ny = xs.size, ys.size
     path_str = str(prob.path) if prob.path is not None else None
-    sd = _settings_dict(s)
+    sd = settings_dict(s)
     ex = executor
     own = ex is None or isinstance(ex, str)
     if own:
@@ -463,7 +463,7 @@ def compute_regions(job: RegionJob, *, executor=None, progress: bool = True) -> 
         return len(res["records"])
 
     try:
-        parallel.run_streaming(ex, _sweep_task, iter(payloads), on_result, total=total, progress=progress,
+        parallel.run_streaming(ex, sweep_task, iter(payloads), on_result, total=total, progress=progress,
                                desc="regions", unit="sim")
     finally:
         if own:

@@ -63,7 +63,8 @@ from ..errors import HybridContError, InputError
 from . import quantities as hq
 
 __all__ = ["SweepSettings", "SweepJob", "SweepResult", "compute_sweep", "read_sweep", "plot_sweep",
-           "plot_overlay", "match_branches", "load_sweep_run", "simulate_to_attractor"]
+           "plot_overlay", "match_branches", "load_sweep_run", "simulate_to_attractor", "sweep_task",
+           "settings_dict", "label_attractors"]
 
 ST_PERIODIC, ST_UNRESOLVED, ST_FAILED = 0, 1, 2
 
@@ -310,7 +311,7 @@ def _worker_problem(path):
     return prob
 
 
-def _sweep_task(payload):
+def sweep_task(payload):
     """Worker entry point: a block of a chain or of fixed initial conditions."""
     prob = payload.get("problem_obj") or _worker_problem(payload["problem"])
     settings = SweepSettings(**payload["settings"])
@@ -358,12 +359,13 @@ def _job_attrs(job: SweepJob):
         "unit": q.unit,
         "display_unit": q.shown_unit,
         "parameters": json.dumps({k: v for k, v in job.values.items() if k != job.parameter}, sort_keys=True),
-        "settings": json.dumps(_settings_dict(job.settings), sort_keys=True),
+        "settings": json.dumps(settings_dict(job.settings), sort_keys=True),
         "initial": json.dumps(job.initial, sort_keys=True),
     }
 
 
-def _settings_dict(s):
+def settings_dict(s):
+    """The settings ``s`` as a plain JSON-able dict (stored with every job, compared on resume)."""
     d = asdict(s)
     d["directions"] = list(d["directions"])
     return d
@@ -419,9 +421,9 @@ def _s(b):
 
 
 def _same_orbit(a_k, a_seq, a_z, b_k, b_seq, b_z, mask, tol, a_h=None, b_h=None):
-    from .basins import _same_cycle
+    from .basins import same_cycle
 
-    if a_k != b_k or not _same_cycle(json.loads(a_seq), json.loads(b_seq)):
+    if a_k != b_k or not same_cycle(json.loads(a_seq), json.loads(b_seq)):
         return False
     if a_h is not None and b_h is not None and not hq.same_quantities(a_h, b_h, 1e3 * tol):
         return False
@@ -429,7 +431,7 @@ def _same_orbit(a_k, a_seq, a_z, b_k, b_seq, b_z, mask, tol, a_h=None, b_h=None)
     return float(np.max(np.abs(za - zb)) / (1.0 + np.max(np.abs(za)))) <= tol
 
 
-def _label_attractors(records, grid, mask, settings, problem, base_values, parameter):
+def label_attractors(records, grid, mask, settings, problem, base_values, parameter):
     """Attractor number per record, per parameter value (records reaching the same orbit share it).
 
     Orbit points of a period-k orbit are compared after shifting by up to k periods: the
@@ -543,7 +545,7 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
 
     path_str = str(prob.path) if prob.path is not None else None
     base = {k: v for k, v in job.values.items()}
-    common = {"problem": path_str, "settings": _settings_dict(s), "values": base, "parameter": job.parameter,
+    common = {"problem": path_str, "settings": settings_dict(s), "values": base, "parameter": job.parameter,
               "initial": job.initial}
     ex = executor
     own = ex is None or isinstance(ex, str)
@@ -625,7 +627,7 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
     all_recs = []
     try:
         if total:
-            parallel.run_streaming(ex, _sweep_task, tasks(), on_result, total=total, progress=progress,
+            parallel.run_streaming(ex, sweep_task, tasks(), on_result, total=total, progress=progress,
                                    desc="sweep", unit="sim", max_in_flight=max(2, workers + 1))
     finally:
         if own:
@@ -640,7 +642,7 @@ def compute_sweep(job: SweepJob, *, executor=None, out=None, resume: bool = Fals
         units = hq.merge_units(r.get("units") for r in all_recs)
     records = _dedupe(records)
     mask = np.asarray(prob.system.periodic_mask, bool)
-    records["attractor"] = _label_attractors(records, asc, mask, s, prob, base, job.parameter)
+    records["attractor"] = label_attractors(records, asc, mask, s, prob, base, job.parameter)
     q = prob.system.parameter(job.parameter)
     names = hq.quantity_names(prob, records.get("headline", []))
     result = SweepResult(job.parameter, q.unit, q.shown_unit, grid, records, dict(job.values), s,
@@ -1012,9 +1014,9 @@ def load_sweep_run(path=None, *, data=None, problem=None, overrides=None, settin
         plot = "sweep_183mN.png"
     """
     from ..model.units import parse_quantity
-    from .basins import _open_run
+    from .basins import open_run
 
-    where, data, prob, values = _open_run(path, data, problem, overrides, _SWEEP_KEYS)
+    where, data, prob, values = open_run(path, data, problem, overrides, _SWEEP_KEYS)
     sw = data.get("sweep")
     if not isinstance(sw, dict) or "parameter" not in sw:
         raise InputError(f"{where}: needs a [sweep] table with parameter, min, max and step (or n)")
