@@ -159,6 +159,36 @@ def test_info_and_plot_on_a_branch_without_points(tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_malformed_branch_files_name_the_cause(tmp_path, branch_file):
+    """A column of text where numbers belong, and a truncated file: one line, exit 2, and the true
+    cause (a truncated file is unreadable, not "being written": its error names the "sblock")."""
+    text = tmp_path / "text.h5"
+    text.write_bytes(Path(branch_file).read_bytes())
+    with h5py.File(text, "a") as f:
+        pts = f["branches"][list(f["branches"])[0]]["points"]
+        n = pts["param"].shape[0]
+        del pts["param"]
+        pts["param"] = np.array([b"x"] * n)
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(Path(branch_file).read_bytes()[:2000])
+    for cmd in ("info", "plot"):
+        err = one_line_error(run(cmd, text, *(("--out", tmp_path / "x.png") if cmd == "plot" else ())))
+        assert "points/param is malformed" in err and "not numbers" in err, err
+        err = one_line_error(run(cmd, trunc))
+        assert "not a readable HDF5 file" in err and "being written" not in err, err
+    held = tmp_path / "held.h5"
+    held.write_bytes(Path(branch_file).read_bytes())
+    code = "import sys, h5py; f = h5py.File(sys.argv[1], 'a'); print('open', flush=True); sys.stdin.read()"
+    p = subprocess.Popen([sys.executable, "-c", code, str(held)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         text=True)
+    try:  # another process writing the file holds HDF5's own file lock: that is named
+        assert p.stdout.readline().strip() == "open"
+        err = one_line_error(run("info", held))
+        assert "being written by a running process" in err, err
+    finally:
+        p.communicate("", timeout=60)
+
+
 def test_interrupt_during_the_start_simulation_writes_nothing(tmp_path, monkeypatch):
     import hybridcont.simulation.simulator as simulator
 

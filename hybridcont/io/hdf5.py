@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -54,9 +55,14 @@ class OutputFile(h5py.File):
                 self._lock_key = None
 
 
+def _locked(exc) -> bool:
+    """An HDF5 open refused by another process's file lock ("unable to lock file, errno = 11");
+    not any message holding the letters: a truncated file's names its superblock "sblock"."""
+    return re.search(r"\block", str(exc), re.IGNORECASE) is not None
+
+
 def _h5_error(path, exc, doing="open"):
-    msg = str(exc)
-    if "lock" in msg.lower():
+    if _locked(exc):
         return InputError(f"{path} is open in another process (HDF5 file lock: a run writing it?); wait for it "
                           f"to end or use another file")
     return InputError(f"cannot {doing} {path} ({exc}); check the path and permissions")
@@ -141,7 +147,7 @@ def open_existing(path) -> h5py.File:
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        if "lock" in str(exc).lower():
+        if _locked(exc):
             raise InputError(f"{path} is being written by a running process (HDF5 file lock); wait for it to "
                              f"end") from None
         raise InputError(f"{path}: not a readable HDF5 file ({str(exc).splitlines()[0]})") from None
@@ -443,6 +449,10 @@ def list_branches(path) -> list:
         return [k for k in g if isinstance(g[k], h5py.Group)]
 
 
+#: the columns of text among a branch's points and special points; every other one holds numbers
+TEXT_COLUMNS = ("label", "info")
+
+
 def _rows(group, path, what):
     """Datasets of a group of row-wise columns, cut to the rows every column has (a run killed
     while writing a point may leave one column a row longer than another)."""
@@ -450,6 +460,8 @@ def _rows(group, path, what):
     for k, ds in group.items():
         if not isinstance(ds, h5py.Dataset) or ds.ndim == 0:
             raise _malformed(path, f"{what}/{k}", TypeError("not a column of rows"))
+        if k not in TEXT_COLUMNS and ds.dtype.kind not in "biufc":
+            raise _malformed(path, f"{what}/{k}", TypeError(f"holds {ds.dtype} values, not numbers"))
         v = ds[()]
         cols[k] = np.array([_s(x) for x in v]) if ds.dtype.kind in "OS" else v
     n = min((len(v) for v in cols.values()), default=0)
