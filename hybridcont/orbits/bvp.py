@@ -194,7 +194,7 @@ class HybridOrbitBVP:
             ws = ca.MX.sym("w", self.n_equations)
             sval = ca.dot(ws, ca.jtimes(r, Us, vs))
             f = ca.Function(attr.strip("_").lower(), [Us, ps, vs, ws], [ca.gradient(sval, Us), ca.gradient(sval, ps)])
-            setattr(self, attr, Buffered(_expanded(f)))
+            setattr(self, attr, _Expanding(f))
         gU, gp = getattr(self, attr)(U, pvec, v, w)
         return gU, gp
 
@@ -207,7 +207,7 @@ class HybridOrbitBVP:
             vs = ca.MX.sym("v", self.n_unknowns)
             ws = ca.MX.sym("w", self.n_equations)
             d2 = ca.jtimes(ca.jtimes(r, Us, vs), Us, vs)
-            self._FQ = Buffered(_expanded(ca.Function("foldquad", [Us, ps, vs, ws], [ca.dot(ws, d2)])))
+            self._FQ = _Expanding(ca.Function("foldquad", [Us, ps, vs, ws], [ca.dot(ws, d2)]))
         return float(self._FQ(U, pvec, v, w)[0][0])
 
     def residual(self, U, pvec):
@@ -312,13 +312,24 @@ def _sample_in_segment(result, t0, t1, tt):
 
 
 
-def _expanded(f):
-    """``f`` as an SX Function when its graph expands (several times faster to evaluate than
-    the MX virtual machine), else ``f``."""
-    try:
-        return f.expand()
-    except RuntimeError:
-        return f
+class _Expanding:
+    """A CasADi Function called through buffers, evaluated as MX for its first ``after`` calls and
+    then as its SX expansion (when the graph expands): the expansion costs about as much as 150
+    MX calls on the capsule's 2060 unknowns and evaluates 4-5 times faster, so only Functions
+    that are called often are expanded."""
+
+    def __init__(self, f, after=64):
+        self._f, self._after, self._calls = f, after, 0
+        self._buffered = Buffered(f)
+
+    def __call__(self, *args):
+        self._calls += 1
+        if self._calls == self._after:
+            try:
+                self._buffered = Buffered(self._f.expand())
+            except RuntimeError:
+                pass
+        return self._buffered(*args)
 
 
 def _coll_cache(system, mode, f, n, ntst, ncol, mesh):
