@@ -600,10 +600,11 @@ class _Tracer:
 
     def _listed(self, change, q):
         """True for a grazing of a transition already listed at the same parameter value (at a
-        corner the same grazing is seen again on the next signature): it is listed once."""
+        corner the same grazing is seen again on the next signature, a few restart steps on:
+        to 1e-6 relative): it is listed once."""
         return change.kind == "guard" and any(
             s.change is not None and s.change.kind == "guard" and s.change.exit == change.exit and
-            _same_param(s.param, q) for s in self.branch.special)
+            abs(s.param - q) <= 1e-6 * (1.0 + abs(q)) for s in self.branch.special)
 
     def _at_switch_start(self, pt):
         """True for a fold located within the first step of a switched branch at its start."""
