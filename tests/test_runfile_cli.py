@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from hybridcont.cli.app import main
 from hybridcont.io.hdf5 import read_branch, read_profile
 from hybridcont.status import Status
+from short_runs import capsule_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPSULE = ROOT / "problems" / "capsule"
@@ -21,28 +22,7 @@ def run(*args):
 
 
 def _runfile(tmp_path, extra=""):
-    text = f'''
-problem = "{CAPSULE}"
-surface = "aluminium"
-out = "{tmp_path / 'br.h5'}"
-name = "short"
-[fixed]
-Pd = "172.4 mN"
-D = 0.5
-T = "70 ms"
-[continuation]
-parameter = "T"
-range = ["69.9 ms", "70.5 ms"]
-direction = "up"
-[start]
-x0 = {{Xr = "1.57 mm", Vr = "-108.6 mm/s"}}
-periods = 200
-[settings]
-ds = 0.05
-ds_max = 0.2
-max_steps = 8
-{extra}
-'''
+    text = capsule_run(tmp_path / "br.h5", extra=extra)
     p = tmp_path / "run.toml"
     p.write_text(text)
     return p

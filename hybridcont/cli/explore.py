@@ -93,14 +93,7 @@ def register(main):
         ex = executor_from_options(executor, workers, scheduler)
         info(f"basins: {job.n_points} points ({len(job.x.values)} {job.x.name} x {len(job.y.values)} {job.y.name}) "
              f"on {getattr(ex, 'workers', 1)} {ex.name} worker(s)", quiet or as_json)
-        try:
-            res = compute_basins(job, executor=ex, out=out, resume=resume, progress=not quiet)
-        finally:
-            ex.close()
-        summary = res.summary()
-        summary["problem"] = job.problem.name
-        if out:
-            summary["out"] = str(out)
+        res, summary = _compute(compute_basins, job, ex, out=out, resume=resume, quiet=quiet)
         if plot:
             ttl = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters)
             plot_basins(res, plot, job.problem, title=f"{job.problem.name}: basins at {ttl}")
@@ -193,14 +186,7 @@ def register(main):
         info(f"sweep: {job.parameter} over {job.grid.size} values, {len(job.initial)} initial condition(s), "
              f"chains {', '.join(job.settings.directions) or 'none'}, on {getattr(ex, 'workers', 1)} {ex.name} worker(s)",
              quiet or as_json)
-        try:
-            res = compute_sweep(job, executor=ex, out=out, resume=resume, progress=not quiet)
-        finally:
-            ex.close()
-        summary = res.summary()
-        summary["problem"] = job.problem.name
-        if out:
-            summary["out"] = str(out)
+        res, summary = _compute(compute_sweep, job, ex, out=out, resume=resume, quiet=quiet)
         if monitor is not None and monitor != "k" and monitor not in res.quantities:
             raise InputError(f"--monitor {monitor}: the sweep has no such quantity; it has: "
                              f"{', '.join(res.quantities + ['k'])}")
@@ -258,6 +244,20 @@ def _quantity(name, value, units):
         return f"{name} = n/a"
     u = units.get(name, "")
     return f"{name} = {value:.6g}" + (f" {u}" if u else "")
+
+
+def _compute(compute, job, ex, *, out, resume, quiet):
+    """``compute(job)`` (compute_basins or compute_sweep) on the executor ``ex``, closed afterwards
+    (its workers end with it, also on an error or Ctrl-C): the result and its summary."""
+    try:
+        res = compute(job, executor=ex, out=out, resume=resume, progress=not quiet)
+    finally:
+        ex.close()
+    summary = res.summary()
+    summary["problem"] = job.problem.name
+    if out:
+        summary["out"] = str(out)
+    return res, summary
 
 
 def _show(problem, name, value):
