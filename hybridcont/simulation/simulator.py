@@ -242,15 +242,19 @@ def _slow_split(M, h_full, h_cap):
     fastest group is split off, so the slow twin keeps the time scales that the motion
     resolves (e.g. a contact oscillation) and drops only a fast transient (e.g. a lag)."""
     n1 = M.shape[0]
-    if not np.all(np.isfinite(M)):
+    if not np.all(np.isfinite(M)) or not h_cap >= _SPLIT_GAIN * h_full:
         return None
     lam = np.linalg.eigvals(M)
     mags = np.sort(np.abs(lam))
+    # ||A^k||^(1/k) >= rho(A): the Taylor step of a slow part with spectral radius r is at most
+    # c / r (c the constant of _taylor_step); cuts that cannot pay are skipped before any Schur form
+    m = _TAYLOR_DEGREE
+    c_step = (_TAYLOR_TOL * math.factorial(m + 1)) ** (1.0 / (m + 1))
     for c in range(n1 - 1, 0, -1):
         # a cut at a real gap of the moduli (conjugate pairs stay together), every fast
         # eigenvalue stable; the projector from the ordered real Schur form and a Sylvester
         # equation (defective slow parts, e.g. the Jordan chains of a free mass, are fine)
-        if mags[c] <= 2.0 * mags[c - 1]:
+        if mags[c] <= 2.0 * mags[c - 1] or c_step < _SPLIT_GAIN * h_full * mags[c - 1]:
             continue
         cut = math.sqrt(mags[c - 1] * mags[c]) if mags[c - 1] > 0 else 0.5 * mags[c]
         if np.max(lam[np.abs(lam) > cut].real) >= 0.0:
