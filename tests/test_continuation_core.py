@@ -491,3 +491,44 @@ def test_user_test_function_with_validate():
     xy = [tuple(np.round(s.u, 8)) for s in br.special("XY")]
     assert xy == [(-1.0, 0.0), (0.0, -1.0)]
     assert br.status == STATUS_TERMINAL_EVENT
+
+
+def test_newton_predicted_convergence_saves_the_verifying_step():
+    """predict_converged stops one step earlier on a quadratically converging iteration, at the
+    same root (here sqrt(2) and sqrt(3), exact), and hands back the last factorization with the
+    distance from where it was computed."""
+    from hybridcont.core.newton import newton
+
+    # scaled so that the residual's rounding floor (1e-13) stays above tol * 1e-3: the step test decides
+    fun = lambda x: 1e3 * np.array([x[0] ** 2 - 2.0, x[1] ** 2 - 3.0])  # noqa: E731
+    jac = lambda x: sp.csc_matrix(np.diag(2e3 * x))  # noqa: E731
+    full = newton(fun, jac, [1.0, 1.0], tol=1e-10)
+    short = newton(fun, jac, [1.0, 1.0], tol=1e-10, predict_converged=True)
+    exact = np.sqrt([2.0, 3.0])
+    assert full.converged and short.converged
+    assert np.max(np.abs(full.x - exact)) < 1e-15 and np.max(np.abs(short.x - exact)) < 1e-15
+    assert short.iterations == full.iterations - 1
+    assert short.lu is not None and 0 < short.lu_distance < 1e-6
+    # the factorization is diag(2 x_prev) of the iterate before the last step: lu_distance away
+    x_prev = 0.5e-3 / short.lu.solve(np.array([1.0, 1.0]))
+    assert abs(np.max(np.abs(x_prev - short.x)) - short.lu_distance) <= 1e-15
+
+
+def test_bordered_solve_sparse_matches_dense_solution():
+    """[J b; c^T 0][v; g] = [0; 1] and its transpose on a sparse J (cached layouts, reused
+    ordering) against numpy's dense solve, twice on one pattern."""
+    from hybridcont.core.bordered import bordered_solve
+
+    rng = np.random.default_rng(3)
+    J0 = sp.random(40, 40, density=0.1, random_state=4, format="csc") + 4.0 * sp.eye(40, format="csc")
+    J0.sort_indices()
+    b, c = rng.standard_normal(40), rng.standard_normal(40)
+    for scale in (1.0, 2.5):
+        J = J0.copy()
+        J.data = J.data * scale
+        M = np.block([[J.toarray(), b[:, None]], [c[None, :], np.zeros((1, 1))]])
+        e = np.zeros(41)
+        e[-1] = 1.0
+        x, y = np.linalg.solve(M, e), np.linalg.solve(M.T, e)
+        v, g, w = bordered_solve(J, b, c)
+        assert np.max(np.abs(v - x[:40])) < 1e-12 and abs(g - x[40]) < 1e-12 and np.max(np.abs(w - y[:40])) < 1e-12

@@ -847,10 +847,11 @@ class _Context:
         return newton(fun, jac, guess, tol=s.newton_tol, max_iter=s.newton_max_iter, predict_converged=True)
 
     def reusable(self, res, cg, c):
-        """The corrector's last factorization when it is the tangent system's at ``res.x``: the
-        border row is ``c`` (pseudo-arclength) and the last Newton step, the distance from where
-        that Jacobian was evaluated, is at round-off level (the tangent then agrees with a fresh
-        one to that level)."""
+        """The corrector's last factorization when it stands for the tangent system at ``res.x``:
+        the border row is ``c`` (pseudo-arclength) and the last Newton step, the distance from
+        where that Jacobian was evaluated, is below ``REUSE_DISTANCE`` (relative; the tangent then
+        agrees with a fresh one to about that, which moves the next predictor, not the branch;
+        located points get a fresh tangent)."""
         x = res.x
         if res.lu is None or not res.lu_distance <= REUSE_DISTANCE * (1.0 + float(np.max(np.abs(x)))):
             return None
