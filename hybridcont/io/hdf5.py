@@ -57,7 +57,7 @@ class OutputFile(h5py.File):
 
 def _locked(exc) -> bool:
     """An HDF5 open refused by another process's file lock ("unable to lock file, errno = 11");
-    not any message holding the letters: a truncated file's names its superblock "sblock"."""
+    not any message holding the letters: a truncated file's error names its superblock "sblock"."""
     return re.search(r"\block", str(exc), re.IGNORECASE) is not None
 
 
