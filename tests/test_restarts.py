@@ -305,3 +305,45 @@ def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
     res = restarts.restart(lc, back)
     assert isinstance(res, restarts.Refusal)
     assert any("turn-back" in why for _, _, why in res.tried)
+
+
+@pytest.mark.parametrize("earlier_went", ["the same way", "the other way"])
+def test_closed_only_along_an_earlier_stretch_travelled_the_same_way(monkeypatch, earlier_went):
+    """A candidate whose first step runs along an earlier piece of its own sequence closes the
+    branch only if the branch went that way along the piece (it has come round); running along
+    that piece against its direction is going back (a turn-back, refused), never 'closed'.  Seen
+    on the capsule (fig5 at Pd = 205 mN): after a grazing that ends a stuck segment, the orbit
+    without the contact fired the same guard at once and the next candidate (the sequence just
+    left) ran back up along its own points; the run reported 'closed' with a quarter of the
+    lower sheet missing."""
+    P = switches()
+    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings())
+    monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
+    seen = []
+    orient = restarts.orient
+
+    def recording(*a, **k):
+        out = orient(*a, **k)
+        seen.append(out[1])
+        return out
+
+    monkeypatch.setattr(restarts, "orient", recording)
+    first = restarts.restart(lc, restarts.BranchMemory())
+    assert isinstance(first, restarts.Restart), getattr(first, "message", first)
+    U_s, p_s = sp.split(lc.point.u)
+    origin = restarts.orbit_coordinates(sp.bvp, U_s, p_s, dict(lc.point.monitors))
+    d = seen[-1] - origin  # the new sequence's first step from the change
+    mem = restarts.BranchMemory()
+    mem.set_signature(first.bvp.signature)  # piece 0: computed earlier with the new sequence
+    line = [origin - d, origin + 3 * d] if earlier_went == "the same way" else [origin + 3 * d, origin - d]
+    for e in line:
+        mem.add(e)
+    mem.new_piece(signature=sp.bvp.signature)  # piece 1: the old sequence, which led to the change
+    for e in (origin - d + np.full_like(d, 1.0), origin):
+        mem.add(e, new_stretch=not mem.pieces or mem.pieces[-1] != 1)
+    res = restarts.restart(lc, mem)
+    if earlier_went == "the same way":
+        assert isinstance(res, restarts.Joins) and res.piece == 0
+    else:
+        assert not isinstance(res, restarts.Joins)
+        assert any("against their direction" in why for _, _, why in res.tried)

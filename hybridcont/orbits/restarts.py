@@ -38,10 +38,12 @@ monitors and the state at the Poincare section, a representation that does not d
 signature - agrees with the motion that brought the branch to the change).  A candidate is
 refused if that trial step runs back along the points just computed (the angle between its
 motion and the nearest stretch of the branch is small, that stretch is the piece that led here
-and has the candidate's signature: a turn-back), if it returns to a signature already left at this point, or if it was already
+and has the candidate's signature, or it is an earlier piece of that signature travelled
+against the way the branch went along it: a turn-back), if it returns to a signature already left at this point, or if it was already
 taken from this point and the branch came back to the same change (so a branch can neither turn
 back nor loop).  If the nearest stretch belongs to an earlier piece of the same signature (or
-the other direction), the branch has come round to points it computed before: :class:`Joins`.
+the other direction) and the trial step goes the way the branch went along it, the branch has
+come round to points it computed before: :class:`Joins`.
 Close to points of another signature is no re-trace (near a grazing two sequences' orbits are
 tangent to each other, yet different orbits).
 """
@@ -161,6 +163,7 @@ class BranchMemory:
         self.piece = 0  # the piece being traced (a new one after every restart with a new signature)
         self.half = 0  # the direction being traced
         self.signature_of = {}  # piece -> its signature (tuple)
+        self.half_of = {0: 0}  # piece -> the direction it was traced in
 
     # ---- points ---------------------------------------------------------------
     def add(self, e, *, new_stretch=False):
@@ -173,6 +176,7 @@ class BranchMemory:
         self.piece += 1
         if half is not None:
             self.half = half
+        self.half_of[self.piece] = self.half
         if signature is not None:
             self.signature_of[self.piece] = tuple(signature)
 
@@ -220,11 +224,27 @@ class BranchMemory:
     def retraces(self, probe, origin):
         """The piece whose points the step origin -> probe runs back along (the distance from
         probe to the polyline of computed points is small against the step), or None."""
+        return self.retrace(probe, origin)[0]
+
+    def retrace(self, probe, origin):
+        """``(piece, same_direction)`` for the stretch the step origin -> probe runs along (see
+        :meth:`retraces`; ``(None, False)`` if none): ``same_direction`` tells whether the step
+        goes the way the branch went along that stretch (:meth:`along`)."""
         step = self.step_length(probe, origin)
         if len(self.points) < 2 or not step > 0:
-            return None
+            return None, False
         d, i = self.nearest(probe, (probe, origin), self._segments(lambda i: True))
-        return self.pieces[i] if i is not None and d < RETRACE_SIN * step else None
+        if i is None or not d < RETRACE_SIN * step:
+            return None, False
+        return self.pieces[i], self.along(i, np.asarray(probe, float) - np.asarray(origin, float), (probe, origin))
+
+    def along(self, i, motion, extra=()) -> bool:
+        """True if ``motion`` (in the direction being traced) goes the way the branch went along
+        stretch ``i``: the way it was computed, reversed for a stretch of the other direction
+        from the start (both directions travel away from the start, so they meet head-on)."""
+        s = self.scale(extra)
+        v = float(((self.points[i] - self.points[i - 1]) / s) @ (np.asarray(motion, float) / s))
+        return v * (1.0 if self.half_of.get(self.pieces[i], 0) == self.half else -1.0) > 0
 
     def runs_into(self, e, prev) -> int | None:
         """The earlier piece (of the signature being traced, not the current piece) on whose
@@ -236,7 +256,10 @@ class BranchMemory:
         idx = self._segments(lambda i: self.pieces[i] != self.piece and self.pieces[i - 1] == self.pieces[i]
                              and self.signature_of.get(self.pieces[i]) == sig)
         d, i = self.nearest(e, (e, prev), idx)
-        return self.pieces[i] if i is not None and d < min(0.05 * self.step_length(e, prev), 1e-6) else None
+        if i is None or not d < min(0.05 * self.step_length(e, prev), 1e-6):
+            return None
+        # closed only when travelling along that stretch the way the branch went there
+        return self.pieces[i] if self.along(i, np.asarray(e, float) - np.asarray(prev, float), (e, prev)) else None
 
     def on_first_stretch(self, e, prev) -> bool:
         """True if the step prev -> e has come back onto the branch's first stretch (its start)."""
@@ -652,11 +675,14 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         if sp.nf == 1:
             tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
                                     origin)
-        piece = memory.retraces(probe, origin) if probe is not None else None
+        piece, forward = memory.retrace(probe, origin) if probe is not None else (None, False)
         if piece is not None and memory.signature_of.get(piece) not in (None, tuple(bvp.signature)):
             piece = None  # close to computed points of another sequence: other orbits, not a re-trace
         if piece is not None and piece == memory.piece:
             return None, "runs back along the points just computed (a turn-back)"
+        if piece is not None and not forward:
+            # along an earlier piece against the way the branch went there: back, not round
+            return None, "runs back along points computed before, against their direction (a turn-back)"
         taken.add(tuple(bvp.signature))
         if piece is not None:  # it goes on along an earlier part of the branch: the branch is closed
             return Joins(bvp, U, p, piece, how, tried), None
