@@ -331,13 +331,11 @@ def _draw_row(fig, cell, brs, x, yname, colors, *, numbering=None, names=None, n
         axz.set_title(f"({tags[n]}) {a:.6g} - {b:.6g}", fontsize=7, loc="left")
         ax.add_patch(_mpl().Rectangle((a, ya - ypad), b - a, yb - ya + 2 * ypad, fill=False, ec="0.45", lw=0.8))
         ax.annotate(f"({tags[n]})", (b, yb + ypad), fontsize=7, color="0.35")
-        fig.canvas.draw()
         _place_labels(axz, [(px_, py_, nm, _SPECIAL_STYLE.get(lab, ("*", "tab:orange"))[1]) for pts in drawn
                             for px_, py_, lab, nm in pts if nm and a <= px_ <= b])
     ax.set_xlim(*lims[0])
     ax.set_ylim(*lims[1])
     ax.grid(alpha=0.3)
-    fig.canvas.draw()
     _place_labels(ax, outside)
     return ax
 
