@@ -15,7 +15,7 @@ Public API (see README.md, "Python API"):
   points, profiles, pandas DataFrames), :func:`plot_branch`
 - errors: :class:`HybridContError` and subclasses
 """
-__version__ = "0.1.0"
+from .version import __version__
 
 import os as _os
 

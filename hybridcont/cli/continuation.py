@@ -171,7 +171,8 @@ def info_cmd(file, as_json):
         if not b["points"]:
             click.echo(f"branch {b['name']}: no points; status {b['status']} ({b['message']})")
             continue
-        click.echo(f"branch {b['name']}: {b['points']} points in {b['parameter']} [{b['unit']}] "
+        unit = f" [{b['unit']}]" if b["unit"] else ""
+        click.echo(f"branch {b['name']}: {b['points']} points in {b['parameter']}{unit} "
                    f"{b['range'][0]:.6g}..{b['range'][1]:.6g}; {b['mode_sequences']} mode sequences; status "
                    f"{b['status']} ({b['message']})")
         click.echo(f"  monitors: {', '.join(b['monitors'])}")

@@ -29,7 +29,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .. import __version__
+from ..version import __version__
 from ..errors import InputError
 from .outputs import check_output, commit_temporary, lock_output, release_output, temporary_name
 
