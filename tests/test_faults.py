@@ -590,11 +590,15 @@ def _cli(*args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def test_absurd_forcing_period_ends_with_exit_2():
+@pytest.mark.parametrize("period", ["1e30s", "1e6s"])
+def test_absurd_forcing_period_ends_with_exit_2(period):
     """A forcing period far beyond the model's time scales: a bounded amount of work, then one
-    line and exit 2 (the simulator's SimulationLimitError), never an endless kernel."""
+    line and exit 2 that names the forcing period (1e30 s: refused up front, the times cannot
+    be resolved; 1e6 s: the run reaches times where floating-point numbers are too coarse for
+    the contacts, and the Zeno message says that the period is the likely cause), never an
+    endless kernel."""
     t0 = time.time()
-    p = _cli("simulate", CAPSULE, "--periods", "5", "--T", "1e30s", "--quiet")
+    p = _cli("simulate", CAPSULE, "--periods", "5", "--T", period, "--quiet")
     assert p.returncode == 2, p.stderr[-500:]
     err = p.stderr.strip()
     assert len(err.splitlines()) == 1 and "forcing period" in err, err

@@ -805,8 +805,8 @@ def _run_compiled(system, tab, pvec, z, q, t, t_stop, periods, opts, progress=No
     z = w[:n].copy()
     if st == fk.ST_CHAIN:
         raise ZenoError(f"more than {opts.max_chain} transitions at t={t:.12g} without time passing (around mode "
-                        f"{mode}); the model chatters between modes (Zeno). Check the guards and domains of these modes",
-                        t_accumulation=t)
+                        f"{mode}); the model chatters between modes (Zeno). Check the guards and domains of these modes"
+                        f"{_coarse_time_hint(system, tab, pvec, t)}", t_accumulation=t)
     if st == fk.ST_WINDOW:
         ev = [sg.t1 for sg in segments[-opts.zeno_events:]] if segments else [t]
         raise ZenoError(*_zeno_message(deque(ev), mode, "?"))
@@ -975,6 +975,20 @@ def _check_time_resolution(system, tab, pvec, t0, t_stop, periods):
             f"apart, coarser than the model's fastest time scale ({h:.3g} time units, mode "
             f"{tab.names[int(np.argmin(np.where(tab.affine, tab.H, np.inf)))]}); {per} is far beyond the model's "
             f"time scales: shorten it (check its unit)")
+
+
+def _coarse_time_hint(system, tab, pvec, t):
+    """A note for an error at time ``t`` where floating-point times are coarse against the
+    model's fastest time scale (more than 1e-9 of it): there the cause is more likely a forcing
+    period or final time far beyond the model's time scales than the model itself."""
+    steps = [tab.H[q] for q in range(len(tab.names)) if tab.affine[q]]
+    if not steps or not math.isfinite(t) or np.spacing(abs(t)) <= 1e-9 * min(steps):
+        return ""
+    pf = system.period_function()
+    per = f" (the forcing period is {float(pf(pvec)):.3g} time units)" if pf is not None else ""
+    return (f"; but at t={t:.3g} floating-point times are only {np.spacing(abs(t)):.3g} apart, against the model's "
+            f"fastest time scale of {min(steps):.3g}{per}: a forcing period or final time far beyond the "
+            f"model's time scales is the likely cause (check its unit)")
 
 
 def _work_bounds(system, opts):
