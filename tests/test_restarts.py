@@ -347,3 +347,30 @@ def test_closed_only_along_an_earlier_stretch_travelled_the_same_way(monkeypatch
     else:
         assert not isinstance(res, restarts.Joins)
         assert any("against their direction" in why for _, _, why in res.tried)
+
+
+def test_restart_of_a_curve_goes_on_the_way_the_branch_went_not_the_way_it_started():
+    """Several free parameters (a curve, one monitor held fixed): the restart leaves the new
+    piece's orientation to the core, which orients by the main parameter's sign.  That sign must
+    be the branch's direction of travel at the change, which after a fold of the whole branch is
+    the opposite of the direction the half started in.  Here the curve pb = 3 in (pa, pb) is
+    traced from pa = 4.5 with direction +1 but a start tangent towards smaller pa (as on the
+    sheet beyond a fold); beyond the swap at pa = pb = 3 the branch must go on down to the bound.
+    Seen on the capsule (fig10's Vavg = 0 curve): after the fold at D = 0.445005 the new piece at
+    a corner (D = 0.447868) was oriented down again, ran back into the corner and the run failed
+    there."""
+    P = switches()
+    pv = np.array([4.5, 3.0])
+    res = _start(P, pv, [0.5, 0.0], "n")
+    bvp, U0 = HybridOrbitBVP.from_simulation(res, ntst=OS.ntst, ncol=OS.ncol)
+    t0 = np.zeros(bvp.n_unknowns + 2)
+    t0[-2] = -1.0  # towards smaller pa
+    br = continue_orbits(P, pv, res, parameter="pa", settings=_settings(direction=1), orbit_settings=OS,
+                         bounds=(0.5, 5.0), extra_parameters=["pb"], active={"pb": 3.0}, tangent0=t0)
+    assert br.complete, br.message
+    sigs = [s.describe() for s in br.signatures]
+    assert sigs == ["n --b_on | b --a_on | ab --period", "n --a_on | a --b_on | ab --period"]
+    assert _monotone(br) and br.params[-1] == pytest.approx(0.5)
+    for q in (4.0, 2.0, 1.0):
+        x0, qq = _x0_on(br, q)
+        assert x0 == pytest.approx(switches_x0(qq, 3.0), abs=1e-9)

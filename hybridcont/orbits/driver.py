@@ -248,6 +248,14 @@ class _HalfState:
     queue: list = field(default_factory=list)
 
 
+def _travel_sign(point, sp, sign):
+    """The sign of the main parameter's motion along ``point``'s tangent (the direction of
+    travel, which is the half's direction only until the branch first folds); ``sign`` where
+    the tangent is (nearly) orthogonal to the main parameter."""
+    t = np.asarray(point.tangent, float)
+    return float(np.sign(t[-sp.nf])) if abs(t[-sp.nf]) > 1e-8 * np.linalg.norm(t) else sign
+
+
 def _same_param(a, b):
     return abs(a - b) <= 1e-9 * (1.0 + abs(a))
 
@@ -390,6 +398,8 @@ class _Tracer:
             self._flush(hs, turns=None if res.tangent is None else float(np.sign(res.tangent[-sp.nf])))
             bvp, U, p = res.bvp, res.U, res.p
             tangent_hint = res.tangent
+            if tangent_hint is None:  # the core orients the new piece: the way the branch went, not the half's
+                sign = _travel_sign(located, sp, sign)
             if steps_left <= 0:
                 return _HalfEnd(Status.MAX_STEPS, "reached the maximum number of steps")
 
