@@ -344,7 +344,7 @@ def plot_cmd(file, x, ys, branch, out, phase, profiles, regions, grid, xrange, y
                 click.echo(f"  {cname}: {shares}; {len(c['regions'])} region(s)")
         for p in result.get("profiles", []):
             per = ", ".join(f"{v:+.4g}" for v in p["displacement_per_period"])
-            click.echo(f"  {p['branch']} {p['point']}: period {p['k']}, displacement per forcing period "
-                       f"[{p['unit']}]: {per}")
+            unit = f" [{p['unit']}]" if p["unit"] else ""
+            click.echo(f"  {p['branch']} {p['point']}: period {p['k']}, displacement per forcing period{unit}: {per}")
         for o in outs:
             click.echo(f"wrote {o}")

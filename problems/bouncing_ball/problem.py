@@ -74,7 +74,7 @@ def build_problem(**options):
         time_unit=1.0,
         coordinates=coords,
         initial_coordinates=("y", "v", "theta"),
-        initial_defaults={"theta": -3.141592653589793},
+        initial_defaults={"y": 4.804, "v": 0.5107, "theta": -3.141592653589793},  # on the period-one orbit at A = 1.2
         mode_tags=lambda mode: {"mode": mode},
         orbit_summary=_summary,
         user_parameters=("A", "e", "w"),
