@@ -30,6 +30,9 @@ def run(*args):
     (["--nonsense", "1"], "unknown parameter 'nonsense'"),
     (["--f", "0Hz"], "f"),
     (["--periods", "0"], "--periods"),
+    (["--D", "0.4:0.5:3"], "the character(s) : have no place in a quantity"),  # pint read it as 0.4*0.5*3
+    (["--T", "72,2ms"], "the character(s) , have no place"),
+    (["--vary", "D=0.4:0.5:x"], "N must be an integer"),
 ])
 def test_bad_input_one_line_exit_2(args, needle):
     res = run("simulate", CAPSULE, "--periods", "2", *args) if args[0] != "--periods" else run("simulate", CAPSULE, *args)
@@ -94,3 +97,15 @@ def test_frequency_alias_and_parameter_file(tmp_path):
     bad.write_text("[parameters]\nmu = \n")
     res = run("simulate", CAPSULE, "--params", str(bad), "--periods", "2")
     assert res.exit_code == 2 and "not valid TOML" in res.stderr
+
+
+def test_vary_evenly_spaced_values():
+    """simulate --vary NAME=LO:HI:N runs N evenly spaced values (as campaign --vary does), each
+    the same as a single run at that value."""
+    res = run("simulate", CAPSULE, "--periods", "30", "--vary", "D=0.46:0.5:3", "--quiet", "--json")
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.stdout)["runs"]
+    assert [float(r["value"]) for r in rows] == pytest.approx([0.46, 0.48, 0.5])
+    one = json.loads(run("simulate", CAPSULE, "--periods", "30", "--D", "0.48", "--quiet", "--json").stdout)
+    assert rows[1]["k"] == one["k"]
+    assert rows[1]["Vavg"] == pytest.approx(one["Vavg"], rel=1e-9, abs=1e-12)

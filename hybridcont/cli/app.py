@@ -385,7 +385,7 @@ EXTRA_ARGS = {"ignore_unknown_options": True, "allow_extra_args": True}
 @click.option("--plot", type=click.Path(), default=None, help="write a PNG of the time history")
 @click.option("--plot-periods", type=int, default=5, show_default=True, help="periods shown in the plot (the last ones)")
 @click.option("--history-periods", type=int, default=20, show_default=True, help="periods of sampled history stored in --out (0: none, -1: all)")
-@click.option("--vary", default=None, help="simulate once per value of a parameter, e.g. --vary D=0.48,0.47,0.46; "
+@click.option("--vary", default=None, help="simulate once per value of a parameter, e.g. --vary D=0.48,0.47,0.46 or --vary D=0.46:0.48:3; "
                                            "--plot then draws the displacement histories of all runs, one row each")
 @click.option("--json", "as_json", is_flag=True, help="print a JSON summary on stdout")
 @click.option("--quiet", is_flag=True, help="no progress output")
@@ -517,13 +517,9 @@ def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end
     """simulate --vary NAME=V1,V2,...: one run per value, displacement histories in one figure."""
     from ..simulation.simulator import simulate
 
-    if "=" not in vary:
-        raise InputError(f"--vary {vary}: write NAME=V1,V2,..., e.g. --vary D=0.48,0.47,0.46")
-    name, vals = vary.split("=", 1)
-    name = name.strip()
-    items = [v.strip() for v in vals.split(",") if v.strip()]
-    if not items:
-        raise InputError(f"--vary {vary}: give at least one value")
+    from ..runs.campaign import parse_vary
+
+    [(name, items)] = parse_vary([vary], prob)  # NAME=V1,V2,... or NAME=LO:HI:N, every value checked
     pname, _ = prob.parse_parameter(name, items[0])
     for k in overrides:
         if prob.parse_parameter(k, overrides[k])[0] == pname:

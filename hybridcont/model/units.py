@@ -93,6 +93,9 @@ def from_si(value, unit: str):
     return float(v) if np.ndim(v) == 0 else v
 
 
+_NOT_IN_QUANTITIES = ":,;=[]{}<>|&!?@#$\\'\"`"
+
+
 def parse_quantity(text, unit: str, *, name: str = "value", display_unit: str | None = None) -> float:
     """Parse ``text`` (e.g. ``"172.4mN"``) as a quantity of the dimension of ``unit``.
 
@@ -117,6 +120,10 @@ def parse_quantity(text, unit: str, *, name: str = "value", display_unit: str | 
 
     expected = dimension_name(unit)
     example = _dim_entry(unit)[1]
+    bad = sorted(set(s) & set(_NOT_IN_QUANTITIES))
+    if bad:  # pint would read "0.5:1.5:5" as a product (3.75) and "1,5" as a tuple
+        raise InputError(f"{name}: cannot read '{s}' as {expected} (the character(s) {' '.join(bad)} have no place in "
+                         f"a quantity); write e.g. {name}={example}")
     try:
         q = reg.Quantity(s)
     except (pint.errors.UndefinedUnitError, pint.errors.DefinitionSyntaxError, AttributeError,
