@@ -587,11 +587,7 @@ def reset_any(q, i, w, wr, EX, SR, SC):
     n = SR[5]
     pid = SR[3][q, i]
     if pid < 0:
-        for r in range(n1):
-            acc = 0.0
-            for k in range(n1):
-                acc += R[q, i, r, k] * w[k]
-            wr[r] = acc
+        affine_reset(R, q, i, w, wr)
     else:
         Z, W, OUT = SC[8], SC[9], SC[10]
         for r in range(n):
@@ -600,8 +596,20 @@ def reset_any(q, i, w, wr, EX, SR, SC):
         series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
         for r in range(n):
             wr[r] = OUT[r, 0]
-    wr[n1 - 1] = 1.0
+        wr[n1 - 1] = 1.0
     augment(wr, SR, SC)
+
+
+@njit(cache=True, inline="always")
+def affine_reset(R, q, i, w, wr):
+    """wr = R[q, i] w: the augmented affine reset of exit i of mode q (last entry 1)."""
+    n1 = w.shape[0]
+    for r in range(n1):
+        acc = 0.0
+        for k in range(n1):
+            acc += R[q, i, r, k] * w[k]
+        wr[r] = acc
+    wr[n1 - 1] = 1.0
 
 
 @njit(cache=True, inline="always")
@@ -680,12 +688,7 @@ def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr
             SEG_X[nseg] = i
             nseg += 1
         if PIDR[q, i] < 0 and K == 0:
-            for r in range(n1):
-                acc = 0.0
-                for k in range(n1):
-                    acc += R[q, i, r, k] * w[k]
-                wr[r] = acc
-            wr[n1 - 1] = 1.0
+            affine_reset(R, q, i, w, wr)
         else:
             reset_any(q, i, w, wr, EX, SR, SC)
         w[:] = wr
@@ -810,12 +813,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
             w[:] = w_end
             return ST_TIME, q, t, nseg, npz, nev
         if PIDR[q, i] < 0 and K == 0:
-            for r in range(n1):
-                acc = 0.0
-                for k in range(n1):
-                    acc += R[q, i, r, k] * w_end[k]
-                wr[r] = acc
-            wr[n1 - 1] = 1.0
+            affine_reset(R, q, i, w_end, wr)
         else:
             reset_any(q, i, w_end, wr, EX, SR, SC)
         w[:] = wr

@@ -964,10 +964,9 @@ def _check_time_resolution(system, tab, pvec, t0, t_stop, periods):
             return
         span = t0 + periods * abs(float(pf(pvec)))
     span = max(abs(t0), abs(span))
-    steps = [tab.H[q] for q in range(len(tab.names)) if tab.affine[q]]
-    if not steps or not math.isfinite(span):
+    h = _fastest_step(tab)
+    if h is None or not math.isfinite(span):
         return
-    h = min(steps)
     if np.spacing(span) > h:
         per = f"a forcing period of {float(pf(pvec)):.3g} time units" if pf is not None else f"a final time of {span:.3g}"
         raise SimulationLimitError(
@@ -981,14 +980,20 @@ def _coarse_time_hint(system, tab, pvec, t):
     """A note for an error at time ``t`` where floating-point times are coarse against the
     model's fastest time scale (more than 1e-9 of it): there the cause is more likely a forcing
     period or final time far beyond the model's time scales than the model itself."""
-    steps = [tab.H[q] for q in range(len(tab.names)) if tab.affine[q]]
-    if not steps or not math.isfinite(t) or np.spacing(abs(t)) <= 1e-9 * min(steps):
+    h = _fastest_step(tab)
+    if h is None or not math.isfinite(t) or np.spacing(abs(t)) <= 1e-9 * h:
         return ""
     pf = system.period_function()
     per = f" (the forcing period is {float(pf(pvec)):.3g} time units)" if pf is not None else ""
     return (f"; but at t={t:.3g} floating-point times are only {np.spacing(abs(t)):.3g} apart, against the model's "
-            f"fastest time scale of {min(steps):.3g}{per}: a forcing period or final time far beyond the "
+            f"fastest time scale of {h:.3g}{per}: a forcing period or final time far beyond the "
             f"model's time scales is the likely cause (check its unit)")
+
+
+def _fastest_step(tab):
+    """The shortest grid step of the exact-flow modes (the model's fastest time scale), or None."""
+    steps = [tab.H[q] for q in range(len(tab.names)) if tab.affine[q]]
+    return min(steps) if steps else None
 
 
 def _work_bounds(system, opts):
