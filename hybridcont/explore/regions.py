@@ -637,16 +637,11 @@ def job_from_branches(path, *, x=None, y=None, branch=None, grid=(12, 12), xrang
     ``xrange``/``yrange``: (min, max), numbers in the display unit or strings with units (default: the curves' extent padded by
     ``pad`` of its span each side, within the parameters' bounds).  The problem and the other
     parameters are those stored with the first branch.  Returns (job, branches)."""
-    from ..io.hdf5 import list_branches, read_branch
+    from ..io.hdf5 import read_branches
     from ..model.problem import load_problem
     from ..model.units import to_si
 
-    names = list_branches(path)
-    if not names:
-        raise InputError(f"{path} holds no branches")
-    if branch is not None and branch not in names:
-        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(names)}")
-    brs = [read_branch(path, nm) for nm in ([branch] if branch else names)]
+    brs = read_branches(path, branch)
     x, y = plane_of(brs, x, y)
     attrs = brs[0]["attrs"]
     ppath = attrs.get("problem_path")

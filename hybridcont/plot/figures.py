@@ -377,15 +377,9 @@ def plot_branch_file(path, png, *, x=None, ys=None, branch=None, title=None, num
     see :func:`default_monitors`), axes labelled with units, stable branches solid and unstable
     dashed, special points named (see :func:`point_names`), and an inset wherever special points
     cluster too closely to be named on the full axis."""
-    from ..io.hdf5 import list_branches, read_branch
+    from ..io.hdf5 import read_branches
 
-    all_names = list_branches(path)
-    if not all_names:
-        raise InputError(f"{path} holds no branches")
-    if branch is not None and branch not in all_names:
-        raise InputError(f"{path} has no branch '{branch}'; branches: {', '.join(all_names)}")
-    sel = [branch] if branch else all_names
-    brs = [b for b in (read_branch(path, nm) for nm in sel) if len(b["points"].get("param", ()))]
+    brs = [b for b in read_branches(path, branch) if len(b["points"].get("param", ()))]
     if not brs:
         raise InputError(f"{path}: no points in {'branch ' + branch if branch else 'its branches'}; nothing to plot")
     ys = list(ys) if ys else default_monitors(brs[0])
