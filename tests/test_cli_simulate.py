@@ -109,3 +109,19 @@ def test_vary_evenly_spaced_values():
     one = json.loads(run("simulate", CAPSULE, "--periods", "30", "--D", "0.48", "--quiet", "--json").stdout)
     assert rows[1]["k"] == one["k"]
     assert rows[1]["Vavg"] == pytest.approx(one["Vavg"], rel=1e-9, abs=1e-12)
+
+
+def test_set_assignment_is_a_parameter_override_and_errors_are_json_too():
+    """``simulate --set NAME=VALUE`` sets a parameter as ``continue --set`` does (it was read as a
+    parameter-set name); ``--set NAME`` still picks a set.  A failing command with ``--json``
+    prints its error as a JSON document as well as the one stderr line."""
+    a = json.loads(run("simulate", CAPSULE, "--periods", "3", "--quiet", "--json", "--set", "Pd=0.2N",
+                       "--set", "aluminium").output)
+    b = json.loads(run("simulate", CAPSULE, "--periods", "3", "--quiet", "--json", "--Pd", "200mN",
+                       "--surface", "aluminium").output)
+    assert a["parameters"]["Pd"]["value"] == pytest.approx(200.0) and a == b
+    res = run("simulate", CAPSULE, "--periods", "3", "--json", "--set", "Pd=-3mN")
+    assert res.exit_code == 2
+    err = res.stderr.strip()
+    assert err.startswith("error: parameter Pd") and len(err.splitlines()) == 1
+    assert json.loads(res.stdout) == {"status": 2, "error": err[len("error: "):]}

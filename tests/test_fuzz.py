@@ -83,6 +83,8 @@ def check_cli(kind, args, folder, inputs=()):
     if code == 2:
         err = res.stderr.strip()
         assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+        if "--json" in [str(a) for a in args]:  # the error as a JSON document too
+            assert json.loads(res.stdout) == {"status": 2, "error": err[len("error: "):]}
     assert "Traceback" not in res.stderr
     if code == 0 and "--json" in [str(a) for a in args]:  # strict JSON: no NaN, no Infinity
         json.loads(res.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the --json output"))

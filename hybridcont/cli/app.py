@@ -33,8 +33,13 @@ _COMMAND_MODULES: list[str] = ["hybridcont.cli.continuation", "hybridcont.cli.ex
 # --------------------------------------------------------------------------
 # shared helpers (used by every command module)
 # --------------------------------------------------------------------------
-def fail(message: str, code: int = 2):
+def fail(message: str, code: int = 2, *, as_json: bool = False):
+    """One line ``error: ...`` on stderr and exit ``code``; with ``as_json`` also the JSON object
+    ``{"status": code, "error": message}`` on stdout, so a script reading ``--json`` output
+    gets a document on failure too."""
     click.echo(f"error: {message}", err=True)
+    if as_json:
+        emit_json({"status": code, "error": message})
     sys.exit(code)
 
 
@@ -123,10 +128,11 @@ def guarded(fn):
 
         handlers = _install_signal_handlers()
         locks = held_outputs()
+        as_json = bool(kw.get("as_json"))
         try:
             return fn(*args, **kw)
         except HybridContError as exc:
-            fail(str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            fail(str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__, as_json=as_json)
         except KeyboardInterrupt as exc:
             sig = getattr(exc, "signum", None)
             what = "interrupted" if sig is None else f"terminated by signal {sig}"
@@ -149,9 +155,9 @@ def guarded(fn):
 
             where = user_code_error(exc)
             if where is not None:
-                fail(f"the problem's code raised an error: {where}; fix the problem file")
+                fail(f"the problem's code raised an error: {where}; fix the problem file", as_json=as_json)
             fail(f"internal error {type(exc).__name__}: {exc} (set HYBRIDCONT_DEBUG=1 for the traceback and "
-                 f"please report it)".replace("\n", " "), code=1)
+                 f"please report it)".replace("\n", " "), code=1, as_json=as_json)
         finally:
             release_outputs_since(locks)  # the outputs this command claimed
             _restore_signal_handlers(handlers)
@@ -181,6 +187,9 @@ def parse_extra_args(args, problem):
                 raise InputError(f"option --{key} needs a value (e.g. --{key} 1.0)")
             val = words[i + 1]
             i += 2
+        if key == "set" and "=" in val and val.split("=", 1)[0].strip() not in problem.parameter_sets:
+            # '--set NAME=VALUE' as on continue/basins/sweep: a parameter override
+            key, val = (part.strip() for part in val.split("=", 1))
         if key in ("set", problem.set_label):
             if set_name is not None:
                 raise InputError(f"--{key} is given twice ({set_name}, {val}); give one")
