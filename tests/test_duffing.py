@@ -138,6 +138,37 @@ def test_folds_in_w_against_shooting_and_auto(runs):
     assert w[k_hi] > w[k_lo]
 
 
+def test_multipliers_along_the_branch_against_shooting(runs):
+    """The Floquet multipliers of a smooth (non-affine) segment come from the collocation
+    blocks, condensed interval by interval: they are the eigenvalues of the period map's
+    Jacobian DP by shooting (to the collocation error), on stable and unstable orbits, and the
+    condensed monodromy is the one of the whole sparse collocation block to rounding (a wrong
+    interval block or order would be off by O(1))."""
+    from hybridcont.orbits import floquet
+
+    branch, _ = runs
+    bvp = branch.bvps[0]
+    checked, err = 0, 0.0
+    for op in branch.points:
+        if op.U is None or len(op.multipliers) != 2 or op.param < 0.9:
+            continue  # (below: the 3:1 superharmonic, where the mesh of 20 intervals resolves ~1e-5)
+        x0 = np.array([op.monitors["x1_start"], op.monitors["x2_start"]])
+        _, DP = period_map(x0, op.param, 2.5)
+        truth = np.linalg.eigvals(DP)
+        for mu in op.multipliers:
+            err = max(err, float(np.min(np.abs(truth - mu))) / (1.0 + abs(mu)))
+        data = bvp._full(op.U, op.pvec)
+        M = floquet.monodromy(bvp, op.U, op.pvec, data)
+        J0, JR = bvp.compiled.collocation_jacobian(data["jnz"], 0)
+        Phi = np.linalg.solve(JR.toarray(), -J0.toarray())[-3:, :]
+        S = floquet._saltation(*bvp.compiled.floquet_parts(data["floquet"], 0))
+        assert np.max(np.abs(M - S @ Phi)) < 1e-10 * np.max(np.abs(M))
+        checked += 1
+    print(f"{checked} orbits: multipliers within {err:.2e} of shooting's")
+    assert checked >= 5 and err < 2e-6  # the collocation error at ntst = 20
+    assert any(np.max(np.abs(op.multipliers)) > 1.5 for op in branch.points if op.U is not None and op.param > 0.9)
+
+
 def test_fold_curve_passes_the_cusp(runs):
     branch, curve = runs
     assert curve.status == 1, curve.message

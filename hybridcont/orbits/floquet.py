@@ -26,6 +26,7 @@ import scipy.linalg as sla
 
 from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
+from .compiled import cached_function
 from .sequences import exit_chain, exit_index, projection_function
 
 __all__ = ["monodromy", "floquet_multipliers", "saltation_matrix", "all_affine"]
@@ -92,16 +93,58 @@ def _saltation(Rx, fm, fp, hx):
 def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     """Transfer matrix of segment i: exp(A T) of an affine mode, else from the linearised
     collocation equations already assembled in the point's Jacobian (as COCO's coll): with
-    dX = [dx0; dX_rest], R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0."""
+    dX = [dx0; dX_rest], R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0.
+    The collocation equations of mesh interval j involve only its own basis points, so R_rest is
+    block bidiagonal and the elimination runs interval by interval (AUTO's condensation): the
+    interval transfers dx_(j+1)/dx_j come from one batched dense solve of the ntst square blocks,
+    and their product is the segment's transfer."""
     system = bvp.system
     sg = bvp.signature[i]
     if system.is_affine(sg.mode):
         A = system.affine_numeric(sg.mode, pvec)[0]
         return sla.expm(A * T)
     n = system.n
+    lay = _interval_layout(bvp, i)
+    if lay is not None:
+        take, flat, K, m = lay
+        a = bvp.compiled.coll_slices[i][0]
+        blocks = np.zeros(K * m * (m + n))
+        blocks[flat] = data["jnz"][a + take]
+        blocks = blocks.reshape(K, m, m + n)
+        try:
+            steps = -np.linalg.solve(blocks[:, :, n:], blocks[:, :, :n])[:, m - n:, :]  # (K, n, n)
+        except np.linalg.LinAlgError:
+            steps = None
+        if steps is not None and np.all(np.isfinite(steps)):
+            Phi = steps[0]
+            for k in range(1, K):
+                Phi = steps[k] @ Phi
+            return Phi
     J0, JR = bvp.compiled.collocation_jacobian(data["jnz"], i)
     sol = factorize(JR).solve(-J0.toarray())
     return sol[-n:, :]
+
+
+def _interval_layout(bvp, i):
+    """Where segment i's collocation Jacobian nonzeros go in the ntst dense interval blocks
+    ``(m, m + n)`` (m = ncol n equations of interval j in the columns of its ncol + 1 basis
+    points): (nonzero positions, flat positions, ntst, m), once per collocation block; None if
+    a nonzero lies outside its interval's block (then the sparse path is taken)."""
+    a, b, block, nr, nc = bvp.compiled.coll_slices[i]
+    c = bvp.colls[i]
+
+    def build():
+        n = bvp.system.n
+        m, K = c.ncol * n, c.ntst
+        r, col = block.jx
+        take = np.flatnonzero(col < c.nx)  # not the duration's column
+        j = r[take] // m
+        lr, lc = r[take] - j * m, col[take] - j * m
+        if nr != K * m or np.any(lc < 0) or np.any(lc >= m + n):
+            return None
+        return take, (j * m + lr) * (m + n) + lc, K, m
+
+    return cached_function(bvp.system, ("floquet:intervals", id(block)), build)
 
 
 def all_affine(bvp):
@@ -109,13 +152,19 @@ def all_affine(bvp):
     return all(bvp.system.is_affine(m) for m in bvp.signature.modes)
 
 
+def _point_data(bvp, U, pvec, data):
+    """The compiled outputs the monodromy reads (the Jacobian's nonzeros if a segment is not affine)."""
+    if data is None or (not all_affine(bvp) and "jnz" not in data):
+        data = bvp.point_data(U, pvec) if all_affine(bvp) else bvp._full(U, pvec)
+    return data
+
+
 def monodromy(bvp: HybridOrbitBVP, U, pvec, data=None) -> np.ndarray:
     """Monodromy matrix (n x n) of the orbit U, starting at the start of segment 1, from the
     outputs of the compiled evaluation (``data``: the point's, evaluated if not given)."""
     system = bvp.system
     pvec = np.asarray(pvec, float)
-    if data is None or (not all_affine(bvp) and "jnz" not in data):
-        data = bvp.point_data(U, pvec) if all_affine(bvp) else bvp._full(U, pvec)
+    data = _point_data(bvp, U, pvec, data)
     M = np.eye(system.n)
     durations = bvp.durations(U)
     affine = [i for i in range(bvp.S) if system.is_affine(bvp.signature[i].mode)]
@@ -137,12 +186,15 @@ def floquet_multipliers(bvp: HybridOrbitBVP, U, pvec, *, return_trivial=False, d
     with the vector field at the orbit's start; with ``return_trivial`` it is
     returned as well, as ``(multipliers, trivial)``."""
     system = bvp.system
+    pvec = np.asarray(pvec, float)
+    data = _point_data(bvp, U, pvec, data)
     M = monodromy(bvp, U, pvec, data)
     per = system.periodic_mask
     Mp = M[np.ix_(per, per)]
     w, V = np.linalg.eig(Mp)
-    X0, _ = bvp.unpack(U)[0]
-    f0 = np.array(system.rhs_function(bvp.signature[0].mode)(X0[0], pvec)).ravel()[per]
+    # the field after the closing event (the compiled f+ of the last segment) is the field at the
+    # orbit's start in the periodic coordinates (a field does not depend on drift coordinates)
+    f0 = bvp.compiled.floquet_parts(data["floquet"], bvp.S - 1)[2][per]
     f0 = f0 / (np.linalg.norm(f0) or 1.0)
     align = np.abs(np.conj(V).T @ f0) / np.maximum(np.linalg.norm(V, axis=0), 1e-300)
     # prefer eigenvalues near 1 among the well aligned ones

@@ -78,6 +78,10 @@ class SignatureProblem:
         self.pd_condition = False
         self.graze = []  # transitions whose grazing condition is held (monitors "graze:<exit>")
         self._cache = OrderedDict()
+        # the multipliers of a signature with a non-affine segment read the Jacobian at every
+        # corrected point, and Newton reads it at every other iterate: there the residual comes
+        # with it, from the one compiled call (the separate residual call would be extra)
+        self._residual_with_jacobian = not all_affine(bvp)
         self.conditions = Conditions(self)
         self.validity_tests = ValidityTests(bvp)
         self.tests = self.validity_tests.tests
@@ -125,6 +129,8 @@ class SignatureProblem:
         d = self.cached(u)
         r = d.get("r")
         if r is None:
+            if self._residual_with_jacobian:
+                return self.full(u)["r"]
             U, p = self.split(u)
             r = d["r"] = self.bvp.compiled.residual(U, p)
         return r
