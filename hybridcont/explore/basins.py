@@ -5,13 +5,17 @@ A grid over two of the problem's initial coordinates (the capsule: ``Xr`` and
 switch-on) is simulated point by point to its attractor.
 
 **Batch kernel.**  :func:`classify_points` advances a whole chunk of initial
-conditions through the exact flows in one compiled call
-(:func:`_classify_kernel`); the numeric mode tables of the parameter vector
-are built once and shared by every point (and shipped to workers as plain
-arrays, so workers need neither CasADi nor the problem file).  Each point is
-advanced one forcing period at a time with the simulator's own event loop
-(:func:`hybridcont.simulation.kernels.run_kernel`), so its trajectory is the one
-:func:`hybridcont.simulation.simulator.simulate` computes.  After ``settle`` periods every
+conditions in one compiled call (:func:`_classify_kernel`); the numeric mode
+tables of the parameter vector are built once and shared by every point (and
+shipped to workers as plain arrays, so workers need neither CasADi nor the
+problem file).  The kernel takes every mode the simulator compiles: exact flows
+of affine fields, extended by oscillator states for sinusoidal forcing
+(``cos x3`` of a phase state), guards linear or curved, general fields by Taylor
+series, resets affine or compiled (:mod:`hybridcont.simulation.kernels`); a grid
+point enters it as the kernels' extended state ``(z, oscillator states, 1)``.
+Each point is advanced one forcing period at a time with the simulator's own
+event loop (:func:`hybridcont.simulation.kernels.run_kernel`), so its trajectory
+is the one :func:`hybridcont.simulation.simulator.simulate` computes.  After ``settle`` periods every
 Poincare sample is compared with the orbit points of the attractors known so
 far (relative max-norm over the periodic states, ``tol``); ``confirm``
 consecutive samples within tolerance, following the orbit's own order,
@@ -21,6 +25,13 @@ recognise the attractor and stop the point.  Otherwise, after
 recognised nor settles within ``max_periods`` is *unresolved* (long
 transients, a period above ``max_period``, chaos); a point whose run ends in
 Zeno behaviour is *failed*.
+
+**DOP853 fallback.**  A system with a mode the kernels cannot take (an operation
+without a Taylor rule, e.g. ``erfinv``; the simulator integrates such modes with
+scipy's DOP853) is classified point by point through ``simulate``, one forcing
+period per call, with the same recognition and period tests
+(:func:`_classify_simulated`); its chunks are small (a few points per task, for
+progress and interruption) and workers rebuild the problem from its folder.
 
 **Identification and merging.**  A new attractor is re-simulated (with
 segments) from the point's final state to its :class:`SteadyState`; it is
@@ -269,8 +280,9 @@ class BasinResult:
 # --------------------------------------------------------------------------
 # grid states and initial modes
 # --------------------------------------------------------------------------
-def grid_states(job: BasinJob):
-    """States of every grid point (N x n, flat index iy*nx + ix) and their initial mode numbers."""
+def grid_states(job: BasinJob, tables=None):
+    """States of every grid point (N x n, flat index iy*nx + ix) and their initial mode numbers
+    (``tables``: the job's :func:`numeric_tables`, built when not given)."""
     prob = job.problem
     pv = job.pvec
     base = dict(job.fixed)
@@ -280,15 +292,17 @@ def grid_states(job: BasinJob):
     zy = prob.initial_state({**base, nm_x: 0.0, nm_y: 1.0}, pv) - z00  # initial_state is affine
     X, Y = np.meshgrid(job.x.values, job.y.values)  # (ny, nx)
     Z = z00[None, :] + X.reshape(-1, 1) * zx[None, :] + Y.reshape(-1, 1) * zy[None, :]
-    Q = infer_modes(prob.system, Z, pv)
+    Q = infer_modes(prob.system, Z, pv, tables=tables)
     return Z, Q
 
 
 def infer_modes(system, Z, pvec, *, tol: float = 1e-12, tables=None):
     """Vectorised :meth:`HybridSystem.infer_mode`: mode number (index into ``system.mode_names``)
-    of every row of ``Z``.  Guards are checked with the compiled ``firing`` test on the numeric
-    mode tables, affine domain conditions with one matrix product; rows whose mode is not
-    unique fall back to ``infer_mode`` (which raises its InputError)."""
+    of every row of ``Z``.  Guards of the compiled modes (of every kind: linear, curved, general
+    fields) are checked with the simulator's compiled ``firing_any`` test on the numeric mode
+    tables, guards of modes on the DOP853 fallback with :meth:`HybridSystem.firing_exit`, affine
+    domain conditions with one matrix product; rows whose mode is not unique fall back to
+    ``infer_mode`` (which raises its InputError)."""
     import casadi as ca
 
     Z = np.ascontiguousarray(np.atleast_2d(np.asarray(Z, float)))
@@ -297,8 +311,10 @@ def infer_modes(system, Z, pvec, *, tol: float = 1e-12, tables=None):
     pvec = np.asarray(pvec, float)
     tab = tables if tables is not None else numeric_tables(system, pvec)
     ok = np.empty((len(names), N), dtype=np.bool_)
-    _no_exit_fires(Z, tab["H"], tab["G"], tab["NE"], tab["DIRS"], float(tol), ok)
+    _no_exit_fires(Z, tab["EX"], tab["SR"], tab["n_ext"], float(tol), ok)
     for qi, nm in enumerate(names):
+        if tab["SR"][0][qi] < 0:  # a mode on the DOP853 fallback: its guards through CasADi
+            ok[qi] = [system.firing_exit(nm, z, pvec, tol=tol) is None for z in Z]
         md = system.modes[nm]
         for exprs, eq in ((md.domain, False), (md.domain_eq, True)):
             if not exprs:
@@ -319,22 +335,39 @@ def infer_modes(system, Z, pvec, *, tol: float = 1e-12, tables=None):
     return Q
 
 
+@njit(cache=True, inline="always")
+def _load_point(Z0, i, w, SR, SC):
+    """The kernels' extended state of grid point i: (z, oscillator states, 1)."""
+    n = Z0.shape[1]
+    w[:] = 0.0
+    for r in range(n):
+        w[r] = Z0[i, r]
+    w[w.shape[0] - 1] = 1.0
+    fk.augment(w, SR, SC)
+
+
 @njit(cache=True)
-def _no_exit_fires(Z, H, G, NE, DIRS, tol, out):
-    N, n = Z.shape
-    nq = H.shape[0]
-    w = np.empty(n + 1)
-    dfl = np.zeros(max(1, G.shape[1]), dtype=np.bool_)
+def _no_exit_fires(Z, EX, SR, n_ext, tol, out):
+    """out[q, i]: no exit of compiled mode q fires at once at state Z[i] (modes on the DOP853
+    fallback, kind < 0, are left True)."""
+    N = Z.shape[0]
+    nq = EX[0].shape[0]
+    w = np.empty(n_ext + 1)
+    SC = fk.scratch(EX, SR, n_ext + 1)
+    dfl = np.zeros(max(1, EX[3].shape[1]), dtype=np.bool_)
     for i in range(N):
-        for r in range(n):
-            w[r] = Z[i, r]
-        w[n] = 1.0
+        _load_point(Z, i, w, SR, SC)
         for q in range(nq):
-            out[q, i] = fk.firing(q, w, tol, H, G, NE, DIRS, dfl) < 0
+            out[q, i] = SR[0][q] < 0 or fk.firing_any(q, w, tol, EX, SR, dfl, SC) < 0
 
 
 def numeric_tables(system, pvec, options=None):
-    """The plain-array payload the batch kernel needs (mode tables built once per parameter vector)."""
+    """The plain-array payload the batch kernel needs (mode tables built once per parameter vector).
+
+    ``compiled`` is False when a mode's field, guard or reset uses an operation the simulator's
+    compiled kernels do not know (the simulator's DOP853 fallback): the points are then
+    classified through :func:`hybridcont.simulation.simulator.simulate`, a forcing period at a
+    time, with the same recognition and period tests (:func:`classify_points`)."""
     from ..simulation.simulator import SimulationOptions, mode_tables
 
     opts = options or SimulationOptions()
@@ -342,13 +375,9 @@ def numeric_tables(system, pvec, options=None):
     if pf is None or system.poincare is None:
         raise InputError(f"system {system.name} has no forcing period / Poincare section: basins need one")
     tab = mode_tables(system, np.asarray(pvec, float), opts)
-    if not tab.all_affine:
-        raise InputError(f"system {system.name} has non-affine modes or resets; the batch basin kernel needs "
-                         f"exact (affine) flows in every mode; for this problem compare initial conditions with "
-                         f"'hybridcont sweep' (several --x0)")
-    return {"SR": tab.kernel_tables()[1],
-            "H": tab.H, "PT": tab.PT, "PHI": tab.PHI, "G": tab.G, "NE": tab.NE, "DIRS": tab.DIRS,
-            "TGT": tab.TGT, "R": tab.R, "POIN": tab.POIN, "SLOW": (tab.HS, tab.PTS, tab.PHIS, tab.GS), "mask": np.asarray(system.periodic_mask, dtype=np.bool_),
+    EX, SR = tab.kernel_tables()
+    return {"compiled": bool(tab.compiled), "EX": EX, "SR": SR, "n_ext": int(tab.n_ext),
+            "mask": np.asarray(tab.mask, dtype=np.bool_), "pvec": np.asarray(pvec, float).copy(),
             "gtol": opts.guard_tol, "max_chain": opts.max_chain, "zeno_n": opts.zeno_events,
             "zeno_window": opts.zeno_window, "max_steps_per_period": opts.max_steps_per_period,
             "max_events_per_period": opts.max_events_per_period}
@@ -358,26 +387,59 @@ def numeric_tables(system, pvec, options=None):
 # the batch kernel
 # --------------------------------------------------------------------------
 @njit(cache=True)
-def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, mask, gtol, max_chain, zeno_n, zeno_window,
+def _recognise(PZ, j, mask, AZ, AID, ANEXT, tol, prev, count):
+    """Poincare sample PZ[j] against the known orbit points AZ (relative max-norm over the
+    periodic states, ``tol``), following each orbit's order (ANEXT).  Returns (attractor id or
+    -1, prev, count): the id once ``count`` consecutive samples matched (the caller compares
+    count with ``confirm``)."""
+    n = AZ.shape[1]
+    scale = 1.0
+    for r in range(n):
+        if mask[r]:
+            scale = max(scale, 1.0 + abs(PZ[j, r]))
+    best = -1
+    bd = np.inf
+    for m in range(AZ.shape[0]):
+        d = 0.0
+        for r in range(n):
+            if mask[r]:
+                d = max(d, abs(PZ[j, r] - AZ[m, r]))
+        if d < bd:
+            bd = d
+            best = m
+    if best >= 0 and bd <= tol * scale:
+        if count > 0 and ANEXT[prev] == best:
+            count += 1
+        else:
+            count = 1
+        return AID[best], best, count
+    return -1, prev, 0
+
+
+@njit(cache=True)
+def _classify_kernel(Z0, Q0, EX, SR, mask, gtol, max_chain, zeno_n, zeno_window,
                      AZ, AID, ANEXT, tol, settle, confirm, max_periods, steady_tol, kmax, min_periods,
                      STATUS, LABEL, NPER, ZF, QF, KOUT, PLAST, i_first, max_steps_call, steps_period, events_period):
     """Classify points i_first, i_first + 1, ... until all are done or max_steps_call grid steps
     were spent (the point in progress is finished first); returns the index of the next point.
-    A point exceeding steps_period grid steps or events_period events in one forcing period
-    is marked PS_ZENO (failed)."""
+    Modes of every compiled kind (exact flows, oscillator states, curved guards, Taylor series of
+    general fields; affine or compiled resets): the kernels' extended state has n_ext + 1 =
+    len(mask) + 1 entries.  A point exceeding steps_period grid steps or events_period events
+    in one forcing period is marked PS_ZENO (failed)."""
     N, n = Z0.shape
-    n1 = n + 1
+    nx = mask.shape[0]  # n_ext: states, then the oscillator states
+    n1 = nx + 1
     cap = max_periods + max_chain + 8
-    PZ = np.empty((cap, n))
+    PZ = np.empty((cap, nx))
     PT_T = np.empty(cap)
     PT_SEG = np.empty(cap, dtype=np.int64)
     SEG_Q = np.empty(1, dtype=np.int64)
     SEG_T = np.empty((1, 2))
-    SEG_Z0 = np.empty((1, n))
-    SEG_Z1 = np.empty((1, n))
+    SEG_Z0 = np.empty((1, nx))
+    SEG_Z1 = np.empty((1, nx))
     SEG_X = np.empty(1, dtype=np.int64)
     w = np.empty(n1)
-    M = AZ.shape[0]
+    SC = fk.scratch(EX, SR, n1)
     big = 1 << 62
     WORK = np.zeros(4, dtype=np.int64)
     PEND = np.empty(n1)
@@ -385,9 +447,7 @@ def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, ma
     for i in range(i_first, N):
         if steps_done >= max_steps_call:
             return i
-        for r in range(n):
-            w[r] = Z0[i, r]
-        w[n] = 1.0
+        _load_point(Z0, i, w, SR, SC)
         q = Q0[i]
         t = 0.0
         npz = 0
@@ -401,7 +461,7 @@ def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, ma
         while npz < max_periods:
             while True:
                 st, q, t, nseg, npz_new, nev = fk.run_kernel(
-                    q, w, t, np.inf, 1, npz, big, nev, (H, PT, PHI, G, NE, DIRS, TGT, R, POIN) + SLOW, SR,
+                    q, w, t, np.inf, 1, npz, big, nev, EX, SR,
                     gtol, max_chain, zeno_n, zeno_window, False, steady_tol, kmax, 0, mask,
                     False, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG,
                     big, steps_period, events_period, WORK, PEND)
@@ -412,34 +472,12 @@ def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, ma
                 status = PS_ZENO
                 break
             npz = npz_new
-            j = npz - 1
-            if M > 0 and npz > settle:
-                scale = 1.0
-                for r in range(n):
-                    if mask[r]:
-                        scale = max(scale, 1.0 + abs(PZ[j, r]))
-                best = -1
-                bd = np.inf
-                for m in range(M):
-                    d = 0.0
-                    for r in range(n):
-                        if mask[r]:
-                            d = max(d, abs(PZ[j, r] - AZ[m, r]))
-                    if d < bd:
-                        bd = d
-                        best = m
-                if bd <= tol * scale:
-                    if count > 0 and ANEXT[prev] == best:
-                        count += 1
-                    else:
-                        count = 1
-                    prev = best
-                    if count >= confirm:
-                        status = PS_KNOWN
-                        label = AID[best]
-                        break
-                else:
-                    count = 0
+            if npz > settle:
+                label, prev, count = _recognise(PZ, npz - 1, mask, AZ, AID, ANEXT, tol, prev, count)
+                if label >= 0 and count >= confirm:
+                    status = PS_KNOWN
+                    break
+            label = -1
             if npz >= min_periods:
                 k, err = fk._steady_check(PZ, npz, mask, kmax, steady_tol)
                 if k > 0:
@@ -459,13 +497,16 @@ def _classify_kernel(Z0, Q0, SR, H, PT, PHI, G, NE, DIRS, TGT, R, POIN, SLOW, ma
 
 def _refresh_stale_cache():
     """Numba's on-disk cache of a kernel is keyed on its own file only; these kernels call
-    :mod:`._flowkernels`, so a change there must invalidate them.  A fingerprint of that file is
-    kept next to the cache; when it differs the cached kernels are flushed (recompiled once)."""
+    (and inline) the simulator's kernels and Taylor series, so a change there must invalidate
+    them.  A fingerprint of those files is kept next to the cache; when it differs the cached
+    kernels are flushed (recompiled once)."""
     import hashlib
 
+    from ..simulation import series
+
     try:
-        fp = hashlib.sha1(Path(fk.__file__).read_bytes()).hexdigest()
-        for disp in (_classify_kernel, _no_exit_fires):
+        fp = hashlib.sha1(b"".join(Path(m.__file__).read_bytes() for m in (fk, series))).hexdigest()
+        for disp in (_classify_kernel, _no_exit_fires, _recognise):
             cache = getattr(disp, "_cache", None)
             if cache is None or not getattr(cache, "cache_path", None):
                 continue
@@ -493,9 +534,12 @@ def _known_arrays(known, n):
     return np.array(rows, float), np.array(ids, dtype=np.int64), np.array(nxt, dtype=np.int64)
 
 
-def classify_points(tables, Z, Q, known, settings: BasinSettings):
-    """Run the batch kernel on points ``Z`` (initial modes ``Q``) against ``known`` attractors
-    (a list of (id, orbit points k x n)).  Pure numerics (no CasADi): usable in any worker.
+def classify_points(tables, Z, Q, known, settings: BasinSettings, problem=None):
+    """Classify points ``Z`` (initial modes ``Q``) against ``known`` attractors (a list of (id,
+    orbit points k x n)).  With compiled tables (every mode in the simulator's kernels) this is
+    the batch kernel: pure numerics, no CasADi, usable in any worker.  Otherwise (a mode on the
+    simulator's DOP853 fallback) each point is simulated with ``simulate`` a forcing period at a
+    time, through the same recognition and period tests; ``problem`` is needed then.
 
     Returns a dict of arrays: status, label, periods, z_final, q_final, k, p_last."""
     Z = np.ascontiguousarray(np.atleast_2d(Z), dtype=float)
@@ -507,19 +551,84 @@ def classify_points(tables, Z, Q, known, settings: BasinSettings):
            "p_last": np.empty((N, n))}
     t = tables
     s = settings
+    if not t["compiled"]:
+        if problem is None:
+            raise InputError("basins of a problem with modes on the DOP853 fallback need the problem "
+                             "(classify_points(..., problem=...))")
+        _classify_simulated(problem.system, t, Z, Q, AZ, AID, ANEXT, s, out)
+        return out
     from ..simulation.simulator import CHUNK_STEPS
 
     i = 0
     while i < N:  # the kernel returns every CHUNK_STEPS grid steps (signals are handled in between)
-        i = _classify_kernel(Z, Q, t["SR"], t["H"], t["PT"], t["PHI"], t["G"], t["NE"], t["DIRS"], t["TGT"], t["R"], t["POIN"],
-                             t["SLOW"],
-                             t["mask"], float(t["gtol"]), int(t["max_chain"]), int(t["zeno_n"]),
-                             float(t["zeno_window"]), AZ, AID, ANEXT, float(s.tol), int(s.settle), int(s.confirm),
-                             int(s.max_periods), float(s.steady_tol), int(s.max_period), int(s.min_periods),
-                             out["status"], out["label"], out["periods"], out["z_final"], out["q_final"], out["k"],
-                             out["p_last"], i, CHUNK_STEPS, int(t["max_steps_per_period"]),
+        i = _classify_kernel(Z, Q, t["EX"], t["SR"], t["mask"], float(t["gtol"]), int(t["max_chain"]),
+                             int(t["zeno_n"]), float(t["zeno_window"]), AZ, AID, ANEXT, float(s.tol), int(s.settle),
+                             int(s.confirm), int(s.max_periods), float(s.steady_tol), int(s.max_period),
+                             int(s.min_periods), out["status"], out["label"], out["periods"], out["z_final"],
+                             out["q_final"], out["k"], out["p_last"], i, CHUNK_STEPS, int(t["max_steps_per_period"]),
                              int(t["max_events_per_period"]))
     return out
+
+
+def _classify_simulated(system, tables, Z, Q, AZ, AID, ANEXT, s: BasinSettings, out):
+    """:func:`_classify_kernel` for systems the kernels cannot take whole: every point is
+    advanced one forcing period per :func:`simulate` call (its DOP853 fallback for those modes),
+    with the kernel's recognition (:func:`_recognise`) and period test."""
+    from ..errors import HybridContError
+    from ..simulation.simulator import SimulationOptions, simulate
+
+    names = system.mode_names
+    pv = tables["pvec"]
+    mask = np.ascontiguousarray(tables["mask"][: system.n])
+    opts = SimulationOptions(record=False)
+    PZ = np.empty((s.max_periods, system.n))
+    for i in range(len(Z)):
+        z, mode, t = Z[i].copy(), names[int(Q[i])], 0.0
+        npz, status, label, kf, prev, count = 0, PS_BUDGET, -1, 0, -1, 0
+        while npz < s.max_periods:
+            try:
+                r = simulate(system, pv, z, periods=1, mode0=mode, t0=t, options=opts)
+            except HybridContError:  # Zeno, the step or event bound, a state that blew up
+                status = PS_ZENO
+                break
+            if len(r.poincare_t) != 1:
+                status = PS_ZENO
+                break
+            PZ[npz] = r.poincare_z[-1]
+            npz += 1
+            z, mode, t = np.asarray(r.z_final, float), r.mode_final, float(r.t_final)
+            if npz > s.settle:
+                label, prev, count = _recognise(PZ, npz - 1, mask, AZ, AID, ANEXT, float(s.tol), prev, count)
+                if label >= 0 and count >= s.confirm:
+                    status = PS_KNOWN
+                    break
+            label = -1
+            if npz >= s.min_periods:
+                k, _ = fk._steady_check(PZ, npz, mask, int(s.max_period), float(s.steady_tol))
+                if k > 0:
+                    status, kf = PS_NEW, int(k)
+                    break
+        out["status"][i], out["label"][i], out["periods"][i], out["k"][i] = status, label, npz, kf
+        out["z_final"][i] = z
+        out["q_final"][i] = names.index(mode)
+        out["p_last"][i] = PZ[npz - 1] if npz else z
+
+
+_WORKER_PROBLEMS = {}
+
+
+def _worker_problem(ref):
+    """The problem of a chunk classified on the DOP853 fallback: the object itself (in-process)
+    or reloaded once per worker from (folder, load options)."""
+    from ..model.problem import load_problem
+
+    if not isinstance(ref, tuple):
+        return ref
+    path, opts = ref
+    key = (path, json.dumps(opts, sort_keys=True))
+    if key not in _WORKER_PROBLEMS:
+        _WORKER_PROBLEMS[key] = load_problem(path, **opts)
+    return _WORKER_PROBLEMS[key]
 
 
 def _chunk_task(payload):
@@ -529,7 +638,8 @@ def _chunk_task(payload):
 
     t0 = time.perf_counter()
     settings = BasinSettings(**payload["settings"])
-    res = classify_points(payload["tables"], payload["Z"], payload["Q"], payload["known"], settings)
+    prob = _worker_problem(payload["problem"]) if payload.get("problem") is not None else None
+    res = classify_points(payload["tables"], payload["Z"], payload["Q"], payload["known"], settings, problem=prob)
     res["index"] = payload["index"]
     res["elapsed"] = time.perf_counter() - t0
     res["worker"] = os.getpid()
@@ -751,8 +861,8 @@ def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = Fal
     pv = job.pvec
     n = system.n
     N = job.n_points
-    Z, Q = grid_states(job)
     tables = numeric_tables(system, pv)
+    Z, Q = grid_states(job, tables)
     reg = AttractorRegistry(prob, pv, s)
     raw_label = np.full(N, -99, dtype=np.int64)  # -99: not done
     periods = np.zeros(N, dtype=np.int64)
@@ -808,20 +918,35 @@ def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = Fal
     todo = np.nonzero(raw_label == -99)[0]
     settings_d = asdict(s)
 
-    def payload(idx):
+    own = executor is None or isinstance(executor, str)
+    ex = parallel.make_executor(executor if isinstance(executor, str) else "process") if own else executor
+    # chunk size and seed: the batch kernel takes hundreds of points per task; points simulated
+    # through the DOP853 fallback are slow, so their tasks stay small (progress, interruption)
+    step = s.chunk if tables["compiled"] else min(s.chunk, _FALLBACK_CHUNK)
+    n_seed = s.seed_points if tables["compiled"] else min(s.seed_points, 8 * step)
+    ref = None
+    if not tables["compiled"]:
+        ref = _problem_ref(prob)
+        if ref is None and not isinstance(ex, parallel.SerialExecutor):
+            if own:  # the workers could not rebuild this problem: classify in this process
+                ex.close()
+            ex, own = parallel.SerialExecutor(), True
+
+    def payload(idx, local=False):
         return {"tables": tables, "Z": Z[idx], "Q": Q[idx], "known": reg.known(), "settings": settings_d,
-                "index": idx}
+                "index": idx, "problem": None if tables["compiled"] else (prob if local or ref is None else ref)}
 
     def tasks():
         rest = todo
-        if s.seed_points and len(todo) > 2 * s.seed_points and not reg.items:
+        if n_seed and len(todo) > 2 * n_seed and not reg.items:
             # a scattered subset (a fixed pseudo-random draw: reproducible, not aligned with the rows)
-            seed = np.sort(np.random.default_rng(20200505).choice(todo, s.seed_points, replace=False))
-            yield parallel.Task(payload(seed), local=True)
+            seed = np.sort(np.random.default_rng(20200505).choice(todo, n_seed, replace=False))
+            for a in range(0, len(seed), step):
+                yield parallel.Task(payload(seed[a:a + step], local=True), local=True)
             yield parallel.BARRIER
             rest = np.setdiff1d(todo, seed, assume_unique=True)
-        for a in range(0, len(rest), s.chunk):
-            yield parallel.Task(lambda a=a: payload(rest[a:a + s.chunk]))
+        for a in range(0, len(rest), step):
+            yield parallel.Task(lambda a=a: payload(rest[a:a + step]))
 
     def on_result(res):
         idx = res["index"]
@@ -843,8 +968,6 @@ def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = Fal
             append_rows(pg, "status", res["status"].astype(np.int8), flush=True)
         return len(idx)
 
-    own = executor is None or isinstance(executor, str)
-    ex = parallel.make_executor(executor if isinstance(executor, str) else "process") if own else executor
     try:
         if len(todo):
             parallel.run_streaming(ex, _chunk_task, tasks(), on_result, total=len(todo), progress=progress,
@@ -860,6 +983,20 @@ def compute_basins(job: BasinJob, *, executor=None, out=None, resume: bool = Fal
         f.close()
         result.path = out
     return result
+
+
+_FALLBACK_CHUNK = 4  # points per task when the points are simulated through the DOP853 fallback
+_RELOADABLE = ("effects", "effects_library")  # load options a worker can rebuild from the folder
+
+
+def _problem_ref(prob):
+    """How a worker rebuilds ``prob``: (folder, load options), or None when it cannot (a problem
+    built in code, or given Effect objects rather than library names)."""
+    opts = getattr(prob, "options", {}) or {}
+    if prob.path is None or any(k not in _RELOADABLE and v for k, v in opts.items()):
+        return None
+    effects = list(opts.get("effects") or [])
+    return (str(prob.path), {"effects": effects} if effects else {})
 
 
 def _finish(job, items, raw_label, periods):
