@@ -124,3 +124,28 @@ def test_profiles_and_phase_portraits_of_an_impact_branch(tmp_path):
     with h5py.File(out, "r") as f:
         units = json.loads(f["branches"]["continue_A"].attrs["monitor_units"])
     assert "v_post" in units  # every monitor's unit is recorded, not only the parameters'
+
+
+def test_problem_without_coordinates_reads_its_states(tmp_path):
+    """A Problem that declares no coordinates has its states as coordinates (name, value, no unit):
+    simulate's initial/final states, phase portraits and histories all work on them."""
+    from hybridcont.cli.app import display_state
+    from hybridcont.plot.figures import plot_time_history
+    from hybridcont.simulation.simulator import simulate
+
+    P = Problem(rp.forced_harmonic(), time_unit=1.0)
+    assert list(P.coordinates) == ["x", "v", "s"] and P.phase_coordinates() == ["x", "v"]
+    pv = P.pvec(P.parameter_values())
+    Z = np.random.default_rng(1).normal(size=(5, 3))
+    vals = P.coordinate_values(Z, pv)
+    for i, n in enumerate(("x", "v", "s")):
+        assert np.array_equal(vals[n], Z[:, i])
+    z0 = P.initial_state({"x": 0.3, "v": -0.1}, pv)
+    assert np.array_equal(z0, [0.3, -0.1, 0.0])
+    res = simulate(P.system, pv, z0, t_end=20.0)
+    shown = display_state(P, res.z_final, pv)
+    assert [shown[n]["value"] for n in ("x", "v", "s")] == pytest.approx(list(res.z_final), abs=0)
+    x_exact, v_exact = rp.forced_harmonic_exact(20.0, z0)  # s is reset every period; x, v are smooth
+    assert shown["x"]["value"] == pytest.approx(float(x_exact), abs=1e-9)
+    plot_time_history(res, P, tmp_path / "s.png")
+    assert _png_ok(tmp_path / "s.png")

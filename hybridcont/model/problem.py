@@ -125,6 +125,9 @@ class Problem:
         if not self.name:
             self.name = self.system.name
         sys_ = self.system
+        if not self.coordinates:  # no physical reading declared: the states are the coordinates
+            self.coordinates = {n: Coordinate(n, sys_.z[i], description=f"state {n}")
+                                for i, n in enumerate(sys_.state_names)}
         for nm in self.initial_coordinates:
             if nm not in self.coordinates:
                 raise ProblemDefinitionError(f"problem {self.name}: initial coordinate '{nm}' is not a coordinate")
@@ -260,7 +263,7 @@ class Problem:
 
     # ---- what figures and summaries show (see the module docstring) ----------
     def _coordinate_names(self):
-        return list(self.coordinates) or list(self.system.state_names)
+        return list(self.coordinates)
 
     def phase_coordinates(self) -> list:
         """The two coordinates of phase portraits (fewer if the problem has fewer)."""

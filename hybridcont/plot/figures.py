@@ -129,12 +129,9 @@ def plot_time_history(result, problem, path, *, periods: int | None = 5, samples
     t = np.unique(np.concatenate([t, ev, np.nextafter(ev, np.inf)]))
     t = t[(t >= t_start) & (t <= t_end)]
     Z, modes = result.sample(t)
-    coords = problem.coordinate_values(Z, pv) if problem.coordinates else {}
+    coords = problem.coordinate_values(Z, pv)
     outs = result.outputs(t)
     panels = problem.plot_spec.get("panels") or [("coord", c) for c in list(problem.coordinates)[:3]]
-    if not panels:  # a problem with no coordinates: its states
-        coords = {n: Z[:, i] for i, n in enumerate(sys_.state_names)}
-        panels = [("state", n) for n in sys_.state_names[:3]]
     shade = problem.plot_spec.get("shade", {})
     factor, tunit = problem.time_axis(pv)
     tt = t * factor
@@ -147,11 +144,9 @@ def plot_time_history(result, problem, path, *, periods: int | None = 5, samples
         if kind == "coord":
             c = problem.coordinates[name]
             y, label = from_si(coords[name], c.shown_unit), _axis_label(name, c.shown_unit)
-        elif kind == "output":
+        else:
             unit, disp = sys_.output_units.get(name, ("", ""))
             y, label = from_si(outs[name], disp), _axis_label(name, disp)
-        else:
-            y, label = coords[name], name
         ax.plot(tt, y, lw=1.0, color="k")
         _shade(ax, tt, modes, problem, shade)
         ax.set_ylabel(label)
@@ -161,12 +156,12 @@ def plot_time_history(result, problem, path, *, periods: int | None = 5, samples
     if shade and any(ax.get_legend_handles_labels()[0] for ax in axes[:1]):
         axes[0].legend(loc="upper left", fontsize=8)
     ax = fig.add_subplot(gs[:, 1])
-    if problem.coordinates:
-        names = problem.phase_coordinates()
+    names = problem.phase_coordinates()
+    if len(names) >= 2:
         tb, vals = _broken_at(t, {n: coords[n] for n in names}, ev)
         _phase_portrait(ax, problem, pv, [(vals, "k")])
         ax.set_title("phase portrait", fontsize=10)
-    else:
+    else:  # a one-state problem has no phase plane
         ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=10)

@@ -1,0 +1,88 @@
+"""The problem file printed in the README ("Problem files") runs as written: a forced oscillator
+with a soft one-sided spring, x'' + c x' + x + k2 (x - g)_+ = A cos(2 pi t / T).
+
+Independent truths: below the stop the orbit is the linear oscillator's,
+x = Re(A e^{i w t} / (1 - w^2 + i c w)), w = 2 pi / T, so it grazes the stop where its amplitude
+is g: (1 - w^2)^2 + (c w)^2 = (A / g)^2, i.e. T_g = 4.697925445 for the README's values."""
+import json
+import math
+import re
+from pathlib import Path
+
+import h5py
+import pytest
+from click.testing import CliRunner
+
+from hybridcont.cli.app import main
+
+ROOT = Path(__file__).resolve().parents[1]
+C, A, G = 0.1, 0.4, 0.5
+
+
+def free_orbit(T):
+    """(x, v) of the non-impacting orbit at the drive phase 0 and its amplitude."""
+    w = 2 * math.pi / T
+    den = (1 - w * w) ** 2 + (C * w) ** 2
+    X, Y = A * (1 - w * w) / den, A * C * w / den
+    return X, w * Y, math.hypot(X, Y)
+
+
+def grazing_period():
+    u = (2 - C * C + math.sqrt((2 - C * C) ** 2 - 4 * (1 - (A / G) ** 2))) / 2  # w^2 of the upper root
+    return 2 * math.pi / math.sqrt(u)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    text = (ROOT / "README.md").read_text()
+    at = text.index("`problem.py` builds the hybrid system with `SystemBuilder` and returns")
+    code = re.search(r"```python\n(.*?)```", text[at:], re.S).group(1)
+    d = tmp_path_factory.mktemp("soft_stop")
+    (d / "problem.py").write_text(code)
+    (d / "runs").mkdir()
+    return d
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_grazing_period_formula():
+    assert grazing_period() == pytest.approx(4.697925445, abs=1e-9)
+    assert free_orbit(grazing_period())[2] == pytest.approx(G, rel=1e-12)
+
+
+def test_simulate_reaches_the_linear_orbit_below_the_stop(folder):
+    res = run("simulate", folder, "--T", "3", "--x0", "x=0mm", "--periods", "300", "--quiet", "--json")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.stdout)
+    X, V, amp = free_orbit(3.0)
+    assert amp < G and s["mode_sequence"] == ["free"]
+    assert s["final_state"]["x"]["value"] == pytest.approx(X * 1e3, abs=1e-6)  # mm
+    assert s["final_state"]["v"]["value"] == pytest.approx(V, abs=1e-9)
+    res = run("simulate", folder, "--set", "stiff", "--x0", "x=100mm", "--periods", "5", "--quiet", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["parameters"]["k2"]["value"] == 100.0
+
+
+def test_continuation_from_the_linear_orbit_finds_the_grazing_and_the_folds(folder, tmp_path):
+    runf = folder / "runs" / "free_T.toml"
+    runf.write_text('problem = ".."\nname = "free"\nout = "free_T.h5"\n[fixed]\nT = "3 s"\n'
+                    '[continuation]\nparameter = "T"\nrange = ["2.5 s", "4.8 s"]\n'
+                    '[start]\nx0 = {x = "0 mm"}\nperiods = 300\n'
+                    '[settings]\nds = 0.05\nds_max = 0.2\nmax_steps = 300\n')
+    out = tmp_path / "free.h5"
+    res = run("continue", runf, "--out", out, "--no-plot", "--quiet", "--json")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.stdout)
+    assert s["coverage"]["fraction"] == pytest.approx(1.0)
+    gr = [p["param"] for p in s["special_points"] if p["label"] == "GR"]
+    sn = sorted(p["param"] for p in s["special_points"] if p["label"] == "SN")
+    assert min(abs(t - grazing_period()) for t in gr) < 1e-6  # the linear orbit touches the stop
+    # the impacting branch born there folds twice (hardening soft stop): just above T_g, then
+    # back below it, where it turns into the stable large-contact orbit
+    assert len(sn) == 2 and sn[0] < grazing_period() < sn[1] < grazing_period() + 0.01
+    with h5py.File(out, "r") as f:
+        pts = f["branches/free/points"]
+        T, stable = pts["param"][:], pts["stable"][:]
+    below = T < grazing_period() - 1e-3
+    assert stable[below & (T < sn[0])].all()  # the linear orbit is stable below the stop
