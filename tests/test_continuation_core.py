@@ -90,6 +90,29 @@ def test_fold_of_quadratic_located_and_passed():
         assert np.linalg.norm(pt.tangent) == pytest.approx(1.0)
 
 
+def test_location_trial_points_take_their_tangent_from_the_polishing_factorization(monkeypatch):
+    """A fold's trial points are polished until the Newton step is negligible; the tangent there
+    comes from that last factorization (at round-off distance) instead of a fresh one: the same
+    fold (x = p = 0, tangent (+-1, 0) analytically) with fewer factorizations."""
+    from hybridcont.core import continuation as core
+    from hybridcont.core.linalg import LINALG_STATS
+
+    def run():
+        LINALG_STATS.update(time=0.0, count=0)
+        br = continuation(fold_problem(), PAL, settings(bounds={"x": (-2.0, 2.0)}), [-1.0, -1.0])
+        return br.special("FP")[0], LINALG_STATS["count"]
+
+    fold, count = run()
+    polish = core.ContinuationRun._polish
+    monkeypatch.setattr(core.ContinuationRun, "_polish", lambda self, *a, **k: polish(self, *a, **k)[:2] + (None,))
+    fresh, count_fresh = run()
+    assert abs(fold.u[0]) < 1e-9 and abs(fold.u[1]) < 1e-12
+    t, t_fresh = fold.point.tangent, fresh.point.tangent
+    assert abs(abs(t[0]) - 1.0) < 1e-12 and abs(t[1]) < 1e-9
+    assert np.max(np.abs(fold.u - fresh.u)) < 1e-14 and np.max(np.abs(t - t_fresh)) < 1e-12
+    assert count < count_fresh
+
+
 @pytest.mark.parametrize("a", [1.0, 1.7])
 def test_cusp_both_folds(a):
     prob = ContinuationProblem(

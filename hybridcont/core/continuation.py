@@ -141,7 +141,7 @@ import scipy.sparse.linalg as spla
 from ..errors import ConvergenceError, InputError
 from ..status import Status
 from .linalg import augment, factorize
-from .newton import newton, solve_linear
+from .newton import newton
 
 __all__ = [
     "Monitor",
@@ -1135,15 +1135,17 @@ class ContinuationRun:
             res = ctx.newton(fun, jac, guess)
             if not res.converged:
                 continue
-            x, extra = self._polish(fun, jac, res.x)
+            x, extra, lu = self._polish(fun, jac, res.x)
             if dist is not None and np.linalg.norm(x - guess) > 0.3 * dist + 1e-12 * (1.0 + np.linalg.norm(x)):
                 # converged far from the tangent predictor: most likely onto a crossing branch
                 return None
             break
         else:
             return None
+        if lu is not None and not np.array_equal(np.asarray(cg(x), dtype=float), np.asarray(a.t, dtype=float)):
+            lu = None  # the step's border row is not the tangent system's
         try:
-            st = ctx.state(x, a.t, res.iterations + extra)
+            st = ctx.state(x, a.t, res.iterations + extra, lu=lu)
         except np.linalg.LinAlgError:
             return None
         if float(st.t @ st_k.t) < math.cos(self.settings.max_angle):
@@ -1151,27 +1153,29 @@ class ContinuationRun:
         return st
 
     def _polish(self, fun, jac, x, max_extra=4):
-        """Extra Newton steps until the step itself is negligible.
+        """Extra Newton steps until the step itself is negligible; returns (x, steps, lu).
 
         Near a branch point the residual is quadratically small in the distance
         to the solution set, so a small residual alone does not pin down the
-        point; the location needs the Newton *step* to be small as well.
+        point; the location needs the Newton *step* to be small as well.  ``lu`` is the
+        factorization of the system's Jacobian at a round-off distance from the returned x
+        (where the last step was negligible, or x itself), or None.
         """
         tol = self._ctx.settings.newton_tol
         for k in range(max_extra):
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", sla.LinAlgWarning)
-                    dx = solve_linear(jac(x), -fun(x))
+                    dx, lu = _lu_solve(jac(x), -fun(x))
             except (np.linalg.LinAlgError, ValueError):
-                return x, k
+                return x, k, None
             x_new = x + dx
             if not np.max(np.abs(fun(x_new))) <= tol:
-                return x, k
+                return x, k, lu  # evaluated at x itself
             x = x_new
             if np.max(np.abs(dx)) <= 1e-13 * (1.0 + np.max(np.abs(x))):
-                return x, k + 1
-        return x, max_extra
+                return x, k + 1, lu
+        return x, max_extra, None
 
     def _locate(self, test, a, b, h):
         """Zero of ``test`` on the step a -> b; returns (sigma, state, located).

@@ -47,8 +47,10 @@ class _PatternCache:
             return hit[2]
         for k, (ip, ix, val) in self._items.items():  # same pattern in other arrays
             if k[2:] == (M.shape, extra) and np.array_equal(ip, M.indptr) and np.array_equal(ix, M.indices):
-                return val
-        return None
+                break
+        else:
+            return None
+        return self.put(M, val, extra)  # later matrices on these arrays are found by identity
 
     def put(self, M, value, extra=()):
         key = (id(M.indptr), id(M.indices), M.shape, extra)
