@@ -34,6 +34,7 @@ class Status(enum.IntEnum):
     CLOSED = 10
     INTERRUPTED = 11
     FAILED = 12
+    DEGENERATE = 13
 
     @property
     def message(self) -> str:
@@ -79,6 +80,7 @@ _MESSAGES = {
     Status.CLOSED: "the branch returned to its start (a closed branch)",
     Status.INTERRUPTED: "interrupted by the user",
     Status.FAILED: "the run failed with an error",
+    Status.DEGENERATE: "the held conditions of a curve stop depending on the free parameters: the curve ends",
 }
 
 _REASONS = {
@@ -96,7 +98,9 @@ _REASONS = {
     Status.CLOSED: "closed",
     Status.INTERRUPTED: "interrupted",
     Status.FAILED: "failure",
+    Status.DEGENERATE: "degenerate condition",
 }
 
 _FAILURES = frozenset({Status.STEP_TOO_SMALL, Status.NO_CONTINUATION, Status.FAILED, Status.RUNNING})
-_ENDS = frozenset({Status.BOUNDS, Status.TERMINAL_EVENT, Status.MERGED, Status.CLOSED, Status.PIECE_START_FAILED})
+_ENDS = frozenset({Status.BOUNDS, Status.TERMINAL_EVENT, Status.MERGED, Status.CLOSED, Status.PIECE_START_FAILED,
+                   Status.DEGENERATE})

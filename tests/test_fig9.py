@@ -57,20 +57,24 @@ def test_stability_agrees_with_simulation(fig9):
     assert c2[True] >= 2, c2
 
 
-def test_fig10_vavg_zero_curve(fig9, tmp_path):
+@pytest.fixture(scope="module")
+def fig10(fig9, tmp_path_factory):
+    from hybridcont.runs.runfile import expand_branches
+
+    _, _, _, out9 = fig9
+    run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig10.toml"),
+                          [f"start.file={out9}", "settings.profile_every=1"])
+    out = tmp_path_factory.mktemp("fig10") / "fig10.h5"
+    return {sub["name"]: execute_run(prepare_run(sub, out=out), append=k > 0)
+            for k, sub in enumerate(expand_branches(run))}
+
+
+def test_fig10_vavg_zero_curve(fig9, fig10):
     """The Vavg = 0 curve of the period-2 orbit in (D, T) covers D from about 0.447 to 0.471, and
     direct simulations a little to either side of it progress forward on one side and backward on
     the other."""
-    from hybridcont.runs.runfile import expand_branches
-
-    problem, _, _, out9 = fig9
-    run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig10.toml"),
-                          [f"start.file={out9}", "settings.profile_every=1"])
-    out = tmp_path / "fig10.h5"
-    pts = []
-    for k, sub in enumerate(expand_branches(run)):
-        br = execute_run(prepare_run(sub, out=out), append=k > 0)
-        pts += [p for p in br.points if p.U is not None]
+    problem = fig9[0]
+    pts = [p for br in fig10.values() for p in br.points if p.U is not None]
     D = np.array([p.param for p in pts])
     assert D.min() < 0.448 and D.max() > 0.470, (D.min(), D.max())
     for p in pts:
@@ -87,6 +91,30 @@ def test_fig10_vavg_zero_curve(fig9, tmp_path):
             v = problem.summarize(r.steady, pv)["Vavg"]
             signs.append(np.sign(v) if abs(v) > 1e-6 else 0.0)
         assert signs[0] * signs[1] < 0, (p.param, signs)
+
+
+def test_fig10_ends_where_the_period2_orbit_collapses_and_where_the_capsule_stops_sliding(fig10, tmp_path):
+    """Both halves of the Vavg = 0 curve end at named ends, none a failure.  V0_down (past its
+    fold) ends where the period-2 orbit collapses onto the period-1 orbit: that point is a period
+    doubling of the period-1 orbit, which the period-1 branch in D at that forcing period finds
+    independently (its PD test).  V0_up ends where Vavg = 0 stops depending on D and T (the
+    capsule stops sliding: Vavg is 0 on every orbit of the stuck capsule)."""
+    from hybridcont.status import Status
+
+    down, up = fig10["V0_down"], fig10["V0_up"]
+    assert [e.status for e in down.ends] == [Status.MERGED], down.message
+    assert [e.status for e in up.ends] == [Status.DEGENERATE], up.message
+    bp = down.points[-1]
+    assert bp.label == "BP"
+    D_bp, T_bp = bp.param, bp.monitors["T"]  # T in ms
+    assert 0.445 < D_bp < 0.47 and up.points[-1].param > 0.48
+    assert min(p.param for p in down.points) < 0.447 and max(p.param for p in up.points) > 0.471  # the paper's span
+    # the period-1 branch at that forcing period: its period doubling is the curve's end
+    run = apply_overrides(load_run(ROOT / "problems" / "capsule" / "runs" / "fig9.toml"),
+                          [f"f={1000.0 / T_bp!r}Hz", f"continuation.range=[{D_bp - 0.002}, 0.5]"])
+    b1 = execute_run(prepare_run(run, out=tmp_path / "period1.h5"))
+    pds = [s.param for s in _special(b1, "PD")]
+    assert min(abs(q - D_bp) for q in pds) < 1e-8, (pds, D_bp)
 
 
 def test_period2_branch_reaches_its_branch_point_and_no_change_is_listed_twice(fig9):

@@ -42,14 +42,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.bifurcation import is_stable
-from ..core.continuation import ContinuationSettings, HookAction, PseudoArclength, iterate
+from ..core.continuation import ContinuationPoint, ContinuationSettings, HookAction, PseudoArclength, iterate
 from ..errors import ConvergenceError, InputError
 from ..simulation.simulator import SimulationOptions, simulate
 from ..status import Status
 from .bvp import HybridOrbitBVP
 from .labels import Change, Kind
-from .restarts import (BranchMemory, FalseAlarm, Joins, LocatedChange, Refusal, forcing_periods, orbit_coordinates,
-                       restart)
+from .restarts import (BranchMemory, FalseAlarm, Joins, LocatedChange, Refusal, Restart, forcing_periods,
+                       held_sensitivity, orbit_coordinates, restart)
 from .signature import OrbitSettings, SignatureProblem
 from .switching import fold_sides, pd_emanation, period_doubling_start
 
@@ -246,6 +246,9 @@ class _HalfState:
     pending: tuple | None = None  # (fold OrbitPoint, the regular point before it) held back
     heading: float = 0.0  # sign of the main parameter's last resolved motion (apart by more than rounding)
     queue: list = field(default_factory=list)
+    last_core: object = None  # the previous core point of the piece being traced
+    mismatch: float = math.inf  # how far the last point's period-k orbit is from repeating itself
+    mismatch_before: float = math.inf  # the same at the point before it
 
 
 def _travel_sign(point, sp, sign):
@@ -288,6 +291,7 @@ class _Tracer:
         self.halves = [[], []]  # computation-order indices of the points of each half
         self._closed = False
         self._first_tangent = None
+        self._sensitivity_ref = None  # sensitivity of the held conditions at the start of a curve
 
     # ---- the branch ---------------------------------------------------------------
     def trace(self, bvp, U, p, tangent0, signs):
@@ -374,8 +378,19 @@ class _Tracer:
                 return _HalfEnd(Status.MAX_RESTARTS, f"stopped after {restarts} mode-sequence changes (max_restarts)")
             restarts += 1
             located = hs.located
+            end = self._degenerate(sp, located, "there")
+            if end is not None:
+                self._flush(hs)
+                return end
             res = restart(LocatedChange(self.problem, sp, located, located.label, self.os, self.k_per,
                                         self.monitors_fn, hs.travel, hs.before), self.memory, log=self.log)
+            if isinstance(res, Restart):
+                sp_new = self._signature_problem(res.bvp, res.U, res.p)
+                end = self._degenerate(sp_new, located, f"on the sequence beyond ({res.how})",
+                                       sp_new.join(res.U, res.p))
+                if end is not None:
+                    self._flush(hs)
+                    return end
             if isinstance(res, Refusal):
                 self._flush(hs)
                 return _HalfEnd(Status.NO_CONTINUATION, res.message)
@@ -411,7 +426,12 @@ class _Tracer:
                 self.memory.add(hs.prev_e, new_stretch=True)
                 return None
             self._first_tangent = np.asarray(pt.tangent, float)
+            if self.active and len(self.params) > 1:
+                self._sensitivity_ref = held_sensitivity(sp, pt.u, list(self.active))
         is_change = isinstance(pt.label, Change) and not self._is_muted(pt, sp, muted)
+        merged_from = self._curve_merges(hs, sp, pt)
+        if merged_from is not None:
+            return self._merge_end(hs, sp, sid, merged_from, pt, muted)
         op = self._record(sp, pt, sid, hs.h, hs.first_piece and pt.index == 0, muted)
         e = self._coordinates(sp, pt)
         joined = self.memory.runs_into(e, hs.prev_e) if hs.prev_e is not None and pt.index > 0 else None
@@ -423,7 +443,7 @@ class _Tracer:
             hs.located = pt
         elif not pt.label:
             hs.before = pt
-        merged = not (hs.first_piece and pt.index == 0) and self._merges(sp, pt, op)  # a switched start is no merge
+        merged = not (hs.first_piece and pt.index == 0) and self._merges(sp, pt, op, hs)  # a switched start is no merge
         # a fold located right at a mode-sequence change is held back until the restart says
         # whether the branch turns there (else it is the old signature's fold, not the branch's)
         if hs.pending is not None and not (is_change and _same_param(hs.pending[0].param, op.param)):
@@ -567,15 +587,71 @@ class _Tracer:
         U, p = sp.split(pt.u)
         return orbit_coordinates(sp.bvp, U, p, dict(pt.monitors))
 
-    def _merges(self, sp, pt, op):
+    def _merges(self, sp, pt, op, hs):
         """A period-k branch through a BP/SN where its orbit repeats itself after fewer forcing
-        periods goes on as the phase-shifted copy of itself: it ends there, labelled BP."""
+        periods goes on as the phase-shifted copy of itself: it ends there, labelled BP.  On a
+        curve the fold is located in the main parameter, where the orbit's distance from
+        repeating itself vanishes like the square root of the distance along the curve: a fold
+        at which that distance has fallen below MERGE_DROP of its value at the point before is
+        the merge too."""
         if op.label not in (Kind.BP, Kind.SN) or self.k_per <= 1:
             return False
-        if not _repeats(self.problem.system, sp.bvp, *sp.split(pt.u), self.k_per):
+        m = _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per)
+        dropped = len(self.params) > 1 and math.isfinite(hs.mismatch_before) and m <= MERGE_DROP * hs.mismatch_before
+        if not (m <= MERGE_TOL or dropped):
             return False
         op.label, op.info = Kind.BP, f"the period-{self.k_per} orbit merges with the lower-period orbit (its PD)"
         return True
+
+    def _degenerate(self, sp, located, where, u=None):
+        """On a curve (monitors held fixed): a _HalfEnd where the held conditions no longer
+        depend on the free parameters along the orbits of ``sp`` at ``u`` (default: the located
+        point) - their sensitivity (:func:`~hybridcont.orbits.restarts.held_sensitivity`) has
+        fallen below DEGENERATE_REL of its value at the start of the curve.  Beyond such a point
+        the conditions hold on a whole region of the parameters or nowhere (e.g. a monitor that
+        is constant on every orbit of the new mode sequence), so the curve ends there."""
+        if not self.active or self._sensitivity_ref is None or not self._sensitivity_ref > 0:
+            return None
+        s = held_sensitivity(sp, located.u if u is None else u, list(self.active))
+        if not s <= DEGENERATE_REL * self._sensitivity_ref:
+            return None
+        q = ", ".join(f"{k} = {float(located.monitors[k]):.9g}" for k in self.params if k in located.monitors)
+        held = ", ".join(f"{k} = {v:g}" for k, v in self.active.items())
+        return _HalfEnd(Status.DEGENERATE,
+                        f"the curve ends at {located.label.special if located.label else 'the point'} ({q}): the held "
+                        f"condition {held} no longer depends on the free parameters along the orbits {where} "
+                        f"(sensitivity {s:.2g} against {self._sensitivity_ref:.2g} at the start): beyond it the "
+                        f"condition holds on a whole region or nowhere")
+
+    def _curve_merges(self, hs, sp, pt):
+        """On a curve of period-k orbits (several free parameters, k > 1): the previous core
+        point where the orbit has become the lower-period orbit traversed repeatedly since it,
+        else None.  There the curve meets the period-doubling curve of the lower-period orbit:
+        the period-k orbits end there, and the core would go on along the lower-period orbit's
+        own curve (the same equations hold for it), so no fold or sign change need mark it."""
+        if len(self.params) < 2 or self.k_per < 2:
+            return None
+        m = _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per)
+        before, hs.mismatch = hs.mismatch, m
+        hs.mismatch_before = before
+        last, hs.last_core = hs.last_core, pt
+        return last if pt.index > 0 and last is not None and m <= MERGE_TOL < before else None
+
+    def _merge_end(self, hs, sp, sid, a, b, muted):
+        """End the half at the merge located between the core points ``a`` and ``b``."""
+        u = _locate_merge(sp, self.active, self.problem.system, self.k_per, a, b)
+        cp = sp.continuation_problem()
+        bp = ContinuationPoint(b.index, b.step, u, np.asarray(b.tangent, float),
+                               {m.name: float(m.fun(u)) for m in cp.monitors}, 0.0, 0, label="BP", kind="branch_point")
+        self._flush(hs)
+        op = self._record(sp, bp, sid, hs.h, False, muted)
+        where = ", ".join(f"{k} = {bp.monitors[k]:.9g}" for k in self.params)
+        op.info = (f"the period-{self.k_per} orbit collapses onto the lower-period orbit traversed repeatedly "
+                   f"(it meets that orbit's period-doubling curve): the curve of period-{self.k_per} orbits ends")
+        self.memory.add(self._coordinates(sp, bp))
+        self._emit(op)
+        return _HalfEnd(Status.MERGED, f"the period-{self.k_per} orbit collapses onto the lower-period orbit at {where}: "
+                                       f"the curve ends there (it meets the period-doubling curve of that orbit)")
 
     # ---- recording -------------------------------------------------------------------
     def _record(self, sp, pt, sid, h, is_start, muted):
@@ -625,6 +701,11 @@ class _Tracer:
 
 
 
+DEGENERATE_REL = 1e-8  # held conditions this much less sensitive than at the start of a curve: degenerate
+MERGE_TOL = 1e-6  # relative mismatch below which a period-k orbit repeats itself after fewer forcing periods
+MERGE_DROP = 1e-2  # on a curve: a fold where the mismatch fell by this factor over the last step is a merge
+
+
 def _label(sp, pt):
     """(label, info, change) of a core point."""
     lab = pt.label
@@ -647,19 +728,65 @@ def _label(sp, pt):
 def _repeats(system, bvp, U, p, k, tol=1e-6):
     """True if the period-k orbit (bvp, U) repeats itself after fewer forcing periods: the state
     just after an earlier pass through the Poincare section equals the initial one."""
+    return _mismatch(system, bvp, U, k) <= tol
+
+
+def _mismatch(system, bvp, U, k):
+    """How far the period-k orbit (bvp, U) is from repeating itself after fewer forcing periods:
+    the smallest relative distance between its initial state and the state just after an earlier
+    pass through the Poincare section (in the same mode; inf if there is none)."""
     if system.poincare is None:
-        return False
+        return math.inf
     per = system.periodic_mask
     parts = bvp.unpack(U)
     z0 = parts[0][0][0]
     sig = bvp.signature
+    best = math.inf
     for i in range(len(sig) - 1):
         passes = forcing_periods(system, sig[:i + 1])
         if 0 < passes < k and k % passes == 0 and sig[i + 1].mode == sig[0].mode:
             x = parts[i + 1][0][0]
-            if np.max(np.abs(x[per] - z0[per])) <= tol * (1.0 + np.max(np.abs(z0[per]))):
-                return True
-    return False
+            best = min(best, float(np.max(np.abs(x[per] - z0[per]))) / (1.0 + float(np.max(np.abs(z0[per])))))
+    return best
+
+
+def _locate_merge(sp, held, system, k, a, b, tol=MERGE_TOL):
+    """The point between core points ``a`` (a period-k orbit) and ``b`` (the lower-period orbit
+    traversed k/j times) where the period-k orbits end: bisection on the pseudo-arclength of
+    the step a -> b, each trial point converged on the curve (the BVP, the ``held`` monitors at
+    their values, the arclength); the first point of the lower-period orbit is returned (at the
+    end the two families meet, so it is that end to the bisection's resolution)."""
+    import scipy.sparse as sp_
+
+    from ..core.newton import newton
+
+    cp = sp.continuation_problem()
+    mons = {m.name: m for m in cp.monitors}
+    rows = [(mons[name], float(v)) for name, v in held.items()]
+    t = np.asarray(a.tangent, float)
+    ua, ub = np.asarray(a.u, float), np.asarray(b.u, float)
+    h = float(t @ (ub - ua))
+
+    def fun(u, s):
+        return np.concatenate([cp.residual(u), [m.fun(u) - v for m, v in rows], [t @ (u - ua) - s]])
+
+    def jac(u):
+        extra = np.array([np.asarray(m.grad(u), float).ravel() for m, _ in rows] + [t])
+        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(extra)], format="csc")
+
+    lo, hi, u_hi = 0.0, h, ub
+    for _ in range(60):
+        if not hi - lo > 1e-10 * abs(h):
+            break
+        mid = 0.5 * (lo + hi)
+        res = newton(lambda u: fun(u, mid), jac, ua + (mid / h) * (ub - ua), tol=1e-10, max_iter=20)
+        if not res.converged:
+            break
+        if _mismatch(system, sp.bvp, sp.split(res.x)[0], k) <= tol:
+            hi, u_hi = mid, res.x
+        else:
+            lo = mid
+    return u_hi
 
 
 def _describe(op, unit):

@@ -62,7 +62,7 @@ from .labels import Change
 from .signature import GR_TOL, SignatureProblem
 
 __all__ = ["LocatedChange", "BranchMemory", "Restart", "Joins", "FalseAlarm", "Refusal", "restart", "forcing_periods",
-           "one_period", "step_beyond", "orbit_coordinates", "signature_change"]
+           "one_period", "step_beyond", "orbit_coordinates", "signature_change", "held_sensitivity"]
 
 _FACTORS = (1.0, 10.0, 100.0, 1e3, 1e4)
 RETRACE_SIN = 0.2  # a trial step within ~11.5 degrees of the branch so far runs back along it
@@ -491,6 +491,40 @@ def orient(problem, cand, sp_old, orbit_settings, delta, prefer, travel=None, me
         if max(abs(c) for c in cosines) > 1e-3 and abs(cosines[0] - cosines[1]) > 1e-3:
             sgn = 1.0 if cosines[0] > cosines[1] else -1.0
     return sgn * t, probes[sgn]
+
+
+def held_sensitivity(sp, u, held) -> float:
+    """How strongly the ``held`` monitors (the conditions that make a multi-parameter run a
+    curve, e.g. ``Vavg = 0``) vary along the orbits of ``sp``'s signature at ``u``: the smallest
+    singular value of their derivative along the null space of the BVP's Jacobian (the orbits
+    near ``u`` with the free parameters moved), per unit of the monitor gradient's size.  It is
+    0 where the conditions no longer depend on the parameters along the orbits (a monitor that
+    is constant on the whole family: the conditions then hold on a region, or nowhere), and the
+    curve cannot go on there."""
+    import scipy.sparse as sp_
+
+    from ..core.newton import solve_linear
+
+    cp = sp.continuation_problem()
+    J = cp.jacobian(u)
+    N, n = J.shape[1], J.shape[0]
+    free = N - n
+    if not held or free < 1:
+        return math.inf
+    mons = {m.name: m for m in cp.monitors}
+    G = np.array([np.asarray(mons[k].grad(u), float).ravel() for k in held])
+    rng = np.random.default_rng(1)
+    R = rng.standard_normal((free, N))
+    M = sp_.vstack([J, sp_.csr_matrix(R)], format="csc")
+    try:
+        Z = np.column_stack([solve_linear(M, np.append(np.zeros(n), e)) for e in np.eye(free)])
+    except (np.linalg.LinAlgError, RuntimeError):
+        return 0.0
+    Q, _ = np.linalg.qr(Z)  # an orthonormal basis of the null space: the orbits' own directions
+    size = float(np.max(np.linalg.norm(G, axis=1)))
+    if not size > 0:
+        return 0.0
+    return float(np.linalg.svd(G @ Q, compute_uv=False)[-1]) / size
 
 
 def _invalid_beyond(sp, change, step):
