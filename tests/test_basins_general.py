@@ -234,3 +234,25 @@ def test_dop853_fallback_problem_gets_the_basins_of_the_compiled_one(duffing):
     np.testing.assert_array_equal(res.labels, ref.labels)
     for a, b in zip(res.attractors, ref.attractors):
         assert np.max(np.abs(a.points - b.points)) < 1e-7
+
+
+def test_fallback_driver_classifies_like_the_batch_kernel():
+    """The point-by-point driver of the DOP853 fallback (simulate, one period per call), run on
+    compiled flows, gives the batch kernel's status, label, periods and final sample exactly:
+    with no known attractor (both find the period-1 orbits) and against known ones."""
+    from hybridcont.explore.basins import classify_points
+
+    prob = load_problem(ROOT / "problems" / "impact_oscillator")
+    job = _job(prob, {"A": 0.18, "w": 1.1}, ("x1", np.linspace(-2.5, 0.9, 3)), ("x2", np.linspace(-2.5, 2.5, 3)),
+               {"x3": -PI})
+    tab = numeric_tables(prob.system, job.pvec)
+    Z, Q = grid_states(job, tab)
+    s = job.settings
+    res = compute_basins(job, executor="serial", progress=False)
+    for known in ([], [(a.id, a.points) for a in res.attractors]):
+        a = classify_points(tab, Z, Q, known, s)
+        b = classify_points(dict(tab, compiled=False), Z, Q, known, s, problem=prob)
+        for key in ("status", "label", "periods", "k", "q_final"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        np.testing.assert_allclose(a["p_last"], b["p_last"], rtol=0, atol=1e-12)
+    assert set(a["label"]) == {0, 1}

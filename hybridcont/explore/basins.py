@@ -1173,10 +1173,18 @@ def plot_basins(result: BasinResult, path, problem=None, *, title: str | None = 
     handles = []
     for a in result.attractors:
         color = _COLORS[a.id % len(_COLORS)]
-        handles.append(Patch(color=color, label=f"{a.label()} ({100 * sh[a.id]:.1f}% of grid)"))
+        names = [result.x.name, result.y.name]
+        where = ""
+        if problem is not None and not any(math.isfinite(v) for v in a.headline.values()):
+            # no headline quantity tells the attractors apart: say where the orbit crosses the section
+            c0 = problem.coordinate_values(a.points[:1], pv, names)
+            where = ", at " + ", ".join(
+                f"{nm} = {from_si(float(c0[nm][0]), ax_.display_unit):.4g}" + (f" {ax_.display_unit}" if ax_.display_unit
+                                                                               else "")
+                for nm, ax_ in zip(names, (result.x, result.y)))
+        handles.append(Patch(color=color, label=f"{a.label()}{where} ({100 * sh[a.id]:.1f}% of grid)"))
         if problem is None:
             continue
-        names = [result.x.name, result.y.name]
         if orbits:
             try:
                 reg = AttractorRegistry(problem, pv, result.settings)
