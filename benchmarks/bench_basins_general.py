@@ -21,16 +21,19 @@ import math
 import time
 from pathlib import Path
 
-import casadi as ca
+import sys
+
 import numpy as np
 
-from hybridcont import Parameter, SimulationOptions, SystemBuilder, load_problem, simulate
+from hybridcont import SimulationOptions, load_problem, simulate
 from hybridcont.explore.basins import (BasinJob, BasinSettings, GridAxis, classify_points, compute_basins,
                                        grid_states, numeric_tables)
 from hybridcont.model.problem import Problem
 
 ROOT = Path(__file__).resolve().parents[1]
 PI = math.pi
+sys.path.insert(0, str(ROOT / "tests"))
+import reference_problems as rp  # noqa: E402
 
 
 def cpu(fn, *a, **k):
@@ -39,18 +42,9 @@ def cpu(fn, *a, **k):
     return out, time.process_time() - t0
 
 
-def duffing_erfinv(F=2.0, w=2.5):
-    b = SystemBuilder("duffing_erfinv")
-    x1, x2, x3 = b.states("x1 x2 x3")
-    c, k, beta, Fp, wp = b.parameters(Parameter("c", 0.2), Parameter("k", 1.0), Parameter("b", 1.0),
-                                      Parameter("F", F), Parameter("w", w))
-    xx = 10 * ca.erfinv(ca.erf(x1 / 10))  # = x1; erfinv has no Taylor rule
-    b.mode("free", [x2, Fp * ca.cos(x3) - c * x2 - k * x1 - beta * xx ** 3, wp])
-    b.guard("phase", x3 - ca.pi)
-    b.transition("phase", direction=+1, source="free", target="free", reset={"x3": x3 - 2 * ca.pi}, name="phase")
-    b.poincare_section("phase")
-    b.forcing_period(2 * ca.pi / wp)
-    return Problem(b.build(), name="duffing_erfinv", initial_defaults={"x3": -PI})
+def duffing_erfinv():
+    """Duffing with its cubic through erfinv (no Taylor rule): the DOP853 fallback."""
+    return Problem(rp.duffing_erfinv(), name="duffing_erfinv", initial_defaults={"x3": -PI})
 
 
 def main():

@@ -279,6 +279,28 @@ def circular_stop_oscillator(**kw):
     return b.build()
 
 
+DUFFING_DEFAULTS = dict(c=0.2, k=1.0, b=1.0, F=2.0, w=2.5)
+
+
+def duffing_erfinv(**kw):
+    """The forced Duffing oscillator of problems/duffing (x'' + c x' + k x + b x^3 = F cos x3,
+    x3' = w, phase reset at x3 = pi) with its cubic term written through 10 erfinv(erf(x1 / 10))
+    = x1: the same dynamics, but erfinv has no Taylor rule, so the simulator integrates the mode
+    with its DOP853 fallback (a genuinely general field off the compiled kernels).  The
+    defaults are in the primary-resonance hysteresis (two coexisting period-one orbits)."""
+    p = dict(DUFFING_DEFAULTS, **kw)
+    b = SystemBuilder("duffing_erfinv")
+    x1, x2, x3 = b.states("x1 x2 x3")
+    c, k, beta, F, w = b.parameters(*[Parameter(nm, p[nm]) for nm in ("c", "k", "b", "F", "w")])
+    xx = 10 * ca.erfinv(ca.erf(x1 / 10))
+    b.mode("free", [x2, F * ca.cos(x3) - c * x2 - k * x1 - beta * xx ** 3, w])
+    b.guard("phase", x3 - ca.pi)
+    b.transition("phase", direction=+1, source="free", target="free", reset={"x3": x3 - 2 * ca.pi}, name="phase")
+    b.poincare_section("phase")
+    b.forcing_period(2 * ca.pi / w)
+    return b.build()
+
+
 def ivp_events(system, pvec, z0, t_end, *, rtol=1e-13, atol=1e-15, mode=None):
     """Event-driven reference simulation with scipy's solve_ivp (DOP853, terminal events),
     mode by mode, from the system's CasADi functions: list of (time, transition name) and

@@ -4,18 +4,17 @@ oscillator), a nonlinear reset (the bouncing ball), a general field on the compi
 import math
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hybridcont import Parameter, SimulationOptions, SystemBuilder, load_problem, simulate
+from hybridcont import SimulationOptions, load_problem, simulate
 from hybridcont.errors import ZenoError
 from hybridcont.explore.basins import (FAILED, BasinJob, BasinSettings, GridAxis, compute_basins, grid_states,
                                        infer_modes, numeric_tables)
 from hybridcont.model.problem import Problem
 
-from reference_problems import moving_stop_oscillator
+import reference_problems as rp
 
 ROOT = Path(__file__).resolve().parents[1]
 PI = math.pi
@@ -35,7 +34,7 @@ def _nearest(res, p, mask):
 # --------------------------------------------------------------------------
 # Duffing: the primary-resonance hysteresis (two coexisting period-one orbits)
 # --------------------------------------------------------------------------
-DUFFING = dict(c=0.2, k=1.0, b=1.0, F=2.0, w=2.5)
+DUFFING = dict(rp.DUFFING_DEFAULTS)
 
 
 def duffing_poincare(x1, x2, periods=200, **kw):
@@ -172,7 +171,7 @@ def test_bouncing_ball_labels_and_failures_agree_with_simulation():
 @pytest.mark.parametrize("which", ["impact_oscillator", "bouncing_ball", "duffing", "moving_stop"])
 def test_infer_modes_matches_infer_mode_on_general_problems(which):
     if which == "moving_stop":  # a curved guard (a sinusoidally moving stop)
-        system = moving_stop_oscillator()
+        system = rp.moving_stop_oscillator()
         pv = system.param_vector()
     else:
         prob = load_problem(ROOT / "problems" / which)
@@ -206,18 +205,7 @@ def test_infer_modes_matches_infer_mode_on_general_problems(which):
 # a field the compiled kernels cannot take (erfinv: no Taylor rule): the DOP853 fallback
 # --------------------------------------------------------------------------
 def duffing_erfinv():
-    """The Duffing oscillator with its cubic term written through erfinv(erf(x1 / 10)) * 10 = x1
-    (the same dynamics; erfinv has no Taylor rule, so the simulator takes its DOP853 path)."""
-    b = SystemBuilder("duffing_erfinv")
-    x1, x2, x3 = b.states("x1 x2 x3")
-    c, k, beta, F, w = b.parameters(*[Parameter(nm, DUFFING[nm]) for nm in ("c", "k", "b", "F", "w")])
-    xx = 10 * ca.erfinv(ca.erf(x1 / 10))
-    b.mode("free", [x2, F * ca.cos(x3) - c * x2 - k * x1 - beta * xx ** 3, w])
-    b.guard("phase", x3 - ca.pi)
-    b.transition("phase", direction=+1, source="free", target="free", reset={"x3": x3 - 2 * ca.pi}, name="phase")
-    b.poincare_section("phase")
-    b.forcing_period(2 * ca.pi / w)
-    return Problem(b.build(), name="duffing_erfinv", initial_defaults={"x3": -PI})
+    return Problem(rp.duffing_erfinv(**DUFFING), name="duffing_erfinv", initial_defaults={"x3": -PI})
 
 
 @pytest.mark.slow
