@@ -86,3 +86,21 @@ def test_continuation_from_the_linear_orbit_finds_the_grazing_and_the_folds(fold
         T, stable = pts["param"][:], pts["stable"][:]
     below = T < grazing_period() - 1e-3
     assert stable[below & (T < sn[0])].all()  # the linear orbit is stable below the stop
+
+
+def test_basins_find_both_orbits_and_tell_them_apart(folder, tmp_path):
+    """At T = 4.5 the linear orbit (below the stop, analytic) and a large impacting orbit coexist;
+    without an orbit summary the legend names them by mode sequence, the title by parameters."""
+    png = tmp_path / "b.png"
+    res = run("basins", "--problem", folder, "--T", "4.5", "--x", "x:-1000mm:1000mm:12", "--y", "v:-2:2:12",
+              "--out", tmp_path / "b.h5", "--plot", png, "--quiet", "--json")
+    assert res.exit_code == 0, res.stderr
+    atts = json.loads(res.stdout)["attractors"]
+    assert sorted(a["description"] for a in atts) == ["period-1 orbit (free > contact > free)",
+                                                      "period-1 orbit (free)"]
+    with h5py.File(tmp_path / "b.h5", "r") as f:
+        seqs = [json.loads(s) if isinstance(s, str) else s for s in f["basins/attractors/mode_sequence"].asstr()[:]]
+        z = f["basins/attractors/z_seed"][:]
+    lin = [i for i, s in enumerate(seqs) if "contact" not in str(s)]
+    X, V, _ = free_orbit(4.5)
+    assert len(lin) == 1 and z[lin[0], :2] == pytest.approx([X, V], abs=1e-6)

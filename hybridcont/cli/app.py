@@ -497,7 +497,7 @@ def simulate_cmd(ctx, problem, param_file, x0, mode0, periods, duration, stop_at
         from ..plot.figures import plot_time_history
 
         desc = summary["steady_state"]["description"] if summary["steady_state"] and "description" in summary["steady_state"] else res.message
-        ttl = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in summary["parameters"].items() if k in prob.user_parameters)
+        ttl = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in summary["parameters"].items() if k in prob.title_parameters())
         plot_time_history(res, prob, plot, periods=plot_periods, title=f"{prob.name}: {ttl} - {desc}")
         summary["plot"] = str(plot)
     if as_json:
@@ -558,7 +558,7 @@ def _simulate_vary(prob, set_name, overrides, param_file, x0, mode0, vary, t_end
 
         fixed = ", ".join(f"{k}={v['value']:.6g}{v['unit']}" for k, v in display_parameters(
             prob, prob.parameter_values(set_name, overrides, parameter_file=param_file)).items()
-            if k in prob.user_parameters and k != pname)
+            if k in prob.title_parameters() and k != pname)
         _, data = plot_displacement_histories(runs, prob, plot, periods=plot_periods,
                                               title=f"{prob.name}: {fixed}")
         for row, d in zip(rows, data):

@@ -95,7 +95,7 @@ def register(main):
              f"on {getattr(ex, 'workers', 1)} {ex.name} worker(s)", quiet or as_json)
         res, summary = _compute(compute_basins, job, ex, out=out, resume=resume, quiet=quiet)
         if plot:
-            ttl = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters)
+            ttl = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.title_parameters())
             plot_basins(res, plot, job.problem, title=f"{job.problem.name}: basins at {ttl}")
             summary["plot"] = str(plot)
         if as_json:
@@ -192,7 +192,7 @@ def register(main):
                              f"{', '.join(res.quantities + ['k'])}")
         monitor = monitor or res.default_monitor()
         if plot:
-            fixed = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.user_parameters
+            fixed = ", ".join(f"{k} = {_show(job.problem, k, job.values[k])}" for k in job.problem.title_parameters()
                               if k != job.parameter)
             plot_sweep(res, plot, monitor=monitor, title=f"{job.problem.name}: sweep in {job.parameter} at {fixed}")
             summary["plot"] = str(plot)

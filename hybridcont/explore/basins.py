@@ -223,7 +223,14 @@ class Attractor:
 
     @property
     def description(self):
-        return str(self.summary.get("description", f"period-{self.k} orbit"))
+        """The problem's description of the orbit; without one, its period and mode sequence
+        (two attractors of a problem without an orbit summary are told apart in legends)."""
+        d = self.summary.get("description")
+        if d is not None:
+            return str(d)
+        seq = self.mode_sequence
+        what = (" > ".join(seq) if len(seq) <= 6 else f"{len(seq)} mode visits") if seq else ""
+        return f"period-{self.k} orbit" + (f" ({what})" if what else "")
 
     @property
     def mode_sequence(self):

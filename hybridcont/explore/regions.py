@@ -864,7 +864,7 @@ def regions_for_file(path, classifiers, png, *, x=None, y=None, branch=None, gri
         add_classes(store, res, classes)
     res.path = store
     who = ", ".join(f"{k} = {_show(job.problem, k, v)}" for k, v in job.values.items()
-                    if k in job.problem.user_parameters and k not in (job.x, job.y))
+                    if k in job.problem.title_parameters() and k not in (job.x, job.y))
     title = title or f"{job.problem.name}: regions in ({job.x}, {job.y})" + (f" at {who}" if who else "")
     png, regs = plot_regions(res, classes, png, branches=brs, title=title)
     out = summary(res, classes, regs)

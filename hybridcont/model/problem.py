@@ -328,6 +328,11 @@ class Problem:
                                      and k not in _GENERIC_SUMMARY]
         return {k: summary[k] for k in keys if k in summary}
 
+    def title_parameters(self) -> list:
+        """Parameters named in plot titles: ``user_parameters``, or, when the problem lists none,
+        all of its parameters (at most eight)."""
+        return list(self.user_parameters) or list(self.system.parameter_names)[:8]
+
     def tags(self, mode: str) -> dict:
         if self.mode_tags is None:
             lv = self.system.modes[mode].levels
