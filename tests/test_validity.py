@@ -107,3 +107,53 @@ def test_peak_of_a_guard_just_inside_a_segment_end_is_seen(a, at_end):
     assert a - 10.0 * s0 ** 2 < -3e-5 if not at_end else a - 10.0 * (1 - s0) ** 2 < -3e-5  # the end value
     assert v == pytest.approx(a, abs=1e-12)
     assert (v > 0) == (a > 0)
+
+
+def _counting(monkeypatch):
+    """Count the compiled guard evaluations of refine_max."""
+    import hybridcont.orbits.validity as V
+
+    calls = [0]
+    orig = V._polynomial_guard_function
+
+    class Counted:
+        def __init__(self, f):
+            self.f = f
+
+        def buffers(self):
+            ins, outs, call = self.f.buffers()
+
+            def counted_call():
+                calls[0] += 1
+                call()
+            return ins, outs, counted_call
+
+    def counted(*args):
+        return Counted(orig(*args))
+
+    monkeypatch.setattr(V, "_polynomial_guard_function", counted)
+    return calls
+
+
+@pytest.mark.parametrize("ncol", [3, 4, 6])
+def test_value_only_refinement_gives_the_maximum_in_a_few_newton_steps(ncol, monkeypatch):
+    """value_only: the same maximum (dense search, to rounding) in at most as many evaluations
+    as refining tau* to 1e-13 (on the capsule's guards that takes ~37, value_only 3-5: Newton
+    reaches the derivative's rounding noise there, then the bracket shrinks by bisection)."""
+    mesh = np.array([0.0, 0.1, 0.25, 0.3, 0.55, 0.8, 1.0])
+    sys_, c = _segment(ntst=6, ncol=ncol, mesh=mesh)
+    tb = c.basis_times()
+    X = np.column_stack([0.35 + 0.05 * np.sin(7.0 * tb + 0.3), np.cos(3.0 * tb)])
+    p = np.array([0.4])
+    guard = lambda t, Z: Z[:, 0] - 0.4  # noqa: E731
+    _, v_ref = _dense_max(c, X, guard, 0.1, 0.3)
+    calls = _counting(monkeypatch)
+    _, v_full = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.1, 0.3, start=0.2)
+    n_full, calls[0] = calls[0], 0
+    _, v_fast = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.1, 0.3, start=0.2, value_only=1e-6)
+    assert abs(v_fast - v_ref) <= 5e-14 and abs(v_fast - v_full) <= 5e-14
+    assert calls[0] <= min(n_full, 8)
+    # a value below the threshold (a test near its zero) is refined as before, call for call
+    calls[0] = 0
+    _, v_near = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.1, 0.3, start=0.2, value_only=1.0)
+    assert v_near == v_full and calls[0] == n_full

@@ -174,6 +174,12 @@ class Buffered:
         self._call()
         return [o.copy() for o in self._outs]
 
+    def buffers(self):
+        """(inputs, outputs, call): the numpy buffers bound to the Function and the call that
+        reads the inputs and overwrites the outputs, for a caller that changes few inputs
+        between many calls (the outputs are overwritten by the next call)."""
+        return self._ins, self._outs, self._call
+
 
 class SignatureEvaluator:
     """The compiled evaluation of one signature's BVP (see the module docstring).

@@ -16,6 +16,8 @@ the first two derivatives of the (deflated) guard from one compiled call per ite
 """
 from __future__ import annotations
 
+import bisect
+
 import casadi as ca
 import numpy as np
 
@@ -25,6 +27,8 @@ from .compiled import Buffered, cached_function
 from .labels import Change
 
 FINE_PER_INTERVAL = 8
+_EPS = float(np.finfo(float).eps)
+_KEEP_TAU = 1e-6  # a test this close to zero (relative to its guard's scale) is refined to round-off
 
 __all__ = ["ValidityTests", "refine_max"]
 
@@ -192,7 +196,7 @@ class ValidityTests:
             a, b = tf[max(j[r] - 1, 0)], tf[min(j[r] + 1, last[r])]
             v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
                            a, b, int(entry[r]), bool(terminal[r]), start=0.5 * (a + b) if rising0[r] or rising1[r]
-                           else tf[j[r]])[1]
+                           else tf[j[r]], value_only=_KEEP_TAU * scale[r])[1]
             best[r] = max(best[r], v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
@@ -303,22 +307,39 @@ def _polynomial_guard_function(system, mode, ncol):
     return cached_function(system, ("validity:poly", mode, ncol), build)
 
 
-def refine_max(system, c, X, p, mode, k, s, a, b, entry=0, terminal=False, xatol=1e-13, start=None):
+def refine_max(system, c, X, p, mode, k, s, a, b, entry=0, terminal=False, xatol=1e-13, start=None,
+               value_only=None):
     """(tau*, value): the maximum on [a, b] of the signed guard s g_k along the collocation
     polynomial of segment states X, divided by tau^entry (1 - tau)^terminal: Newton's method on
     the derivative (exact first and second derivatives along the polynomial), kept inside the
     bracket that the sign of the derivative narrows, bisection where a Newton step leaves it.
-    Only interior points are evaluated (the deflation vanishes at the segment's ends)."""
-    f = _polynomial_guard_function(system, mode, c.ncol)
+    Only interior points are evaluated (the deflation vanishes at the segment's ends).
+
+    ``value_only`` (a threshold): only the maximum's value is wanted, not tau* to ``xatol``:
+    once the value is above the threshold in magnitude, stop as soon as the gain the Newton step
+    predicts, d1^2 / (2 |d2|), is at the rounding level of the value (the value is then exact to
+    rounding although tau* is known only to about the square root of it; near the maximum the
+    derivative's rounding noise would otherwise keep Newton from reaching ``xatol`` and leave
+    the bracket to shrink by bisection, ~35 calls).  A value below the threshold (a test near
+    its zero, whose sign and location are decided at rounding level) is refined to ``xatol``."""
+    ins, outs, call = _polynomial_guard_function(system, mode, c.ncol).buffers()
     Xv = np.asarray(X, dtype=float).reshape(-1, c.n) if np.ndim(X) == 1 else np.asarray(X, dtype=float)
-    mesh, hs = c.mesh, c.h
-    e, t = float(entry), 1.0 if terminal else 0.0
+    mesh, hs, ncol, last = c.mesh.tolist(), c.h.tolist(), c.ncol, c.ntst - 1
+    ins[4][:] = float(entry)
+    ins[5][:] = 1.0 if terminal else 0.0
+    ins[6][:] = p
+    interval = [-1]
 
     def ev(x):
-        j = int(np.clip(np.searchsorted(mesh, x, side="right") - 1, 0, c.ntst - 1))
-        h = hs[j]
-        v, d1, d2 = f(Xv[j * c.ncol:(j + 1) * c.ncol + 1].ravel(), (x - mesh[j]) / h, h, mesh[j], e, t, p)
-        return s * v[k], s * d1[k], s * d2[k]
+        # the compiled call through its buffers; only the interval's data change with it
+        j = min(max(bisect.bisect_right(mesh, x) - 1, 0), last)
+        if j != interval[0]:
+            interval[0] = j
+            ins[0][:] = Xv[j * ncol:(j + 1) * ncol + 1].ravel()
+            ins[2][0], ins[3][0] = hs[j], mesh[j]
+        ins[1][0] = (x - mesh[j]) / hs[j]
+        call()
+        return s * float(outs[0][k]), s * float(outs[1][k]), s * float(outs[2][k])
 
     lo, hi = float(a), float(b)
     x = 0.5 * (lo + hi) if start is None else float(start)
@@ -332,6 +353,8 @@ def refine_max(system, c, X, p, mode, k, s, a, b, entry=0, terminal=False, xatol
         elif d1 < 0:
             hi = x
         else:
+            break
+        if value_only is not None and abs(v) > value_only and d2 < 0 and d1 * d1 <= -8.0 * d2 * _EPS * abs(v):
             break
         xn = x - d1 / d2 if d2 < 0 else np.nan
         if not lo < xn < hi:
