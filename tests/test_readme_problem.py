@@ -10,6 +10,7 @@ import re
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -83,9 +84,18 @@ def test_continuation_from_the_linear_orbit_finds_the_grazing_and_the_folds(fold
     assert len(sn) == 2 and sn[0] < grazing_period() < sn[1] < grazing_period() + 0.01
     with h5py.File(out, "r") as f:
         pts = f["branches/free/points"]
-        T, stable = pts["param"][:], pts["stable"][:]
+        T, stable, xmax = pts["param"][:], pts["stable"][:], pts["x_max"][:]
     below = T < grazing_period() - 1e-3
     assert stable[below & (T < sn[0])].all()  # the linear orbit is stable below the stop
+    # without monitors.py the problem's coordinates give the monitors (max/min over the orbit at
+    # the collocation basis points, display unit mm): on the linear orbit x_max is its amplitude
+    lin = T < sn[0]
+    amp = 1e3 * np.array([free_orbit(t)[2] for t in T[lin]])
+    assert np.all(xmax[lin] <= amp * (1 + 1e-9)) and np.all(xmax[lin] >= amp * (1 - 5e-3))  # sampled: 1 - cos(pi / points per period)
+    from hybridcont.io.hdf5 import read_branch
+    from hybridcont.plot.figures import default_monitors
+
+    assert default_monitors(read_branch(out, "free")) == ["x_max"]  # not the period (= T) or the clock
 
 
 def test_basins_find_both_orbits_and_tell_them_apart(folder, tmp_path):

@@ -562,4 +562,38 @@ def load_problem(path, **options) -> Problem:
         except Exception as exc:
             raise _user_error(exc, mon_file, "cannot load monitors.py") from None
         prob.orbit_monitors = getattr(mmod, "orbit_monitors", None)
+    if prob.orbit_monitors is None:
+        prob.orbit_monitors = default_orbit_monitors(prob)
     return prob
+
+
+def default_orbit_monitors(problem: Problem):
+    """The monitors of a problem folder without ``monitors.py``: the largest and the smallest
+    value over the orbit of every coordinate that does not depend on a drift state (as AUTO
+    prints MAX/MIN of each component), ``<name>_max`` / ``<name>_min`` in the coordinate's
+    display unit, taken at the collocation basis points (exact at segment ends, within the
+    collocation error inside).  None when every coordinate drifts."""
+    from .units import si_factor
+
+    drift = set(problem.relative_coordinates())
+    names = [n for n in problem.coordinates if n not in drift]
+    if not names:
+        return None
+    units = [problem.coordinates[n].shown_unit for n in names]
+    factors = [1.0 / si_factor(u) for u in units]
+
+    def orbit_monitors(ctx):
+        f = problem._coord_fun(names)
+        cols = []
+        for i in range(ctx.S):
+            X = ctx.values(i)
+            npts = X.shape[1]
+            cols.append(f.map(npts)(X, ca.repmat(ctx.p, 1, npts)))
+        C = ca.horzcat(*cols)
+        out = {}
+        for j, (n, u) in enumerate(zip(names, units)):
+            out[f"{n}_max"] = (ca.mmax(C[j, :]) * factors[j], u)
+            out[f"{n}_min"] = (ca.mmin(C[j, :]) * factors[j], u)
+        return out
+
+    return orbit_monitors

@@ -1,6 +1,7 @@
 """Plots (matplotlib, Agg backend: PNG files, no screen needed)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -354,12 +355,26 @@ def default_monitors(br) -> list:
             declared = []
         if declared:
             return declared
+    # in the problem's order of its monitors (the file lists them alphabetically); a monitor that
+    # is an affine function of the parameter (the period of a forced orbit, a clock's maximum)
+    # only after those that carry information
+    try:
+        order = list(json.loads(br["attrs"].get("monitor_units") or "{}"))
+    except (TypeError, ValueError):
+        order = []
+    avail = [m for m in order if m in avail] + [m for m in avail if m not in order]
+    par = np.asarray(br["points"]["param"], float)
+    varying, affine = [], []
     for m in avail:
         v = np.asarray(br["points"][m], float)
-        v = v[np.isfinite(v)]
-        if len(v) and np.ptp(v) > 1e-9 * (1.0 + np.max(np.abs(v))):
-            return [m]
-    return avail[:1]
+        ok = np.isfinite(v) & np.isfinite(par)
+        v, x = v[ok], par[ok]
+        if not len(v) or np.ptp(v) <= 1e-9 * (1.0 + np.max(np.abs(v))):
+            continue
+        A = np.column_stack([x, np.ones_like(x)])
+        resid = v - A @ np.linalg.lstsq(A, v, rcond=None)[0]
+        (affine if np.max(np.abs(resid)) <= 1e-9 * (1.0 + np.max(np.abs(v))) else varying).append(m)
+    return (varying or affine or avail)[:1]
 
 
 _MEANING = {"SN": "fold (SN)", "GR": "grazing (GR)", "MS": "mode-sequence change (MS)", "PD": "period doubling (PD)",
