@@ -555,3 +555,31 @@ def test_bordered_solve_sparse_matches_dense_solution():
         x, y = np.linalg.solve(M, e), np.linalg.solve(M.T, e)
         v, g, w = bordered_solve(J, b, c)
         assert np.max(np.abs(v - x[:40])) < 1e-12 and abs(g - x[40]) < 1e-12 and np.max(np.abs(w - y[:40])) < 1e-12
+
+
+def test_matrices_on_a_shared_pattern_are_the_matrices_scipy_builds():
+    """core.linalg builds the bordered matrices of continuation on one pattern without scipy's
+    constructor (csc_on_pattern): they equal scipy's own [J; rows], and their factorization
+    solves a random system to rounding (checked against LAPACK on the dense matrix)."""
+    import scipy.sparse as sp_
+
+    from hybridcont.core.linalg import augment, csc_on_pattern, csc_template, factorize
+
+    rng = np.random.default_rng(3)
+    n = 40
+    J = sp_.random(n - 1, n, density=0.15, format="csc", random_state=4) + sp_.eye(n - 1, n, format="csc") * 5.0
+    J = J.tocsc()
+    J.sort_indices()
+    template = csc_template(J.indices, J.indptr, J.shape)
+    for _ in range(3):
+        vals = rng.standard_normal(J.nnz)
+        A = csc_on_pattern(template, vals)
+        ref = sp_.csc_matrix((vals, J.indices, J.indptr), shape=J.shape)
+        assert A.has_sorted_indices and abs(A - ref).max() == 0.0
+        row = rng.standard_normal((1, n))
+        M = augment(A, row)
+        dense = np.vstack([ref.toarray(), row])
+        assert np.array_equal(M.toarray(), dense)
+        b = rng.standard_normal(n)
+        x = factorize(M).solve(b)
+        assert np.max(np.abs(x - np.linalg.solve(dense, b))) < 1e-10 * (1.0 + np.max(np.abs(x)))

@@ -23,7 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["Factorization", "factorize", "augment", "append_columns", "perm_sign", "LINALG_STATS", "PIVOT_THRESHOLD"]
+__all__ = ["Factorization", "factorize", "augment", "append_columns", "perm_sign", "csc_template", "csc_on_pattern",
+           "LINALG_STATS", "PIVOT_THRESHOLD"]
 
 #: cumulative time (s) and count of factorizations and solves, for benchmarks
 #: (reset with ``LINALG_STATS.update(time=0.0, count=0)``)
@@ -146,6 +147,25 @@ def perm_sign(perm) -> int:
 
 
 
+def csc_template(indices, indptr, shape) -> sp.csc_matrix:
+    """A csc matrix on the given index arrays with its pattern flags (sorted indices, canonical
+    format) computed once: the template of :func:`csc_on_pattern`."""
+    M = sp.csc_matrix(shape, dtype=float)
+    M.data, M.indices, M.indptr = np.zeros(len(indices)), indices, indptr
+    M.has_sorted_indices, M.has_canonical_format  # noqa: B018  (computed and kept by scipy)
+    return M
+
+
+def csc_on_pattern(template, data) -> sp.csc_matrix:
+    """The csc matrix with ``template``'s index arrays and pattern flags and the values ``data``,
+    without scipy's constructor and its index scans (on the small systems of continuation they
+    cost more than the numerical work); the index arrays are shared, not copied."""
+    M = object.__new__(type(template))
+    M.__dict__.update(template.__dict__)
+    M.data = data
+    return M
+
+
 def factorize(M) -> Factorization:
     """LU of ``M`` (sparse: SuperLU with the column ordering of its pattern reused; dense:
     LAPACK).  Raises ``np.linalg.LinAlgError`` when ``M`` is exactly singular."""
@@ -174,9 +194,8 @@ def factorize(M) -> Factorization:
             elif order[0] == "natural":
                 f = Factorization(spla.splu(M, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD))
             else:
-                perm, gather, indices, indptr = order[2]
-                Mp = sp.csc_matrix(M.shape, dtype=float)
-                Mp.data, Mp.indices, Mp.indptr = M.data[gather], indices, indptr
+                perm, gather, template = order[2]
+                Mp = csc_on_pattern(template, M.data[gather])
                 f = Factorization(spla.splu(Mp, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD), perm)
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise np.linalg.LinAlgError(str(exc)) from exc
@@ -199,12 +218,12 @@ def _choose_ordering(M):
 
 
 def _column_gather(M, perm):
-    """(perm, data gather index, indices, indptr) of M[:, perm] for M's pattern."""
+    """(perm, data gather index, csc template) of M[:, perm] for M's pattern."""
     counts = np.diff(M.indptr)[perm]
     indptr = np.concatenate([[0], np.cumsum(counts)]).astype(M.indptr.dtype)
     starts = M.indptr[perm]
     gather = np.repeat(starts - indptr[:-1], counts) + np.arange(indptr[-1])
-    return perm, gather, M.indices[gather], indptr
+    return perm, gather, csc_template(M.indices[gather], indptr, M.shape)
 
 
 def augment(J, rows):
@@ -225,14 +244,13 @@ def augment(J, rows):
         indices[pos_J] = J.indices
         indices[pos_R] = np.tile(n + np.arange(k), N)
         idx_dtype = np.int32 if indptr[-1] < 2 ** 31 - 1 else np.int64
-        lay = _AUGMENTS.put(J, (indices.astype(idx_dtype), indptr.astype(idx_dtype), pos_J, pos_R), (k,))
-    indices, indptr, pos_J, pos_R = lay
-    data = np.empty(len(indices))
+        template = csc_template(indices.astype(idx_dtype), indptr.astype(idx_dtype), (n + k, N))
+        lay = _AUGMENTS.put(J, (template, pos_J, pos_R), (k,))
+    template, pos_J, pos_R = lay
+    data = np.empty(len(template.indices))
     data[pos_J] = J.data
     data[pos_R] = rows.T.ravel()
-    M = sp.csc_matrix((J.shape[0] + k, J.shape[1]), dtype=float)
-    M.data, M.indices, M.indptr = data, indices, indptr
-    return M
+    return csc_on_pattern(template, data)
 
 
 def append_columns(J, cols):

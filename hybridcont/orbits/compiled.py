@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.linalg import csc_on_pattern, csc_template
 from .sequences import exit_chain, exit_index, projection_function
 
 __all__ = ["SignatureEvaluator", "MonitorContext", "CscLayout", "Buffered", "cached_function"]
@@ -361,13 +362,8 @@ class CscLayout:
         idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
         self.indices = rows[order].astype(idx_dtype)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
+        self._template = csc_template(self.indices, self.indptr, shape)
 
     def matrix(self, values) -> sp.csc_matrix:
-        return _csc(np.asarray(values)[self.order], self.indices, self.indptr, self.shape)
+        return csc_on_pattern(self._template, np.asarray(values)[self.order])
 
-
-def _csc(data, indices, indptr, shape) -> sp.csc_matrix:
-    """csc_matrix on given index arrays without checks or copies (they are shared)."""
-    M = sp.csc_matrix(shape, dtype=float)
-    M.data, M.indices, M.indptr = data, indices, indptr
-    return M
