@@ -223,20 +223,22 @@ def test_change_exactly_at_the_poincare_section():
 # --------------------------------------------------------------------------
 # the restart on its own
 # --------------------------------------------------------------------------
-def _located(problem, pv, parameter, q_range, settings):
-    """The first located change of the start orbit's signature: (LocatedChange input, sp)."""
+def _located(problem, pv, parameter, q_range, settings, held=None):
+    """The first located change of the start orbit's signature: (LocatedChange input, sp).  With
+    ``held`` ({parameter: value}), a curve: that parameter freed too and held by a monitor."""
     res = _start(problem, pv, [0.5, 0.0], "n")
     bvp, U0 = HybridOrbitBVP.from_simulation(res, ntst=OS.ntst, ncol=OS.ncol)
     U = bvp.solve(U0, pv)
-    sp = SignatureProblem(problem, bvp, pv, [parameter], [1.0], OS)
+    params = [parameter] + list(held or ())
+    sp = SignatureProblem(problem, bvp, pv, params, [1.0] * len(params), OS)
     sp.set_reference(U, pv)
     st = settings.replace(bounds={parameter: q_range}, direction_monitor=parameter, detect_branch_points=False)
     hook = (lambda pt: HookAction.RESTART if isinstance(pt.label, Change) else None)
     pts = list(iterate(sp.continuation_problem(), PseudoArclength(), st, sp.join(U, pv),
-                       test_functions=sp.test_functions(), callback=hook))
+                       test_functions=sp.test_functions(), callback=hook, active=held))
     pt = pts[-1]
     assert isinstance(pt.label, Change)
-    return restarts.LocatedChange(problem, sp, pt, pt.label, OS, 1, None, None, pts[-2]), sp
+    return restarts.LocatedChange(problem, sp, pt, pt.label, OS, 1, None, None, pts[-2], held=held), sp
 
 
 def test_swap_found_among_local_changes_without_simulation(monkeypatch):
@@ -307,17 +309,19 @@ def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
     assert any("turn-back" in why for _, _, why in res.tried)
 
 
+@pytest.mark.parametrize("curve", [False, True], ids=["branch", "curve"])
 @pytest.mark.parametrize("earlier_went", ["the same way", "the other way"])
-def test_closed_only_along_an_earlier_stretch_travelled_the_same_way(monkeypatch, earlier_went):
+def test_closed_only_along_an_earlier_stretch_travelled_the_same_way(monkeypatch, earlier_went, curve):
     """A candidate whose first step runs along an earlier piece of its own sequence closes the
     branch only if the branch went that way along the piece (it has come round); running along
     that piece against its direction is going back (a turn-back, refused), never 'closed'.  Seen
     on the capsule (fig5 at Pd = 205 mN): after a grazing that ends a stuck segment, the orbit
     without the contact fired the same guard at once and the next candidate (the sequence just
     left) ran back up along its own points; the run reported 'closed' with a quarter of the
-    lower sheet missing."""
+    lower sheet missing.  The same tests hold on a curve (here pb freed and held at 3 by its
+    monitor): the new sequence's trial step is taken along the curve's full tangent."""
     P = switches()
-    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings())
+    lc, sp = _located(P, np.array([1.0, 3.0]), "pa", (0.5, 5.0), _settings(), held={"pb": 3.0} if curve else None)
     monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
     seen = []
     orient = restarts.orient

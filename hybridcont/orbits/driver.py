@@ -49,7 +49,7 @@ from ..status import Status
 from .bvp import HybridOrbitBVP
 from .labels import Change, Kind
 from .restarts import (BranchMemory, FalseAlarm, Joins, LocatedChange, Refusal, Restart, forcing_periods,
-                       held_sensitivity, orbit_coordinates, restart)
+                       held_sensitivity, orbit_coordinates, restart, step_beyond)
 from .signature import OrbitSettings, SignatureProblem
 from .switching import fold_sides, pd_emanation, period_doubling_start
 
@@ -383,7 +383,9 @@ class _Tracer:
                 self._flush(hs)
                 return end
             res = restart(LocatedChange(self.problem, sp, located, located.label, self.os, self.k_per,
-                                        self.monitors_fn, hs.travel, hs.before), self.memory, log=self.log)
+                                        self.monitors_fn, hs.travel, hs.before,
+                                        held=dict(self.active) if len(self.params) > 1 else None),
+                          self.memory, log=self.log)
             if isinstance(res, Restart):
                 sp_new = self._signature_problem(res.bvp, res.U, res.p)
                 end = self._degenerate(sp_new, located, f"on the sequence beyond ({res.how})",
@@ -735,57 +737,83 @@ def _mismatch(system, bvp, U, k):
     """How far the period-k orbit (bvp, U) is from repeating itself after fewer forcing periods:
     the smallest relative distance between its initial state and the state just after an earlier
     pass through the Poincare section (in the same mode; inf if there is none)."""
+    return min((float(np.max(np.abs(v))) for _, v in _pass_differences(system, bvp, U, k)), default=math.inf)
+
+
+def _pass_differences(system, bvp, U, k):
+    """``(i, d)`` per earlier pass through the Poincare section that starts segment i + 1 in the
+    orbit's first mode: d, the state there minus the initial state (periodic coordinates,
+    relative to the initial state's size)."""
     if system.poincare is None:
-        return math.inf
+        return []
     per = system.periodic_mask
     parts = bvp.unpack(U)
     z0 = parts[0][0][0]
     sig = bvp.signature
-    best = math.inf
+    out = []
     for i in range(len(sig) - 1):
         passes = forcing_periods(system, sig[:i + 1])
         if 0 < passes < k and k % passes == 0 and sig[i + 1].mode == sig[0].mode:
-            x = parts[i + 1][0][0]
-            best = min(best, float(np.max(np.abs(x[per] - z0[per]))) / (1.0 + float(np.max(np.abs(z0[per])))))
-    return best
+            out.append((i, (parts[i + 1][0][0][per] - z0[per]) / (1.0 + float(np.max(np.abs(z0[per]))))))
+    return out
 
 
 def _locate_merge(sp, held, system, k, a, b, tol=MERGE_TOL):
-    """The point between core points ``a`` (a period-k orbit) and ``b`` (the lower-period orbit
-    traversed k/j times) where the period-k orbits end: bisection on the pseudo-arclength of
-    the step a -> b, each trial point converged on the curve (the BVP, the ``held`` monitors at
-    their values, the arclength); the first point of the lower-period orbit is returned (at the
-    end the two families meet, so it is that end to the bisection's resolution)."""
-    import scipy.sparse as sp_
-
-    from ..core.newton import newton
-
+    """The point near core points ``a`` (a period-k orbit) and ``b`` (the lower-period orbit
+    traversed k/j times) where the period-k orbits end: a march along the period-k family from
+    a, then bisection on the pseudo-arclength along a's tangent, each trial point converged on
+    the curve (the BVP, the ``held`` monitors at their values, the arclength); returns the
+    bracket's far end (at the end the families meet, so it is that end to the bisection's
+    resolution; ``b`` if no bracket is found)."""
     cp = sp.continuation_problem()
-    mons = {m.name: m for m in cp.monitors}
-    rows = [(mons[name], float(v)) for name, v in held.items()]
     t = np.asarray(a.tangent, float)
     ua, ub = np.asarray(a.u, float), np.asarray(b.u, float)
     h = float(t @ (ub - ua))
 
-    def fun(u, s):
-        return np.concatenate([cp.residual(u), [m.fun(u) - v for m, v in rows], [t @ (u - ua) - s]])
+    # the signed distance from repeating, along the difference at a: positive on a's side, negative
+    # on the phase-shifted copies beyond the end (the same family through it), 0 on the
+    # lower-period orbit: bisection on "not positive" finds the end whichever family a trial
+    # point converges to
+    diffs = dict(_pass_differences(system, sp.bvp, sp.split(ua)[0], k))
+    i_a = min(diffs, key=lambda i: float(np.max(np.abs(diffs[i]))))
+    d_a = diffs[i_a] / float(np.linalg.norm(diffs[i_a]))
 
-    def jac(u):
-        extra = np.array([np.asarray(m.grad(u), float).ravel() for m, _ in rows] + [t])
-        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(extra)], format="csc")
+    def ahead(u):
+        d = dict(_pass_differences(system, sp.bvp, sp.split(u)[0], k)).get(i_a)
+        return d is not None and float(d @ d_a) > tol
 
-    lo, hi, u_hi = 0.0, h, ub
+    def solve(s, guess):
+        return step_beyond(sp, cp, a, s, held, guess=guess, strict=True)[0]
+
+    # march along the period-k family from a (secant predictor) until a point is not ahead: the
+    # core's step may have landed on the lower-period orbit short of the end (the two families
+    # cross there at an angle), so the end can lie beyond b's arclength
+    lo, u_lo, slope, step = 0.0, ua, t, 0.25 * h
+    hi = u_hi = None
+    while hi is None and lo < 4.0 * h and step > 1e-12 * abs(h):
+        u = solve(lo + step, u_lo + step * slope)
+        if u is None:
+            step *= 0.5
+        elif ahead(u):
+            slope, lo, u_lo, step = (u - u_lo) / step, lo + step, u, min(1.5 * step, 0.5 * h)
+        else:
+            hi, u_hi = lo + step, u
+    if hi is None:
+        return ub
     for _ in range(60):
         if not hi - lo > 1e-10 * abs(h):
             break
-        mid = 0.5 * (lo + hi)
-        res = newton(lambda u: fun(u, mid), jac, ua + (mid / h) * (ub - ua), tol=1e-10, max_iter=20)
-        if not res.converged:
+        for frac in (0.5, 0.25, 0.75):  # next to the end the system is nearly singular: other points
+            mid = lo + frac * (hi - lo)
+            u = solve(mid, u_lo + frac * (u_hi - u_lo))
+            if u is not None:
+                break
+        if u is None:
             break
-        if _mismatch(system, sp.bvp, sp.split(res.x)[0], k) <= tol:
-            hi, u_hi = mid, res.x
+        if ahead(u):
+            lo, u_lo = mid, u
         else:
-            lo = mid
+            hi, u_hi = mid, u
     return u_hi
 
 

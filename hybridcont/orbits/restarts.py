@@ -35,7 +35,10 @@ to their values at the change), be a valid hybrid orbit with a margin, and, once
 on in the direction of travel: its orientation is chosen by a trial step each way (the way on
 which it stays valid wins; ties go to the way whose motion - measured on the main parameter, the
 monitors and the state at the Poincare section, a representation that does not depend on the
-signature - agrees with the motion that brought the branch to the change).  A candidate is
+signature - agrees with the motion that brought the branch to the change; on a curve, several
+free parameters and monitors held fixed (``LocatedChange.held``), the trial steps go along the
+curve's full tangent, extra parameters included, with the held monitors at their values, and a
+tie goes to the main parameter's direction of travel).  A candidate is
 refused if that trial step runs back along the points just computed (the angle between its
 motion and the nearest stretch of the branch is small, that stretch is the piece that led here
 and has the candidate's signature, or it is an earlier piece of that signature travelled
@@ -86,6 +89,7 @@ class LocatedChange:
     monitors_fn: object = None
     travel: np.ndarray | None = None  # motion (orbit coordinates) that brought the branch here
     previous: object = None  # the point of the branch before the located one (its test values)
+    held: dict | None = None  # on a curve: the monitors held fixed and their values
 
     @property
     def param(self) -> float:
@@ -322,23 +326,35 @@ def pack_simulated(problem, bvp, res, fake, p):
     return bvp.pack([(Z - np.where(drift, off, 0.0)[None, :], T) for Z, T in parts])
 
 
-def step_beyond(sp, cp, pt, delta):
-    """Solve the old BVP at arclength ``delta`` beyond point ``pt`` along its tangent."""
+def _held_rows(cp, held):
+    """(monitor, value) of the monitors ``held`` fixed on a curve (none on a branch)."""
+    mons = {m.name: m for m in cp.monitors}
+    return [(mons[k], float(v)) for k, v in (held or {}).items()]
+
+
+def step_beyond(sp, cp, pt, delta, held=None, *, guess=None, strict=False):
+    """Solve the old BVP at arclength ``delta`` beyond point ``pt`` along its tangent (on a curve
+    with the ``held`` monitors at their values), from ``guess`` (default: the linear predictor).
+    Returns ``(u, tangent)``; where Newton fails, u is the predictor (None if ``strict``)."""
     from ..core.newton import newton
 
     t = np.asarray(pt.tangent, float)
     u0 = np.asarray(pt.u, float)
+    rows = _held_rows(cp, held)
 
     def fun(u):
-        return np.append(cp.residual(u), t @ (u - u0) - delta)
+        return np.concatenate([cp.residual(u), [m.fun(u) - v for m, v in rows], [t @ (u - u0) - delta]])
 
     def jac(u):
         import scipy.sparse as sp_
 
-        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(t[None, :])], format="csc")
+        extra = np.array([np.asarray(m.grad(u), float).ravel() for m, _ in rows] + [t])
+        return sp_.vstack([cp.jacobian(u), sp_.csr_matrix(extra)], format="csc")
 
-    res = newton(fun, jac, u0 + delta * t, tol=1e-11, max_iter=20)
-    return (res.x if res.converged else u0 + delta * t), t
+    res = newton(fun, jac, u0 + delta * t if guess is None else guess, tol=1e-11, max_iter=20)
+    if res.converged:
+        return res.x, t
+    return (None if strict else u0 + delta * t), t
 
 
 def _simulated_signature(problem, sp, U, p, orbit_settings, monitors_fn, k_per):
@@ -443,39 +459,44 @@ def _n_invalid(vals):
     return sum(1 for label, v in vals.items() if label.invalid(v))
 
 
-def _null_vector(sp, cp, u):
+def _null_vector(sp, cp, u, held=None):
+    """The tangent of the new signature's branch (on a curve: with the held monitors' rows)."""
     import scipy.sparse as sp_
 
     from ..core.newton import solve_linear
 
     J = cp.jacobian(u)
+    rows = [np.asarray(m.grad(u), float).ravel() for m, _ in _held_rows(cp, held)]
     rng = np.random.default_rng(0)
     r = rng.standard_normal(J.shape[1])
-    t = solve_linear(sp_.vstack([J, sp_.csr_matrix(r[None, :])], format="csc"), np.append(np.zeros(J.shape[0]), 1.0))
+    M = sp_.vstack([J, sp_.csr_matrix(np.array(rows + [r]))], format="csc")
+    t = solve_linear(M, np.append(np.zeros(M.shape[0] - 1), 1.0))
     return t / np.linalg.norm(t)
 
 
-def orient(problem, cand, sp_old, orbit_settings, delta, prefer, travel=None, memory=None, origin=None):
+def orient(problem, cand, sp_old, orbit_settings, delta, prefer, travel=None, memory=None, origin=None, held=None):
     """Orientation of the new piece: a trial step each way along the null vector of the new
-    signature's problem.  The way on which the new sequence stays valid wins; on a tie, the way
+    signature's problem (on a curve, ``held`` monitors fixed: the curve's full tangent, the extra
+    parameters included).  The way on which the new sequence stays valid wins; on a tie, the way
     whose motion in orbit coordinates agrees with ``travel`` (the motion that brought the branch
-    to the change), else the one closer to ``prefer``.  Returns ``(tangent, probe_coordinates)``
-    (tangent None with several free parameters: the core chooses)."""
+    to the change), else the one closer to ``prefer``.  Returns ``(tangent, probe_coordinates)``."""
     from ..core.continuation import ContinuationPoint
 
     bvp, U, p, _ = cand
     sp = SignatureProblem(problem, bvp, p, sp_old.params, sp_old.factors, orbit_settings)
+    # the conditions a curve holds (fold, pd, grazings) are monitors of the old problem: the same here
+    sp.fold_condition, sp.pd_condition, sp.graze = sp_old.fold_condition, sp_old.pd_condition, list(sp_old.graze)
     sp.set_reference(U, p)
     cp = sp.continuation_problem()
     u = sp.join(U, p)
     try:
-        t = _null_vector(sp, cp, u)
-    except np.linalg.LinAlgError:
-        return prefer, None
+        t = _null_vector(sp, cp, u, held)
+    except (np.linalg.LinAlgError, RuntimeError):
+        return (prefer if not held else None), None
     scores, probes = {}, {}
     for sgn in (1.0, -1.0):
         pt = ContinuationPoint(0, 0, u, sgn * t, {}, 0.0, 0)
-        ub, _ = step_beyond(sp, cp, pt, delta)
+        ub, _ = step_beyond(sp, cp, pt, delta, held)
         scores[sgn] = _n_invalid(sp.validity(ub))
         Ub, pb = sp.split(ub)
         probes[sgn] = orbit_coordinates(bvp, Ub, pb, _monitors_of(bvp, Ub, pb, sp))
@@ -483,7 +504,10 @@ def orient(problem, cand, sp_old, orbit_settings, delta, prefer, travel=None, me
         sgn = 1.0 if scores[1.0] < scores[-1.0] else -1.0
         return sgn * t, probes[sgn]
     sgn = 1.0 if prefer is None or float(np.dot(prefer, t)) >= 0 else -1.0
-    if travel is not None and origin is not None and memory is not None:
+    if travel is not None and origin is not None and memory is not None and not held:
+        # (on a curve a tie goes to ``prefer``, the main parameter's direction of travel: the
+        # orbit coordinates' rates change at the change, and near it the probes' offset from the
+        # located point, not the trial step, would decide the cosines)
         s = memory.scale((probes[1.0], probes[-1.0], origin))
         along = [float(((probes[g] - origin) / s) @ (travel / s)) for g in (1.0, -1.0)]
         norms = [float(np.linalg.norm((probes[g] - origin) / s)) * float(np.linalg.norm(travel / s)) for g in (1.0, -1.0)]
@@ -672,7 +696,7 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
 
     def step(fac):
         if fac not in beyond:
-            beyond[fac] = step_beyond(sp, cp, lc.point, os_.restart_step * fac)[0]
+            beyond[fac] = step_beyond(sp, cp, lc.point, os_.restart_step * fac, lc.held)[0]
         return beyond[fac]
 
     U_s, p_s = sp.split(lc.point.u)
@@ -706,9 +730,9 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         else:
             prefer[-sp.nf] = direction
         tangent, probe = None, None
-        if sp.nf == 1:
+        if sp.nf == 1 or lc.held:
             tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
-                                    origin)
+                                    origin, lc.held if sp.nf > 1 else None)
         piece, forward = memory.retrace(probe, origin) if probe is not None else (None, False)
         if piece is not None and memory.signature_of.get(piece) not in (None, tuple(bvp.signature)):
             piece = None  # close to computed points of another sequence: other orbits, not a re-trace
