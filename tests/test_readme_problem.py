@@ -91,7 +91,7 @@ def test_continuation_from_the_linear_orbit_finds_the_grazing_and_the_folds(fold
     # the collocation basis points, display unit mm): on the linear orbit x_max is its amplitude
     lin = T < sn[0]
     amp = 1e3 * np.array([free_orbit(t)[2] for t in T[lin]])
-    assert np.all(xmax[lin] <= amp * (1 + 1e-9)) and np.all(xmax[lin] >= amp * (1 - 5e-3))  # sampled: 1 - cos(pi / points per period)
+    assert np.all(xmax[lin] <= amp * (1 + 1e-6)) and np.all(xmax[lin] >= amp * (1 - 1e-4))  # sampled at 32 points per mesh interval
     from hybridcont.io.hdf5 import read_branch
     from hybridcont.plot.figures import default_monitors
 

@@ -571,8 +571,9 @@ def default_orbit_monitors(problem: Problem):
     """The monitors of a problem folder without ``monitors.py``: the largest and the smallest
     value over the orbit of every coordinate that does not depend on a drift state (as AUTO
     prints MAX/MIN of each component), ``<name>_max`` / ``<name>_min`` in the coordinate's
-    display unit, taken at the collocation basis points (exact at segment ends, within the
-    collocation error inside).  None when every coordinate drifts."""
+    display unit, taken on the collocation polynomials at 32 points per mesh interval (exact at
+    segment ends; inside within 1 - cos(pi / (32 ntst)) of the orbit's extent plus the collocation
+    error).  None when every coordinate drifts."""
     from .units import si_factor
 
     drift = set(problem.relative_coordinates())
@@ -586,7 +587,7 @@ def default_orbit_monitors(problem: Problem):
         f = problem._coord_fun(names)
         cols = []
         for i in range(ctx.S):
-            X = ctx.values(i)
+            X = ctx.fine_values(i, 32)
             npts = X.shape[1]
             cols.append(f.map(npts)(X, ca.repmat(ctx.p, 1, npts)))
         C = ca.horzcat(*cols)

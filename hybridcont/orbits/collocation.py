@@ -806,3 +806,37 @@ def solve_segment_bvp(segment: SegmentCollocation, X0, T0: float, p0=None, *,
         ps[free_params] = zs[nz - len(free_params):]
     return SegmentBVPResult(seg, Xs, Ts, ps, bool(res.converged), res,
                             {"n_unknowns": nz, "jacobian_nnz": int(system.jacobian_function.nnz_out(0))})
+
+
+# --------------------------------------------------------------------------
+# interpolation of a segment's collocation polynomials to other points
+# --------------------------------------------------------------------------
+_WEIGHTS: dict = {}
+
+
+def interpolation_weights(c, tau):
+    """(B, idx) for a :class:`SegmentCollocation` ``c`` and points ``tau`` in [0, 1]: the states
+    at ``tau`` are ``einsum("ki,kin->kn", B, X[idx])`` (as :meth:`SegmentCollocation.evaluate`,
+    whose arithmetic it repeats)."""
+    tau = np.asarray(tau, float)
+    j = np.clip(np.searchsorted(c.mesh, tau, side="right") - 1, 0, c.ntst - 1)
+    s = (tau - c.mesh[j]) / c.h[j]
+    B = lagrange_matrix(c.scheme.nodes, s)
+    idx = j[:, None] * c.ncol + np.arange(c.ncol + 1)[None, :]
+    return B, idx
+
+
+def interpolation_matrix(c, tau):
+    """The (npts x K) CasADi matrix W with states_at_tau = X W (X: n x npts basis values of ``c``),
+    computed once per mesh and grid."""
+    tau = np.asarray(tau, float)
+    key = (c.ncol, c.mesh.tobytes(), tau.tobytes())
+    W = _WEIGHTS.get(key)
+    if W is None:
+        B, idx = interpolation_weights(c, tau)
+        K, m1 = B.shape
+        W = ca.DM(sp.csc_matrix((B.ravel(), (idx.ravel(), np.repeat(np.arange(K), m1))), shape=(c.npts, K)))
+        if len(_WEIGHTS) > 256:
+            _WEIGHTS.clear()
+        _WEIGHTS[key] = W
+    return W

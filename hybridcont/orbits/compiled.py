@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.linalg import csc_on_pattern, csc_template
+from .collocation import interpolation_matrix
 from .sequences import exit_chain, exit_index, projection_function
 
 __all__ = ["SignatureEvaluator", "MonitorContext", "CscLayout", "Buffered", "cached_function"]
@@ -139,6 +140,12 @@ class MonitorContext:
 
     def values(self, i):
         return self.bvp._X(self.U, i)
+
+    def fine_values(self, i, per_interval: int = 8):
+        """``n x K`` states of segment ``i`` on a uniform grid of ``per_interval`` points per mesh
+        interval (the collocation polynomials; for extrema that do not fall on basis points)."""
+        c = self.bvp.colls[i]
+        return ca.mtimes(self.values(i), interpolation_matrix(c, np.linspace(0.0, 1.0, per_interval * c.ntst + 1)))
 
     def start(self, i):
         return self.values(i)[:, 0]

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from .sequences import exit_chain, exit_index
-from .collocation import collocation_scheme, lagrange_coefficients, lagrange_matrix
+from .collocation import collocation_scheme, interpolation_matrix, lagrange_coefficients, lagrange_matrix
 from .compiled import Buffered, cached_function
 from .labels import Change
 
@@ -221,7 +221,7 @@ def _validity_function(bvp, fine):
         a = int(bvp.offsets[i])
         K = len(fine[i])
         X = ca.reshape(U[a:a + c.nx], n, c.npts)  # column j: the state at basis point j
-        W = _interpolation_matrix(c, fine[i])
+        W = interpolation_matrix(c, fine[i])
         Z = ca.mtimes(X, W)  # n x K: the states on the fine grid
         g_map, g_ends = _guard_grid_functions(sys_, sg.mode, K)
         if sys_.mode(sg.mode).exits:
@@ -243,33 +243,8 @@ def _validity_function(bvp, fine):
     return Buffered(f)
 
 
-_WEIGHTS = {}
 
 
-def _interpolation_matrix(c, tau):
-    """The (npts x K) CasADi matrix W with states_on_grid = X W (X: n x npts), per mesh."""
-    import scipy.sparse as sps
-
-    key = (c.ncol, c.mesh.tobytes(), len(tau))
-    W = _WEIGHTS.get(key)
-    if W is None:
-        B, idx = _interpolation(c, tau)
-        K, m1 = B.shape
-        W = ca.DM(sps.csc_matrix((B.ravel(), (idx.ravel(), np.repeat(np.arange(K), m1))), shape=(c.npts, K)))
-        if len(_WEIGHTS) > 256:
-            _WEIGHTS.clear()
-        _WEIGHTS[key] = W
-    return W
-
-
-def _interpolation(c, tau):
-    """(B, idx): the states at ``tau`` are ``einsum("ki,kin->kn", B, X[idx])`` (as
-    :meth:`SegmentCollocation.evaluate`, whose arithmetic it repeats), computed once per mesh."""
-    j = np.clip(np.searchsorted(c.mesh, tau, side="right") - 1, 0, c.ntst - 1)
-    s = (tau - c.mesh[j]) / c.h[j]
-    B = lagrange_matrix(c.scheme.nodes, s)
-    idx = j[:, None] * c.ncol + np.arange(c.ncol + 1)[None, :]
-    return B, idx
 
 
 def _guard_grid_functions(system, mode, K):
