@@ -244,3 +244,26 @@ def test_fallback_driver_classifies_like_the_batch_kernel():
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
         np.testing.assert_allclose(a["p_last"], b["p_last"], rtol=0, atol=1e-12)
     assert set(a["label"]) == {0, 1}
+
+
+_CALLS = []
+
+
+def _interrupt_on_first(arg):
+    _CALLS.append(arg)
+    if len(_CALLS) == 1:
+        raise KeyboardInterrupt
+    return arg
+
+
+def test_serial_run_stops_at_the_interrupted_task():
+    """A Ctrl-C inside a task of the serial executor propagates at once: the tasks already drawn
+    (run_streaming keeps two in flight) are not run after it (they were, for a whole chunk of
+    slow DOP853 points, before the CLI's 10 s grace ended the process)."""
+    from hybridcont.explore.parallel import SerialExecutor, run_streaming
+
+    _CALLS.clear()
+    got = []
+    with pytest.raises(KeyboardInterrupt):
+        run_streaming(SerialExecutor(), _interrupt_on_first, iter(range(5)), got.append, progress=False)
+    assert _CALLS == [0] and got == []

@@ -156,3 +156,51 @@ def test_cli_long_period_exit_2_one_line():
     assert p.returncode == 2, p.stderr
     err = p.stderr.strip()
     assert err.startswith("error: ") and len(err.splitlines()) == 1, err
+
+
+ROUNDS = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    import reference_problems as rp
+    from hybridcont import simulate
+    S = rp.duffing_erfinv()  # erfinv: the DOP853 loop, a CasADi call per step
+    pv = S.param_vector()
+    simulate(S, pv, [1.0, 0.0, -3.14159], periods=1)
+    for r in range({rounds}):
+        print("running", r, flush=True)
+        t0 = time.monotonic()
+        try:
+            simulate(S, pv, [1.0, 0.0, -3.14159], periods=100000)
+            print("finished", flush=True)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+""")
+
+
+def test_ctrl_c_in_the_dop853_loop_is_never_lost():
+    """CasADi checks for signals inside its calls and can swallow the KeyboardInterrupt raised
+    there (about one Ctrl-C in three in this loop before simulation/signals.py): every one of
+    several Ctrl-C must end the run within seconds."""
+    rounds = 5
+    code = ROUNDS.format(tests=str(ROOT / "tests"), rounds=rounds)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    waits = []
+    try:
+        for r in range(rounds):
+            line = p.stdout.readline()
+            assert line.split() == ["running", str(r)], (line, p.stderr.read() if p.poll() is not None else "")
+            time.sleep(0.3 + 0.17 * r)  # somewhere inside the DOP853 steps
+            p.send_signal(signal.SIGINT)
+            t0 = time.monotonic()
+            import select
+
+            ready, _, _ = select.select([p.stdout], [], [], 8.0)
+            assert ready, f"round {r}: the run did not end 8 s after Ctrl-C"
+            assert p.stdout.readline().strip() == "interrupted"
+            waits.append(time.monotonic() - t0)
+        p.wait(timeout=20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert max(waits) < 8, waits

@@ -80,8 +80,10 @@ class _Done:
         self._exc = None
         try:
             self._value = fn(arg)
-        except BaseException as exc:  # re-raised by result()
+        except Exception as exc:  # re-raised by result()
             self._exc = exc
+        # KeyboardInterrupt, the CLI's Terminated, SystemExit propagate at once: a serial run
+        # interrupted inside a task must not go on with the tasks already drawn
 
     def result(self):
         if self._exc is not None:

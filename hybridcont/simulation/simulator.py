@@ -524,6 +524,8 @@ def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts, wor
     from scipy.integrate import DOP853
     from scipy.optimize import brentq
 
+    from .signals import checkpoint
+
     f = system.rhs_function(mode)
     gf = system.guard_function(mode)
     ne = len(dirs)
@@ -545,6 +547,7 @@ def _advance_general(system, mode, pvec, z0, t0, t_rem, dirs, deflate, opts, wor
     while True:
         t_old = solver.t
         msg = solver.step()
+        checkpoint()  # see .signals
         if work is not None:
             work[0] += 1
             if work[0] > opts.max_steps_per_period:
@@ -719,7 +722,10 @@ def simulate(system: HybridSystem, pvec, z0, *, t_end: float = math.inf, periods
     if tab.compiled:
         run = _run_compiled(system, tab, pvec, z, tab.index[mode], t0, t_stop, periods, opts, progress)
     else:
-        run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts, progress)
+        from .signals import keep_signals
+
+        with keep_signals():  # a Ctrl-C that a CasADi call of the DOP853 loop swallows still ends it
+            run = _run_python(system, tab, pvec, z, mode, t0, t_stop, periods, opts, progress)
     segments, pt, pz, pseg, t, z, mode, status, message, n_events = run
     res = SimulationResult(system, pvec, segments, [], np.array(pt), np.array(pz).reshape(-1, system.n),
                            np.array(pseg, dtype=int), t, z, mode, status, message, n_events, None, opts)
