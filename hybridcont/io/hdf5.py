@@ -204,6 +204,30 @@ def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype
     return ds
 
 
+class _Column:
+    """A resizable dataset appended to one row at a time (BranchWriter): its low-level id, row
+    count, memory space and type kept, so an append is set_extent + one hyperslab write."""
+
+    __slots__ = ("dsid", "n", "tail", "zeros", "mspace", "mtype", "dtype")
+
+    def __init__(self, ds):
+        self.dsid = ds.id
+        self.n = int(ds.id.shape[0])
+        self.tail = tuple(ds.id.shape[1:])
+        self.zeros = (0,) * len(self.tail)
+        self.mspace = h5py.h5s.create_simple((1,) + self.tail)
+        self.dtype = ds.dtype
+        self.mtype = h5py.h5t.py_create(ds.dtype) if ds.dtype == object else None
+
+    def append(self, row):
+        n = self.n
+        self.dsid.set_extent((n + 1,) + self.tail)
+        fspace = self.dsid.get_space()
+        fspace.select_hyperslab((n,) + self.zeros, (1,) + self.tail)
+        self.dsid.write(self.mspace, fspace, row, mtype=self.mtype)
+        self.n = n + 1
+
+
 def _json(obj):
     def default(o):
         if isinstance(o, (np.floating, np.integer)):
@@ -326,37 +350,50 @@ class BranchWriter:
             g = self._ds[name] = self.g.require_group(name)
         return g
 
+    def _append(self, group, name, value, dtype):
+        """Append one row ``value`` to ``group/name`` (created by append_rows the first time;
+        later rows through the dataset's cached _Column)."""
+        key = ("col", group.name, name)
+        col = self._ds.get(key)
+        if col is None:
+            rows = [value] if dtype is str else np.asarray(value, dtype=dtype)[None, ...]
+            col = self._ds[key] = _Column(append_rows(group, name, rows, dtype=dtype, flush=False))
+            return
+        if dtype is str:
+            row = str_array([value])
+        else:
+            row = np.ascontiguousarray(np.asarray(value, dtype=col.dtype).reshape((1,) + col.tail))
+        col.append(row)
+
     def point(self, op, branch):
         g = self._group("points")
         while self.n_sig < len(branch.signatures):
-            append_rows(self.g, "signatures", [branch.signatures[self.n_sig].describe()], dtype=str, flush=False,
-                        cache=self._ds)
+            self._append(self.g, "signatures", branch.signatures[self.n_sig].describe(), str)
             bvps = getattr(branch, "bvps", ())
             self._monitor_units(getattr(bvps[self.n_sig], "monitor_units", None) if self.n_sig < len(bvps) else None)
             self.n_sig += 1
         mu = np.full(self.n_mu, np.nan + 0j, dtype=complex)
         m = np.asarray(op.multipliers)[: self.n_mu]
         mu[: len(m)] = m
-        append_rows(g, "index", [op.index], dtype=np.int64, flush=False, cache=self._ds)
-        append_rows(g, "param", [op.param], dtype=float, flush=False, cache=self._ds)
-        append_rows(g, "stable", [int(op.stable)], dtype=np.int8, flush=False, cache=self._ds)
-        append_rows(g, "n_unstable", [int(np.sum(np.abs(m) > 1 + 1e-7))], dtype=np.int32, flush=False,
-                    cache=self._ds)
-        append_rows(g, "mu_max", [float(np.max(np.abs(m))) if len(m) else 0.0], dtype=float, flush=False,
-                    cache=self._ds)
-        append_rows(g, "signature", [op.signature_id], dtype=np.int32, flush=False, cache=self._ds)
-        append_rows(g, "label", [op.label or ""], dtype=str, flush=False, cache=self._ds)
-        append_rows(g, "multipliers", mu[None, :], flush=False, cache=self._ds)
+        add = self._append
+        add(g, "index", op.index, np.int64)
+        add(g, "param", op.param, float)
+        add(g, "stable", int(op.stable), np.int8)
+        add(g, "n_unstable", int(np.sum(np.abs(m) > 1 + 1e-7)), np.int32)
+        add(g, "mu_max", float(np.max(np.abs(m))) if len(m) else 0.0, float)
+        add(g, "signature", op.signature_id, np.int32)
+        add(g, "label", op.label or "", str)
+        add(g, "multipliers", mu, complex)
         for k, v in op.monitors.items():
-            append_rows(g, k, [float(v)], dtype=float, flush=False, cache=self._ds)
+            add(g, k, float(v), float)
         if op.label:
             s = self._group("special")
-            append_rows(s, "index", [op.index], dtype=np.int64, flush=False, cache=self._ds)
-            append_rows(s, "label", [op.label], dtype=str, flush=False, cache=self._ds)
-            append_rows(s, "info", [op.info], dtype=str, flush=False, cache=self._ds)
-            append_rows(s, "param", [op.param], dtype=float, flush=False, cache=self._ds)
+            add(s, "index", op.index, np.int64)
+            add(s, "label", op.label, str)
+            add(s, "info", op.info, str)
+            add(s, "param", op.param, float)
             for k, v in op.monitors.items():
-                append_rows(s, k, [float(v)], dtype=float, flush=False, cache=self._ds)
+                add(s, k, float(v), float)
         if op.U is not None:
             self.profile(op, branch)
         self.f.flush()
