@@ -6,7 +6,9 @@
 2. Cost floor (issue #11): the work per point that cannot be avoided - one residual with its
    sparse Jacobian and one sparse LU (with a solve) of the continuation system of the same size -
    times 3 Newton steps per point, summed over the points of the branch, each point with the
-   system of its own mode sequence (timed here, best of several repetitions).
+   system of its own mode sequence (timed here, best of several repetitions).  Also shown, not
+   in the floor: what every point needs besides (its validity tests and Floquet multipliers,
+   once per point) and the ratio to floor + those.
 3. Brute force (what users do without continuation): sweep T upward from 72.0 ms on the
    non-impacting attractor and downward from 62 ms on the front-and-back impacting attractor in
    steps of 0.01 ms, each step starting from the last state and simulating ``--periods``
@@ -32,6 +34,8 @@ import numpy as np
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
 from hybridcont import load_problem, simulate
 from hybridcont.core.linalg import LINALG_STATS, augment, factorize
+from hybridcont.orbits.floquet import floquet_multipliers
+from hybridcont.orbits.validity import ValidityTests
 from hybridcont.runs.runfile import execute_run, load_run, prepare_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,9 +88,23 @@ def newton_step_cost(bvp, U, p):
     return t_eval, t_lu
 
 
+def point_tests_cost(bvp, U, p):
+    """Seconds of what every point needs besides its Newton steps: its validity tests (one
+    compiled evaluation of the guards on the fine grids, with the refinements of near-zero
+    maxima) and its Floquet multipliers (its stability), from the point's own data."""
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, p)
+    parts = bvp.unpack(U)
+    t_val = _best(lambda: vt.values(U, p, {"parts": parts}))
+    data = bvp.compiled.full(U, p)
+    t_mu = _best(lambda: floquet_multipliers(bvp, U, p, data=data))
+    return t_val + t_mu
+
+
 def cost_floor(branch):
     """Sum over the branch's points of NEWTON_STEPS x (residual + Jacobian + LU) of their own
-    signature's system; returns (floor seconds, per-signature costs)."""
+    signature's system; returns (floor seconds, per-signature costs).  The costs also hold
+    each signature's point tests (validity + multipliers, see point_tests_cost)."""
     prob_p = {}
     for pt in branch.points:
         if pt.U is not None and pt.signature_id not in prob_p:
@@ -97,7 +115,7 @@ def cost_floor(branch):
             U, p = prob_p[sid]
         else:  # a piece without a stored profile: the cost does not depend on the values
             U, p = np.ones(bvp.n_unknowns), next(iter(prob_p.values()))[1]
-        costs[sid] = (bvp.n_unknowns,) + newton_step_cost(bvp, U, p)
+        costs[sid] = (bvp.n_unknowns,) + newton_step_cost(bvp, U, p) + (point_tests_cost(bvp, U, p),)
     floor = sum(NEWTON_STEPS * (costs[pt.signature_id][1] + costs[pt.signature_id][2]) for pt in branch.points)
     return floor, costs
 
@@ -169,6 +187,7 @@ def main(argv=None):
         wall, t_lin, n_lin, sp, branch = run_continuation(Path(tmp) / "fig5.h5")
     cpu = time.process_time() - cpu0
     floor, costs = cost_floor(branch)
+    tests = sum(costs[pt.signature_id][3] for pt in branch.points)
     f1c = [v for lab, v in sp if lab == "SN" and 72.2 < v < 72.4]
     f2c = [v for lab, v in sp if lab == "SN" and 56 < v < 59]
     n = len(branch.points)
@@ -188,6 +207,10 @@ def main(argv=None):
         # on a shared machine the process's CPU time is the steadier figure (the floor is a
         # best-of-15 wall time, close to its CPU time)
         "ratio_continuation_cpu_over_floor": cpu / floor,
+        # what a point needs besides its Newton steps (its validity tests and multipliers, once
+        # per point): not part of the issue's floor, shown to say how much of the rest they are
+        "point_tests_s": tests,
+        "ratio_continuation_cpu_over_floor_with_point_tests": cpu / (floor + tests),
         "wall_per_point_ms": 1e3 * wall / n,
         "special_points": sp,
         "F1_continuation_ms": f1c[0] if f1c else None,
