@@ -727,12 +727,6 @@ def _label(sp, pt):
     return lab, pt.kind or "", None
 
 
-def _repeats(system, bvp, U, p, k, tol=1e-6):
-    """True if the period-k orbit (bvp, U) repeats itself after fewer forcing periods: the state
-    just after an earlier pass through the Poincare section equals the initial one."""
-    return _mismatch(system, bvp, U, k) <= tol
-
-
 def _mismatch(system, bvp, U, k):
     """How far the period-k orbit (bvp, U) is from repeating itself after fewer forcing periods:
     the smallest relative distance between its initial state and the state just after an earlier
