@@ -364,3 +364,38 @@ def fast_relaxation_cycle(lam=1e9, th=0.5):
     for _ in range(100):  # x(t) = 1: t = 1 + (1 - exp(-lam t)) / lam, a contraction
         t = 1.0 + -math.expm1(-lam * t) / lam
     return t_rise, t
+
+
+# --------------------------------------------------------------------------
+# stick-slip: a forced block on a moving belt (a mode with an equality constraint)
+# --------------------------------------------------------------------------
+def belt_oscillator(mus=1.0, muk=1.0, vb=0.5, F=2.0, w=0.8):
+    """x'' + x = F cos(th) + friction, th' = w, on a belt moving at vb: 'stick' (v = vb, an
+    equality constraint; x' = vb, v' = 0) while the friction needed, |F cos th - x|, stays below
+    mus; 'fwd' (v < vb, friction +muk) and 'bwd' (v > vb, friction -muk) while slipping; a
+    slipping block sticks when v reaches vb (reset v -> vb).  Phase section at th = pi.  Entering
+    'bwd' at the release F cos th - x = mus, v = vb: the stick guard v - vb vanishes there
+    (the constraint of 'stick') and so does its derivative F cos th - x - muk exactly when
+    mus = muk (the release surface itself), else not.  States (x, v, th)."""
+    b = SystemBuilder("belt_oscillator")
+    x, v, th = b.states("x v th")
+    ms, mk, vbp, Fp, wp = b.parameters(Parameter("mus", mus), Parameter("muk", muk), Parameter("vb", vb),
+                                       Parameter("F", F), Parameter("w", w))
+    drive = Fp * ca.cos(th) - x
+    b.mode("stick", [vbp, 0 * v, wp])
+    b.mode("fwd", [v, drive + mk, wp])
+    b.mode("bwd", [v, drive - mk, wp])
+    b.domain("stick", v - vbp, equality=True)
+    b.guard("release_up", drive - ms)
+    b.guard("release_down", drive + ms)
+    b.guard("rel", v - vbp)
+    b.guard("phase", th - ca.pi)
+    b.transition("release_up", direction=+1, source="stick", target="bwd", name="slip_bwd")
+    b.transition("release_down", direction=-1, source="stick", target="fwd", name="slip_fwd")
+    b.transition("rel", direction=+1, source="fwd", target="stick", reset={"v": vbp + 0 * v}, name="stick")
+    b.transition("rel", direction=-1, source="bwd", target="stick", reset={"v": vbp + 0 * v}, name="stick")
+    for m in ("stick", "fwd", "bwd"):
+        b.transition("phase", direction=+1, source=m, target=m, reset={"th": th - 2 * ca.pi}, name="phase")
+    b.poincare_section("phase")
+    b.forcing_period(2 * ca.pi / wp)
+    return b.build()

@@ -48,6 +48,16 @@ def run(*args):
     return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
 
 
+def free_run(folder):
+    """The run file that continues the linear orbit from T = 3 s up in T."""
+    runf = folder / "runs" / "free_T.toml"
+    runf.write_text('problem = ".."\nname = "free"\nout = "free_T.h5"\n[fixed]\nT = "3 s"\n'
+                    '[continuation]\nparameter = "T"\nrange = ["2.5 s", "4.8 s"]\n'
+                    '[start]\nx0 = {x = "0 mm"}\nperiods = 300\n'
+                    '[settings]\nds = 0.05\nds_max = 0.2\nmax_steps = 300\n')
+    return runf
+
+
 def test_grazing_period_formula():
     assert grazing_period() == pytest.approx(4.697925445, abs=1e-9)
     assert free_orbit(grazing_period())[2] == pytest.approx(G, rel=1e-12)
@@ -66,11 +76,7 @@ def test_simulate_reaches_the_linear_orbit_below_the_stop(folder):
 
 
 def test_continuation_from_the_linear_orbit_finds_the_grazing_and_the_folds(folder, tmp_path):
-    runf = folder / "runs" / "free_T.toml"
-    runf.write_text('problem = ".."\nname = "free"\nout = "free_T.h5"\n[fixed]\nT = "3 s"\n'
-                    '[continuation]\nparameter = "T"\nrange = ["2.5 s", "4.8 s"]\n'
-                    '[start]\nx0 = {x = "0 mm"}\nperiods = 300\n'
-                    '[settings]\nds = 0.05\nds_max = 0.2\nmax_steps = 300\n')
+    runf = free_run(folder)
     out = tmp_path / "free.h5"
     res = run("continue", runf, "--out", out, "--no-plot", "--quiet", "--json")
     assert res.exit_code == 0, res.stderr
@@ -114,3 +120,42 @@ def test_basins_find_both_orbits_and_tell_them_apart(folder, tmp_path):
     lin = [i for i, s in enumerate(seqs) if "contact" not in str(s)]
     X, V, _ = free_orbit(4.5)
     assert len(lin) == 1 and z[lin[0], :2] == pytest.approx([X, V], abs=1e-6)
+
+
+def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_linear_orbit(folder, tmp_path):
+    """From the impacting orbit at T = 6 s, both directions: going down, the impacting branch folds
+    at the same two folds as the branch traced up from the linear orbit (the previous test),
+    grazes at T_g and goes on as the linear orbit (analytic amplitude) down to 2 s; no other
+    grazing on the way (a known zero of the stop's guard read at a corner and kept after it had
+    left zero once reported a grazing at 4.551 s and jumped there onto the linear orbit)."""
+    runf = folder / "runs" / "cont_T.toml"
+    runf.write_text('problem = ".."\nname = "T"\nout = "cont_T.h5"\n[fixed]\nT = "6 s"\n'
+                    '[continuation]\nparameter = "T"\nrange = ["2 s", "12 s"]\n'
+                    '[start]\nx0 = {x = "100 mm"}\nperiods = 300\n'
+                    '[settings]\nds = 0.05\nds_max = 0.3\nmax_steps = 400\n')
+    out = tmp_path / "cont.h5"
+    res = run("continue", runf, "--out", out, "--no-plot", "--quiet", "--json")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.stdout)
+    assert s["coverage"]["fraction"] == pytest.approx(1.0)
+    below = [(p["label"], p["param"]) for p in s["special_points"] if p["label"] in ("GR", "SN") and p["param"] < 6]
+    gr = [q for lab, q in below if lab == "GR"]
+    sn = sorted(q for lab, q in below if lab == "SN")
+    assert min(abs(t - grazing_period()) for t in gr) < 1e-6
+    assert len(sn) == 2 and sn[0] < grazing_period() < sn[1] < grazing_period() + 0.01
+    # the other GR below 6 s: the impact crossing the Poincare section (phase 0), above T_g
+    assert all(abs(t - grazing_period()) < 1e-6 or grazing_period() < t < 6 for t in gr) and len(gr) == 2
+    res = run("continue", free_run(folder), "--out", tmp_path / "free.h5", "--no-plot", "--quiet", "--json")
+    assert res.exit_code == 0, res.stderr  # the same folds, reached from the linear orbit's side
+    assert sorted(p["param"] for p in json.loads(res.stdout)["special_points"] if p["label"] == "SN") \
+        == pytest.approx(sn, abs=1e-6)
+    from hybridcont.io.hdf5 import read_profile
+
+    with h5py.File(out, "r") as f:
+        T = f["branches/T/points/param"][:]
+    turns = np.flatnonzero(np.diff(np.sign(np.diff(T[T < 6]))) != 0)
+    assert len(turns) == 2  # the two folds, and no other turn on the way down
+    assert T[0] == pytest.approx(2.0)
+    prof = read_profile(out, "T", 0)
+    assert prof["modes"] == ["free"]
+    assert float(np.max(prof["segments"][0][:, 0])) == pytest.approx(free_orbit(2.0)[2], rel=1e-3)

@@ -8,8 +8,8 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 from hybridcont.orbits.collocation import SegmentCollocation
-from hybridcont.orbits.validity import refine_max
-from reference_problems import threshold_oscillator
+from hybridcont.orbits.validity import implied_orders, refine_max
+from reference_problems import IMPACT_DEFAULTS, belt_oscillator, impact_oscillator, threshold_oscillator
 
 
 def _segment(ntst=6, ncol=4, mesh=None):
@@ -157,3 +157,87 @@ def test_value_only_refinement_gives_the_maximum_in_a_few_newton_steps(ncol, mon
     calls[0] = 0
     _, v_near = refine_max(sys_, c, X, p, "below", 0, 1.0, 0.1, 0.3, start=0.2, value_only=1.0)
     assert v_near == v_full and calls[0] == n_full
+
+
+# ---- known zeros at segment starts: implied by the boundary conditions, or a coincidence ------
+def test_known_zeros_are_the_ones_the_boundary_conditions_imply():
+    """Orders of the zeros of the guards at a segment's start, against the structure worked out by
+    hand.  Impact oscillator (exits [impact, phase]): after an impact x1 - d = 0 holds because
+    the impact fired there (order 1, also at a grazing impact where its derivative -e x2 happens
+    to vanish); at the Poincare section x1 = d is a coincidence (order 0).  Block on a belt:
+    entering 'bwd' from 'stick' the stick guard v - vb vanishes (stick's constraint) and its
+    derivative F cos th - x - muk vanishes on the release surface exactly when mus = muk."""
+    from hybridcont.orbits.sequences import SegmentSpec
+
+    sys_ = impact_oscillator()
+    p = sys_.param_vector()
+    after_impact = SegmentSpec("free", "impact")
+    for v in (0.6, 0.0):
+        assert implied_orders(sys_, after_impact, "free", False, np.array([1.0, v, 0.3]), p) == [1, 0]
+    assert implied_orders(sys_, SegmentSpec("free", "phase"), "free", True, np.array([1.0, 0.6, np.pi]), p) == [0, 0]
+    for mus, order in ((1.0, 2), (1.3, 1)):
+        belt = belt_oscillator(mus=mus)
+        th = 0.3
+        x_release = np.array([2.0 * np.cos(th) - mus, 0.5, th])  # F cos th - x = mus, v = vb
+        assert implied_orders(belt, SegmentSpec("stick", "slip_bwd"), "bwd", False, x_release, belt.param_vector()) \
+            == [order, 0]
+        # sticking after 'bwd': stick's release guards are not zero there
+        assert implied_orders(belt, SegmentSpec("bwd", "stick"), "stick", False, np.array([0.1, 0.5, th]),
+                              belt.param_vector()) == [0, 0, 0]
+
+
+def _impact_at_the_section():
+    """The impact oscillator's period-1 orbit with one impact exactly at the Poincare section
+    (the corner where the impact moves through it): the impact velocity v and the drive A from
+    the linear map over one forcing period, x(T) = Phi x0 + A b with x0 = (d, -e v), x(T) = (d, v)."""
+    from scipy.integrate import solve_ivp
+
+    c, k, w, d, e = (IMPACT_DEFAULTS[q] for q in ("c", "k", "w", "d", "e"))
+    Tf = 2 * np.pi / w
+
+    def flow(x0, A):
+        f = lambda t, z: [z[1], A * np.cos(z[2]) - c * z[1] - k * z[0], w]  # noqa: E731
+        return solve_ivp(f, (0, Tf), [x0[0], x0[1], -np.pi], rtol=1e-13, atol=1e-14, dense_output=True)
+
+    b = flow([0.0, 0.0], 1.0).y[:2, -1]
+    Phi = np.column_stack([flow([1.0, 0.0], 0.0).y[:2, -1], flow([0.0, 1.0], 0.0).y[:2, -1]])
+    M = np.array([[-e * Phi[0, 1], b[0]], [-e * Phi[1, 1] - 1.0, b[1]]])
+    v, A = np.linalg.solve(M, [d - Phi[0, 0] * d, -Phi[1, 0] * d])
+    return v, A, Tf, flow
+
+
+def test_a_zero_at_a_corner_is_not_divided_out():
+    """Signature [free --impact | free --phase] at the corner where segment 0 (from the section to
+    the impact) has zero duration: there the wall guard vanishes at segment 0's start by
+    coincidence, at segment 1's start because the impact fired.  The reference read at the corner
+    keeps only the second: a little way off the corner (segment 0 of positive duration) the tests
+    are the same as with a reference read there, and the test of segment 0 is minus the impact
+    velocity (its terminal limit, normalised by the segment's duration), not a deflated value
+    (with the start's zero divided out it would stay at the curvature limit of the corner)."""
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.labels import Change
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from hybridcont.orbits.validity import ValidityTests
+
+    v, A, Tf, flow = _impact_at_the_section()
+    assert v > 0
+    sys_ = impact_oscillator(A=A)
+    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("free", "impact"), SegmentSpec("free", "phase")]), ntst=20)
+    c0, c1 = bvp.colls
+    X1 = flow([1.0, -IMPACT_DEFAULTS["e"] * v], A).sol(c1.basis_times() * Tf).T
+    U = bvp.solve(bvp.pack([(np.tile([1.0, v, -np.pi], (c0.npts, 1)), 0.0), (X1, Tf)]), sys_.param_vector())
+    assert abs(bvp.durations(U)[0]) < 1e-9  # the corner
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, sys_.param_vector())
+    assert vt.entry == {(0, 0): 0, (0, 1): 0, (1, 0): 1, (1, 1): 0}
+    p = sys_.param_vector(dict(IMPACT_DEFAULTS, A=A + 1e-3))  # the impact moves after the section
+    U2 = bvp.solve(U, p)
+    T0 = bvp.durations(U2)[0]
+    assert 1e-4 < T0 < 1e-2
+    here = ValidityTests(bvp)
+    here.set_reference(U2, p)
+    assert here.entry == vt.entry
+    vals, ref = vt.values(U2, p, {}), here.values(U2, p, {})
+    assert vals == pytest.approx(ref, rel=1e-12, abs=1e-15)
+    v_impact = bvp.unpack(U2)[0][0][-1][1]
+    assert vals[Change.guard("impact", 0)] == pytest.approx(-v_impact, rel=1e-2)

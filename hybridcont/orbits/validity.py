@@ -4,7 +4,10 @@ hybrid system (see :mod:`hybridcont.orbits.driver`).
 * ``MS:T@i``: the duration of segment ``i`` (must stay positive);
 * ``GR:<exit>@i``: the largest signed guard of ``<exit>`` over segment ``i`` (firing side
   positive; must stay negative), with the known zeros at the segment's ends divided out so
-  that a crossing that turns tangential at an end is caught too;
+  that a crossing that turns tangential at an end is caught too.  A zero at a segment's start
+  is known only where the boundary conditions imply it (:func:`implied_orders`: the exit that
+  began the segment, a sticking mode's constraint), never where it holds by coincidence at
+  the point the reference is read (a corner of the hybrid structure);
 * ``MS:via<j>@i``: the signed guard of the j-th zero-duration visit after segment ``i``
   (must stay positive: the visit still fires at once).
 
@@ -30,7 +33,7 @@ FINE_PER_INTERVAL = 8
 _EPS = float(np.finfo(float).eps)
 _KEEP_TAU = 1e-6  # a test this close to zero (relative to its guard's scale) is refined to round-off
 
-__all__ = ["ValidityTests", "refine_max"]
+__all__ = ["ValidityTests", "implied_orders", "refine_max"]
 
 
 class ValidityTests:
@@ -77,19 +80,25 @@ class ValidityTests:
         self._row_entry = np.zeros(len(rows), dtype=int)
 
     def set_reference(self, U, p):
-        """Orders of the known zeros of the guards at the segment starts of the solution U."""
+        """Orders of the known zeros of the guards at the segment starts of the solution U.
+
+        A zero is known only where the boundary conditions imply it (:func:`implied_orders`):
+        the guard, composed with the map from the previous segment's end to this segment's start
+        (the exit's reset, the resets of the zero-duration visits, the projection onto the
+        entered mode's equality constraints, the anchor of the drift coordinates at the Poincare
+        section), vanishes on the surface the previous segment ends on (its exit guard and its
+        mode's equality constraints).  A guard that is zero at a start by coincidence (a segment
+        of zero duration at a corner, whose start is its end) is not divided out: its test then
+        follows the guard continuously as the corner is left."""
         bvp, sys_ = self.bvp, self.system
         parts = bvp.unpack(U)
+        S = len(bvp.signature)
         for i, sg in enumerate(bvp.signature):
-            X, T = parts[i]
-            g, dg, _ = sys_.guard_function(sg.mode)(X[0], p)
-            g = np.array(g).ravel()
-            dg = np.array(dg).ravel() * T
-            scale = 1.0 + float(np.max(np.abs(X[0])))
-            for k in range(len(g)):
-                order = 0
-                if abs(g[k]) <= 1e-7 * scale:
-                    order = 1 if abs(dg[k]) > 1e-6 * scale else 2
+            if not sys_.mode(sg.mode).exits:
+                continue
+            xe = parts[(i - 1) % S][0][-1]
+            orders = implied_orders(sys_, bvp.signature[(i - 1) % S], sg.mode, i == 0, xe, p)
+            for k, order in enumerate(orders):
                 self.entry[(i, k)] = order
         self._row_entry = np.array([self.entry.get((i, k), 0) for i, k, _, _ in self._rows], dtype=int)
 
@@ -204,6 +213,81 @@ class ValidityTests:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             normed = best / np.maximum(np.abs(T), 1e-300) ** order
         return np.where(order > 0, normed, best).tolist()
+
+
+ZERO_TOL = 1e-7  # a guard value below this (relative to the state's size) may be a known zero
+SPAN_TOL = 1e-6  # a gradient this close (relative) to the span of the constraints' is implied by them
+
+
+def implied_orders(system, prev, mode, at_section, x_end, p):
+    """Per exit guard of ``mode``: the order (0, 1, 2) of the zero at the start of a segment in
+    ``mode`` that follows a segment ``prev`` (a :class:`SegmentSpec`) ending at ``x_end``, as far
+    as the boundary conditions imply it.
+
+    With ``phi`` the map from ``prev``'s end to the start (see :func:`_entry_function`) and
+    ``C`` the constraints that hold at ``prev``'s end (its exit guard, its mode's equality
+    constraints), the guard has a known zero there when ``g(phi(x)) = 0`` and the gradient of
+    ``g o phi`` lies in the span of the gradients of ``C`` (then ``g o phi`` vanishes to first
+    order on the surface ``C = 0`` itself, not only at this point); order 2 when its time
+    derivative along the mode's flow, ``dg o phi``, passes the same test.  A zero that holds at
+    this point only (a corner of the hybrid structure) has a gradient off that span."""
+    g, Jg, Jg0, dg, Jdg, Jdg0, C = (np.array(v, dtype=float) for v in
+                                    _entry_function(system, prev, mode, at_section)(x_end, p))
+    g, dg = g.ravel(), dg.ravel()
+    Jg, Jg0, Jdg, Jdg0 = (np.atleast_2d(M).reshape(len(g), -1) for M in (Jg, Jg0, Jdg, Jdg0))
+    C = C.reshape(-1, len(x_end))
+    Q = np.zeros((len(x_end), 0))
+    if C.size:
+        _, sv, Vt = np.linalg.svd(C, full_matrices=False)
+        Q = Vt[sv > 1e-10 * max(float(sv[0]), 1e-300)].T
+    scale = 1.0 + float(np.max(np.abs(x_end)))
+
+    def on_surface(val, grad, grad0, tol):
+        n0 = float(np.linalg.norm(grad0))  # the size of the function's own gradient at the start
+        if abs(val) > tol * max(1.0, n0) * scale:
+            return False
+        r = grad - Q @ (Q.T @ grad)
+        return bool(np.linalg.norm(r) <= SPAN_TOL * max(float(np.linalg.norm(grad)), 1e-9 * n0, 1e-300))
+
+    orders = []
+    for k in range(len(g)):
+        order = 0
+        if on_surface(g[k], Jg[k], Jg0[k], ZERO_TOL):
+            order = 2 if on_surface(dg[k], Jdg[k], Jdg0[k], 10 * ZERO_TOL) else 1
+        orders.append(order)
+    return orders
+
+
+def _entry_function(system, prev, mode, at_section):
+    """CasADi Function (x at the end of segment ``prev``, p) -> (g, d(g o phi)/dx, dg/dz, dg',
+    d(dg' o phi)/dx, d(dg')/dz, C'): the exit guards g of ``mode`` and their time derivatives
+    dg' along its flow at the start z = phi(x) of the next segment, with their gradients through
+    phi and at z, and the gradients C' of the constraints holding at x.  phi is the BVP's
+    continuity condition: the resets of ``prev``'s exit chain, the projection onto ``mode``'s
+    equality constraints, and at the Poincare section (``at_section``) the drift coordinates
+    anchored at 0."""
+    from .sequences import projection_function
+
+    def build():
+        z, pp = system.z, system.p
+        x = z
+        for m, kk in exit_chain(system, prev):
+            x = system.reset_function(m, kk)(x, pp)
+        proj = projection_function(system, mode)
+        if proj is not None:
+            x = proj(x, pp)
+        if at_section:
+            x = x * ca.DM(system.periodic_mask.astype(float))
+        g, dg, _ = system.guard_function(mode)(z, pp)
+        gphi, dgphi, _ = system.guard_function(mode)(x, pp)
+        pm = system.mode(prev.mode)
+        cons = [pm.exits[exit_index(system, prev.mode, prev.exit)].expr] + list(pm.domain_eq)
+        C = ca.jacobian(ca.vertcat(*cons), z)
+        out = [gphi, ca.jacobian(gphi, z), ca.substitute(ca.jacobian(g, z), z, x),
+               dgphi, ca.jacobian(dgphi, z), ca.substitute(ca.jacobian(dg, z), z, x), C]
+        return ca.Function("entry", [z, pp], out)
+
+    return cached_function(system, ("validity:entry", prev, mode, bool(at_section)), build)
 
 
 def _validity_function(bvp, fine):
