@@ -203,9 +203,16 @@ class ValidityTests:
             i, k = self._rows[r][0], self._rows[r][1]
             c, tf = self.bvp.colls[i], self.fine[i]
             a, b = tf[max(j[r] - 1, 0)], tf[min(j[r] + 1, last[r])]
-            v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
-                           a, b, int(entry[r]), bool(terminal[r]), start=0.5 * (a + b) if rising0[r] or rising1[r]
-                           else tf[j[r]], value_only=_KEEP_TAU * scale[r])[1]
+            t_r, v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
+                                a, b, int(entry[r]), bool(terminal[r]),
+                                start=0.5 * (a + b) if rising0[r] or rising1[r] else tf[j[r]],
+                                value_only=_KEEP_TAU * scale[r])
+            if (entry[r] or terminal[r]) and abs(v * t_r ** entry[r] * (1.0 - t_r) ** terminal[r]) \
+                    <= 1e3 * np.finfo(float).eps * (1.0 + X_abs[i]):
+                # the search ran into a deflated end where the guard itself is at the rounding level
+                # of the states: its deflated value there is noise (1e19 seen), the end's analytic
+                # limit among the grid values stands for it
+                continue
             best[r] = max(best[r], v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
