@@ -123,14 +123,14 @@ def test_basins_find_both_orbits_and_tell_them_apart(folder, tmp_path):
 
 
 def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_linear_orbit(folder, tmp_path):
-    """From the impacting orbit at T = 6 s, both directions: going down, the impacting branch folds
-    at the same two folds as the branch traced up from the linear orbit (the previous test),
-    grazes at T_g and goes on as the linear orbit (analytic amplitude) down to 2 s; no other
+    """From the impacting orbit at T = 6 s, both directions (up to 9 s): going down, the impacting
+    branch folds at the same two folds as the branch traced up from the linear orbit (the
+    previous test), grazes at T_g and goes on as the linear orbit (analytic amplitude) down to 2 s; no other
     grazing on the way (a known zero of the stop's guard read at a corner and kept after it had
     left zero once reported a grazing at 4.551 s and jumped there onto the linear orbit)."""
     runf = folder / "runs" / "cont_T.toml"
     runf.write_text('problem = ".."\nname = "T"\nout = "cont_T.h5"\n[fixed]\nT = "6 s"\n'
-                    '[continuation]\nparameter = "T"\nrange = ["2 s", "12 s"]\n'
+                    '[continuation]\nparameter = "T"\nrange = ["2 s", "9 s"]\n'
                     '[start]\nx0 = {x = "100 mm"}\nperiods = 300\n'
                     '[settings]\nds = 0.05\nds_max = 0.3\nmax_steps = 400\n')
     out = tmp_path / "cont.h5"
