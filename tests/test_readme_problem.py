@@ -123,14 +123,17 @@ def test_basins_find_both_orbits_and_tell_them_apart(folder, tmp_path):
 
 
 def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_linear_orbit(folder, tmp_path):
-    """From the impacting orbit at T = 6 s, both directions (up to 9 s): going down, the impacting
-    branch folds at the same two folds as the branch traced up from the linear orbit (the
-    previous test), grazes at T_g and goes on as the linear orbit (analytic amplitude) down to 2 s; no other
+    """From the impacting orbit at T = 6 s, both directions: going down, the impacting branch folds
+    at the same two folds as the branch traced up from the linear orbit (the previous test),
+    grazes at T_g and goes on as the linear orbit (analytic amplitude) down to 2 s; no other
     grazing on the way (a known zero of the stop's guard read at a corner and kept after it had
-    left zero once reported a grazing at 4.551 s and jumped there onto the linear orbit)."""
+    left zero once reported a grazing at 4.551 s and jumped there onto the linear orbit).  Going
+    up, a second contact per period appears and vanishes again (two grazings; simulation between
+    and beyond them), and the branch goes on up to 12 s (it used to turn back where the second
+    contact vanishes, the located tangent's T component being -3e-9 there)."""
     runf = folder / "runs" / "cont_T.toml"
     runf.write_text('problem = ".."\nname = "T"\nout = "cont_T.h5"\n[fixed]\nT = "6 s"\n'
-                    '[continuation]\nparameter = "T"\nrange = ["2 s", "9 s"]\n'
+                    '[continuation]\nparameter = "T"\nrange = ["2 s", "12 s"]\n'
                     '[start]\nx0 = {x = "100 mm"}\nperiods = 300\n'
                     '[settings]\nds = 0.05\nds_max = 0.3\nmax_steps = 400\n')
     out = tmp_path / "cont.h5"
@@ -159,3 +162,8 @@ def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_
     prof = read_profile(out, "T", 0)
     assert prof["modes"] == ["free"]
     assert float(np.max(prof["segments"][0][:, 0])) == pytest.approx(free_orbit(2.0)[2], rel=1e-3)
+    up = sorted(p["param"] for p in s["special_points"] if p["label"] == "GR" and p["param"] > 6)
+    assert len(up) == 3 and T[-1] == pytest.approx(12.0) and np.all(np.diff(T[T > 6]) > 0)
+    for T_sim, n_seg in ((0.5 * (up[1] + up[2]), 5), (up[2] + 0.1, 3)):  # two contacts between, one beyond
+        res = run("simulate", folder, "--T", f"{T_sim}s", "--x0", "x=100mm", "--periods", "400", "--quiet", "--json")
+        assert res.exit_code == 0 and len(json.loads(res.stdout)["mode_sequence"]) == n_seg

@@ -291,6 +291,7 @@ class _Tracer:
         self.halves = [[], []]  # computation-order indices of the points of each half
         self._closed = False
         self._first_tangent = None
+        self._plain_before = None  # the last unlabelled point of the piece being traced (its test values)
         self._sensitivity_ref = None  # sensitivity of the held conditions at the start of a curve
 
     # ---- the branch ---------------------------------------------------------------
@@ -357,7 +358,7 @@ class _Tracer:
                 return _HalfEnd(Status.PIECE_START_FAILED,
                                 f"the branch ends at the mode-sequence change at {self.parameter} = "
                                 f"{float(p[sp.ip] / sp.factors[0]):.9g}: {exc}")
-            hs.located = hs.before = None
+            hs.located = hs.before = self._plain_before = None
             last = None
             for pt in itertools.chain(first, run if run is not None else ()):
                 last = pt
@@ -444,7 +445,7 @@ class _Tracer:
         if is_change:
             hs.located = pt
         elif not pt.label:
-            hs.before = pt
+            hs.before = self._plain_before = pt
         merged = not (hs.first_piece and pt.index == 0) and self._merges(sp, pt, op, hs)  # a switched start is no merge
         # a fold located right at a mode-sequence change is held back until the restart says
         # whether the branch turns there (else it is the old signature's fold, not the branch's)
@@ -577,7 +578,14 @@ class _Tracer:
     def _is_muted(self, pt, sp, muted):
         """A false alarm's test relocated right next to where it fired (within 1e-6 relative
         in the main parameter, or 1e-4 in orbit coordinates) is not a new change: near a
-        corner such a test flips sign on numerical noise."""
+        corner such a test flips sign on numerical noise.  Nor is a test that returns from its
+        invalid side (it was there at the point before: the first point of a piece that began
+        at a corner with the test at its rounding level, or a discretisation error, above zero):
+        the orbit becomes valid there, no sequence ends."""
+        before = self._plain_before
+        if (isinstance(pt.label, Change) and before is not None and before is not pt
+                and pt.label in before.tests and pt.label.invalid(before.tests[pt.label])):
+            return True
         if muted is None or pt.label != muted[0]:
             return False
         q, q0 = float(pt.u[-sp.nf]), muted[2]

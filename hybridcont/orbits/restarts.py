@@ -709,6 +709,11 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     same = []
     t_old = np.asarray(lc.point.tangent, float)
     direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
+    if lc.previous is not None and abs(t_old[-sp.nf]) <= 1e-6 * float(np.linalg.norm(t_old)):
+        # the tangent says nothing about the parameter's motion (a segment's duration vanishing like a
+        # square root at a grazing, README problem at T = 11.4458 s: -3e-9): the last resolved step does
+        dq = lc.param - float(lc.previous.u[-sp.nf])
+        direction = float(np.sign(dq)) if dq != 0 else direction
 
     def judge(how, cand):
         """None if ``cand`` is acceptable, else the reason it is not; sets the tangent."""
