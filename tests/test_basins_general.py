@@ -267,3 +267,31 @@ def test_serial_run_stops_at_the_interrupted_task():
     with pytest.raises(KeyboardInterrupt):
         run_streaming(SerialExecutor(), _interrupt_on_first, iter(range(5)), got.append, progress=False)
     assert _CALLS == [0] and got == []
+
+
+@pytest.mark.parametrize("run, x, y, kinds", [
+    ("impact_oscillator/runs/basins_w1p1.toml", "x1:-2.5:0.9:4", "x2:-2.5:2.5:4", {0.0, 1.0}),
+    ("duffing/runs/basins_w2p5.toml", "x1:-4:4:5", "x2:-8:8:5", None),
+    ("bouncing_ball/runs/basins.toml", "y:2:7.5:4", "v:-2.5:1:4", {1.0}),
+])
+def test_cli_basins_on_the_non_affine_run_files(tmp_path, run, x, y, kinds):
+    """The shipped run files (grids shrunk by --x/--y): exit 0, HDF5 and PNG written, --json
+    summary; the impacts of the attractors as the run files' comments say (Duffing: two)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from hybridcont.cli.app import main
+    from hybridcont.explore.basins import read_basins
+
+    out, png = tmp_path / "b.h5", tmp_path / "b.png"
+    r = CliRunner().invoke(main, ["basins", str(ROOT / "problems" / run), "--x", x, "--y", y, "--executor", "serial",
+                                  "--json", "--quiet", "--out", str(out), "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout)
+    assert png.stat().st_size > 10000 and read_basins(out).labels.shape == (int(y.split(":")[3]), int(x.split(":")[3]))
+    assert abs(sum(a["share"] for a in js["attractors"]) + js["unresolved_share"] + js["failed_share"] - 1) < 1e-12
+    if kinds is None:
+        assert len(js["attractors"]) == 2
+    else:
+        assert {a["quantities"]["impacts"] for a in js["attractors"]} == kinds
