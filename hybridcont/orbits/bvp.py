@@ -36,7 +36,7 @@ from ..errors import ConvergenceError, InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
 from .collocation import SegmentCollocation
 from .compiled import Buffered, MonitorContext, SignatureEvaluator, cached_function
-from .sequences import (SegmentSpec, Signature, exit_chain, exit_index, projection_function,  # noqa: F401
+from .sequences import (SegmentSpec, Signature, entry_state, exit_chain, exit_index, projection_function,  # noqa: F401
                         signature_from_steady)
 
 __all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
@@ -139,13 +139,8 @@ class HybridOrbitBVP:
             k = exit_index(sys_, sg.mode, sg.exit)
             g = ca.Function("g", [sys_.z, sys_.p], [sys_.mode(sg.mode).exits[k].expr])
             eqs.append(g(xe, p))
-            xp = xe
-            for m, kk in exit_chain(sys_, sg):
-                xp = sys_.reset_function(m, kk)(xp, p)
             j = (i + 1) % S
-            proj = projection_function(sys_, self.signature[j].mode)
-            if proj is not None:  # entering a mode with equality constraints (sticking): project onto them
-                xp = proj(xp, p)
+            xp = entry_state(sys_, sg, self.signature[j].mode, xe, p)  # resets, then the projection (sticking)
             xs = self._X(U, j)[:, 0]
             cont = xs - xp
             anti = cont

@@ -28,7 +28,7 @@ import scipy.sparse as sp
 
 from ..core.linalg import csc_on_pattern, csc_template
 from .collocation import interpolation_matrix
-from .sequences import exit_chain, exit_index, projection_function
+from .sequences import entry_state, exit_index
 
 __all__ = ["SignatureEvaluator", "MonitorContext", "CscLayout", "Buffered", "cached_function"]
 
@@ -95,12 +95,7 @@ def boundary_block(system, sg, next_mode: str, wrap: bool) -> _Boundary:
         k = exit_index(system, sg.mode, sg.exit)
         gfun = ca.Function("g", [system.z, system.p], [system.mode(sg.mode).exits[k].expr])
         g = gfun(xe, p)
-        xp = xe
-        for m, kk in exit_chain(system, sg):
-            xp = system.reset_function(m, kk)(xp, p)
-        proj = projection_function(system, next_mode)
-        if proj is not None:
-            xp = proj(xp, p)
+        xp = entry_state(system, sg, next_mode, xe, p)
         cont = xs - xp
         if wrap:
             drift = ~system.periodic_mask

@@ -11,7 +11,7 @@ from ..errors import InputError, ProblemDefinitionError
 from ..model.system import HybridSystem
 
 __all__ = ["SegmentSpec", "Signature", "exit_index", "exit_chain", "chain_target", "signature_from_steady",
-           "projection_function"]
+           "projection_function", "entry_state"]
 
 
 @dataclass(frozen=True)
@@ -124,3 +124,14 @@ def projection_function(system: HybridSystem, mode: str):
         f = ca.Function("proj_" + "".join(ch if ch.isalnum() else "_" for ch in mode).replace("__", "_"), [system.z, system.p], [zp])
         system._fun_cache[key] = f
     return f
+
+
+def entry_state(system: HybridSystem, sg: SegmentSpec, next_mode: str, x, p):
+    """The state at the start of the segment in ``next_mode`` that follows ``sg``, from ``x`` at
+    ``sg``'s end: the resets of its exit chain, then the projection onto ``next_mode``'s equality
+    constraints (the BVP's continuity condition; the drift coordinates at the Poincare section
+    are the caller's)."""
+    for m, kk in exit_chain(system, sg):
+        x = system.reset_function(m, kk)(x, p)
+    proj = projection_function(system, next_mode)
+    return x if proj is None else proj(x, p)

@@ -24,7 +24,7 @@ import bisect
 import casadi as ca
 import numpy as np
 
-from .sequences import exit_chain, exit_index
+from .sequences import entry_state, exit_chain, exit_index
 from .collocation import collocation_scheme, interpolation_matrix, lagrange_coefficients, lagrange_matrix
 from .compiled import Buffered, cached_function
 from .labels import Change
@@ -273,16 +273,9 @@ def _entry_function(system, prev, mode, at_section):
     continuity condition: the resets of ``prev``'s exit chain, the projection onto ``mode``'s
     equality constraints, and at the Poincare section (``at_section``) the drift coordinates
     anchored at 0."""
-    from .sequences import projection_function
-
     def build():
         z, pp = system.z, system.p
-        x = z
-        for m, kk in exit_chain(system, prev):
-            x = system.reset_function(m, kk)(x, pp)
-        proj = projection_function(system, mode)
-        if proj is not None:
-            x = proj(x, pp)
+        x = entry_state(system, prev, mode, z, pp)
         if at_section:
             x = x * ca.DM(system.periodic_mask.astype(float))
         g, dg, _ = system.guard_function(mode)(z, pp)
