@@ -378,3 +378,42 @@ def test_restart_of_a_curve_goes_on_the_way_the_branch_went_not_the_way_it_start
     for q in (4.0, 2.0, 1.0):
         x0, qq = _x0_on(br, q)
         assert x0 == pytest.approx(switches_x0(qq, 3.0), abs=1e-9)
+
+
+def test_orbit_distance_tells_a_continuation_from_another_orbit():
+    """restarts.orbit_distance (the check that refuses a restart landing on another orbit family)
+    on the forced harmonic oscillator's periodic orbits in closed form: the same orbit on two
+    meshes is at the sampling's distance; the orbit at half the drive amplitude (the same ellipse
+    at half size) is at the Hausdorff distance of the two exact closed curves (dense samples,
+    scaled like the check), far above the check's threshold."""
+    from scipy.spatial import cKDTree
+
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.restarts import JUMP_TOL, orbit_distance
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from reference_problems import forced_harmonic, forced_harmonic_exact
+
+    om, ze = 1.7, 0.05
+    T = 2 * math.pi / om
+
+    def orbit(amp, t):
+        den = (1 - om ** 2) ** 2 + (2 * ze * om) ** 2
+        z0 = (amp * (1 - om ** 2) / den, om * amp * 2 * ze * om / den)  # on the periodic orbit at t = 0
+        x, v = forced_harmonic_exact(t, z0, omega=om, zeta=ze, amp=amp)
+        return np.column_stack([x, v, t])
+
+    def bvp_orbit(amp, ntst):
+        bvp = HybridOrbitBVP(forced_harmonic(omega=om, zeta=ze, amp=amp), Signature([SegmentSpec("run", "period")]),
+                             ntst=ntst)
+        return bvp, bvp.pack([(orbit(amp, bvp.colls[0].basis_times() * T), T)])
+
+    a, b, c = bvp_orbit(0.8, 10), bvp_orbit(0.8, 17), bvp_orbit(0.4, 13)
+    assert orbit_distance(*a, *b) < 0.02
+    t = np.linspace(0.0, T, 20001)
+    A, B = orbit(0.8, t), orbit(0.4, t)
+    both = np.vstack([A, B])
+    span = both.max(axis=0) - both.min(axis=0)
+    exact = max(cKDTree(B / span).query(A / span)[0].max(), cKDTree(A / span).query(B / span)[0].max())
+    assert orbit_distance(*a, *c) == pytest.approx(exact, abs=5e-3)
+    assert exact > 2 * JUMP_TOL
+    assert orbit_distance(*a, *c, bound=JUMP_TOL) == math.inf and orbit_distance(*a, *b, bound=JUMP_TOL) < 0.02

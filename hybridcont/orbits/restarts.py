@@ -423,6 +423,34 @@ def _solve_holding_duration(bvp, U0, p, ip, k):
 # --------------------------------------------------------------------------
 # acceptance tests
 # --------------------------------------------------------------------------
+JUMP_TOL = 0.1  # a candidate orbit this far (relative to the orbit's size) from the old one is another orbit
+
+
+def orbit_distance(bvp_a, U_a, bvp_b, U_b, bound=None) -> float:
+    """The Hausdorff distance between two orbits as point sets in the periodic state coordinates
+    (each segment's collocation polynomial at 32 points per mesh interval), each coordinate scaled
+    by the orbits' extent in it: a measure that does not depend on the signatures, the meshes or
+    where the orbits start, and that is small (the sampling, ~1e-2) between an orbit and its
+    continuation through a mode-sequence change, but of order one between two orbit families at
+    the same parameters.  With ``bound``: inf where the distance exceeds it (found faster)."""
+    from scipy.spatial import cKDTree
+
+    mask = bvp_a.system.periodic_mask
+
+    def cloud(bvp, U):
+        return np.vstack([bvp.states_at(U, i, np.linspace(0.0, 1.0, 32 * c.ntst + 1))
+                          for i, c in enumerate(bvp.colls)])[:, mask]
+
+    A, B = cloud(bvp_a, U_a), cloud(bvp_b, U_b)
+    both = np.vstack([A, B])
+    span = both.max(axis=0) - both.min(axis=0)
+    span = np.where(span > 1e-12 * (1.0 + np.abs(both).max(axis=0)), span, 1.0)
+    A, B = A / span, B / span
+    ub = np.inf if bound is None else float(bound)
+    return float(max(cKDTree(B).query(A, distance_upper_bound=ub)[0].max(),
+                     cKDTree(A).query(B, distance_upper_bound=ub)[0].max()))
+
+
 def _implausible(problem, cand, sp_old, orbit_settings, mon_old, period_k=1):
     """Why a converged candidate is not the continuation of the old orbit (None if it is): it
     must be a neighbour of the old signature (at most two segments more or fewer per forcing
@@ -725,6 +753,9 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         why = _implausible(lc.problem, cand, sp, os_, mon_old, lc.period_k)
         if why:
             return why
+        if orbit_distance(cand[0], cand[1], sp.bvp, U_s, bound=JUMP_TOL) > JUMP_TOL:
+            return (f"another orbit: more than {JUMP_TOL:g} of the orbit's size away from the orbit at the "
+                    f"change (a jump to another family, not its continuation)")
         return None
 
     def accept(how, cand):
