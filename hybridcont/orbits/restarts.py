@@ -737,7 +737,13 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     same = []
     t_old = np.asarray(lc.point.tangent, float)
     direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
-    if lc.previous is not None and abs(t_old[-sp.nf]) <= 1e-6 * float(np.linalg.norm(t_old)):
+    dq_last = lc.param - float(lc.previous.u[-sp.nf]) if lc.previous is not None else 0.0
+    if lc.change.kind == "guard" and dq_last * t_old[-sp.nf] < 0:
+        # a grazing whose excursion grows like a square root beyond it: the old sequence's branch,
+        # continued past its validity, turns in the parameter right there (its tangent has already
+        # turned), while the branch goes on the way it came (fig9 at 320 mN, D = 0.380483)
+        direction = float(np.sign(dq_last))
+    elif lc.previous is not None and abs(t_old[-sp.nf]) <= 1e-6 * float(np.linalg.norm(t_old)):
         # the tangent says nothing about the parameter's motion (a segment's duration vanishing like a
         # square root at a grazing, README problem at T = 11.4458 s: -3e-9): the last resolved step does
         dq = lc.param - float(lc.previous.u[-sp.nf])
