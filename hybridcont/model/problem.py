@@ -262,9 +262,6 @@ class Problem:
         return np.linalg.solve(J, rhs)
 
     # ---- what figures and summaries show (see the module docstring) ----------
-    def _coordinate_names(self):
-        return list(self.coordinates)
-
     def phase_coordinates(self) -> list:
         """The two coordinates of phase portraits (fewer if the problem has fewer)."""
         return list(self.plot_spec.get("phase") or [c for c in self.coordinates][:2])

@@ -738,16 +738,14 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     t_old = np.asarray(lc.point.tangent, float)
     direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
     dq_last = lc.param - float(lc.previous.u[-sp.nf]) if lc.previous is not None else 0.0
-    if lc.change.kind == "guard" and dq_last * t_old[-sp.nf] < 0:
-        # a grazing whose excursion grows like a square root beyond it: the old sequence's branch,
-        # continued past its validity, turns in the parameter right there (its tangent has already
-        # turned), while the branch goes on the way it came (fig9 at 320 mN, D = 0.380483)
+    # the last resolved step decides the way on where the located tangent's parameter component
+    # says nothing (a segment's duration vanishing like a square root at a grazing, README problem
+    # at T = 11.4458 s: -3e-9), or, at a grazing, disagrees with that step (the old sequence's
+    # branch, continued past its validity, turns in the parameter right there while the branch
+    # goes on the way it came: fig9 at 320 mN, D = 0.380483)
+    if dq_last != 0 and (abs(t_old[-sp.nf]) <= 1e-6 * float(np.linalg.norm(t_old))
+                         or (lc.change.kind == "guard" and dq_last * t_old[-sp.nf] < 0)):
         direction = float(np.sign(dq_last))
-    elif lc.previous is not None and abs(t_old[-sp.nf]) <= 1e-6 * float(np.linalg.norm(t_old)):
-        # the tangent says nothing about the parameter's motion (a segment's duration vanishing like a
-        # square root at a grazing, README problem at T = 11.4458 s: -3e-9): the last resolved step does
-        dq = lc.param - float(lc.previous.u[-sp.nf])
-        direction = float(np.sign(dq)) if dq != 0 else direction
 
     def judge(how, cand):
         """None if ``cand`` is acceptable, else the reason it is not; sets the tangent."""

@@ -179,7 +179,7 @@ class ValidityTests:
             # with known zeros divided out, a sample of a just-inserted short segment whose guard
             # value is at the rounding level of the states says nothing (the profile scales like
             # T^order): the analytic limits at the ends and the resolved samples decide
-            noise = 1e3 * np.finfo(float).eps * (1.0 + X_abs[seg[r]])
+            noise = 1e3 * _EPS * (1.0 + X_abs[seg[r]])
             unresolved = np.abs(phi[r]) <= noise
             unresolved[0] &= not entry[r]
             unresolved[last[r]] &= not terminal[r]
@@ -208,7 +208,7 @@ class ValidityTests:
                                 start=0.5 * (a + b) if rising0[r] or rising1[r] else tf[j[r]],
                                 value_only=_KEEP_TAU * scale[r])
             if (entry[r] or terminal[r]) and abs(v * t_r ** entry[r] * (1.0 - t_r) ** terminal[r]) \
-                    <= 1e3 * np.finfo(float).eps * (1.0 + X_abs[i]):
+                    <= 1e3 * _EPS * (1.0 + X_abs[i]):
                 # the search ran into a deflated end where the guard itself is at the rounding level
                 # of the states: its deflated value there is noise (1e19 seen), the end's analytic
                 # limit among the grid values stands for it
