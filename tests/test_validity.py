@@ -159,6 +159,36 @@ def test_value_only_refinement_gives_the_maximum_in_a_few_newton_steps(ncol, mon
     assert v_near == v_full and calls[0] == n_full
 
 
+
+def test_a_test_asked_alone_is_refined_alone_and_has_the_value_of_the_full_evaluation(monkeypatch):
+    """A location asks a trial point for the located test only: that test's value is the closed
+    form peak a and bit for bit the one of evaluating all tests; the other rows are refined only
+    when asked later, and no row is refined twice (the same compiled calls in total)."""
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.labels import Change
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from hybridcont.orbits.validity import ValidityTests
+
+    a, s0 = 3e-6, 0.6
+    sys_ = _clock(a, 10.0, s0)
+    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
+    c = bvp.colls[0]
+    U = bvp.pack([(c.basis_times()[:, None], 1.0)])
+    p = np.array([a, 10.0, s0])
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, p)
+    probe = Change.guard("probe", 0)
+    calls = _counting(monkeypatch)
+    full = vt.values(U, p, {})
+    n_all, calls[0] = calls[0], 0
+    data = {}
+    one = vt.values(U, p, data, [probe])
+    assert one[probe] == full[probe] and one[probe] == pytest.approx(a, abs=1e-12)
+    assert [k for k in one if k.kind == "guard"] == [probe]
+    assert 0 < calls[0] <= n_all
+    rest = vt.values(U, p, data)
+    assert rest == full and calls[0] == n_all
+
 # ---- known zeros at segment starts: implied by the boundary conditions, or a coincidence ------
 def test_known_zeros_are_the_ones_the_boundary_conditions_imply():
     """Orders of the zeros of the guards at a segment's start, against the structure worked out by

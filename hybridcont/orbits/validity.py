@@ -73,6 +73,7 @@ class ValidityTests:
         self._row_dir = np.array([r[2] for r in rows])
         self._row_term = np.array([r[3] for r in rows], dtype=bool)
         self._guard_labels = [Change.guard(sys_.mode(bvp.signature[i].mode).exits[k].name, i) for i, k, _, _ in rows]
+        self._row_of = {label: r for r, label in enumerate(self._guard_labels)}
         self._via_labels = [t[0] for t in self.tests if t[1] == "via"]
         self._dur_labels = [(t[0], t[2]) for t in self.tests if t[1] == "duration"]
         self._fun = None  # the compiled evaluation of all guards of a point, built when first needed
@@ -105,7 +106,12 @@ class ValidityTests:
     # ---- evaluation -------------------------------------------------------------------
     def _compiled(self):
         if self._fun is None:
-            self._fun = _validity_function(self.bvp, self.fine)
+            # it depends only on the signature and each segment's mesh (the fine grids follow
+            # from them): a signature met again (restart candidates, pieces of a run) reuses it
+            bvp = self.bvp
+            key = ("validity:function", bvp.signature,
+                   tuple((c.ntst, c.ncol, np.asarray(c.h, dtype=float).tobytes()) for c in bvp.colls))
+            self._fun = cached_function(self.system, key, lambda: _validity_function(bvp, self.fine))
         return self._fun
 
     def grid(self, U, p, data):
@@ -135,20 +141,37 @@ class ValidityTests:
         return G[sl, :len(self.fine[i])], dg0[sl], dg1[sl], ddg0[sl]
 
     def values(self, U, p, data, labels=None) -> dict:
-        """All test values at (U, p) (``labels`` is accepted for the interface: every test of
-        the point comes from the same call)."""
+        """Test values at (U, p): all, or the guard tests among ``labels`` and every duration and
+        visit test.  The guards of every row come from one compiled call and one vectorised pass
+        (kept in the point's ``data``); the refinement of a near-zero maximum, the costly part,
+        is done per row when its test is first asked (a trial point of a location asks for the
+        located test alone), with the same arithmetic whichever rows are asked."""
         bvp = self.bvp
         parts = data.get("parts") or bvp.unpack(U)
         out = {label: parts[i][1] for label, i in self._dur_labels}
         G, dG0, dG1, ddG0, via = self.grid(U, p, data)
         if self._rows:
-            out.update(zip(self._guard_labels, self._excursions(parts, p, G, dG0, dG1, ddG0)))
+            ex = data.get("validity_excursions")
+            if ex is None or ex["entry"] is not self._row_entry:  # (a new reference: known zeros changed)
+                ex = data["validity_excursions"] = self._excursion_grid(parts, G, dG0, dG1, ddG0)
+            if labels is None:
+                rows = range(len(self._rows))
+            else:
+                rows = sorted({self._row_of[k] for k in labels if k in self._row_of})
+            for r in rows:
+                out[self._guard_labels[r]] = self._excursion(ex, r, parts, p)
         out.update(zip(self._via_labels, via.tolist()))
         return out
 
     def _excursions(self, parts, p, G, dG0, dG1, ddG0):
         """Per (segment, exit) row: max over the segment of the signed guard (firing side
         positive), deflated at the known zeros, normalised for short segments."""
+        ex = self._excursion_grid(parts, G, dG0, dG1, ddG0)
+        return [self._excursion(ex, r, parts, p) for r in range(len(self._rows))]
+
+    def _excursion_grid(self, parts, G, dG0, dG1, ddG0):
+        """The vectorised part of :meth:`_excursions` over all rows: per row the largest grid
+        value of the deflated signed guard, where it lies, and whether it needs refinement."""
         R, K = G.shape
         seg = self._row_seg
         T = np.array([parts[i][1] for i in range(len(parts))])[seg]
@@ -199,27 +222,45 @@ class ValidityTests:
         long_ = np.abs(T) > 1e-4 * total  # a just-inserted short segment: its ends decide (see above)
         rising0 &= long_
         rising1 &= long_
-        for r in np.flatnonzero((((j > 0) & (j < last)) | rising0 | rising1) & near):
+        refine = (((j > 0) & (j < last)) | rising0 | rising1) & near
+        order = entry + terminal
+        with np.errstate(over="ignore"):
+            denom = np.maximum(np.abs(T), 1e-300) ** order
+        return dict(s=s, j=j, best=best, scale=scale, last=last, rising=rising0 | rising1,
+                    refine=refine, X_abs=X_abs, order=order, denom=denom, entry=entry, done={})
+
+    def _excursion(self, ex, r, parts, p):
+        """The test value of row r from :meth:`_excursion_grid`'s data (refined if needed)."""
+        done = ex["done"]
+        v = done.get(r)
+        if v is not None:
+            return v
+        best = ex["best"][r]
+        entry, terminal = self._row_entry[r], self._row_term[r]
+        if ex["refine"][r]:
+            j, last, scale, s = int(ex["j"][r]), int(ex["last"][r]), float(ex["scale"][r]), float(ex["s"][r])
             i, k = self._rows[r][0], self._rows[r][1]
             c, tf = self.bvp.colls[i], self.fine[i]
-            a, b = tf[max(j[r] - 1, 0)], tf[min(j[r] + 1, last[r])]
-            t_r, v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, float(s[r]),
-                                a, b, int(entry[r]), bool(terminal[r]),
-                                start=0.5 * (a + b) if rising0[r] or rising1[r] else tf[j[r]],
-                                value_only=_KEEP_TAU * scale[r])
-            if (entry[r] or terminal[r]) and abs(v * t_r ** entry[r] * (1.0 - t_r) ** terminal[r]) \
-                    <= 1e3 * _EPS * (1.0 + X_abs[i]):
+            a, b = tf[max(j - 1, 0)], tf[min(j + 1, last)]
+            t_r, v = refine_max(self.system, c, parts[i][0], p, self.bvp.signature[i].mode, k, s,
+                                a, b, int(entry), bool(terminal),
+                                start=0.5 * (a + b) if ex["rising"][r] else tf[j],
+                                value_only=_KEEP_TAU * scale)
+            if (entry or terminal) and abs(v * t_r ** entry * (1.0 - t_r) ** terminal) \
+                    <= 1e3 * _EPS * (1.0 + ex["X_abs"][i]):
                 # the search ran into a deflated end where the guard itself is at the rounding level
                 # of the states: its deflated value there is noise (1e19 seen), the end's analytic
                 # limit among the grid values stands for it
-                continue
-            best[r] = max(best[r], v)
+                pass
+            else:
+                best = max(best, v)
         # a short segment's guard profile scales like T^(order of its known zeros): normalise,
         # so that the sign stays well resolved while a newly inserted segment is still tiny
-        order = entry + terminal
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            normed = best / np.maximum(np.abs(T), 1e-300) ** order
-        return np.where(order > 0, normed, best).tolist()
+        if ex["order"][r] > 0:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                best = np.float64(best) / ex["denom"][r]
+        done[r] = v = float(best)
+        return v
 
 
 ZERO_TOL = 1e-7  # a guard value below this (relative to the state's size) may be a known zero
