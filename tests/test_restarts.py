@@ -290,6 +290,13 @@ def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
     import hybridcont.orbits.neighbours as nb
 
     monkeypatch.setattr(nb, "neighbour_candidates", lambda *a, **k: [])
+    # beyond the swap the old sequence has a segment of negative duration: no orbit, no false alarm
+    res = restarts.restart(lc, restarts.BranchMemory())
+    assert isinstance(res, restarts.Refusal)
+    assert any(how == "the old sequence beyond the point" and why.startswith("not a hybrid orbit: segment 1 has duration -")
+               for _, how, why in res.tried)
+    # an old sequence that is a valid orbit beyond the point (as the simulation says)
+    monkeypatch.setattr(restarts, "not_hybrid", lambda *a, **k: None)
     mem = restarts.BranchMemory()
     assert isinstance(restarts.restart(lc, mem), restarts.FalseAlarm)
     assert not isinstance(restarts.restart(lc, mem), restarts.FalseAlarm)  # the same test again: not twice
@@ -417,3 +424,88 @@ def test_orbit_distance_tells_a_continuation_from_another_orbit():
     assert orbit_distance(*a, *c) == pytest.approx(exact, abs=5e-3)
     assert exact > 2 * JUMP_TOL
     assert orbit_distance(*a, *c, bound=JUMP_TOL) == math.inf and orbit_distance(*a, *b, bound=JUMP_TOL) < 0.02
+
+
+# --------------------------------------------------------------------------
+# a contact phase that vanishes at a grazing (and an impact that moves across the section)
+# --------------------------------------------------------------------------
+def soft_stop(A=0.3, g=0.5, c=0.1, k2=10.0):
+    """The README's soft one-sided spring: x'' + c x' + x = A cos(2 pi s / T), plus k2 (x - g)
+    in contact (x > g); the clock s is reset at the section s = T.  Without contact the orbit is
+    the linear response of amplitude A / sqrt((1 - w^2)^2 + (c w)^2), w = 2 pi / T."""
+    import casadi as ca
+
+    b = SystemBuilder("soft_stop")
+    x, v, s = b.states("x v s")
+    c_, k2_, g_, A_, T_ = b.parameters(Parameter("c", c), Parameter("k2", k2), Parameter("g", g), Parameter("A", A),
+                                       Parameter("T", 9.7, bounds=(0, None)))
+    force = A_ * ca.cos(TWO_PI * s / T_)
+    b.mode("free", [v, -c_ * v - x + force, 1])
+    b.mode("contact", [v, -c_ * v - x - k2_ * (x - g_) + force, 1])
+    b.guard("hit", x - g_)
+    b.transition("hit", direction=+1, source="free", target="contact")
+    b.transition("hit", direction=-1, source="contact", target="free")
+    b.guard("period", s - T_)
+    for m in ("free", "contact"):
+        b.transition("period", direction=+1, source=m, target=m, reset={"s": s - T_})
+    b.poincare_section("period")
+    b.forcing_period(T_)
+    return Problem(b.build(), name="soft_stop", time_unit=1.0)
+
+
+def _linear_amplitude(T, A=0.3, c=0.1):
+    w = TWO_PI / T
+    return A / math.sqrt((1 - w * w) ** 2 + (c * w) ** 2)
+
+
+def _entry_before_section(P, T):
+    """Simulated steady state of the soft stop at period T: how long before the section the
+    contact phase begins (negative: after it)."""
+    pv = np.array([0.1, 10.0, 0.5, 0.3, T])
+    res = simulate(P.system, pv, [0.1, 0.0, 0.0], periods=400, mode0="free",
+                   options=SimulationOptions(stop_at_steady=True, min_periods=5, steady_tol=1e-13))
+    s = res.steady.segments
+    return s[-1].t1 - s[-1].t0 if s[-1].mode == "contact" else -(s[0].t1 - s[0].t0)
+
+
+@pytest.mark.parametrize("simulated", [True, False], ids=["simulation", "local-changes-only"])
+def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatch, simulated):
+    """Going up in T the contact phase of the impacting orbit first moves across the section (the
+    entry into contact, at the T where a simulation's steady state starts its contact at the section),
+    then shrinks to nothing where the orbit's maximum reaches the stop: the grazing of the linear
+    orbit, A / sqrt((1 - w^2)^2 + (c w)^2) = g in closed form.  Beyond it the old sequence's BVP has a
+    twin with the contact run backwards (x < g in contact), from which a simulation falls back onto
+    the impacting orbit and reads the old sequence: that is no false alarm.  The branch must go on
+    up as the orbit without contact, a real orbit of the system.  With the simulation reading
+    disabled (as on an unstable branch) the local changes alone must do it: the swap of the entry
+    into contact with the section, then the contact phase - which straddles the orbit's start -
+    excised with the orbit cut open elsewhere, posed with T moved ahead of the grazing (the old
+    branch turns there like a square root, its beyond points do not move T)."""
+    from scipy.optimize import brentq
+
+    if not simulated:
+        monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
+    P = soft_stop()
+    pv = np.array([0.1, 10.0, 0.5, 0.3, 9.7])
+    br = continue_orbits(P, pv, _start(P, pv, [0.1, 0.0, 0.0], "free"), parameter="T",
+                         settings=_settings(ds=0.05, ds_max=0.3), orbit_settings=OrbitSettings(), bounds=(9.7, 10.3))
+    T_cross = brentq(lambda T: _entry_before_section(P, T), 9.85, 9.86, xtol=1e-12)  # 9.85422936
+    T_graze = brentq(lambda T: _linear_amplitude(T) - 0.5, 9.5, 11.0)  # 9.8929904526
+    grazings = [s for s in br.special if s.label == "GR"]
+    assert len(grazings) == 2  # the entry into contact across the section, then the contact phase gone
+    assert grazings[0].param == pytest.approx(T_cross, rel=1e-7)  # to the discretisation error
+    assert grazings[1].param == pytest.approx(T_graze, rel=1e-7)
+    assert br.signatures[br.points[-1].signature_id].describe() == "free --period"
+    assert _monotone(br) and br.params[-1] == pytest.approx(10.3)  # no turn-back at the grazing
+    assert br.complete
+    for op in (p for p in br.points if p.U is not None):
+        bvp = br.bvps[op.signature_id]
+        parts = bvp.unpack(op.U)
+        j = int(np.argmax([T for _, T in parts]))
+        z0 = parts[j][0][len(parts[j][0]) // 2]  # inside the longest segment
+        res = simulate(P.system, op.pvec, z0, t_end=float(sum(T for _, T in parts)), mode0=bvp.signature[j].mode)
+        assert np.max(np.abs(res.z_final[:2] - z0[:2])) < 1e-6  # a real periodic orbit: no twin
+        if op.param > T_graze + 1e-3:  # the linear response, at the section: Re X, -w Im X
+            w = TWO_PI / op.param
+            X = 0.3 / complex(1 - w * w, 0.1 * w)
+            assert parts[0][0][0][:2] == pytest.approx([X.real, -w * X.imag], abs=1e-7)

@@ -112,14 +112,22 @@ def _promote(sig, i):
 
 def _excise(system, sig, i):
     """Segment i removed together with the event that entered it, when the segment before and
-    the one after are in the same mode: ``A --e1 | B --e2 | A --e3`` becomes ``A --e3``."""
+    the one after are in the same mode: ``A --e1 | B --e2 | A --e3`` becomes ``A --e3``.  Where
+    the three wrap around the orbit's start (segment i first or last: the excursion straddles
+    where the orbit is cut open, e.g. a contact phase that ends just after the Poincare section),
+    the orbit is cut open elsewhere: the new sequence starts with the joined segment and goes on
+    with the old segments after it, in the old cyclic order (``rotated``)."""
     n = len(sig)
-    if not 1 <= i <= n - 2:  # (the joined segment must not wrap around the orbit's start)
+    if n < 3:
         return []
-    h, j = i - 1, i + 1
+    h, j = (i - 1) % n, (i + 1) % n
     a, b, c = sig[h], sig[i], sig[j]
     if a.via or b.via or a.mode != c.mode:
         return []
+    if not 1 <= i <= n - 2:  # the joined segment would wrap around the orbit's start
+        rest = [sig[(j + 1 + k) % n] for k in range(n - 3)]
+        new_sig = [SegmentSpec(a.mode, c.exit, c.via)] + rest
+        return [("excise", Signature(new_sig), {"kind": "excise", "h": h, "i": i, "j": j, "rotated": True})]
     new = list(sig)
     new[h] = SegmentSpec(a.mode, c.exit, c.via)
     keep = [k for k in range(n) if k not in (i, j)]
@@ -188,6 +196,15 @@ def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
             else:
                 filled.append((X, T))
         new_parts = filled
+    elif kind == "excise" and how.get("rotated"):
+        h, i, j = how["h"], how["i"], how["j"]
+        n = len(sig_old)
+        new_parts.append(_joined(bvp_old, U_old, h, i, j, bvp_new.colls[0]))
+        new_parts += [parts[(j + 1 + k) % n] for k in range(n - 3)]
+        drift = ~system.periodic_mask
+        if np.any(drift):  # the drift coordinates anchored at the new start
+            off = np.where(drift, new_parts[0][0][0], 0.0)[None, :]
+            new_parts = [(X - off, T) for X, T in new_parts]
     elif kind == "excise":
         h, i, j = how["h"], how["i"], how["j"]
         for k, _ in enumerate(sig_old):

@@ -468,13 +468,20 @@ def _implausible(problem, cand, sp_old, orbit_settings, mon_old, period_k=1):
     for k, v0 in mon_old.items():
         if k in mons and abs(mons[k] - v0) > 1e-2 * (1.0 + abs(v0)):
             return f"does not continue the old orbit ({k} = {mons[k]:.6g} against {v0:.6g} at the change)"
+    return not_hybrid(sp, U, u)
+
+
+def not_hybrid(sp, U, u):
+    """Why the orbit ``u`` of ``sp``'s signature is not a valid hybrid orbit with a margin (None
+    if it is): a duration that is not positive, a zero-duration visit that does not fire clearly,
+    a guard on its firing side inside a segment long enough for the sign to mean something."""
     vals = sp.validity(u)
     for label, v in vals.items():
         if label.kind == "duration" and not v > 0:
             return f"not a hybrid orbit: segment {label.segment} has duration {v:.3g}"
         if label.kind == "visit" and not v > 1e-9:
             return f"not a hybrid orbit: the zero-duration visit after segment {label.segment} does not fire ({v:.3g})"
-    durs = bvp.durations(U)
+    durs = sp.bvp.durations(U)
     long_ = durs > 1e-4 * float(np.sum(np.abs(durs)))
     for label, kind, i, k, _, term in sp.tests:
         if kind == "guard" and not term and long_[i] and vals[label] > GR_TOL:
@@ -590,16 +597,44 @@ def _invalid_beyond(sp, change, step):
 # --------------------------------------------------------------------------
 # candidate generators
 # --------------------------------------------------------------------------
-def _simulated_candidates(lc, step, same):
+AHEAD_REL = 1e-3  # beyond points that move the parameter less than this per unit arclength: moved ahead instead
+
+
+def _ahead(lc, p_b, fac, direction):
+    """Where the old branch does not carry the main parameter on in the direction of travel at
+    ``fac`` restart steps beyond the change (its tangent's parameter component vanishes there or
+    has turned: a segment vanishing like a square root at a grazing, the old sequence's branch
+    folding right at the change), the parameters of the located point with the main parameter
+    moved ahead by ``restart_step * fac`` relative; else None.  The new sequence is posed there
+    too: at the located parameter it is a valid orbit only to the discretisation error (~1e-7
+    relative), and the old branch's beyond points do not leave the located parameter."""
+    sp = lc.sp
+    ip = sp.ip
+    p_s = sp.split(lc.point.u)[1]
+    delta = lc.orbit_settings.restart_step * fac * (1.0 + abs(p_s[ip]))
+    if sp.nf > 1 or (p_b[ip] - p_s[ip]) * direction > AHEAD_REL * delta:
+        return None
+    p_a = p_s.copy()
+    p_a[ip] += direction * delta
+    return p_a
+
+
+def _simulated_candidates(lc, step, same, direction=1.0):
     """Sequences read by simulation from points beyond the change (see the module docstring).
-    ``same`` collects the first beyond point where the sequence read is the old one."""
+    ``same`` collects the first beyond point where the sequence read is the old one.  Where the
+    old branch does not carry the main parameter ahead (:func:`_ahead`), the located orbit is
+    also simulated with the main parameter moved ahead."""
     sp = lc.sp
     U_s, p_s = sp.split(lc.point.u)
     old = tuple(sp.bvp.signature)
     for fac in _FACTORS:
         U_b, p_b = sp.split(step(fac))
-        for U_c, p_c, how in ((U_b, p_b, f"simulated {fac:g} restart steps beyond"),
-                              (U_s, 2 * p_s - p_b, f"simulated with the parameters moved {fac:g} steps to the other side")):
+        tries = [(U_b, p_b, f"simulated {fac:g} restart steps beyond"),
+                 (U_s, 2 * p_s - p_b, f"simulated with the parameters moved {fac:g} steps to the other side")]
+        p_a = _ahead(lc, p_b, fac, direction)
+        if p_a is not None:
+            tries.append((U_s, p_a, f"simulated with the parameter moved {fac:g} restart steps ahead"))
+        for U_c, p_c, how in tries:
             got = _simulated_signature(lc.problem, sp, U_c, p_c, lc.orbit_settings, lc.monitors_fn, lc.period_k)
             if isinstance(got, str):
                 yield how, None, got
@@ -615,7 +650,20 @@ def _simulated_candidates(lc, step, same):
             yield how, got, None
 
 
-def _neighbour_candidates(lc, step, segments=None, factors=(10.0, 100.0, 1e3, 1e4)):
+def _bases(lc, step, fac, direction):
+    """The orbits a local change is applied to at ``fac`` restart steps: the old branch's point
+    beyond the change, and where that does not carry the main parameter ahead (:func:`_ahead`)
+    the located orbit with the parameter moved ahead.  ``(U, p, where)``."""
+    sp = lc.sp
+    U_b, p_b = sp.split(step(fac))
+    out = [(U_b, p_b, f"{fac:g} steps beyond")]
+    p_a = _ahead(lc, p_b, fac, direction)
+    if p_a is not None:
+        out.append((sp.split(lc.point.u)[0], p_a, f"the parameter moved {fac:g} restart steps ahead"))
+    return out
+
+
+def _neighbour_candidates(lc, step, segments=None, factors=(10.0, 100.0, 1e3, 1e4), direction=1.0):
     """Sequences one local change away at the change's segment (or at ``segments``), converged
     at points beyond the change; per distance, the candidates are ordered by their deviation
     from the old monitors."""
@@ -625,12 +673,13 @@ def _neighbour_candidates(lc, step, segments=None, factors=(10.0, 100.0, 1e3, 1e
     segs = [lc.change.segment] if segments is None else list(segments)
     mon_old = dict(lc.point.monitors)
     for fac in factors:
-        U_b, p_b = sp.split(step(fac))
         found = []
-        for seg in segs:
-            for name, bvp, U0 in neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
-                                                      ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn):
-                found.append((f"{name} at segment {seg}, {fac:g} steps beyond", bvp, U0, p_b))
+        for U_b, p_b, where in _bases(lc, step, fac, direction):
+            for seg in segs:
+                for name, bvp, U0 in neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg,
+                                                          ntst=lc.orbit_settings.ntst, ncol=lc.orbit_settings.ncol,
+                                                          monitors=lc.monitors_fn):
+                    found.append((f"{name} at segment {seg}, {where}", bvp, U0, p_b))
         yield from _converged(found, mon_old)
 
 
@@ -671,7 +720,7 @@ def coinciding_changes(sp, u, change, previous=None, rel=1e-6, drop=1e-3):
     return out
 
 
-def _corner_candidates(lc, step):
+def _corner_candidates(lc, step, direction=1.0):
     """At a codimension-two point: the local changes of every coinciding event, and their
     compositions (two changes applied one after the other), converged beyond the point."""
     from .neighbours import neighbour_candidates
@@ -683,31 +732,34 @@ def _corner_candidates(lc, step):
     segs = sorted({lc.change.segment} | {c.segment for c in others})
     n = len(sp.bvp.signature)
     mon_old = dict(lc.point.monitors)
-    seen = {tuple(sp.bvp.signature)}
+    seen = {}  # base kind -> sequences tried
     for fac in (10.0, 100.0, 1e3):
-        U_b, p_b = sp.split(step(fac))
-        firsts = []
-        for seg in segs:
-            firsts += [(f"{name} at segment {seg}", bvp, U0) for name, bvp, U0 in
-                       neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
-                                            ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn)]
         found = []
-        for how, bvp, U0 in firsts:
-            if tuple(bvp.signature) not in seen:
-                seen.add(tuple(bvp.signature))
-                found.append((f"corner: {how}, {fac:g} steps beyond", bvp, U0, p_b))
-            m = len(bvp.signature)
+        for b, (U_b, p_b, where) in enumerate(_bases(lc, step, fac, direction)):
+            # each sequence once on the beyond points; on the located orbit moved ahead once per
+            # distance (the farther ahead, the clearer a sequence's validity)
+            seen_here = seen.setdefault(b, {tuple(sp.bvp.signature)}) if b == 0 else {tuple(sp.bvp.signature)}
+            firsts = []
             for seg in segs:
-                for seg2 in {(seg - 1) % m, seg % m, (seg + m - n) % m}:
-                    for name2, bvp2, U2 in neighbour_candidates(lc.problem, bvp, U0, p_b, seg2,
-                                                                ntst=lc.orbit_settings.ntst,
-                                                                ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn):
-                        key = tuple(bvp2.signature)
-                        if key in seen:
-                            continue
-                        seen.add(key)
-                        found.append((f"corner: {how} then {name2} at segment {seg2}, {fac:g} steps beyond",
-                                      bvp2, U2, p_b))
+                firsts += [(f"{name} at segment {seg}", bvp, U0) for name, bvp, U0 in
+                           neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
+                                                ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn)]
+            for how, bvp, U0 in firsts:
+                if tuple(bvp.signature) not in seen_here:
+                    seen_here.add(tuple(bvp.signature))
+                    found.append((f"corner: {how}, {where}", bvp, U0, p_b))
+                m = len(bvp.signature)
+                for seg in segs:
+                    for seg2 in {(seg - 1) % m, seg % m, (seg + m - n) % m}:
+                        for name2, bvp2, U2 in neighbour_candidates(lc.problem, bvp, U0, p_b, seg2,
+                                                                    ntst=lc.orbit_settings.ntst,
+                                                                    ncol=lc.orbit_settings.ncol,
+                                                                    monitors=lc.monitors_fn):
+                            key = tuple(bvp2.signature)
+                            if key in seen_here:
+                                continue
+                            seen_here.add(key)
+                            found.append((f"corner: {how} then {name2} at segment {seg2}, {where}", bvp2, U2, p_b))
         yield from _converged(found, mon_old)
 
 
@@ -797,11 +849,11 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             tried.append((signature_change(sp.bvp.signature, cand[0].signature) if cand is not None else "-", how, why))
         return None
 
-    res = consider(_simulated_candidates(lc, step, same))
+    res = consider(_simulated_candidates(lc, step, same, direction))
     neighbours_done = False
     if res is None and _invalid_beyond(sp, lc.change, step):
         neighbours_done = True
-        res = consider(_neighbour_candidates(lc, step))
+        res = consider(_neighbour_candidates(lc, step, direction=direction))
         if res is not None and log:
             log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
     if res is not None:
@@ -810,19 +862,27 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     if same and alarm not in taken:
         U_b, p_b = same[0]
         probe = orbit_coordinates(sp.bvp, U_b, p_b, _monitors_of(sp.bvp, U_b, p_b, sp))
-        if memory.retraces(probe, origin) is None:
+        broken = not_hybrid(sp, U_b, sp.join(U_b, p_b))
+        if broken:
+            # the old sequence continued past the change is no orbit of the system (e.g. beyond a
+            # grazing where a contact phase vanishes, the BVP's twin with the contact run backwards:
+            # the simulation from it falls onto the orbit the branch came along, which reads the old
+            # sequence); no false alarm, the other candidates decide
+            tried.append(("-", "the old sequence beyond the point", broken))
+        elif memory.retraces(probe, origin) is None:
             taken.add(alarm)
             return FalseAlarm(U_b, p_b, tried)
-        # the old sequence beyond the point runs back along the points just computed (the old
-        # sequence's branch folds at the change): no false alarm, the other candidates decide
-        tried.append(("-", "the old sequence beyond the point", "runs back along the points just computed (a turn-back)"))
+        else:
+            # the old sequence beyond the point runs back along the points just computed (the old
+            # sequence's branch folds at the change): no false alarm, the other candidates decide
+            tried.append(("-", "the old sequence beyond the point", "runs back along the points just computed (a turn-back)"))
     if not neighbours_done:
-        res = consider(_neighbour_candidates(lc, step))
+        res = consider(_neighbour_candidates(lc, step, direction=direction))
         if res is not None:
             if log:
                 log(f"new mode sequence from a local change ({res.how}) at {lc.change}")
             return res
-    res = consider(_corner_candidates(lc, step))
+    res = consider(_corner_candidates(lc, step, direction))
     if res is not None:
         if log:
             log(f"new mode sequence at a corner of the hybrid structure ({res.how}) at {lc.change}")
