@@ -11,6 +11,11 @@ only) on the capsule's collocation systems, see the README.  :func:`augment` sta
 matrix (the borders of continuation) with the index arrays of the result computed once per
 pattern, so the augmented matrices share one pattern too.
 
+A sparse matrix may carry a declared block structure (:func:`declare_blocks`: local unknowns
+that only their block's equations read, as the interior collocation points of a mesh interval);
+:func:`augment` and :func:`append_columns` pass it on, and :func:`factorize` then condenses the
+blocks (:mod:`hybridcont.core.condensed`) instead of calling SuperLU.
+
 A pattern is recognised by the identity of its index arrays (producers of recurring patterns
 hand out the same ``indices``/``indptr`` arrays) and, failing that, by their content.
 """
@@ -24,7 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = ["Factorization", "factorize", "augment", "append_columns", "perm_sign", "csc_template", "csc_on_pattern",
-           "LINALG_STATS", "PIVOT_THRESHOLD"]
+           "declare_blocks", "block_structure", "LINALG_STATS", "PIVOT_THRESHOLD"]
 
 #: cumulative time (s) and count of factorizations and solves, for benchmarks
 #: (reset with ``LINALG_STATS.update(time=0.0, count=0)``)
@@ -64,6 +69,40 @@ class _PatternCache:
 _ORDERINGS = _PatternCache()
 _AUGMENTS = _PatternCache()
 _COLUMNS = _PatternCache()
+
+
+#: condense declared block structures (False: SuperLU for every sparse matrix, for comparisons)
+CONDENSATION = True
+
+
+def declare_blocks(J, structure) -> None:
+    """Declare a block structure (:class:`hybridcont.core.condensed.BlockStructure`) of the
+    sparse matrix ``J``: local unknowns that occur only in their block's equations and in rows of
+    no block.  The declaration travels with ``J`` and with the matrices :func:`augment` and
+    :func:`append_columns` derive from it (border rows and columns appended); a square one of
+    them is factorized by condensing the blocks (:mod:`hybridcont.core.condensed`) where the
+    structure holds and the reduced system is small enough, else by SuperLU."""
+    J._hc_blocks = structure
+
+
+def block_structure(J):
+    """The block structure declared for ``J`` (or for the matrix it was derived from), or None."""
+    return getattr(J, "_hc_blocks", None)
+
+
+def _condensation_plan(M):
+    """The condensation plan of square csc M (None: no declared structure, or it does not pay
+    or hold: factorize by SuperLU).  Plans are kept per structure and pattern arrays."""
+    structure = getattr(M, "_hc_blocks", None)
+    if structure is None or not CONDENSATION:
+        return None
+    key = (id(M.indptr), id(M.indices), M.shape)
+    hit = structure.plans.get(key)
+    if hit is None or hit[0] is not M.indptr or hit[1] is not M.indices:
+        from .condensed import plan
+
+        hit = structure.plans[key] = (M.indptr, M.indices, plan(M, structure))
+    return hit[2]
 
 
 class Factorization:
@@ -186,6 +225,11 @@ def factorize(M) -> Factorization:
                 raise np.linalg.LinAlgError("matrix is singular")
             return f
         M = M if sp.isspmatrix_csc(M) and M.dtype == float else sp.csc_matrix(M, dtype=float)
+        cplan = _condensation_plan(M)
+        if cplan is not None:
+            from .condensed import factorize_condensed
+
+            return factorize_condensed(M, cplan)
         order = _ORDERINGS.get(M)
         try:
             if order is None:
@@ -250,7 +294,9 @@ def augment(J, rows):
     data = np.empty(len(template.indices))
     data[pos_J] = J.data
     data[pos_R] = rows.T.ravel()
-    return csc_on_pattern(template, data)
+    M = csc_on_pattern(template, data)
+    M._hc_blocks = getattr(J, "_hc_blocks", None)  # the appended rows are global rows of the same blocks
+    return M
 
 
 def append_columns(J, cols):
@@ -273,4 +319,5 @@ def append_columns(J, cols):
     indices, indptr = lay
     M = sp.csc_matrix((n, N + k), dtype=float)
     M.data, M.indices, M.indptr = np.concatenate([J.data[:J.indptr[-1]], cols.T.ravel()]), indices, indptr
+    M._hc_blocks = getattr(J, "_hc_blocks", None)  # the appended columns are interface unknowns
     return M

@@ -39,7 +39,31 @@ from .compiled import Buffered, MonitorContext, SignatureEvaluator, cached_funct
 from .sequences import (SegmentSpec, Signature, entry_state, exit_chain, exit_index, projection_function,  # noqa: F401
                         signature_from_steady)
 
-__all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady"]
+__all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "signature_from_steady",
+           "collocation_blocks"]
+
+
+def collocation_blocks(bvp):
+    """The block structure of the BVP's Jacobian for condensation
+    (:class:`hybridcont.core.condensed.BlockStructure`): per mesh interval of every segment, its
+    ``n ncol`` collocation equations and the ``n (ncol - 1)`` states at its interior basis points,
+    which no other equation reads (the boundary conditions read segment ends, mesh points).
+    None when the segments' ncol differ or ncol = 1 (no interior points)."""
+    from ..core.condensed import BlockStructure
+
+    ncols = {c.ncol for c in bvp.colls}
+    if len(ncols) != 1 or min(ncols) < 2:
+        return None
+    n, m = bvp.n, ncols.pop()
+    rows, cols = [], []
+    row0 = 0
+    for i, c in enumerate(bvp.colls):
+        a = int(bvp.offsets[i])
+        k = np.arange(c.ntst)[:, None]
+        rows.append(row0 + k * (n * m) + np.arange(n * m)[None, :])
+        cols.append(a + k * (n * m) + n + np.arange(n * (m - 1))[None, :])  # points k m + 1 .. k m + m - 1
+        row0 += c.n_equations + n + 1
+    return BlockStructure(np.vstack(rows), np.vstack(cols))
 
 
 class HybridOrbitBVP:

@@ -11,8 +11,9 @@ import numpy as np
 
 from ..core.bifurcation import ns_test, pd_test
 from ..core.continuation import ContinuationProblem, Monitor, TestFunction
+from ..core.linalg import declare_blocks
 from ..errors import InputError
-from .bvp import HybridOrbitBVP
+from .bvp import HybridOrbitBVP, collocation_blocks
 from .conditions import Conditions
 from .floquet import all_affine, floquet_multipliers
 from .validity import ValidityTests
@@ -20,6 +21,10 @@ from .validity import ValidityTests
 __all__ = ["OrbitSettings", "SignatureProblem", "GR_TOL"]
 
 GR_TOL = 1e-9  # a guard above this inside a long segment makes a signature invalid
+#: condense the collocation blocks (core.condensed) also in signatures with affine segments (the
+#: capsule): the same points to ~1e-11 and ~15 % less CPU on fig5, but rounding ties between tests
+#: vanishing at one corner (GR/MS) then fall the other way, so those reference lists would change
+CONDENSE_AFFINE = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -86,6 +91,9 @@ class SignatureProblem:
         self.validity_tests = ValidityTests(bvp)
         self.tests = self.validity_tests.tests
         self._jac_layout = self._jacobian_layout()
+        # Newton and tangent systems condense the collocation blocks (AUTO's condensation)
+        self._blocks = collocation_blocks(bvp) if CONDENSE_AFFINE or not any(
+            self.system.is_affine(sg.mode) for sg in bvp.signature) else None
 
     # ---- coordinates ------------------------------------------------------
     def split(self, u):
@@ -136,8 +144,11 @@ class SignatureProblem:
         return r
 
     def jacobian_U(self, u):
-        """dF/dU (unscaled) at u, csc."""
-        return self.bvp.compiled.jacobian_U(self.full(u)["jnz"])
+        """dF/dU (unscaled) at u, csc (its collocation blocks declared for condensation)."""
+        J = self.bvp.compiled.jacobian_U(self.full(u)["jnz"])
+        if self._blocks is not None:
+            declare_blocks(J, self._blocks)
+        return J
 
     def _jacobian_layout(self):
         """The pattern of dF/du = [dF/dU / w, dF/dq * factors] and where its values come from."""
@@ -157,7 +168,10 @@ class SignatureProblem:
     def jacobian(self, u):
         d = self.full(u)
         lay, psel, scale = self._jac_layout
-        return lay.matrix(np.concatenate([d["jnz"], d["jpnz"][psel]]) * scale)
+        J = lay.matrix(np.concatenate([d["jnz"], d["jpnz"][psel]]) * scale)
+        if self._blocks is not None:
+            declare_blocks(J, self._blocks)
+        return J
 
     # ---- monitors --------------------------------------------------------------------
     def _monitor_value(self, u, k):
