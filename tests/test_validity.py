@@ -160,34 +160,56 @@ def test_value_only_refinement_gives_the_maximum_in_a_few_newton_steps(ncol, mon
 
 
 
+def _two_bump_clock(a1, s1, a2, s2, K=10.0):
+    """The clock of _clock with two peaked exits: "probe1" (peak a1 at s = s1), "probe2" (a2 at s2)."""
+    from hybridcont import SystemBuilder
+
+    b = SystemBuilder("clock2")
+    s = b.states("s")
+    b.mode("run", [1.0])
+    b.mode("other", [1.0])
+    b.guard("end", s - 1.0)
+    b.guard("bump1", a1 - K * (s - s1) ** 2)
+    b.guard("bump2", a2 - K * (s - s2) ** 2)
+    b.transition("end", direction=+1, source="run", target="run", reset={"s": 0.0}, name="wrap")
+    b.transition("bump1", direction=+1, source="run", target="other", name="probe1")
+    b.transition("bump2", direction=+1, source="run", target="other", name="probe2")
+    b.transition("end", direction=+1, source="other", target="run", reset={"s": 0.0}, name="back")
+    return b.build()
+
+
 def test_a_test_asked_alone_is_refined_alone_and_has_the_value_of_the_full_evaluation(monkeypatch):
     """A location asks a trial point for the located test only: that test's value is the closed
-    form peak a and bit for bit the one of evaluating all tests; the other rows are refined only
-    when asked later, and no row is refined twice (the same compiled calls in total)."""
+    form peak and bit for bit the one of evaluating all tests; another test whose peak needs
+    refining is refined only when asked later, and no row is refined twice (the same compiled
+    calls in total)."""
     from hybridcont.orbits.bvp import HybridOrbitBVP
     from hybridcont.orbits.labels import Change
     from hybridcont.orbits.sequences import SegmentSpec, Signature
     from hybridcont.orbits.validity import ValidityTests
 
-    a, s0 = 3e-6, 0.6
-    sys_ = _clock(a, 10.0, s0)
+    a1, a2 = 3e-6, -2e-6
+    sys_ = _two_bump_clock(a1, 0.33, a2, 0.61)
     bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
     c = bvp.colls[0]
     U = bvp.pack([(c.basis_times()[:, None], 1.0)])
-    p = np.array([a, 10.0, s0])
+    p = sys_.param_vector()
     vt = ValidityTests(bvp)
     vt.set_reference(U, p)
-    probe = Change.guard("probe", 0)
+    probe1, probe2 = Change.guard("probe1", 0), Change.guard("probe2", 0)
     calls = _counting(monkeypatch)
     full = vt.values(U, p, {})
     n_all, calls[0] = calls[0], 0
+    assert full[probe1] == pytest.approx(a1, abs=1e-12) and full[probe2] == pytest.approx(a2, abs=1e-12)
     data = {}
-    one = vt.values(U, p, data, [probe])
-    assert one[probe] == full[probe] and one[probe] == pytest.approx(a, abs=1e-12)
-    assert [k for k in one if k.kind == "guard"] == [probe]
-    assert 0 < calls[0] <= n_all
+    one = vt.values(U, p, data, [probe1])
+    assert probe1 in one and probe2 not in one
+    assert all(one[k] == full[k] for k in one)
+    n_one = calls[0]
+    assert 0 < n_one < n_all
     rest = vt.values(U, p, data)
     assert rest == full and calls[0] == n_all
+
 
 # ---- known zeros at segment starts: implied by the boundary conditions, or a coincidence ------
 def test_known_zeros_are_the_ones_the_boundary_conditions_imply():

@@ -141,11 +141,12 @@ class ValidityTests:
         return G[sl, :len(self.fine[i])], dg0[sl], dg1[sl], ddg0[sl]
 
     def values(self, U, p, data, labels=None) -> dict:
-        """Test values at (U, p): all, or the guard tests among ``labels`` and every duration and
-        visit test.  The guards of every row come from one compiled call and one vectorised pass
-        (kept in the point's ``data``); the refinement of a near-zero maximum, the costly part,
-        is done per row when its test is first asked (a trial point of a location asks for the
-        located test alone), with the same arithmetic whichever rows are asked."""
+        """Test values at (U, p): all, or at least those among ``labels``.  The guards of every
+        row come from one compiled call and one vectorised pass (kept in the point's ``data``);
+        the refinement of a near-zero maximum, the costly part, is done per row when its test is
+        first asked (a trial point of a location asks for the located test alone), with the same
+        arithmetic whichever rows are asked.  Every test that costs nothing more (durations,
+        visits, guard rows without or with a finished refinement) is returned as well."""
         bvp = self.bvp
         parts = data.get("parts") or bvp.unpack(U)
         out = {label: parts[i][1] for label, i in self._dur_labels}
@@ -156,8 +157,8 @@ class ValidityTests:
                 ex = data["validity_excursions"] = self._excursion_grid(parts, G, dG0, dG1, ddG0)
             if labels is None:
                 rows = range(len(self._rows))
-            else:
-                rows = sorted({self._row_of[k] for k in labels if k in self._row_of})
+            else:  # the rows asked and all that cost nothing more (no refinement, or done)
+                rows = sorted({self._row_of[k] for k in labels if k in self._row_of} | ex["done"].keys())
             for r in rows:
                 out[self._guard_labels[r]] = self._excursion(ex, r, parts, p)
         out.update(zip(self._via_labels, via.tolist()))
@@ -223,11 +224,15 @@ class ValidityTests:
         rising0 &= long_
         rising1 &= long_
         refine = (((j > 0) & (j < last)) | rising0 | rising1) & near
+        # a short segment's guard profile scales like T^(order of its known zeros): normalise,
+        # so that the sign stays well resolved while a newly inserted segment is still tiny
         order = entry + terminal
-        with np.errstate(over="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             denom = np.maximum(np.abs(T), 1e-300) ** order
+            plain = np.where(order > 0, best / denom, best).tolist()
+        done = {int(r): plain[r] for r in np.flatnonzero(~refine)}  # the rows without refinement
         return dict(s=s, j=j, best=best, scale=scale, last=last, rising=rising0 | rising1,
-                    refine=refine, X_abs=X_abs, order=order, denom=denom, entry=entry, done={})
+                    refine=refine, X_abs=X_abs, order=order, denom=denom, entry=entry, done=done)
 
     def _excursion(self, ex, r, parts, p):
         """The test value of row r from :meth:`_excursion_grid`'s data (refined if needed)."""
@@ -254,9 +259,7 @@ class ValidityTests:
                 pass
             else:
                 best = max(best, v)
-        # a short segment's guard profile scales like T^(order of its known zeros): normalise,
-        # so that the sign stays well resolved while a newly inserted segment is still tiny
-        if ex["order"][r] > 0:
+        if ex["order"][r] > 0:  # normalised as in _excursion_grid
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 best = np.float64(best) / ex["denom"][r]
         done[r] = v = float(best)
