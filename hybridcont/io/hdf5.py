@@ -598,6 +598,9 @@ def read_profile(path, branch: str, index: int) -> dict:
     return out
 
 
+_DURATION_ROUNDING = 1e-9  # relative to the period: durations down to -1e-9 T are rounding
+
+
 def _check_profile(prof):
     """The shape of a stored profile (ValueError naming the first inconsistency)."""
     n = len(prof["modes"])
@@ -606,7 +609,12 @@ def _check_profile(prof):
     for key in ("exits", "vias", "durations"):
         if len(prof[key]) != n:
             raise ValueError(f"{len(prof[key])} {key} for {n} segments")
-    if not all(isinstance(d, (int, float)) and math.isfinite(d) and d >= 0 for d in prof["durations"]):
+    durations = prof["durations"]
+    if not all(isinstance(d, (int, float)) and math.isfinite(d) for d in durations):
+        raise ValueError("durations must be finite numbers >= 0")
+    # a segment that shrinks to zero at a special point (MS) is stored at its rounding level,
+    # which may be a hair below zero (-8.6e-15 of a 10 s period seen); anything more is malformed
+    if any(d < -_DURATION_ROUNDING * max(1.0, sum(abs(d) for d in durations)) for d in durations):
         raise ValueError("durations must be finite numbers >= 0")
     cols = {X.shape[1] if X.ndim == 2 else -1 for X in prof["segments"]}
     if len(cols) != 1 or -1 in cols or any(len(X) < 2 or not np.all(np.isfinite(X)) for X in prof["segments"]):
