@@ -98,21 +98,24 @@ def continue_run(run, *, set=None, out=None, plot=None, log=None) -> list:
     return [load_branch(path, cr.name) for cr, _ in done]
 
 
-def continue_branch(problem, *, parameter: str, range, out, fixed=None, start=None, direction="up",
+def continue_branch(problem, *, parameter: str, range, out, fixed=None, start=None, direction=None,
                     settings=None, monitors=None, name: str = "branch", set: str | None = None, params=None,
                     options=None, extra_parameters=(), active=None, plot=None, log=None) -> StoredBranch:
     """Continue a branch posed from arguments instead of a run file; the arguments are a run
     file's keys (README, "Run files"): ``problem`` (folder), ``parameter`` and ``range``
     (``["50 ms", "90 ms"]``), ``fixed`` parameter values with units (including the start value
     of the parameter), ``start`` (``{"x0": {...}, "periods": 300}`` or ``{"file": ..., "label":
-    "PD"}``), ``direction``, ``settings``, ``monitors`` (``{"events": [...]}``), ``set`` (the
+    "PD"}``), ``direction`` (``"up"``/``"down"``; default both ways through the start, as in a run
+    file), ``settings``, ``monitors`` (``{"events": [...]}``), ``set`` (the
     parameter set), ``params`` (a parameter file), ``options`` (problem options, e.g.
     ``{"effects": ["speed_friction"]}``), ``extra_parameters`` and ``active`` (two-parameter
     runs).  Returns the :class:`StoredBranch` written to ``out``."""
     folder = problem.path if isinstance(problem, Problem) else Path(problem)
     if folder is None:
         raise InputError("continue_branch needs a problem loaded from a folder (load_problem(path)) or the folder")
-    cont = {"parameter": parameter, "range": list(range), "direction": direction}
+    cont = {"parameter": parameter, "range": list(range)}
+    if direction is not None:
+        cont["direction"] = direction
     if extra_parameters:
         cont["extra_parameters"] = list(extra_parameters)
     if active:
