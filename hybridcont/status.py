@@ -35,6 +35,7 @@ class Status(enum.IntEnum):
     INTERRUPTED = 11
     FAILED = 12
     DEGENERATE = 13
+    DISCONTINUITY = 14
 
     @property
     def message(self) -> str:
@@ -81,6 +82,8 @@ _MESSAGES = {
     Status.INTERRUPTED: "interrupted by the user",
     Status.FAILED: "the run failed with an error",
     Status.DEGENERATE: "the held conditions of a curve stop depending on the free parameters: the curve ends",
+    Status.DISCONTINUITY: ("the orbit family ends at a discontinuity of the flow (a zero-duration visit starts "
+                           "to last a finite time at once: the orbit jumps to another family)"),
 }
 
 _REASONS = {
@@ -99,8 +102,9 @@ _REASONS = {
     Status.INTERRUPTED: "interrupted",
     Status.FAILED: "failure",
     Status.DEGENERATE: "degenerate condition",
+    Status.DISCONTINUITY: "discontinuity",
 }
 
 _FAILURES = frozenset({Status.STEP_TOO_SMALL, Status.NO_CONTINUATION, Status.FAILED, Status.RUNNING})
 _ENDS = frozenset({Status.BOUNDS, Status.TERMINAL_EVENT, Status.MERGED, Status.CLOSED, Status.PIECE_START_FAILED,
-                   Status.DEGENERATE})
+                   Status.DEGENERATE, Status.DISCONTINUITY})

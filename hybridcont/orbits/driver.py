@@ -396,7 +396,7 @@ class _Tracer:
                     return end
             if isinstance(res, Refusal):
                 self._flush(hs)
-                return _HalfEnd(Status.NO_CONTINUATION, res.message)
+                return _HalfEnd(res.status, res.message)
             if isinstance(res, Joins):
                 self._flush(hs)
                 self._closed = self._closed or hs.h == 0 and res.piece == 0

@@ -60,8 +60,10 @@ import numpy as np
 
 from ..errors import ConvergenceError
 from ..simulation.simulator import SimulationOptions, SteadyState, simulate
+from ..status import Status
 from .bvp import HybridOrbitBVP, exit_chain, signature_from_steady
 from .labels import Change
+from .sequences import exit_index, projection_function
 from .signature import GR_TOL, SignatureProblem
 
 __all__ = ["LocatedChange", "BranchMemory", "Restart", "Joins", "FalseAlarm", "Refusal", "restart", "forcing_periods",
@@ -131,6 +133,7 @@ class FalseAlarm:
 class Refusal:
     message: str
     tried: list = field(default_factory=list)
+    status: Status = Status.NO_CONTINUATION
 
 
 # --------------------------------------------------------------------------
@@ -586,9 +589,10 @@ def held_sensitivity(sp, u, held) -> float:
     return float(np.linalg.svd(G @ Q, compute_uv=False)[-1]) / size
 
 
-def _invalid_beyond(sp, change, step):
-    """True if the test that located the change is on its invalid side just beyond it."""
-    v = sp.validity(step(10.0)).get(change)
+def _invalid_beyond(sp, change, step, fac=10.0):
+    """True if the test that located the change is on its invalid side ``fac`` restart steps
+    beyond it."""
+    v = sp.validity(step(fac)).get(change)
     if v is None:
         return False
     return change.invalid(v)
@@ -640,7 +644,12 @@ def _simulated_candidates(lc, step, same, direction=1.0):
                 yield how, None, got
                 continue
             if tuple(got[0].signature) == old:
-                if not same:
+                # only a simulation beyond the change says the sequence there is the old one (on
+                # the other side the old sequence is valid anyway: no evidence of a false alarm),
+                # and only where the change's own test does not say the old orbit is invalid there
+                # (a simulator's event tolerance keeps a stick entered 1e-9 above its release:
+                # stick-slip belt, GR:slip_bwd@3 at T = 11.898368)
+                if not same and U_c is U_b and not _invalid_beyond(sp, lc.change, step, fac):
                     same.append((U_b, p_b))
                 yield how, None, "the simulated sequence is the old one"
                 continue
@@ -887,7 +896,46 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         if log:
             log(f"new mode sequence at a corner of the hybrid structure ({res.how}) at {lc.change}")
         return res
+    lasting = _visit_lasts_at_once(lc)
+    if lasting is not None:
+        return Refusal(f"the family of orbits ends at a discontinuity: {lasting} "
+                       f"({_refusal_message(lc, tried)})", tried, Status.DISCONTINUITY)
     return Refusal(_refusal_message(lc, tried), tried)
+
+
+def _visit_lasts_at_once(lc):
+    """Why the zero-duration visit of a located ``MS:via`` change cannot start to last for a short
+    time, or None.  Where the visit starts to last, its exit guard is zero at the entry; if the
+    guard's time derivative along the visited mode's flow points away from firing, the visit,
+    once it lasts, lasts a finite time at once (a sticking that holds until the force reverses):
+    the Poincare map jumps there, and the orbit family ends instead of continuing with a short
+    visit."""
+    ch = lc.change
+    if ch.kind != "visit":
+        return None
+    sp = lc.sp
+    bvp = sp.bvp
+    sys_ = bvp.system
+    sg = bvp.signature[ch.segment]
+    U, p = sp.split(lc.point.u)
+    x = np.asarray(bvp.unpack(U)[ch.segment][0][-1], float)
+    chain = exit_chain(sys_, sg)
+    for m, k in chain[:ch.via + 1]:
+        x = sys_.reset_function(m, k)(x, p)
+    mode, exit_name = sg.via[ch.via]
+    proj = projection_function(sys_, mode)
+    if proj is not None:
+        x = proj(x, p)
+    k = exit_index(sys_, mode, exit_name)
+    g, dg, _ = sys_.guard_function(mode)(x, p)
+    direction = sys_.mode(mode).exits[k].direction
+    rate = float(np.asarray(dg).ravel()[k]) * direction
+    scale = float(np.linalg.norm(np.asarray(sys_.rhs_function(mode)(x, p), float))) or 1.0
+    if rate >= -1e-9 * scale:
+        return None
+    return (f"the visit of {mode} after segment {ch.segment} ({sg.mode}) starts to last, but its exit "
+            f"{exit_name} moves away from firing there (rate {rate:.3g}): the visit lasts a finite time at "
+            f"once and the orbit jumps to another family")
 
 
 def signature_change(old, new) -> str:
