@@ -276,8 +276,9 @@ def test_refusal_names_parameter_signatures_and_reasons(monkeypatch):
 
 
 def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
-    """Where the simulation beyond a located change reads the old sequence: a false alarm (go on
-    with the old sequence), taken once per sequence and test at a point (another test firing at
+    """Where the simulation beyond a located change reads the old sequence and the change's test
+    is not on its invalid side there: a false alarm (go on with the old sequence), taken once per
+    sequence and test at a point (another test firing at
     the same point gets its own), and refused where the old sequence beyond the point runs back
     along the points just computed (its branch folds there: a turn-back, never taken)."""
     import dataclasses
@@ -290,12 +291,23 @@ def test_false_alarm_once_per_sequence_and_test_and_never_back(monkeypatch):
     import hybridcont.orbits.neighbours as nb
 
     monkeypatch.setattr(nb, "neighbour_candidates", lambda *a, **k: [])
+    # where the change's own test is on its invalid side beyond the point, a simulation reading
+    # the old sequence is no evidence (a simulator's event tolerance): no false alarm, even where
+    # the old sequence beyond the point is a valid hybrid orbit
+    not_hybrid = restarts.not_hybrid
+    monkeypatch.setattr(restarts, "not_hybrid", lambda *a, **k: None)
+    assert not isinstance(restarts.restart(lc, restarts.BranchMemory()), restarts.FalseAlarm)
+    monkeypatch.setattr(restarts, "not_hybrid", not_hybrid)
+    # a test at its rounding level one restart step beyond the point (not on its invalid side there)
+    invalid_beyond = restarts._invalid_beyond
+    monkeypatch.setattr(restarts, "_invalid_beyond", lambda sp_, change, step, fac=10.0:
+                        invalid_beyond(sp_, change, step, fac) and fac >= 10.0)
     # beyond the swap the old sequence has a segment of negative duration: no orbit, no false alarm
     res = restarts.restart(lc, restarts.BranchMemory())
     assert isinstance(res, restarts.Refusal)
     assert any(how == "the old sequence beyond the point" and why.startswith("not a hybrid orbit: segment 1 has duration -")
                for _, how, why in res.tried)
-    # an old sequence that is a valid orbit beyond the point (as the simulation says)
+    # an old sequence that is a valid orbit beyond the point (as the simulation says): a false alarm
     monkeypatch.setattr(restarts, "not_hybrid", lambda *a, **k: None)
     mem = restarts.BranchMemory()
     assert isinstance(restarts.restart(lc, mem), restarts.FalseAlarm)
