@@ -46,6 +46,7 @@ import numpy as np
 
 import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
 from hybridcont import load_problem
+from hybridcont.core.condensed import warm_up
 from hybridcont.core.continuation import ContinuationSettings
 from hybridcont.orbits.driver import OrbitSettings, continue_orbits
 from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
@@ -89,6 +90,8 @@ def run_hybridcont(ntst, ncol):
     Z = np.zeros((len(tau), 3))
     Z[:, 2] = -math.pi + 2 * math.pi * tau  # x = 0, the phase from -pi to pi
     U0 = bvp.pack([(Z, 2 * math.pi / W0)])
+    warm_up()  # numba's one-time load of the condensation kernels (~0.3 s CPU per process), as setup
+    times_setup = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
     st = ContinuationSettings(ds=0.1, ds_min=1e-8, ds_max=0.5, max_steps=100, direction=1)
@@ -119,7 +122,7 @@ def run_hybridcont(ntst, ncol):
     if end.label == "EP":
         values["curve_end_w"] = end.monitors["w"]  # at F = 2.5: the other fold
     wall = time.perf_counter() - t_start
-    return {"values": values, "times": times, "wall": wall,
+    return {"values": values, "times": times, "wall": wall, "setup": times_setup,
             "points": [len(b1.points), len(b2.points), len(curve.points)],
             "labels": [s.label for s in curve.special]}
 
@@ -285,6 +288,7 @@ def main(argv=None):
     for k, t in hc["times"].items():
         extra = f" {au['times'][k]:12.3f} {au['own_times'][k]:11.3f}" if au else ""
         print(f"{k:12s} {t:13.3f}{extra}")
+    print(f"{'(setup)':12s} {hc['setup']:13.3f}" + ("   (problem, BVP, kernels; AUTO's model compile is cached)" if au else ""))
     print(f"{'total':12s} {hc['wall']:13.3f}" + (f" {au['wall']:12.3f} {sum(au['own_times'].values()):11.3f}" if au
                                                   else "") + "   (hybridcont total includes setup)")
     if au:

@@ -534,3 +534,14 @@ def factorize_condensed(M, plan_: CondensedPlan) -> CondensedFactorization:
     if not np.all(np.isfinite(data)):
         raise np.linalg.LinAlgError("matrix has non-finite entries")
     return _factorize(data, plan_)
+
+
+def warm_up() -> None:
+    """Load the compiled kernels (numba's one-time cost per process, ~0.3 s) on a tiny system, so
+    that a timed run does not pay it at its first factorization (benchmarks call this in setup)."""
+    M = np.array([[1.0, 2.0, 0.0, 1.0], [3.0, 1.0, 0.0, 1.0], [0.0, 0.0, 2.0, 1.0], [0.0, 1.0, 1.0, 1.0]])
+    S = sp.csc_matrix(M)
+    p = plan(S, BlockStructure([[0, 1], [2, 3]], [[0], [2]]))
+    f = factorize_condensed(S, p)
+    f.solve(np.ones(4))
+    f.solve(np.ones(4), trans=True)

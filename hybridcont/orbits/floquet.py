@@ -23,6 +23,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import scipy.linalg as sla
+from numba import njit
 
 from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
@@ -96,8 +97,8 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     dX = [dx0; dX_rest], R_x0 dx0 + R_rest dX_rest = 0, so dx(1) = -E_last R_rest^-1 R_x0 dx0.
     The collocation equations of mesh interval j involve only its own basis points, so R_rest is
     block bidiagonal and the elimination runs interval by interval (AUTO's condensation): the
-    interval transfers dx_(j+1)/dx_j come from one batched dense solve of the ntst square blocks,
-    and their product is the segment's transfer."""
+    interval transfers dx_(j+1)/dx_j come from dense solves of the ntst square blocks, and their
+    product is the segment's transfer, all in one compiled call (:func:`_interval_product`)."""
     system = bvp.system
     sg = bvp.signature[i]
     if system.is_affine(sg.mode):
@@ -108,21 +109,74 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     if lay is not None:
         take, flat, K, m = lay
         a = bvp.compiled.coll_slices[i][0]
-        blocks = np.zeros(K * m * (m + n))
-        blocks[flat] = data["jnz"][a + take]
-        blocks = blocks.reshape(K, m, m + n)
-        try:
-            steps = -np.linalg.solve(blocks[:, :, n:], blocks[:, :, :n])[:, m - n:, :]  # (K, n, n)
-        except np.linalg.LinAlgError:
-            steps = None
-        if steps is not None and np.all(np.isfinite(steps)):
-            Phi = steps[0]
-            for k in range(1, K):
-                Phi = steps[k] @ Phi
+        Phi, ok = _interval_product(np.asarray(data["jnz"], dtype=float), a + take, flat, K, m, n)
+        if ok and np.all(np.isfinite(Phi)):
             return Phi
     J0, JR = bvp.compiled.collocation_jacobian(data["jnz"], i)
     sol = factorize(JR).solve(-J0.toarray())
     return sol[-n:, :]
+
+
+@njit(cache=True)
+def _interval_product(jnz, take, flat, K, m, n):
+    """The product of the interval transfers of one segment: the K blocks ``(m, m + n)`` of its
+    collocation Jacobian (columns: the interval's first basis point, then its other m points)
+    gathered from the nonzeros, each solved for its last point as a function of its first by LU
+    with partial pivoting, the transfers multiplied in order.  (Phi, False) if a block is singular."""
+    w = m + n
+    blocks = np.zeros(K * m * w)
+    for q in range(take.size):
+        blocks[flat[q]] = jnz[take[q]]
+    Phi = np.eye(n)
+    A = np.empty((m, m))
+    X = np.empty((m, n))
+    step = np.empty((n, n))
+    for k in range(K):
+        base = k * m * w
+        for i in range(m):
+            for j in range(m):
+                A[i, j] = blocks[base + i * w + n + j]
+            for j in range(n):
+                X[i, j] = -blocks[base + i * w + j]
+        for j in range(m):
+            p = j
+            amax = abs(A[j, j])
+            for i in range(j + 1, m):
+                if abs(A[i, j]) > amax:
+                    amax = abs(A[i, j])
+                    p = i
+            if amax == 0.0:
+                return Phi, False
+            if p != j:
+                for c in range(m):
+                    t = A[j, c]
+                    A[j, c] = A[p, c]
+                    A[p, c] = t
+                for c in range(n):
+                    t = X[j, c]
+                    X[j, c] = X[p, c]
+                    X[p, c] = t
+            for i in range(j + 1, m):
+                f = A[i, j] / A[j, j]
+                if f != 0.0:
+                    for c in range(j + 1, m):
+                        A[i, c] -= f * A[j, c]
+                    for c in range(n):
+                        X[i, c] -= f * X[j, c]
+        for j in range(m - 1, m - n - 1, -1):  # back substitution; only the last n rows are needed,
+            for c in range(n):                 # but they depend on later rows only
+                t = X[j, c]
+                for q in range(j + 1, m):
+                    t -= A[j, q] * X[q, c]
+                X[j, c] = t / A[j, j]
+        for i in range(n):
+            for c in range(n):
+                t = 0.0
+                for q in range(n):
+                    t += X[m - n + i, q] * Phi[q, c]
+                step[i, c] = t
+        Phi[:, :] = step
+    return Phi, True
 
 
 def _interval_layout(bvp, i):
