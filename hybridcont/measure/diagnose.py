@@ -30,8 +30,8 @@ import numpy as np
 from ..errors import HybridContError, InputError
 from .compare import limit_blas_threads, run_values
 from .fitting import (FIT_TOLERANCES_NONAFFINE, NOISE_FLOOR_E, SMOOTHING, STAGE_NFEV, Budget, BudgetExhausted,
-                      FitResult, Problems, base_affine, evaluate_error, fit_base, fit_cycles, fit_model, fit_parameters,
-                      normalised_error, prepare, scan_starts)
+                      FitResult, Problems, base_affine, evaluate_error, export_seeds, fit_base, fit_cycles, fit_model,
+                      fit_parameters, import_seeds, normalised_error, prepare, scan_starts)
 
 __all__ = ["diagnose", "effect_scan", "scan_hint", "DiagnoseSettings"]
 
@@ -73,7 +73,9 @@ def _settings_budget(settings, eff, problems, phase):
 def _screen_candidate(problems, P_tr, base, nm, settings):
     """Screening of base + ``nm`` on the training runs, on the most smoothed residuals: the effect's
     scan from two base starts (the base fit and the nominal set: the base fit often drifts to
-    mimic the missing effect), then the first stage of the continued fit from the better."""
+    mimic the missing effect), then the first stage of the continued fit from the best scan point
+    of each.  Returns the screening error (the best of these points) and the points themselves,
+    each with the attractors it followed (the race stage starts from the one it finds best)."""
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
@@ -85,52 +87,110 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     budget = _settings_budget(settings, eff, problems, "screen")
     nominal = run_values(prob, P_tr[0].run)
     sets = [dict(base.values), {k: nominal[k] for k in base.values}]
-    start, E_s, cut = None, math.inf, False
+    points, cut = [], False  # (smoothed E, start, seeds)
     try:
         if slow:  # a 2-point scan from the base fit; refined only when it beats the base model
             bests = scan_starts(problems, P_tr, (nm,), sets[:1], budget=budget, dense=False)
-            start, E_s = bests[0][1], bests[0][0]
-            refine = bests[:1] if E_s < SLOW_PROMISE * settings.base_smooth else []
+            refine = bests[:1] if bests[0][0] < SLOW_PROMISE * settings.base_smooth else []
         else:
             bests = scan_starts(problems, P_tr, (nm,), sets, budget=budget)
-            start, E_s = bests[0][1], bests[0][0]
             # both base starts are refined on the smoothed residuals (the better scan point need not
             # lead to the better basin: from a base fit that mimics the effect it often does not)
             refine = bests[:2]
+        points.append((bests[0][0], bests[0][1], export_seeds(prob, P_tr)))  # the attractors the scan followed
         for E0, st in refine:
             f = fit_model(problems, P_tr, (nm,), start=st, smooth=SMOOTHING[0],
                           max_nfev=max(2, SCREEN_NFEV // 2) if slow else SCREEN_NFEV, budget=budget,
                           free=fit_parameters(prob)[:2] if slow else None,
                           fixed={k: v for k, v in st.items() if k in base.values} if slow else None)
-            if f.E < E_s:
-                start, E_s = f.values, f.E
+            if math.isfinite(f.E):  # with the attractors this refinement followed (matched at its start)
+                points.append((f.E, f.values, export_seeds(prob, P_tr)))
             cut = cut or f.cut_short
             if cut:
                 break
     except BudgetExhausted:
         cut = True
-    return {"name": nm, "start": start, "E_screen": E_s, "cut_short": cut or budget.exhausted,
+    points.sort(key=lambda q: q[0])
+    if len(points) > 1 and points[0][1] is bests[0][1]:  # the scan point itself: its refinements did no better
+        points = points[:1] + [q for q in points[1:] if q[1] is not bests[0][1]]
+    best = points[0] if points else (math.inf, None, None)
+    return {"name": nm, "start": best[1], "E_screen": best[0], "cut_short": cut or budget.exhausted,
+            "seeds": best[2], "points": points[:RACE_STARTS],
             "seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0, "evaluations": budget.used}
 
 
-def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_val=None, full=True):
-    """The candidate's fit continued in smoothing from its screening result (``full``), then its
-    held-out error.  A candidate screened out, one that does not beat the base fit, or one whose
-    parameters end where the effect vanishes (absent), falls back to the base fit."""
+RACE_STARTS = 3  # screening points the race stage compares (at its own smoothing) before it fits
+
+
+def _race_candidate(problems, P_tr, nm, screen, settings):
+    """The next stage of the candidate's continued fit (the residuals low-passed by SMOOTHING[1])
+    from the best of its screening points at that smoothing, within its continued fit's budget.
+
+    The most smoothed residuals let a wrong model come close (they blur the impacts' timing, and
+    an effect can trade against a base parameter along a valley): on a hidden drive-force effect
+    (the README's hidden-effect table) another effect screened at E = 2.2 (7.4 at the next
+    smoothing) and the true effect's two screening points at 5.1 and 6.4, of which the first lies
+    in another basin (14.7 at the next smoothing: the start from the base fit, which had drifted
+    15 % in the stiffness the effect trades against) and the second in the truth's (5.2; the race
+    then reached 1.07 and the raw fit 0.99).  So every candidate that screened better than the
+    base model runs this stage, from the screening point that is best at this smoothing, and the
+    candidates continued to the raw residuals are chosen by its error."""
+    eff = problems.library()[nm]
+    t0, c0 = time.time(), time.process_time()
+    budget = _settings_budget(settings, eff, problems, "full")
+    out = {"name": nm, "start": screen.get("start"), "E_race": math.inf, "cut_short": False, "evaluations": 0,
+           "seeds": screen.get("seeds")}
+    prob = problems.get((nm,))
+    try:
+        pts = screen.get("points") or []
+        if len(pts) > 1:  # each point on the attractors it followed, at this stage's smoothing
+            scored = []
+            for _, st, sd in pts:
+                import_seeds(prob, P_tr, sd)
+                E = evaluate_error(prob, P_tr, st, smooth=SMOOTHING[1], rematch=False, budget=budget)[0]
+                scored.append((E, st, sd))
+            _, st, sd = min(scored, key=lambda q: q[0])
+            out.update(start=st, seeds=sd)
+        import_seeds(prob, P_tr, out["seeds"])
+        if out["start"] is not None:
+            f = fit_model(problems, P_tr, (nm,), start=out["start"], smooth=SMOOTHING[1], max_nfev=STAGE_NFEV[1],
+                          budget=budget)
+            if math.isfinite(f.E):
+                out.update(start=f.values, E_race=f.E, stage=(SMOOTHING[1], f.E, f.nfev),
+                           seeds=export_seeds(prob, P_tr))
+            out["cut_short"] = bool(f.cut_short)
+    except BudgetExhausted:
+        out["cut_short"] = True
+    out.update(seconds=time.time() - t0, cpu_seconds=time.process_time() - c0, evaluations=budget.used)
+    return out
+
+
+def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_val=None, full=True, race=None):
+    """The candidate's fit continued in smoothing from its screening result (``full``; from its
+    race stage's result, ``race``, when it ran one), then its held-out error.  A candidate
+    screened out, one that does not beat the base fit, or one whose parameters end where the
+    effect vanishes (absent), falls back to the base fit."""
     lib = problems.library()
     eff = lib[nm]
     prob = problems.get((nm,))
     t0, c0 = time.time(), time.process_time()
     budget = _settings_budget(settings, eff, problems, "full")
+    race = race or {}
+    import_seeds(prob, P_tr, race.get("seeds") or screen.get("seeds"))
+    if budget.evaluations is not None:
+        budget.evaluations = max(1, budget.evaluations - race.get("evaluations", 0))
     nominal = run_values(prob, P_tr[0].run)
     f = None
-    cut = screen.get("cut_short", False)
+    cut = screen.get("cut_short", False) or race.get("cut_short", False)
     if screen.get("start") is not None:
-        if full:
+        if full and not cut:
             nfev = tuple(max(n, settings.max_nfev) if i == len(STAGE_NFEV) - 1 else n
                          for i, n in enumerate(STAGE_NFEV))
-            f = fit_cycles(problems, P_tr, (nm,), screen["start"], smoothing=SMOOTHING[1:], nfev=nfev[1:],
-                           budget=budget)
+            k = 2 if "stage" in race else 1  # the race ran the first of these stages
+            f = fit_cycles(problems, P_tr, (nm,), race.get("start") or screen["start"], smoothing=SMOOTHING[k:],
+                           nfev=nfev[k:], budget=budget)
+            if "stage" in race:
+                f.stages = [race["stage"]] + f.stages
         cut = cut or (f.cut_short if f is not None else False)
     absent = f is not None and eff.is_absent(f.values)
     if f is None and not cut and math.isfinite(screen.get("E_screen", math.inf)):
@@ -151,9 +211,10 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
             "E_all": normalised_error(f.chi2 + v[1], f.n + v[2]) if math.isfinite(v[1]) else math.inf,
             "bic": f.bic(), "parameters": {k: f.values[k] for k in eff.parameter_names},
             "sigma": {k: f.sigma.get(k) for k in eff.parameter_names},
-            "seconds": screen.get("seconds", 0.0) + time.time() - t0,
-            "cpu_seconds": screen.get("cpu_seconds", 0.0) + time.process_time() - c0,
-            "evaluations": screen.get("evaluations", 0) + budget.used}
+            "E_race": race.get("E_race", math.inf),
+            "seconds": screen.get("seconds", 0.0) + race.get("seconds", 0.0) + time.time() - t0,
+            "cpu_seconds": screen.get("cpu_seconds", 0.0) + race.get("cpu_seconds", 0.0) + time.process_time() - c0,
+            "evaluations": screen.get("evaluations", 0) + race.get("evaluations", 0) + budget.used}
 
 
 _JOB = {}
@@ -165,10 +226,12 @@ def _job(task):
     try:
         if phase == "screen":
             return _screen_candidate(j["problems"], j["P_tr"], j["base"], nm, j["settings"])
+        if phase == "race":
+            return _race_candidate(j["problems"], j["P_tr"], nm, j["screens"][nm], j["settings"])
         return _full_candidate(j["problems"], j["P_tr"], j["P_va"], j["base"], nm, j["screens"][nm], j["settings"],
-                               base_val=j.get("base_val"), full=nm in j["full"])
+                               base_val=j.get("base_val"), full=nm in j["full"], race=j["races"].get(nm))
     except HybridContError as exc:
-        return {"name": nm, "fit": None, "start": None, "E_screen": math.inf, "E_train": math.inf,
+        return {"name": nm, "fit": None, "start": None, "E_screen": math.inf, "E_race": math.inf, "E_train": math.inf,
                 "E_val": math.inf, "r_val": None, "E_all": math.inf, "bic": math.inf, "parameters": {},
                 "sigma": {}, "error": str(exc), "seconds": 0.0, "cut_short": False, "absent": False,
                 "evaluations": 0, "full": False}
@@ -211,16 +274,29 @@ def _map(tasks, workers, progress, say):
 SCREEN_NFEV = 4  # least-squares iterations of each screening refinement
 SLOW_PROMISE = 0.9  # a slow candidate is refined only when its scan beats the base model's smoothed error this much
 FULL_CANDIDATES = 3  # at most this many candidates' fits are continued to the raw residuals: those whose
-FULL_MARGIN = 1.3  # screening error is within this factor of the best one's (and the library's equivalents)
+FULL_MARGIN = 1.3  # race error is within this factor of the best one's (and the library's equivalents)
+
+
+def _race_entrants(names, screens, lib, slow, base_smooth):
+    """The candidates that run the race stage: every one whose screening beat the base model's
+    smoothed error (the others are absent or screened out); of the slow ones only those among the
+    FULL_CANDIDATES best screenings; always the best screening."""
+    ranked = sorted(names, key=lambda nm: screens[nm]["E_screen"])
+    top = set(ranked[:FULL_CANDIDATES])
+    out = {nm for nm in names if screens[nm].get("start") is not None and screens[nm]["E_screen"] < base_smooth
+           and not screens[nm].get("cut_short") and (not slow(nm) or nm in top)}
+    return out | {ranked[0]}
 
 
 def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progress, base_val=None):
-    """Screen every candidate, then continue the fits of the best ``FULL_CANDIDATES`` (and of those
-    the library declares equivalent to them) to the raw residuals; non-affine (slow) candidates
-    first in each phase."""
+    """Screen every candidate (smoothing SMOOTHING[0]); race those that screened better than the
+    base model through the next stage (SMOOTHING[1]); continue the fits of the best
+    ``FULL_CANDIDATES`` of the race (and of those the library declares equivalent to them) to the
+    raw residuals.  Non-affine (slow) candidates first in each phase."""
     lib = problems.library()
     order = sorted(names, key=lambda nm: (lib[nm].affine, names.index(nm)))
-    if base_affine(problems):  # set before forking: both phases' workers inherit it
+    affine_base = base_affine(problems)
+    if affine_base:  # set before forking: both phases' workers inherit it
         for nm in names:
             if not lib[nm].affine:
                 prob = problems.get((nm,))
@@ -229,12 +305,16 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
     _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, settings=settings, base_val=base_val)
     try:
         screens = _map([("screen", nm) for nm in order], workers, progress, _say_screen)
-        ranked = sorted(names, key=lambda nm: screens[nm]["E_screen"])
-        e_min = screens[ranked[0]]["E_screen"]
-        full = {nm for nm in ranked[:FULL_CANDIDATES] if screens[nm]["E_screen"] <= FULL_MARGIN * e_min} | {ranked[0]}
+        entrants = _race_entrants(names, screens, lib, lambda nm: affine_base and not lib[nm].affine,
+                                  settings.base_smooth)
+        _JOB.update(screens=screens)
+        races = _map([("race", nm) for nm in order if nm in entrants], workers, progress, _say_race)
+        ranked = sorted(races, key=lambda nm: races[nm]["E_race"])
+        e_min = races[ranked[0]]["E_race"]
+        full = {nm for nm in ranked[:FULL_CANDIDATES] if races[nm]["E_race"] <= FULL_MARGIN * e_min} | {ranked[0]}
         for nm in list(full):
             full |= {e for e in lib[nm].equivalent if e in names}
-        _JOB.update(screens=screens, full=full)
+        _JOB.update(races=races, full=full)
         rows = _map([("full", nm) for nm in order], workers, progress, _say)
     finally:
         _JOB.clear()
@@ -244,6 +324,12 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
 def _say_screen(progress, r):
     progress(f"diagnose: {r['name']}: screening E = {r['E_screen']:.3g} (smoothed, training), {r['seconds']:.1f} s"
              + (" [cut short]" if r.get("cut_short") else "") + (f" [{r['error']}]" if "error" in r else ""))
+
+
+def _say_race(progress, r):
+    progress(f"diagnose: {r['name']}: race stage E = {r['E_race']:.3g} (smoothing {SMOOTHING[1]}, training), "
+             f"{r['seconds']:.1f} s" + (" [cut short]" if r.get("cut_short") else "")
+             + (f" [{r['error']}]" if "error" in r else ""))
 
 
 def _say(progress, r):

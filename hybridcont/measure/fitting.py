@@ -32,7 +32,7 @@ from .compare import limit_blas_threads, match_record, predict, prepare_run, run
 
 __all__ = ["FitResult", "Budget", "BudgetExhausted", "Problems", "fit_model", "fit_base", "evaluate_error",
            "fit_effect", "fit_sequence", "write_parameter_file", "problem_with_file", "fit_parameters",
-           "normalised_error", "scan_starts", "base_affine"]
+           "normalised_error", "scan_starts", "base_affine", "export_seeds", "import_seeds"]
 
 
 class BudgetExhausted(Exception):
@@ -129,6 +129,23 @@ def fit_parameters(problem) -> tuple:
 # --------------------------------------------------------------------------
 def _seeds(prep):
     return prep.extra.setdefault("seeds", {})
+
+
+def export_seeds(problem, preps) -> list:
+    """The attractor each prepared run follows for ``problem`` (its seed: a Poincare state and
+    mode, picklable), to carry a fit's attractors to another process (:func:`import_seeds`)."""
+    return [_seeds(p).get(id(problem)) for p in preps]
+
+
+def import_seeds(problem, preps, seeds):
+    """Let the runs follow the attractors of ``seeds`` (from :func:`export_seeds`) for ``problem``:
+    a fit continued in another process from where one ended must follow the attractors that fit
+    followed, not those a fresh match at its end finds first (where attractors coexist these
+    differ: on a hidden drive-force effect, the fit's second stage from the screening's end reached
+    E = 4.6 on the screening's attractors and 12.4 on those matched afresh)."""
+    for p, sd in zip(preps, seeds or ()):
+        if sd is not None:
+            _seeds(p)[id(problem)] = sd
 
 
 def run_prediction(problem, prep, values, *, rematch=False, tolerances=None, smooth=None):
