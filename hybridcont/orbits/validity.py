@@ -79,6 +79,7 @@ class ValidityTests:
         self._fun = None  # the compiled evaluation of all guards of a point, built when first needed
         self.entry = {}  # (segment, exit) -> order of the known zero of the guard at the segment start
         self._row_entry = np.zeros(len(rows), dtype=int)
+        self._div = None  # (the _row_entry it is for, grid points per row, deflation divisor)
 
     def set_reference(self, U, p):
         """Orders of the known zeros of the guards at the segment starts of the solution U.
@@ -177,19 +178,12 @@ class ValidityTests:
         seg = self._row_seg
         T = np.array([parts[i][1] for i in range(len(parts))])[seg]
         total = float(sum(abs(T_) for _, T_ in parts))
-        Kseg = np.array([len(self.fine[i]) for i in seg])
+        entry, terminal = self._row_entry, self._row_term
+        Kseg, div = self._deflation(R, K)
         mid = G[np.arange(R), Kseg // 2]
         direction = self._row_dir
         s = np.where(direction != 0, direction, np.where(mid > 0, -1.0, 1.0))
         phi = s[:, None] * G
-        entry, terminal = self._row_entry, self._row_term
-        tau = np.full((R, K), np.nan)
-        for i in set(seg.tolist()):
-            tau[seg == i, :len(self.fine[i])] = self.fine[i]
-        div = np.ones((R, K))
-        for e in (1, 2):
-            div[entry == e] = tau[entry == e] ** e
-        div[terminal] *= 1.0 - tau[terminal]
         with np.errstate(divide="ignore", invalid="ignore"):
             psi = phi / div
         last = Kseg - 1
@@ -233,6 +227,23 @@ class ValidityTests:
         done = {int(r): plain[r] for r in np.flatnonzero(~refine)}  # the rows without refinement
         return dict(s=s, j=j, best=best, scale=scale, last=last, rising=rising0 | rising1,
                     refine=refine, X_abs=X_abs, order=order, denom=denom, entry=entry, done=done)
+
+    def _deflation(self, R, K):
+        """(grid points per row, the divisor tau^entry (1 - tau)^terminal on each row's grid):
+        fixed by the fine grids and the known zeros, computed once per reference."""
+        d = self._div
+        if d is None or d[0] is not self._row_entry:
+            seg, entry, terminal = self._row_seg, self._row_entry, self._row_term
+            Kseg = np.array([len(self.fine[i]) for i in seg])
+            tau = np.full((R, K), np.nan)
+            for i in set(seg.tolist()):
+                tau[seg == i, :len(self.fine[i])] = self.fine[i]
+            div = np.ones((R, K))
+            for e in (1, 2):
+                div[entry == e] = tau[entry == e] ** e
+            div[terminal] *= 1.0 - tau[terminal]
+            d = self._div = (self._row_entry, Kseg, div)
+        return d[1], d[2]
 
     def _excursion(self, ex, r, parts, p):
         """The test value of row r from :meth:`_excursion_grid`'s data (refined if needed)."""
@@ -332,6 +343,17 @@ def _entry_function(system, prev, mode, at_section):
         return ca.Function("entry", [z, pp], out)
 
     return cached_function(system, ("validity:entry", prev, mode, bool(at_section)), build)
+
+
+def _entry_buffered(system, prev, mode, at_section):
+    """(:func:`_entry_function` with dense outputs through its buffers, the outputs' shapes)."""
+    def build():
+        f = _entry_function(system, prev, mode, at_section)
+        args = f.mx_in()
+        dense = ca.Function("entry_dense", args, [ca.densify(o) for o in f.call(args)])
+        return Buffered(dense), [f.size_out(i) for i in range(f.n_out())]
+
+    return cached_function(system, ("validity:entry_dense", prev, mode, bool(at_section)), build)
 
 
 def _validity_function(bvp, fine):
