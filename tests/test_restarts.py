@@ -480,8 +480,9 @@ def _entry_before_section(P, T):
     return s[-1].t1 - s[-1].t0 if s[-1].mode == "contact" else -(s[0].t1 - s[0].t0)
 
 
+@pytest.mark.parametrize("direction", [1, -1], ids=["up", "down"])
 @pytest.mark.parametrize("simulated", [True, False], ids=["simulation", "local-changes-only"])
-def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatch, simulated):
+def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatch, simulated, direction):
     """Going up in T the contact phase of the impacting orbit first moves across the section (the
     entry into contact, at the T where a simulation's steady state starts its contact at the section),
     then shrinks to nothing where the orbit's maximum reaches the stop: the grazing of the linear
@@ -492,23 +493,29 @@ def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatc
     disabled (as on an unstable branch) the local changes alone must do it: the swap of the entry
     into contact with the section, then the contact phase - which straddles the orbit's start -
     excised with the orbit cut open elsewhere, posed with T moved ahead of the grazing (the old
-    branch turns there like a square root, its beyond points do not move T)."""
+    branch turns there like a square root, its beyond points do not move T).  Down in T from the
+    orbit without contact the same changes come the other way: the grazing inserts a contact
+    phase (without simulation: the excursion inserted where the guard grazes, spanning its
+    quadratic model's crossings), then the entry into contact moves across the section."""
     from scipy.optimize import brentq
 
     if not simulated:
         monkeypatch.setattr(restarts, "_simulated_signature", lambda *a, **k: "simulation disabled")
     P = soft_stop()
-    pv = np.array([0.1, 10.0, 0.5, 0.3, 9.7])
+    lo, hi = 9.7, 10.3
+    pv = np.array([0.1, 10.0, 0.5, 0.3, lo if direction > 0 else hi])
     br = continue_orbits(P, pv, _start(P, pv, [0.1, 0.0, 0.0], "free"), parameter="T",
-                         settings=_settings(ds=0.05, ds_max=0.3), orbit_settings=OrbitSettings(), bounds=(9.7, 10.3))
+                         settings=_settings(ds=0.05, ds_max=0.3, direction=direction), orbit_settings=OrbitSettings(),
+                         bounds=(lo, hi))
     T_cross = brentq(lambda T: _entry_before_section(P, T), 9.85, 9.86, xtol=1e-12)  # 9.85422936
     T_graze = brentq(lambda T: _linear_amplitude(T) - 0.5, 9.5, 11.0)  # 9.8929904526
-    grazings = [s for s in br.special if s.label == "GR"]
-    assert len(grazings) == 2  # the entry into contact across the section, then the contact phase gone
+    grazings = sorted((s for s in br.special if s.label == "GR"), key=lambda s: s.param)
+    assert len(grazings) == 2  # the entry into contact across the section, the contact phase's end
     assert grazings[0].param == pytest.approx(T_cross, rel=1e-7)  # to the discretisation error
-    assert grazings[1].param == pytest.approx(T_graze, rel=1e-7)
-    assert br.signatures[br.points[-1].signature_id].describe() == "free --period"
-    assert _monotone(br) and br.params[-1] == pytest.approx(10.3)  # no turn-back at the grazing
+    assert grazings[1].param == pytest.approx(T_graze, rel=3e-7)  # (one segment, 10 intervals: 1e-7)
+    last = br.signatures[br.points[-1].signature_id].describe()
+    assert (last == "free --period") if direction > 0 else ("contact" in last and len(last.split("|")) == 3)
+    assert _monotone(br) and br.params[-1] == pytest.approx(hi if direction > 0 else lo)  # no turn-back
     assert br.complete
     for op in (p for p in br.points if p.U is not None):
         bvp = br.bvps[op.signature_id]

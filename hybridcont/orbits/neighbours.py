@@ -17,6 +17,8 @@ that is a valid hybrid orbit:
   with A' a short segment or a zero-duration visit;
 * ``demote``: a segment of (nearly) zero duration becomes a zero-duration visit;
 * ``promote``: a zero-duration visit becomes a short segment;
+* ``insert``: where the guard of an exit grazes inside a segment (or at its start), an
+  excursion into that exit's target and back is inserted there - the inverse of ``excise``;
 * ``excise``: a vanishing excursion is removed: ``A --e1 | B --e2 | A --e3`` (B shrinking to
   zero, its entry and exit events coinciding, e.g. a slip phase that disappears) becomes
   ``A --e3``, the two visits of A joined into one segment - the inverse of a grazing that
@@ -26,6 +28,8 @@ Nothing here knows a particular model: modes, exits, guards and resets come
 from the :class:`~hybridcont.model.system.HybridSystem`.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -135,6 +139,80 @@ def _excise(system, sig, i):
     return [("excise", Signature(new_sig), {"kind": "excise", "h": h, "i": i, "j": j})]
 
 
+def _grazing_time(system, bvp_old, U_old, p, i, exit_name, n=201):
+    """Where in segment i (rescaled time) the guard of its exit ``exit_name`` comes closest to
+    firing: the argmax of the guard (times the exit's direction) on a fine grid."""
+    mode = bvp_old.signature[i].mode
+    k = _exit_number(system, mode, exit_name)
+    tau = np.linspace(0.0, 1.0, n)
+    X = bvp_old.states_at(U_old, i, tau)
+    gf = system.guard_function(mode)
+    g = np.array([float(np.asarray(gf(x, p)[0]).ravel()[k]) for x in X]) * _exit(system, mode, exit_name).direction
+    # (the segment's own exit is zero at its end by construction: look inside and at the start)
+    own = bvp_old.signature[i].exit == exit_name
+    j = int(np.argmax(g[:-1] if own else g))
+    t, T = float(tau[j]), abs(float(bvp_old.durations(U_old)[i]))
+    if 0 < j < n - 1 and T > 0:  # an interior maximum: Newton on the guard's rate, g' = 0
+        for _ in range(6):
+            x = bvp_old.states_at(U_old, i, [t])[0]
+            _, dg, ddg = (float(np.asarray(v).ravel()[k]) for v in gf(x, p))
+            if ddg == 0:
+                break
+            t_new = min(max(t - dg / ddg / T, tau[j - 1]), tau[j + 1])
+            if abs(t_new - t) < 1e-15:
+                break
+            t = t_new
+    return t
+
+
+def _excursion_halfwidth(system, bvp_old, U_old, p, i, exit_name, tau):
+    """Half the duration of an excursion through the guard of ``exit_name`` inserted at its
+    maximum ``tau`` in segment i: sqrt(2 g / -g'') for a guard ``g`` above zero there (its
+    quadratic model's crossings), or None."""
+    mode = bvp_old.signature[i].mode
+    k = _exit_number(system, mode, exit_name)
+    d = _exit(system, mode, exit_name).direction
+    x = bvp_old.states_at(U_old, i, [tau])[0]
+    g, _, ddg = (d * float(np.asarray(v).ravel()[k]) for v in system.guard_function(mode)(x, p))
+    if g > 0 and ddg < 0:
+        return math.sqrt(2.0 * g / -ddg)
+    return None
+
+
+def _insert(system, sig, i, exit_name, at_start):
+    """Sequences with an excursion inserted in segment i where the guard of its exit
+    ``exit_name`` grazes (the inverse of :func:`_excise`): ``A --eA`` becomes
+    ``A --e' | B --eb | A --eA`` (e' the exit of A on that guard, B its target, eb an exit of B
+    back into A; B = A where e' leads back into A, e.g. an impact: ``A --e' | A --eA``).  Where
+    the grazing is at the segment's start (``at_start``: a stick entered exactly at its release
+    force), the first part is a zero-duration visit attached to the segment before."""
+    n = len(sig)
+    a = sig[i]
+    mode = a.mode
+    try:
+        e1 = _exit(system, mode, exit_name)
+    except Exception:
+        return []
+    b_mode = e1.target
+    backs = [None] if b_mode == mode else [ex for ex in system.mode(b_mode).exits if ex.target == mode]
+    h = (i - 1) % n
+    out = []
+    for eb in backs:
+        new = list(sig)
+        mid = [] if eb is None else [SegmentSpec(b_mode, eb.name)]
+        if at_start:
+            if n < 2 and not mid:
+                continue
+            new[h] = SegmentSpec(sig[h].mode, sig[h].exit, tuple(sig[h].via) + ((mode, e1.name),))
+            new[i:i + 1] = mid + [a]
+        else:
+            new[i:i + 1] = [SegmentSpec(mode, e1.name)] + mid + [a]
+        tag = f"insert-{e1.name}" + ("" if eb is None else f"-{eb.name}")
+        out.append((tag, Signature(new), {"kind": "insert", "i": i, "at_start": at_start, "mid": bool(mid),
+                                          "exit": e1.name}))
+    return out
+
+
 def _joined(bvp_old, U_old, h, i, j, coll):
     """States of segments h, i, j of the old profile joined in time, on the basis times of
     ``coll``, and the total duration."""
@@ -196,6 +274,39 @@ def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
             else:
                 filled.append((X, T))
         new_parts = filled
+    elif kind == "insert":
+        i = how["i"]
+        X_i, T_i = parts[i]
+        tau0 = how.get("tau", 0.0)
+        for k, _ in enumerate(sig_old):
+            if k != i:
+                new_parts.append(parts[k])
+                continue
+            at = len(new_parts)
+            mode = sig_old[i].mode
+            t0 = t1 = tau0
+            if not how["at_start"]:  # the part of segment i up to the excursion, then the rest
+                half = _excursion_halfwidth(system, bvp_old, U_old, p, i, how["exit"], tau0) if how["mid"] else None
+                if half is not None and T_i > 0:  # the excursion spans the guard's crossings
+                    w = min(half / T_i, 0.5 * tau0, 0.5 * (1.0 - tau0))
+                    t0, t1 = tau0 - w, tau0 + w
+                c = bvp_new.colls[at]
+                X1 = bvp_old.states_at(U_old, i, t0 * c.basis_times())
+                new_parts.append((X1, t0 * T_i))
+                x = _reset(system, mode, how["exit"], X1[-1], p)
+            else:
+                x = _reset(system, mode, how["exit"], X_i[0], p)
+            if how["mid"]:
+                c = bvp_new.colls[len(new_parts)]
+                if t1 > t0:  # the old orbit across the excursion, through the entry's reset
+                    Xm = bvp_old.states_at(U_old, i, t0 + (t1 - t0) * c.basis_times())
+                    Xm = np.array([_reset(system, mode, how["exit"], xm, p) for xm in Xm])
+                    new_parts.append((Xm, (t1 - t0) * T_i))
+                else:
+                    new_parts.append((_constant(c, x), tiny))
+            c = bvp_new.colls[len(new_parts)]
+            X2 = bvp_old.states_at(U_old, i, t1 + (1.0 - t1) * c.basis_times())
+            new_parts.append((X2, (1.0 - t1) * T_i))
     elif kind == "excise" and how.get("rotated"):
         h, i, j = how["h"], how["i"], how["j"]
         n = len(sig_old)
@@ -219,12 +330,14 @@ def _guess(system, bvp_old, U_old, p, bvp_new, how, tiny):
     return bvp_new.pack(new_parts)
 
 
-def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, *, ntst, ncol, monitors=None):
+def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, *, ntst, ncol, monitors=None,
+                         graze: str | None = None):
     """Candidate ``(name, bvp, U0)`` near a change located at segment ``index`` of the old
     signature: swaps of the events at both ends of segments ``index`` and ``index + 1``,
     demotion of segment ``index`` to a zero-duration visit, promotion of its visits, excision of
-    segment ``index`` (or of the one after it) as a vanishing excursion.  The
-    short segments get a duration of the order of the shortest old one."""
+    segment ``index`` (or of the one after it) as a vanishing excursion, and - given ``graze``,
+    the exit whose guard grazes in segment ``index`` - an excursion inserted where it grazes.
+    The short segments get a duration of the order of the shortest old one."""
     system = problem.system
     sig = bvp_old.signature
     n = len(sig)
@@ -237,6 +350,16 @@ def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int,
     cands += _promote(sig, index % n)
     for i in (index % n, (index + 1) % n):
         cands += _excise(system, sig, i)
+    if graze is not None:
+        try:
+            tau = _grazing_time(system, bvp_old, U_old, p, index % n, graze)
+        except Exception:
+            tau = None
+        if tau is not None:
+            at_start = tau <= 1e-9
+            for name, new_sig, how in _insert(system, sig, index % n, graze, at_start):
+                how["tau"] = tau
+                cands.append((name, new_sig, how))
     out, seen = [], set()
     for name, new_sig, how in cands:
         key = tuple(new_sig)

@@ -659,6 +659,11 @@ def _simulated_candidates(lc, step, same, direction=1.0):
             yield how, got, None
 
 
+def _grazing_exit(change, seg):
+    """The exit whose guard grazes in segment ``seg`` at ``change`` (a GR change there), or None."""
+    return change.exit if change.kind == "guard" and change.segment == seg else None
+
+
 def _bases(lc, step, fac, direction):
     """The orbits a local change is applied to at ``fac`` restart steps: the old branch's point
     beyond the change, and where that does not carry the main parameter ahead (:func:`_ahead`)
@@ -687,7 +692,7 @@ def _neighbour_candidates(lc, step, segments=None, factors=(10.0, 100.0, 1e3, 1e
             for seg in segs:
                 for name, bvp, U0 in neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg,
                                                           ntst=lc.orbit_settings.ntst, ncol=lc.orbit_settings.ncol,
-                                                          monitors=lc.monitors_fn):
+                                                          monitors=lc.monitors_fn, graze=_grazing_exit(lc.change, seg)):
                     found.append((f"{name} at segment {seg}, {where}", bvp, U0, p_b))
         yield from _converged(found, mon_old)
 
@@ -750,9 +755,10 @@ def _corner_candidates(lc, step, direction=1.0):
             seen_here = seen.setdefault(b, {tuple(sp.bvp.signature)}) if b == 0 else {tuple(sp.bvp.signature)}
             firsts = []
             for seg in segs:
+                graze = next((e for e in (_grazing_exit(c, seg) for c in [lc.change] + others) if e), None)
                 firsts += [(f"{name} at segment {seg}", bvp, U0) for name, bvp, U0 in
                            neighbour_candidates(lc.problem, sp.bvp, U_b, p_b, seg, ntst=lc.orbit_settings.ntst,
-                                                ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn)]
+                                                ncol=lc.orbit_settings.ncol, monitors=lc.monitors_fn, graze=graze)]
             for how, bvp, U0 in firsts:
                 if tuple(bvp.signature) not in seen_here:
                     seen_here.add(tuple(bvp.signature))
