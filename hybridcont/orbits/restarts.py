@@ -904,8 +904,8 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
         return res
     lasting = _visit_lasts_at_once(lc)
     if lasting is not None:
-        return Refusal(f"the family of orbits ends at a discontinuity: {lasting} "
-                       f"({_refusal_message(lc, tried)})", tried, Status.DISCONTINUITY)
+        return Refusal(f"the family of orbits ends at a discontinuity at {lc.sp.param} = {lc.param:.9g}: {lasting} "
+                       f"({len(tried)} candidate sequence(s) tried, none continues the orbit)", tried, Status.DISCONTINUITY)
     return Refusal(_refusal_message(lc, tried), tried)
 
 
