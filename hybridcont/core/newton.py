@@ -16,6 +16,8 @@ from .linalg import LINALG_STATS, factorize
 
 __all__ = ["NewtonResult", "newton", "solve_linear", "LINALG_STATS"]
 
+_EPS = float(np.finfo(float).eps)
+
 
 @dataclass
 class NewtonResult:
@@ -112,18 +114,19 @@ def newton(
                 x_new = x + lam * dx
                 r_new = np.asarray(fun(x_new), dtype=float)
                 rn_new = float(np.max(np.abs(r_new)))
-        step = float(np.max(np.abs(lam * dx))) if dx.size else 0.0
+        step = (float(np.max(np.abs(dx if lam == 1.0 else lam * dx)))) if dx.size else 0.0
         x, r, rn = x_new, r_new, rn_new
         history.append(rn)
         if not np.isfinite(rn) or rn > divergence_factor * max(r0, 1.0):
             return NewtonResult(x, False, 3, it, rn, step, "Newton iteration diverged", history)
         scale = 1.0 + float(np.max(np.abs(x))) if x.size else 1.0
-        if rn < tol and step <= max(step_tol * scale, 1e3 * np.finfo(float).eps * scale) or rn < tol * 1e-3:
+        step_limit = max(step_tol * scale, 1e3 * _EPS * scale)
+        if rn < tol and step <= step_limit or rn < tol * 1e-3:
             return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
         if rn < tol and it >= 2 and history[-2] < tol:
             return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
         if (predict_converged and rn < tol and lam == 1.0 and prev_step < np.inf and rn <= 1e-2 * history[-2]
-                and step * step <= max(step_tol * scale, 1e3 * np.finfo(float).eps * scale) * prev_step):
+                and step * step <= step_limit * prev_step):
             return NewtonResult(x, True, 0, it, rn, step, "converged", history, lu, step)
         prev_step = step if lam == 1.0 else np.inf
     return NewtonResult(x, False, 1, max_iter, rn, step, f"no convergence in {max_iter} iterations (residual {rn:.3e})", history)

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..core.bifurcation import ns_test, pd_test
 from ..core.continuation import ContinuationProblem, Monitor, TestFunction
-from ..core.linalg import declare_blocks
+from ..core.linalg import csc_on_pattern, csc_template, declare_blocks
 from ..errors import InputError
 from .bvp import HybridOrbitBVP, collocation_blocks
 from .conditions import Conditions
@@ -151,7 +151,8 @@ class SignatureProblem:
         return J
 
     def _jacobian_layout(self):
-        """The pattern of dF/du = [dF/dU / w, dF/dq * factors] and where its values come from."""
+        """The pattern of dF/du = [dF/dU / w, dF/dq * factors] and where its values come from:
+        (csc template, gather index into [jnz, jpnz], scale of each csc entry)."""
         from .compiled import CscLayout
 
         ev = self.bvp.compiled
@@ -163,12 +164,13 @@ class SignatureProblem:
         fac = dict(zip(self.ips, self.factors))
         scale = np.concatenate([np.full(len(ev.jac_rows), 1.0 / self.w), [fac[c] for c in ev.pjac_cols[psel]]])
         lay = CscLayout(rows, cols, (ev.n_equations, self.N))
-        return lay, psel, scale
+        gather = np.concatenate([np.arange(len(ev.jac_rows)), len(ev.jac_rows) + psel])[lay.order]
+        return csc_template(lay.indices, lay.indptr, lay.shape), gather, scale[lay.order]
 
     def jacobian(self, u):
         d = self.full(u)
-        lay, psel, scale = self._jac_layout
-        J = lay.matrix(np.concatenate([d["jnz"], d["jpnz"][psel]]) * scale)
+        template, gather, scale = self._jac_layout
+        J = csc_on_pattern(template, np.concatenate([d["jnz"], d["jpnz"]])[gather] * scale)
         if self._blocks is not None:
             declare_blocks(J, self._blocks)
         return J
