@@ -63,7 +63,7 @@ class BlockStructure:
 class CondensedPlan:
     """Gather and scatter indices of one pattern for :func:`factorize_condensed`, the pattern
     of its reduced system and how that is factorized (``child``: its own plan, condensed again;
-    else dense LAPACK, or SuperLU when large)."""
+    else dense LAPACK)."""
 
     def __init__(self, m, structure, A_idx, B_idx, B_col, glob_rows, GL_idx, GL_row, D_idx, local_cols,
                  interface_cols, SB_pos, SGL_pos, SD_pos, S_rows, S_cols, S_template):
@@ -77,7 +77,8 @@ class CondensedPlan:
         self.interface_cols = interface_cols  # (g,) columns of the reduced system, in order
         self.SB_pos, self.SGL_pos, self.SD_pos = SB_pos, SGL_pos, SD_pos  # where entries go in S's data
         self.S_rows, self.S_cols, self.S_template = S_rows, S_cols, S_template
-        self.child = None  # plan of the reduced system (condensed again), or None
+        self.child = None  # plan of the reduced system (condensed again), or None (dense LAPACK)
+        self.args = ()  # the index arrays of _factor (the last level's point into the dense S)
 
 
 def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX, *, _depth=0):
@@ -174,6 +175,14 @@ def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX, *, _depth=0):
         if child is None and g > dense_max:
             return None
         out.child = child
+    if out.child is None:  # the last level: contributions go straight into the dense (Fortran) S
+        def dense(pos):
+            return np.where(pos >= 0, S_cols[np.maximum(pos, 0)] * g + S_rows[np.maximum(pos, 0)], -1)
+
+        out.args = (A_idx, B_idx, B_col, GL_idx, dense(out.SB_pos), dense(out.SGL_pos), D_idx, dense(out.SD_pos),
+                    g * g)
+    else:
+        out.args = (A_idx, B_idx, B_col, GL_idx, out.SB_pos, out.SGL_pos, D_idx, out.SD_pos, S_rows.size)
     return out
 
 
@@ -493,37 +502,15 @@ class CondensedFactorization:
         return bool(np.any(d == 0))
 
 
-class _SparseLU:
-    """The last reduced system by SuperLU (:func:`hybridcont.core.linalg.factorize`)."""
-
-    def __init__(self, S):
-        from .linalg import factorize
-
-        self._f = factorize(S)
-
-    def solve(self, b, trans=False):
-        return self._f.solve(b, trans=trans)
-
-    def det_parts(self):
-        return self._f._det_parts()
-
-
 def _factorize(data, p):
-    A, B, W, perm, sdata, singular = _factor(data, p.A_idx, p.B_idx, p.B_col, p.GL_idx, p.SB_pos, p.SGL_pos,
-                                             p.D_idx, p.SD_pos, p.S_rows.size)
+    A, B, W, perm, sdata, singular = _factor(data, *p.args)
     if singular:
         raise np.linalg.LinAlgError("matrix is singular (a local block has no pivot)")
     if p.child is not None:
         child = _factorize(sdata, p.child)
-    elif p.interface_cols.size <= DENSE_MAX:
-        g = p.interface_cols.size
-        S = np.zeros((g, g), order="F")
-        S[p.S_rows, p.S_cols] = sdata
-        child = _DenseLU(S)
     else:
-        from .linalg import csc_on_pattern
-
-        child = _SparseLU(csc_on_pattern(p.S_template, sdata))
+        g = p.interface_cols.size
+        child = _DenseLU(sdata.reshape(g, g, order="F"))
     return CondensedFactorization(p, A, B, W, perm, child)
 
 
