@@ -211,6 +211,57 @@ def test_a_test_asked_alone_is_refined_alone_and_has_the_value_of_the_full_evalu
     assert rest == full and calls[0] == n_all
 
 
+
+def _deflated_clock(psi):
+    """The clock of _clock whose exit "probe" has the guard s psi(s): zero at every segment start
+    (the wrap reset s = 0 implies it, order 1), so its test is the deflated psi."""
+    from hybridcont import Parameter, SystemBuilder
+
+    b = SystemBuilder("clock_deflated")
+    s = b.states("s")
+    b.parameters(Parameter("unused", 0.0))
+    b.mode("run", [1.0])
+    b.mode("other", [1.0])
+    b.guard("end", s - 1.0)
+    b.guard("bump", s * psi(s))
+    b.transition("end", direction=+1, source="run", target="run", reset={"s": 0.0}, name="wrap")
+    b.transition("bump", direction=+1, source="run", target="other", name="probe")
+    b.transition("end", direction=+1, source="other", target="run", reset={"s": 0.0}, name="back")
+    return b.build()
+
+
+@pytest.mark.parametrize("case", ["rises_to_the_end", "peaks_in_the_last_cell"])
+def test_a_deflated_guard_at_the_segment_end_is_refined_only_where_it_peaks_inside(case, monkeypatch):
+    """The deflated test psi = g / tau at a segment's end: psi = e + m (s - 1) rises to the end
+    while g = s psi falls into it (g' = e + m < 0): the test is the end value e, with no
+    refinement; psi = e - K (s - s0)^2 peaks inside the last grid cell while g rises to the end
+    (g' = psi + psi' > 0 there): the test is the closed-form peak e, not the end value."""
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.labels import Change
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from hybridcont.orbits.validity import ValidityTests
+
+    if case == "rises_to_the_end":
+        e = -1e-3
+        sys_ = _deflated_clock(lambda s: e + 5e-4 * (s - 1.0))
+    else:
+        e, K, s0 = 0.0125, 10.0, 0.9995
+        sys_ = _deflated_clock(lambda s: e - K * (s - s0) ** 2)
+    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
+    c = bvp.colls[0]
+    U = bvp.pack([(c.basis_times()[:, None], 1.0)])
+    p = sys_.param_vector()
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, p)
+    assert vt.entry[(0, 1)] == 1  # the known zero at the start is divided out
+    calls = _counting(monkeypatch)
+    v = vt.values(U, p, {})[Change.guard("probe", 0)]
+    assert v == pytest.approx(e, abs=1e-12)
+    if case == "rises_to_the_end":
+        assert calls[0] == 0
+    else:
+        assert 0 < calls[0] <= 40
+
 # ---- known zeros at segment starts: implied by the boundary conditions, or a coincidence ------
 def test_known_zeros_are_the_ones_the_boundary_conditions_imply():
     """Orders of the zeros of the guards at a segment's start, against the structure worked out by

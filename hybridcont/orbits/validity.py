@@ -211,8 +211,12 @@ class ValidityTests:
         # interior peak before the first (after the last) grid point: refined like any other
         # (a grazing just inside a segment's end would otherwise be seen only when the end
         # value itself crosses zero)
+        # (at the end, the slope of the deflated guard psi = phi / tau^entry: phi' - entry phi; a
+        # guard on its valid side falling into the end may still have psi rising to it, whose
+        # maximum over the last grid cell is then the end value itself)
+        phi_end = phi[np.arange(R), last]
         rising0 = (j == 0) & (entry == 0) & (s * dG0 > 0)
-        rising1 = (j == last) & ~terminal & (s * dG1 < 0)
+        rising1 = (j == last) & ~terminal & (s * dG1 * T - entry * phi_end < 0)
         near = np.abs(best) < 0.05 * scale
         long_ = np.abs(T) > 1e-4 * total  # a just-inserted short segment: its ends decide (see above)
         rising0 &= long_
