@@ -109,7 +109,7 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     if lay is not None:
         take, flat, K, m = lay
         a = bvp.compiled.coll_slices[i][0]
-        Phi, ok = _interval_product(np.asarray(data["jnz"], dtype=float), a + take, flat, K, m, n)
+        Phi, ok = _interval_product(np.asarray(data["jnz"], dtype=float), a, take, flat, K, m, n)
         if ok and np.all(np.isfinite(Phi)):
             return Phi
     J0, JR = bvp.compiled.collocation_jacobian(data["jnz"], i)
@@ -118,15 +118,15 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
 
 
 @njit(cache=True)
-def _interval_product(jnz, take, flat, K, m, n):
+def _interval_product(jnz, a, take, flat, K, m, n):
     """The product of the interval transfers of one segment: the K blocks ``(m, m + n)`` of its
     collocation Jacobian (columns: the interval's first basis point, then its other m points)
-    gathered from the nonzeros, each solved for its last point as a function of its first by LU
+    gathered from the nonzeros ``jnz[a + take]``, each solved for its last point as a function of its first by LU
     with partial pivoting, the transfers multiplied in order.  (Phi, False) if a block is singular."""
     w = m + n
     blocks = np.zeros(K * m * w)
     for q in range(take.size):
-        blocks[flat[q]] = jnz[take[q]]
+        blocks[flat[q]] = jnz[a + take[q]]
     Phi = np.eye(n)
     A = np.empty((m, m))
     X = np.empty((m, n))
