@@ -28,6 +28,8 @@ import scipy.sparse as sp
 from numba import njit
 from scipy.linalg.lapack import dgetrf, dgetrs
 
+from .linalg import Determinant, csc_template, perm_sign
+
 __all__ = ["BlockStructure", "CondensedPlan", "CondensedFactorization", "plan", "factorize_condensed",
            "DENSE_MAX"]
 
@@ -86,8 +88,6 @@ def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX, *, _depth=0):
     rows and columns index the leading rows and columns of ``M``), or None when the structure
     does not hold for this pattern or the reduced system (after condensing again where its own
     blocks allow, see :func:`_next_structure`) exceeds ``dense_max`` unknowns."""
-    from .linalg import csc_template
-
     m = M.shape[0]
     if M.shape[1] != m:
         return None
@@ -436,12 +436,12 @@ class _DenseLU:
         x, info = dgetrs(self._lu, self._piv, b, trans=1 if trans else 0)
         return x
 
-    def det_parts(self):
+    def _det_parts(self):
         swaps = np.count_nonzero(self._piv != np.arange(self._piv.size))
         return np.diag(self._lu), -1 if swaps % 2 else 1
 
 
-class CondensedFactorization:
+class CondensedFactorization(Determinant):
     """Factors of a matrix condensed by :func:`factorize_condensed`: ``solve(b, trans=False)``
     (``b`` of shape ``(m,)`` or ``(m, k)``), ``sign``, ``logabsdet`` and ``singular`` as
     :class:`hybridcont.core.linalg.Factorization`."""
@@ -471,35 +471,19 @@ class CondensedFactorization:
             _back_t(self._A, self._W, self._perm, R, p.GL_row, p.glob_rows, z, np.ascontiguousarray(y2).reshape(g, -1), x)
         return x[:, 0] if one else x
 
-    def det_parts(self):
+    def _det_parts(self):
         """(diagonal of all U factors, sign of all permutations)."""
         if self._det is None:
-            from .linalg import perm_sign
-
             p = self._p
             nb, r, l = p.structure.shape
             rows = np.take_along_axis(p.structure.rows, self._perm, axis=1)
             row_order = np.concatenate([rows[:, :l].ravel(), rows[:, l:].ravel(), p.glob_rows])
             col_order = np.concatenate([p.local_cols.ravel(), p.interface_cols])
-            dc, sc = self._child.det_parts()
+            dc, sc = self._child._det_parts()
             d = np.concatenate([np.diagonal(self._A[:, :l, :], axis1=1, axis2=2).ravel(), dc])
             self._det = (d, perm_sign(row_order) * perm_sign(col_order) * sc)
         return self._det
 
-    @property
-    def sign(self) -> int:
-        d, sign = self.det_parts()
-        return int(sign * (-1 if np.count_nonzero(d < 0) % 2 else 1))
-
-    @property
-    def logabsdet(self) -> float:
-        d, _ = self.det_parts()
-        return float(np.sum(np.log(np.abs(d))))
-
-    @property
-    def singular(self) -> bool:
-        d, _ = self.det_parts()
-        return bool(np.any(d == 0))
 
 
 def _factorize(data, p):

@@ -105,7 +105,27 @@ def _condensation_plan(M):
     return hit[2]
 
 
-class Factorization:
+class Determinant:
+    """``sign``, ``logabsdet`` and ``singular`` of a factorized matrix from its ``_det_parts()``:
+    (the diagonal of its triangular factors, the sign of its permutations)."""
+
+    @property
+    def sign(self) -> int:
+        d, sign = self._det_parts()
+        return int(sign * (-1 if np.count_nonzero(d < 0) % 2 else 1))
+
+    @property
+    def logabsdet(self) -> float:
+        d, _ = self._det_parts()
+        return float(np.sum(np.log(np.abs(d))))
+
+    @property
+    def singular(self) -> bool:
+        d, _ = self._det_parts()
+        return bool(np.any(d == 0))
+
+
+class Factorization(Determinant):
     """LU factors of a square matrix: ``solve(b, trans=False)``, ``sign`` and ``logabsdet``
     of the determinant."""
 
@@ -151,20 +171,6 @@ class Factorization:
                 sign *= perm_sign(self._perm)
         return d, sign
 
-    @property
-    def sign(self) -> int:
-        d, sign = self._det_parts()
-        return int(sign * (-1 if np.count_nonzero(d < 0) % 2 else 1))
-
-    @property
-    def logabsdet(self) -> float:
-        d, _ = self._det_parts()
-        return float(np.sum(np.log(np.abs(d))))
-
-    @property
-    def singular(self) -> bool:
-        d, _ = self._det_parts()
-        return bool(np.any(d == 0))
 
 
 def perm_sign(perm) -> int:
