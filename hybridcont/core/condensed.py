@@ -83,7 +83,7 @@ class CondensedPlan:
         self.args = ()  # the index arrays of _factor (the last level's point into the dense S)
 
 
-def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX, *, _depth=0):
+def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX):
     """The condensation plan of the square csc pattern of ``M`` under ``structure`` (its block
     rows and columns index the leading rows and columns of ``M``), or None when the structure
     does not hold for this pattern or the reduced system (after condensing again where its own
@@ -171,7 +171,7 @@ def plan(M, structure: BlockStructure, dense_max: int = DENSE_MAX, *, _depth=0):
                         S_template)
     if g > DENSE_LEVEL:
         nxt = _next_structure(out, nb, r, l, g)
-        child = plan(S_template, nxt, dense_max, _depth=_depth + 1) if nxt is not None else None
+        child = plan(S_template, nxt, dense_max) if nxt is not None else None
         if child is None and g > dense_max:
             return None
         out.child = child

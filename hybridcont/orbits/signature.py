@@ -22,8 +22,8 @@ __all__ = ["OrbitSettings", "SignatureProblem", "GR_TOL"]
 
 GR_TOL = 1e-9  # a guard above this inside a long segment makes a signature invalid
 #: condense the collocation blocks (core.condensed) also in signatures with affine segments (the
-#: capsule): the same points to ~1e-11 and ~15 % less CPU on fig5, but rounding ties between tests
-#: vanishing at one corner (GR/MS) then fall the other way, so those reference lists would change
+#: capsule): the same points to ~4e-12 and ~4 % less CPU on fig5, but rounding ties between tests
+#: vanishing at one corner (GR/MS) then fall the other way, so its reference lists would change
 CONDENSE_AFFINE = False
 
 
