@@ -5,7 +5,8 @@ parameters are drawn (seeded) within the physical ranges of the effects library 
 quarter of the range and its end, either sign for two-sided ranges: weaker effects are below
 what the runs resolve), with the uncertain base parameters (mu, k1, k2, k3, c: those the fit
 frees) drawn up to 10 % away from Table 1.  The runs are recorded once the response is steady
-(``settle="steady"``: near a period doubling the transient outlasts a record).  diagnose must
+(``settle="steady"``: near a period doubling the transient outlasts a record); a truth that
+leaves one run's response non-periodic (chaos) is redrawn.  diagnose must
 rank the true effect first (or in the first group of equivalent candidates) and the error must
 fall to the noise floor (E <= 1.5); without a hidden effect the verdict is null.
 Data lives in tmp_path (never in git)."""
@@ -32,12 +33,12 @@ CANDIDATES = ["speed_friction", "viscous_drag", "friction_asymmetry", "contact_d
               "solenoid_position", "spring_preload"]
 
 
-def _truth(effect, seed, spread=0.10):
+def _truth(effect, seed, spread=0.10, draw=0):
     """Hidden truth: the effect's parameters drawn within its physical range, base parameters
-    up to ``spread`` off Table 1 (all seeded)."""
+    up to ``spread`` off Table 1 (all seeded; ``draw`` > 0: the seed's next draws)."""
     prob = PROBLEM
     nominal = prob.parameter_values("aluminium", {})
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed if draw == 0 else [seed, draw])
     p = {}
     if effect:
         eff = prob.measurement.effects[effect]
@@ -52,12 +53,24 @@ def _truth(effect, seed, spread=0.10):
     return p
 
 
+# a truth whose response at one of the runs' conditions never becomes periodic (synth's settle
+# cap: 2000 forcing periods) is redrawn: such a record (chaos) is no steady state the model can
+# be compared with sample by sample.  (Seed 33 of solenoid_position: beta_x = +101 1/m puts the
+# run at T = 70 ms, D = 0.6 in chaos (its Poincare points repeat at no period up to 12 after
+# 2400 periods): the truth itself gives E = 22 there and the fit on all runs, pulled by it,
+# stopped at E = 8.1.)
+MAX_DRAWS = 4
+
+
 def _data(tmp_path, effect, seed, duration=2.5, conds=CONDS, spread=0.10):
     folder = tmp_path / (effect or "null")
-    synthesize_dataset(CAPSULE, folder, conds, effects=[effect] if effect else [],
-                       parameters=_truth(effect, seed, spread),
-                       duration=duration, seed=seed, settle="steady")
-    return folder
+    for draw in range(MAX_DRAWS):
+        runs = synthesize_dataset(CAPSULE, folder, conds, effects=[effect] if effect else [],
+                                  parameters=_truth(effect, seed, spread, draw),
+                                  duration=duration, seed=seed, settle="steady")
+        if all(r.meta.get("steady_reached", True) for r in runs):
+            return folder
+    pytest.fail(f"{MAX_DRAWS} draws of seed {seed} gave a record that never becomes periodic")
 
 
 def _check(d, effect):
