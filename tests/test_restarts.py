@@ -528,3 +528,25 @@ def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatc
             w = TWO_PI / op.param
             X = 0.3 / complex(1 - w * w, 0.1 * w)
             assert parts[0][0][0][:2] == pytest.approx([X.real, -w * X.imag], abs=1e-7)
+
+
+def test_inserted_excursions_follow_the_exit_chains():
+    """neighbours._insert on the soft stop: a contact phase inserted inside a free segment, or at
+    its start as a zero-duration visit of free after the exit chain before it (for a segment
+    alone, after its own chain); every sequence is a valid cycle of the system's transitions."""
+    from hybridcont.orbits.bvp import SegmentSpec, Signature
+    from hybridcont.orbits.neighbours import _insert
+
+    system = soft_stop().system
+    one = Signature([SegmentSpec("free", "period")])
+    three = Signature([SegmentSpec("free", "hit"), SegmentSpec("contact", "hit"), SegmentSpec("free", "period")])
+    got = {(len(sig), at): [s.describe() for _, s, _ in _insert(system, sig, len(sig) - 1, "hit", at)]
+           for sig in (one, three) for at in (False, True)}
+    assert got[(1, False)] == ["free --hit | contact --hit | free --period"]
+    assert got[(1, True)] == ["contact --hit | free --period -> [free] hit"]
+    assert got[(3, False)] == ["free --hit | contact --hit | free --hit | contact --hit | free --period"]
+    assert got[(3, True)] == ["free --hit | contact --hit -> [free] hit | contact --hit | free --period"]
+    for sig in (one, three):
+        for at in (False, True):
+            for _, s, _ in _insert(system, sig, len(sig) - 1, "hit", at):
+                s.validate(system)

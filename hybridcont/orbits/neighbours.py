@@ -200,11 +200,15 @@ def _insert(system, sig, i, exit_name, at_start):
     for eb in backs:
         new = list(sig)
         mid = [] if eb is None else [SegmentSpec(b_mode, eb.name)]
-        if at_start:
+        if at_start:  # the visit follows the exit chain of the segment before (itself if alone)
             if n < 2 and not mid:
                 continue
-            new[h] = SegmentSpec(sig[h].mode, sig[h].exit, tuple(sig[h].via) + ((mode, e1.name),))
-            new[i:i + 1] = mid + [a]
+            before = SegmentSpec(sig[h].mode, sig[h].exit, tuple(sig[h].via) + ((mode, e1.name),))
+            if n < 2:
+                new = mid + [before]
+            else:
+                new[h] = before
+                new[i:i + 1] = mid + [a]
         else:
             new[i:i + 1] = [SegmentSpec(mode, e1.name)] + mid + [a]
         tag = f"insert-{e1.name}" + ("" if eb is None else f"-{eb.name}")
