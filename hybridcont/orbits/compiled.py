@@ -20,6 +20,8 @@ point (the linear solver reuses its analysis of the pattern).
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -353,18 +355,36 @@ class SignatureEvaluator:
         return Rx, fm, fp, hx
 
 
+_LAYOUTS: OrderedDict = OrderedDict()  # pattern digest -> (order, indices, indptr, template)
+_LAYOUTS_SIZE = 128
+
+
 class CscLayout:
     """Compressed-column layout of a fixed pattern given by (rows, cols) of a nonzero vector:
-    ``matrix(values)`` gathers the values into csc order (shared index arrays)."""
+    ``matrix(values)`` gathers the values into csc order (shared index arrays).  Layouts of one
+    pattern share their arrays (a signature's problem is set up again at restarts and pieces: the
+    sort is done once per pattern)."""
 
     def __init__(self, rows, cols, shape):
-        order = np.lexsort((rows, cols))
-        self.order = order
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        cols = np.ascontiguousarray(cols, dtype=np.int64)
+        h = hashlib.blake2b(digest_size=20)
+        h.update(rows.tobytes())
+        h.update(cols.tobytes())
+        key = (tuple(int(n) for n in shape), len(rows), h.digest())
+        hit = _LAYOUTS.get(key)
+        if hit is None:
+            order = np.lexsort((rows, cols))
+            idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
+            indices = rows[order].astype(idx_dtype)
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
+            hit = _LAYOUTS[key] = (order, indices, indptr, csc_template(indices, indptr, shape))
+            if len(_LAYOUTS) > _LAYOUTS_SIZE:
+                _LAYOUTS.popitem(last=False)
+        else:
+            _LAYOUTS.move_to_end(key)
+        self.order, self.indices, self.indptr, self._template = hit
         self.shape = shape
-        idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
-        self.indices = rows[order].astype(idx_dtype)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
-        self._template = csc_template(self.indices, self.indptr, shape)
 
     def matrix(self, values) -> sp.csc_matrix:
         return csc_on_pattern(self._template, np.asarray(values)[self.order])
