@@ -426,6 +426,7 @@ def _solve_holding_duration(bvp, U0, p, ip, k):
 # --------------------------------------------------------------------------
 # acceptance tests
 # --------------------------------------------------------------------------
+SEGMENT_MIN = 1e-11  # a segment of a candidate shorter than this (relative to the period) did not open
 JUMP_TOL = 0.1  # a candidate orbit this far (relative to the orbit's size) from the old one is another orbit
 
 
@@ -479,9 +480,16 @@ def not_hybrid(sp, U, u):
     if it is): a duration that is not positive, a zero-duration visit that does not fire clearly,
     a guard on its firing side inside a segment long enough for the sign to mean something."""
     vals = sp.validity(u)
+    total = float(np.sum(np.abs(sp.bvp.durations(U))))
     for label, v in vals.items():
         if label.kind == "duration" and not v > 0:
             return f"not a hybrid orbit: segment {label.segment} has duration {v:.3g}"
+        if label.kind == "duration" and not v > SEGMENT_MIN * total:
+            # a segment that did not open (an inserted excursion converged to nothing: the orbit
+            # is the old one with its event at the wrong side of a guard, e.g. a stick entered
+            # above its release force - stick_slip --set T=12.5s, T = 11.898368)
+            return (f"not a hybrid orbit: segment {label.segment} has duration {v:.3g}, at the rounding level "
+                    f"of the period (a segment that does not open)")
         if label.kind == "visit" and not v > 1e-9:
             return f"not a hybrid orbit: the zero-duration visit after segment {label.segment} does not fire ({v:.3g})"
     durs = sp.bvp.durations(U)
