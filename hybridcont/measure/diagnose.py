@@ -4,9 +4,11 @@
 
 1. splits the runs into training runs and held-out runs (every third run);
 2. fits the base model on the training runs (:func:`hybridcont.measure.fitting.fit_base`);
-3. fits base + each candidate effect of the problem's library on the training runs
-   (:func:`~hybridcont.measure.fitting.fit_effect`, within a :class:`~hybridcont.measure.fitting.Budget` per candidate:
-   a candidate that spends it is reported as cut short);
+3. fits base + each candidate effect of the problem's library on the training runs, within a
+   :class:`~hybridcont.measure.fitting.Budget` per candidate (a candidate that spends it is
+   reported as cut short): every candidate is screened on the most smoothed residuals, those
+   that screen better than the base model race through the next smoothing stage, and the best
+   of the race are continued to the raw residuals (the others are screened out);
 4. evaluates each on the held-out runs (validated error) and the BIC on the training runs,
    ranks by validated error and groups candidates that give the same model on the data;
 5. states a verdict: the best candidate if the fitted base model's error is above 1.5 x the
