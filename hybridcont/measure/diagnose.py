@@ -113,8 +113,6 @@ def _screen_candidate(problems, P_tr, base, nm, settings):
     except BudgetExhausted:
         cut = True
     points.sort(key=lambda q: q[0])
-    if len(points) > 1 and points[0][1] is bests[0][1]:  # the scan point itself: its refinements did no better
-        points = points[:1] + [q for q in points[1:] if q[1] is not bests[0][1]]
     best = points[0] if points else (math.inf, None, None)
     return {"name": nm, "start": best[1], "E_screen": best[0], "cut_short": cut or budget.exhausted,
             "seeds": best[2], "points": points[:RACE_STARTS],
@@ -185,7 +183,7 @@ def _full_candidate(problems, P_tr, P_va, base, nm, screen, settings, *, base_va
     f = None
     cut = screen.get("cut_short", False) or race.get("cut_short", False)
     if screen.get("start") is not None:
-        if full and not cut:
+        if full:
             nfev = tuple(max(n, settings.max_nfev) if i == len(STAGE_NFEV) - 1 else n
                          for i, n in enumerate(STAGE_NFEV))
             k = 2 if "stage" in race else 1  # the race ran the first of these stages
@@ -286,7 +284,7 @@ def _race_entrants(names, screens, lib, slow, base_smooth):
     ranked = sorted(names, key=lambda nm: screens[nm]["E_screen"])
     top = set(ranked[:FULL_CANDIDATES])
     out = {nm for nm in names if screens[nm].get("start") is not None and screens[nm]["E_screen"] < base_smooth
-           and not screens[nm].get("cut_short") and (not slow(nm) or nm in top)}
+           and (not slow(nm) or nm in top)}
     return out | {ranked[0]}
 
 
