@@ -160,6 +160,22 @@ def test_value_only_refinement_gives_the_maximum_in_a_few_newton_steps(ncol, mon
 
 
 
+def _clock_validity(sys_):
+    """(U, p, validity tests) of a clock system's one-segment cycle in mode "run" (exit "wrap") at
+    its exact solution s = tau, T = 1, with the known zeros read from it."""
+    from hybridcont.orbits.bvp import HybridOrbitBVP
+    from hybridcont.orbits.sequences import SegmentSpec, Signature
+    from hybridcont.orbits.validity import ValidityTests
+
+    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
+    c = bvp.colls[0]
+    U = bvp.pack([(c.basis_times()[:, None], 1.0)])
+    p = sys_.param_vector()
+    vt = ValidityTests(bvp)
+    vt.set_reference(U, p)
+    return U, p, vt
+
+
 def _two_bump_clock(a1, s1, a2, s2, K=10.0):
     """The clock of _clock with two peaked exits: "probe1" (peak a1 at s = s1), "probe2" (a2 at s2)."""
     from hybridcont import SystemBuilder
@@ -183,19 +199,11 @@ def test_a_test_asked_alone_is_refined_alone_and_has_the_value_of_the_full_evalu
     form peak and bit for bit the one of evaluating all tests; another test whose peak needs
     refining is refined only when asked later, and no row is refined twice (the same compiled
     calls in total)."""
-    from hybridcont.orbits.bvp import HybridOrbitBVP
     from hybridcont.orbits.labels import Change
-    from hybridcont.orbits.sequences import SegmentSpec, Signature
-    from hybridcont.orbits.validity import ValidityTests
 
     a1, a2 = 3e-6, -2e-6
     sys_ = _two_bump_clock(a1, 0.33, a2, 0.61)
-    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
-    c = bvp.colls[0]
-    U = bvp.pack([(c.basis_times()[:, None], 1.0)])
-    p = sys_.param_vector()
-    vt = ValidityTests(bvp)
-    vt.set_reference(U, p)
+    U, p, vt = _clock_validity(sys_)
     probe1, probe2 = Change.guard("probe1", 0), Change.guard("probe2", 0)
     calls = _counting(monkeypatch)
     full = vt.values(U, p, {})
@@ -236,10 +244,7 @@ def test_a_deflated_guard_at_the_segment_end_is_refined_only_where_it_peaks_insi
     while g = s psi falls into it (g' = e + m < 0): the test is the end value e, with no
     refinement; psi = e - K (s - s0)^2 peaks inside the last grid cell while g rises to the end
     (g' = psi + psi' > 0 there): the test is the closed-form peak e, not the end value."""
-    from hybridcont.orbits.bvp import HybridOrbitBVP
     from hybridcont.orbits.labels import Change
-    from hybridcont.orbits.sequences import SegmentSpec, Signature
-    from hybridcont.orbits.validity import ValidityTests
 
     if case == "rises_to_the_end":
         e = -1e-3
@@ -247,12 +252,7 @@ def test_a_deflated_guard_at_the_segment_end_is_refined_only_where_it_peaks_insi
     else:
         e, K, s0 = 0.0125, 10.0, 0.9995
         sys_ = _deflated_clock(lambda s: e - K * (s - s0) ** 2)
-    bvp = HybridOrbitBVP(sys_, Signature([SegmentSpec("run", "wrap")]), ntst=10, ncol=4)
-    c = bvp.colls[0]
-    U = bvp.pack([(c.basis_times()[:, None], 1.0)])
-    p = sys_.param_vector()
-    vt = ValidityTests(bvp)
-    vt.set_reference(U, p)
+    U, p, vt = _clock_validity(sys_)
     assert vt.entry[(0, 1)] == 1  # the known zero at the start is divided out
     calls = _counting(monkeypatch)
     v = vt.values(U, p, {})[Change.guard("probe", 0)]
