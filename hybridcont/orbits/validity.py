@@ -165,15 +165,11 @@ class ValidityTests:
         out.update(zip(self._via_labels, via.tolist()))
         return out
 
-    def _excursions(self, parts, p, G, dG0, dG1, ddG0):
-        """Per (segment, exit) row: max over the segment of the signed guard (firing side
-        positive), deflated at the known zeros, normalised for short segments."""
-        ex = self._excursion_grid(parts, G, dG0, dG1, ddG0)
-        return [self._excursion(ex, r, parts, p) for r in range(len(self._rows))]
-
     def _excursion_grid(self, parts, G, dG0, dG1, ddG0):
-        """The vectorised part of :meth:`_excursions` over all rows: per row the largest grid
-        value of the deflated signed guard, where it lies, and whether it needs refinement."""
+        """The guard test of each (segment, exit) row is the max over the segment of the signed
+        guard (firing side positive), deflated at the known zeros, normalised for short
+        segments.  This is its vectorised part over all rows: per row the largest grid value,
+        where it lies, and whether it needs refinement (:meth:`_excursion`)."""
         R, K = G.shape
         seg = self._row_seg
         T = np.array([parts[i][1] for i in range(len(parts))])[seg]
