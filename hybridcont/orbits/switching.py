@@ -14,9 +14,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.sparse as sps
 
 from ..core.bifurcation import is_stable
 from ..core.continuation import ContinuationSettings, PseudoArclength, iterate
+from ..core.newton import newton
 from ..errors import InputError
 from .bvp import HybridOrbitBVP, signature_from_steady
 from .restarts import forcing_periods, one_period, pack_simulated
@@ -116,9 +118,21 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
         st = ContinuationSettings(ds=ds, ds_min=min(settings.ds_min, ds), ds_max=settings.ds_max, max_steps=20,
                                   newton_tol=settings.newton_tol, newton_max_iter=settings.newton_max_iter,
                                   direction_monitor=parameter, detect_folds=False, detect_branch_points=False)
+        cp = sp.continuation_problem()
+        u1 = None
+        for a in (ds, 0.1 * ds, 0.01 * ds):
+            u1 = _off_the_branch_point(cp, sp.join(U2, pvec), t0, a, settings)
+            if u1 is not None:
+                break
+        if u1 is None:  # no pinned point (a degenerate PD): from the PD itself, checked by the split below
+            u1 = sp.join(U2, pvec)
         moved = None
-        for pt in iterate(sp.continuation_problem(), PseudoArclength(), st, sp.join(U2, pvec), tangent0=t0):
+        for pt in iterate(cp, PseudoArclength(), st, u1, tangent0=t0):
             dq = float(pt.u[-1]) - q_pd
+            if _half_split(bvp2, sp.split(pt.u)[0]) <= SPLIT_TOL:
+                # back on the doubled period-k orbit (it crosses the new branch at the PD): no answer
+                return 0, None, "period doubling (the side of the new branch is not resolved: the steps fell back " \
+                                "onto the period-k orbit)"
             # far enough that the new orbit's multiplier born at +1 has clearly left the unit circle
             mu = sp.multipliers(pt.u)
             if pt.index >= 1 and abs(dq) > 1e-6 * (1.0 + abs(q_pd)) and \
@@ -138,6 +152,44 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
     text = (f"period doubling: the period-{2 * k} branch emanates towards {_side_word(parameter, q_pd, side, unit)}, "
             f"{'stable' if stable else 'unstable'} there{crit}")
     return side, stable, text
+
+
+SPLIT_TOL = 1e-7  # two halves of a period-2k orbit closer than this (relative) are one period-k orbit twice
+
+
+def _half_split(bvp2, U):
+    """How far apart the two halves of a period-2k orbit are (the states at the starts of the two
+    halves, relative to the orbit's size); 0 on the period-k orbit traversed twice, inf when the
+    halves' mode sequences differ."""
+    sig = tuple(bvp2.signature)
+    S = len(sig) // 2
+    if S == 0 or len(sig) % 2 or sig[:S] != sig[S:]:
+        return math.inf
+    parts = bvp2.unpack(U)
+    per = np.asarray(bvp2.system.periodic_mask, dtype=bool)
+    a, b = np.asarray(parts[0][0][0])[per], np.asarray(parts[S][0][0])[per]
+    scale = 1.0 + max(float(np.max(np.abs(X[:, per]))) for X, _ in parts)
+    return float(np.max(np.abs(a - b))) / scale
+
+
+def _off_the_branch_point(cp, u0, t0, a, settings):
+    """The period-2k orbit at amplitude ``a`` along the critical direction ``t0``: Newton on the
+    equations with ``t0 . (u - u0) = a`` (the main parameter free).  At the PD the period-2k
+    problem has a branch point (the period-k orbit traversed twice crosses the new branch), where
+    a tangent computed from the Jacobian is not unique and the first continuation step can follow
+    either branch, as rounding decides; the doubled period-k orbit has no component along the
+    antisymmetric ``t0``, so this pinned point lies on the new branch."""
+    t0 = np.asarray(t0, dtype=float)
+    row = sps.csr_matrix(t0[None, :])
+
+    def fun(u):
+        return np.append(np.asarray(cp.residual(u), dtype=float), float(t0 @ (u - u0)) - a)
+
+    def jac(u):
+        return sps.vstack([sps.csr_matrix(cp.jacobian(u)), row], format="csc")
+
+    res = newton(fun, jac, u0 + a * t0, tol=settings.newton_tol, max_iter=max(20, settings.newton_max_iter))
+    return res.x if res.converged else None
 
 
 def fold_sides(q_fold, before, after, parameter, unit="", side=None):

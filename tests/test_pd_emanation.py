@@ -1,0 +1,48 @@
+"""On which side of a period doubling the period-2k branch emanates, and whether it is stable
+there, must not depend on rounding.  At a PD the period-2k problem has a branch point (the
+period-k orbit traversed twice crosses the new branch); a continuation step from the branch point
+itself can follow either branch, as rounding decides (seen on the README problem at g = 0.7 m: the
+verdict flipped with the linear solver, and with a Floquet kernel exact to 1e-14, because the first
+step fell back onto the doubled period-1 orbit).  The emanation is measured from a period-2 orbit
+pinned at a small amplitude along the critical direction, and a step whose halves coincide is
+never read as the new branch.
+
+Independent truth: simulations of the README problem (soft one-sided stop, g = 0.7 m) settle on
+period-2 orbits at T = 8.50 and 8.55 s and on period-1 orbits at T = 8.60 and 8.62 s, so the
+period-2 branch lives below the PD at T = 8.5646 s and is stable there (supercritical)."""
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hybridcont as hc
+import hybridcont.core.linalg as la
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    text = (ROOT / "README.md").read_text()
+    at = text.index("`problem.py` builds the hybrid system with `SystemBuilder` and returns")
+    code = re.search(r"```python\n(.*?)```", text[at:], re.S).group(1)
+    d = tmp_path_factory.mktemp("soft_stop_pd")
+    (d / "problem.py").write_text(code)
+    return d
+
+
+@pytest.mark.parametrize("condensation", [True, False], ids=["condensed", "superlu"])
+def test_side_and_stability_of_the_period_two_branch(folder, tmp_path, monkeypatch, condensation):
+    monkeypatch.setattr(la, "CONDENSATION", condensation)
+    prob = hc.load_problem(folder)
+    br = hc.continue_branch(prob, parameter="T", range=["8.45 s", "8.62 s"], fixed={"T": "8.6 s", "g": "0.7 m"},
+                            start={"x0": {"x": "100 mm"}, "periods": 600}, settings={"ds": 0.02, "ds_max": 0.05},
+                            out=str(tmp_path / "pd.h5"), name="T")
+    pds = br.special_points("PD")
+    assert len(pds) == 1 and pds[0].param == pytest.approx(8.56459665, abs=1e-7), [(s.name, s.param) for s in pds]
+    assert "emanates towards T < 8.56459665 s, stable there (supercritical)" in pds[0].info, pds[0].info
+    # the simulations the verdict stands for
+    for T, k in ((8.50, 2), (8.55, 2), (8.60, 1), (8.62, 1)):
+        res = hc.simulate_problem(prob, T=T, g=0.7, x0={"x": "100 mm"}, periods=600)
+        assert res.steady is not None and res.steady.k == k, (T, res.steady)
