@@ -10,26 +10,17 @@ never read as the new branch.
 Independent truth: simulations of the README problem (soft one-sided stop, g = 0.7 m) settle on
 period-2 orbits at T = 8.50 and 8.55 s and on period-1 orbits at T = 8.60 and 8.62 s, so the
 period-2 branch lives below the PD at T = 8.5646 s and is stable there (supercritical)."""
-import re
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import hybridcont as hc
 import hybridcont.core.linalg as la
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import readme_problem
 
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    text = (ROOT / "README.md").read_text()
-    at = text.index("`problem.py` builds the hybrid system with `SystemBuilder` and returns")
-    code = re.search(r"```python\n(.*?)```", text[at:], re.S).group(1)
-    d = tmp_path_factory.mktemp("soft_stop_pd")
-    (d / "problem.py").write_text(code)
-    return d
+    return readme_problem(tmp_path_factory, "soft_stop_pd")
 
 
 @pytest.mark.parametrize("condensation", [True, False], ids=["condensed", "superlu"])

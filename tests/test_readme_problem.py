@@ -6,8 +6,6 @@ x = Re(A e^{i w t} / (1 - w^2 + i c w)), w = 2 pi / T, so it grazes the stop whe
 is g: (1 - w^2)^2 + (c w)^2 = (A / g)^2, i.e. T_g = 4.697925445 for the README's values."""
 import json
 import math
-import re
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -16,7 +14,8 @@ from click.testing import CliRunner
 
 from hybridcont.cli.app import main
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import readme_problem
+
 C, A, G = 0.1, 0.4, 0.5
 
 
@@ -35,13 +34,7 @@ def grazing_period():
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    text = (ROOT / "README.md").read_text()
-    at = text.index("`problem.py` builds the hybrid system with `SystemBuilder` and returns")
-    code = re.search(r"```python\n(.*?)```", text[at:], re.S).group(1)
-    d = tmp_path_factory.mktemp("soft_stop")
-    (d / "problem.py").write_text(code)
-    (d / "runs").mkdir()
-    return d
+    return readme_problem(tmp_path_factory)
 
 
 def run(*args):
