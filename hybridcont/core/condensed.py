@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from numba import njit
 from scipy.linalg.lapack import dgetrf, dgetrs
 
-from .linalg import Determinant, csc_template, perm_sign
+from .sparse import Determinant, csc_template, perm_sign
 
 __all__ = ["BlockStructure", "CondensedPlan", "CondensedFactorization", "plan", "factorize_condensed",
            "DENSE_MAX"]
