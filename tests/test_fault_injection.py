@@ -45,7 +45,8 @@ def kill_runs(tmp_path, kills, seed=12, duration=None, signals=(signal.SIGKILL,)
         full = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1200)
         assert full.returncode == 0, full.stderr[-2000:]
         duration = time.time() - t0
-        assert len(_printed_points(full.stderr)) >= 30
+        kill_runs.complete = len(_printed_points(full.stderr))
+        assert kill_runs.complete >= 30
     rng = random.Random(seed)
     rows = []
     for k in range(kills):
@@ -103,7 +104,11 @@ def test_sigint_and_sigterm_close_the_file_with_every_point(tmp_path):
     print(f"\nsignals: 6 runs; exit statuses {[r[5] for r in rows]}; points printed {[r[1] for r in rows]}, "
           f"lost {sum(r[4] for r in rows)}")
     assert all(r[3] for r in rows) and sum(r[4] for r in rows) == 0
-    assert all(r[5] in (0, 130, 143) for r in rows), rows
+    # a signal that arrives after the command has done all its work (every point of a complete
+    # run printed and stored), while the interpreter exits with the default handlers back, ends
+    # the process by the signal itself: nothing is left to close
+    done = [r[1] == r[2] == kill_runs.complete for r in rows]
+    assert all(r[5] in (0, 130, 143) or (d and r[5] in (-signal.SIGINT, -signal.SIGTERM)) for r, d in zip(rows, done)), rows
     assert not leftovers, leftovers  # a clean end removes its temporaries
     last = rows[-1]
     if last[5] in (130, 143) and last[2]:
