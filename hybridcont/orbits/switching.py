@@ -14,14 +14,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sps
 
 from ..core.bifurcation import is_stable
-from ..core.continuation import ContinuationSettings, PseudoArclength, iterate
-from ..core.newton import newton
+from ..core.continuation import ContinuationPoint, ContinuationSettings, PseudoArclength, iterate
 from ..errors import InputError
 from .bvp import HybridOrbitBVP, signature_from_steady
-from .restarts import forcing_periods, one_period, pack_simulated
+from .restarts import forcing_periods, one_period, pack_simulated, step_beyond
 from .signature import OrbitSettings, SignatureProblem
 
 __all__ = ["period_doubling_start", "pd_emanation", "fold_sides"]
@@ -119,9 +117,16 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
                                   newton_tol=settings.newton_tol, newton_max_iter=settings.newton_max_iter,
                                   direction_monitor=parameter, detect_folds=False, detect_branch_points=False)
         cp = sp.continuation_problem()
+        # At the PD the period-2k problem has a branch point (the period-k orbit traversed twice
+        # crosses the new branch): a tangent computed from the Jacobian there is not unique, and
+        # the first continuation step can follow either branch, as rounding decides.  The doubled
+        # period-k orbit has no component along the antisymmetric t0, so the orbit pinned at a
+        # small amplitude along it (Newton with t0 . (u - u0) = a, the parameter free) lies on the
+        # new branch.
         u1 = None
+        at_pd = ContinuationPoint(0, 0, sp.join(U2, pvec), t0, {}, 0.0, 0)
         for a in (ds, 0.1 * ds, 0.01 * ds):
-            u1 = _off_the_branch_point(cp, sp.join(U2, pvec), t0, a, settings)
+            u1 = step_beyond(sp, cp, at_pd, a, strict=True)[0]
             if u1 is not None:
                 break
         if u1 is None:  # no pinned point (a degenerate PD): from the PD itself, checked by the split below
@@ -170,26 +175,6 @@ def _half_split(bvp2, U):
     a, b = np.asarray(parts[0][0][0])[per], np.asarray(parts[S][0][0])[per]
     scale = 1.0 + max(float(np.max(np.abs(X[:, per]))) for X, _ in parts)
     return float(np.max(np.abs(a - b))) / scale
-
-
-def _off_the_branch_point(cp, u0, t0, a, settings):
-    """The period-2k orbit at amplitude ``a`` along the critical direction ``t0``: Newton on the
-    equations with ``t0 . (u - u0) = a`` (the main parameter free).  At the PD the period-2k
-    problem has a branch point (the period-k orbit traversed twice crosses the new branch), where
-    a tangent computed from the Jacobian is not unique and the first continuation step can follow
-    either branch, as rounding decides; the doubled period-k orbit has no component along the
-    antisymmetric ``t0``, so this pinned point lies on the new branch."""
-    t0 = np.asarray(t0, dtype=float)
-    row = sps.csr_matrix(t0[None, :])
-
-    def fun(u):
-        return np.append(np.asarray(cp.residual(u), dtype=float), float(t0 @ (u - u0)) - a)
-
-    def jac(u):
-        return sps.vstack([sps.csr_matrix(cp.jacobian(u)), row], format="csc")
-
-    res = newton(fun, jac, u0 + a * t0, tol=settings.newton_tol, max_iter=max(20, settings.newton_max_iter))
-    return res.x if res.converged else None
 
 
 def fold_sides(q_fold, before, after, parameter, unit="", side=None):
