@@ -167,28 +167,22 @@ def str_array(items):
     return np.array([str(s).encode("utf-8") for s in items], dtype=h5py.string_dtype("utf-8"))
 
 
-def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype=None, attrs=None, cache=None):
+def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype=None, attrs=None):
     """Append ``rows`` (array whose first axis is the row) to a resizable dataset, creating it.
 
     The rows are written by one hyperslab write of the low-level API (h5py's ``__setitem__``
-    costs ten times more per call); ``cache``, a dict kept by the caller, saves the dataset's
-    lookup in the group on later calls."""
+    costs ten times more per call)."""
     rows = np.asarray(rows) if dtype is None or dtype is not str else rows
     if dtype is str:
         rows = str_array(np.atleast_1d(rows))
     else:
         rows = np.atleast_1d(np.asarray(rows, dtype=dtype))
-    key = (group.name, name)
-    ds = cache.get(key) if cache is not None else None
-    if ds is None:
-        if name not in group:
-            ds = group.create_dataset(name, shape=(0,) + rows.shape[1:], maxshape=(None,) + rows.shape[1:],
-                                      dtype=rows.dtype, chunks=True)
-            for k, v in (attrs or {}).items():
-                ds.attrs[k] = v
-        ds = group[name]
-        if cache is not None:
-            cache[key] = ds
+    if name not in group:
+        ds = group.create_dataset(name, shape=(0,) + rows.shape[1:], maxshape=(None,) + rows.shape[1:],
+                                  dtype=rows.dtype, chunks=True)
+        for k, v in (attrs or {}).items():
+            ds.attrs[k] = v
+    ds = group[name]
     dsid = ds.id
     n0 = dsid.shape[0]
     shape = (n0 + rows.shape[0],) + tuple(dsid.shape[1:])
