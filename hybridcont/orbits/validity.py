@@ -345,17 +345,6 @@ def _entry_function(system, prev, mode, at_section):
     return cached_function(system, ("validity:entry", prev, mode, bool(at_section)), build)
 
 
-def _entry_buffered(system, prev, mode, at_section):
-    """(:func:`_entry_function` with dense outputs through its buffers, the outputs' shapes)."""
-    def build():
-        f = _entry_function(system, prev, mode, at_section)
-        args = f.mx_in()
-        dense = ca.Function("entry_dense", args, [ca.densify(o) for o in f.call(args)])
-        return Buffered(dense), [f.size_out(i) for i in range(f.n_out())]
-
-    return cached_function(system, ("validity:entry_dense", prev, mode, bool(at_section)), build)
-
-
 def _validity_function(bvp, fine):
     """Buffered CasADi Function (U, p) -> (guards of every segment on its fine grid, per segment
     ``vec`` of exits x points; [dg at tau = 0; dg at tau = 1; ddg at tau = 0] of all rows; the
