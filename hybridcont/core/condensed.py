@@ -226,6 +226,49 @@ def _next_structure(p, nb, r, l, g):
 
 
 @njit(cache=True)
+def eliminate(A, B, perm):
+    """Gaussian elimination with partial pivoting of the ``r x l`` matrix ``A`` (``l <= r``) in
+    place: its first l rows become U, the multipliers are stored below the diagonal, and the row
+    operations (swaps recorded in ``perm``) are applied to ``B`` (``r x w``).  False if a column
+    has no pivot (then A and B are partly eliminated).  Shared by the block factorization here
+    and the interval transfers of :mod:`hybridcont.orbits.floquet`."""
+    r, l = A.shape
+    w = B.shape[1]
+    for j in range(l):
+        p = j
+        amax = abs(A[j, j])
+        for i in range(j + 1, r):
+            a = abs(A[i, j])
+            if a > amax:
+                amax = a
+                p = i
+        if amax == 0.0:
+            return False
+        if p != j:
+            for c in range(l):
+                t = A[j, c]
+                A[j, c] = A[p, c]
+                A[p, c] = t
+            for c in range(w):
+                t = B[j, c]
+                B[j, c] = B[p, c]
+                B[p, c] = t
+            t2 = perm[j]
+            perm[j] = perm[p]
+            perm[p] = t2
+        piv = A[j, j]
+        for i in range(j + 1, r):
+            f = A[i, j] / piv
+            A[i, j] = f
+            if f != 0.0:
+                for c in range(j + 1, l):
+                    A[i, c] -= f * A[j, c]
+                for c in range(w):
+                    B[i, c] -= f * B[j, c]
+    return True
+
+
+@njit(cache=True)
 def _factor(data, A_idx, B_idx, B_col, GL_idx, SB_pos, SGL_pos, D_idx, SD_pos, nS):
     nb, r, l = A_idx.shape
     w = B_idx.shape[2]
@@ -247,39 +290,8 @@ def _factor(data, A_idx, B_idx, B_col, GL_idx, SB_pos, SGL_pos, D_idx, SD_pos, n
                 k = B_idx[b, i, j]
                 if k >= 0:
                     B[b, i, j] = data[k]
-        for j in range(l):  # LU with partial pivoting of the r x l block, applied to B
-            p = j
-            amax = abs(A[b, j, j])
-            for i in range(j + 1, r):
-                a = abs(A[b, i, j])
-                if a > amax:
-                    amax = a
-                    p = i
-            if amax == 0.0:
-                singular = True
-                continue
-            if p != j:
-                for c in range(l):
-                    t = A[b, j, c]
-                    A[b, j, c] = A[b, p, c]
-                    A[b, p, c] = t
-                for c in range(w):
-                    t = B[b, j, c]
-                    B[b, j, c] = B[b, p, c]
-                    B[b, p, c] = t
-                t2 = perm[b, j]
-                perm[b, j] = perm[b, p]
-                perm[b, p] = t2
-            piv = A[b, j, j]
-            for i in range(j + 1, r):
-                f = A[b, i, j] / piv
-                A[b, i, j] = f
-                if f != 0.0:
-                    for c in range(j + 1, l):
-                        A[b, i, c] -= f * A[b, j, c]
-                    for c in range(w):
-                        B[b, i, c] -= f * B[b, j, c]
-        if singular:
+        if not eliminate(A[b], B[b], perm[b]):  # LU with partial pivoting of the r x l block, applied to B
+            singular = True
             break
         # condensed rows: B[l:] = B2 - L2 Y, rows b (r - l) + i of the reduced system
         for i in range(r - l):

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.linalg as sla
 from numba import njit
 
+from ..core.condensed import eliminate
 from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
 from .compiled import cached_function
@@ -130,6 +131,7 @@ def _interval_product(jnz, a, take, flat, K, m, n):
     Phi = np.eye(n)
     A = np.empty((m, m))
     X = np.empty((m, n))
+    perm = np.empty(m, dtype=np.int64)
     step = np.empty((n, n))
     for k in range(K):
         base = k * m * w
@@ -138,31 +140,10 @@ def _interval_product(jnz, a, take, flat, K, m, n):
                 A[i, j] = blocks[base + i * w + n + j]
             for j in range(n):
                 X[i, j] = -blocks[base + i * w + j]
-        for j in range(m):
-            p = j
-            amax = abs(A[j, j])
-            for i in range(j + 1, m):
-                if abs(A[i, j]) > amax:
-                    amax = abs(A[i, j])
-                    p = i
-            if amax == 0.0:
-                return Phi, False
-            if p != j:
-                for c in range(m):
-                    t = A[j, c]
-                    A[j, c] = A[p, c]
-                    A[p, c] = t
-                for c in range(n):
-                    t = X[j, c]
-                    X[j, c] = X[p, c]
-                    X[p, c] = t
-            for i in range(j + 1, m):
-                f = A[i, j] / A[j, j]
-                if f != 0.0:
-                    for c in range(j + 1, m):
-                        A[i, c] -= f * A[j, c]
-                    for c in range(n):
-                        X[i, c] -= f * X[j, c]
+        for i in range(m):
+            perm[i] = i
+        if not eliminate(A, X, perm):
+            return Phi, False
         for j in range(m - 1, m - n - 1, -1):  # back substitution; only the last n rows are needed,
             for c in range(n):                 # but they depend on later rows only
                 t = X[j, c]
