@@ -277,7 +277,7 @@ FULL_CANDIDATES = 3  # at most this many candidates' fits are continued to the r
 FULL_MARGIN = 1.3  # race error is within this factor of the best one's (and the library's equivalents)
 
 
-def _race_entrants(names, screens, lib, slow, base_smooth):
+def _race_entrants(names, screens, slow, base_smooth):
     """The candidates that run the race stage: every one whose screening beat the base model's
     smoothed error (the others are absent or screened out); of the slow ones only those among the
     FULL_CANDIDATES best screenings; always the best screening."""
@@ -305,7 +305,7 @@ def _run_candidates(problems, P_tr, P_va, base, names, settings, workers, progre
     _JOB.update(problems=problems, P_tr=P_tr, P_va=P_va, base=base, settings=settings, base_val=base_val)
     try:
         screens = _map([("screen", nm) for nm in order], workers, progress, _say_screen)
-        entrants = _race_entrants(names, screens, lib, lambda nm: affine_base and not lib[nm].affine,
+        entrants = _race_entrants(names, screens, lambda nm: affine_base and not lib[nm].affine,
                                   settings.base_smooth)
         _JOB.update(screens=screens)
         races = _map([("race", nm) for nm in order if nm in entrants], workers, progress, _say_race)
