@@ -28,7 +28,7 @@ from numba import njit
 from ..core.condensed import eliminate
 from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
-from .compiled import cached_function
+from .compiled import Buffered, cached_function
 from .sequences import exit_chain, exit_index, projection_function
 
 __all__ = ["monodromy", "floquet_multipliers", "saltation_matrix", "all_affine"]
@@ -182,6 +182,27 @@ def _interval_layout(bvp, i):
     return cached_function(bvp.system, ("floquet:intervals", id(block)), build)
 
 
+def _affine_matrices(bvp):
+    """(segments with an affine mode, p -> their matrices A stacked ``(k, n, n)``): one buffered
+    CasADi call per point for all of them, the Function kept per mode sequence."""
+    system = bvp.system
+    modes = tuple(sg.mode for sg in bvp.signature)
+
+    def build():
+        affine = [i for i, m in enumerate(modes) if system.is_affine(m)]
+        if not affine:
+            return [], None
+        n = system.n
+        fs = {m: system.affine_function(m) for m in {modes[i] for i in affine}}
+        # vec of a dense A is column-major: the transposes' vecs give row-major A
+        out = ca.vertcat(*[ca.vec(fs[modes[i]](system.p)[0].T) for i in affine])
+        f = Buffered(ca.Function("affine_A", [system.p], [out]))
+        k = len(affine)
+        return affine, lambda p: f(p)[0].reshape(k, n, n)
+
+    return cached_function(system, ("floquet:affine_A", modes), build)
+
+
 def all_affine(bvp):
     """True if every mode the orbit visits is affine (transfer matrices are matrix exponentials)."""
     return all(bvp.system.is_affine(m) for m in bvp.signature.modes)
@@ -202,10 +223,9 @@ def monodromy(bvp: HybridOrbitBVP, U, pvec, data=None) -> np.ndarray:
     data = _point_data(bvp, U, pvec, data)
     M = np.eye(system.n)
     durations = bvp.durations(U)
-    affine = [i for i in range(bvp.S) if system.is_affine(bvp.signature[i].mode)]
+    affine, A_of = _affine_matrices(bvp)
     if affine:  # the matrix exponentials of all affine segments in one (stacked) call
-        exps = sla.expm(np.stack([system.affine_numeric(bvp.signature[i].mode, pvec)[0] * durations[i]
-                                  for i in affine]))
+        exps = sla.expm(A_of(pvec) * durations[affine][:, None, None])
         exps = dict(zip(affine, exps))
     for i in range(bvp.S):
         Phi = exps[i] if i in affine else _transfer(bvp, durations[i], pvec, i, data)
