@@ -203,6 +203,10 @@ def _choose_ordering(M):
     collocation problems the chain of collocation blocks, border columns last, which keeps the
     factors nearly block-banded) unless COLAMD's fills clearly less."""
     natural = spla.splu(M, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD)
+    # no ordering fills less than nothing: L + U hold at least M's nonzeros and L's unit
+    # diagonal, so where the given order is within 1.5 times that, COLAMD cannot beat the test
+    if natural.L.nnz + natural.U.nnz <= 1.5 * (M.nnz + M.shape[0]):
+        return ("natural", Factorization(natural), None)
     colamd = spla.splu(M, diag_pivot_thresh=PIVOT_THRESHOLD)
     if natural.L.nnz + natural.U.nnz <= 1.5 * (colamd.L.nnz + colamd.U.nnz):
         return ("natural", Factorization(natural), None)
