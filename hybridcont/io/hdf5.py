@@ -3,7 +3,8 @@
 Every file written by hybridcont carries root attributes ``hybridcont_version``,
 ``created`` (ISO time), ``command`` (the command line) and ``problem``.  Long
 runs append rows to resizable datasets with :func:`append_rows` and flush
-after each, so an interrupted run leaves a valid file with everything so far.
+after each row or batch of rows (:class:`BranchWriter`), so an interrupted run
+leaves a valid file with everything so far.
 
 Simulation layout (``hybridcont simulate --out``)::
 
@@ -24,6 +25,7 @@ import json
 import math
 import re
 import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -199,27 +201,35 @@ def append_rows(group: h5py.Group, name: str, rows, *, flush: bool = True, dtype
 
 
 class _Column:
-    """A resizable dataset appended to one row at a time (BranchWriter): its low-level id, row
-    count, memory space and type kept, so an append is set_extent + one hyperslab write."""
+    """A resizable dataset appended to in batches of rows (BranchWriter): its low-level id, row
+    count and type kept, so an append is set_extent + one hyperslab write."""
 
-    __slots__ = ("dsid", "n", "tail", "zeros", "mspace", "mtype", "dtype")
+    __slots__ = ("dsid", "n", "tail", "zeros", "mtype", "dtype")
 
     def __init__(self, ds):
         self.dsid = ds.id
         self.n = int(ds.id.shape[0])
         self.tail = tuple(ds.id.shape[1:])
         self.zeros = (0,) * len(self.tail)
-        self.mspace = h5py.h5s.create_simple((1,) + self.tail)
         self.dtype = ds.dtype
         self.mtype = h5py.h5t.py_create(ds.dtype) if ds.dtype == object else None
 
-    def append(self, row):
-        n = self.n
-        self.dsid.set_extent((n + 1,) + self.tail)
+    def append(self, rows):
+        """Append ``rows`` (contiguous, shape ``(k,) + tail``)."""
+        n, k = self.n, int(rows.shape[0])
+        self.dsid.set_extent((n + k,) + self.tail)
         fspace = self.dsid.get_space()
-        fspace.select_hyperslab((n,) + self.zeros, (1,) + self.tail)
-        self.dsid.write(self.mspace, fspace, row, mtype=self.mtype)
-        self.n = n + 1
+        fspace.select_hyperslab((n,) + self.zeros, (k,) + self.tail)
+        self.dsid.write(h5py.h5s.create_simple((k,) + self.tail), fspace, rows, mtype=self.mtype)
+        self.n = n + k
+
+
+def _float_dataset(gid, name, a):
+    """A contiguous float64 dataset ``name`` holding ``a`` in the group ``gid`` (h5py's low-level API:
+    the same dataset as ``create_dataset(name, data=a)`` at a third of its cost)."""
+    a = np.ascontiguousarray(a, dtype=float)
+    ds = h5py.h5d.create(gid, name.encode(), h5py.h5t.IEEE_F64LE, h5py.h5s.create_simple(a.shape))
+    ds.write(h5py.h5s.ALL, h5py.h5s.ALL, a)
 
 
 def _json(obj):
@@ -306,7 +316,15 @@ def read_simulation(path, group: str = "simulation") -> dict:
 # continuation branches
 # --------------------------------------------------------------------------
 class BranchWriter:
-    """Writes an orbit branch point by point into ``/branches/<name>`` (flushed after each).
+    """Writes an orbit branch into ``/branches/<name>``, its points in batches.
+
+    Points are kept in memory and written (rows appended, profiles created, the file flushed)
+    together once ``flush_interval`` seconds have passed since the last write, and at every
+    :meth:`set_attrs`, :meth:`reorder` and :meth:`close` (the run's end, a failure, an
+    interruption).  Messages given to :meth:`say` while points are unwritten are held back and
+    printed right after the write that stores them, so a printed point is always in the file
+    (a run killed without warning loses at most the points it had not printed yet).
+    ``flush_interval=0`` writes every point at once.
 
     Layout::
 
@@ -321,7 +339,7 @@ class BranchWriter:
                                             and tau<i> (rescaled basis times)
     """
 
-    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8):
+    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8, flush_interval=1.0):
         self.f = f
         g = f.require_group("branches")
         if name in g:
@@ -336,6 +354,11 @@ class BranchWriter:
         self.n_mu = n_mu
         self.n_sig = 0
         self._ds = {}  # the datasets appended to, by (group, name)
+        self.flush_interval = float(flush_interval)
+        self._rows = {}  # (group name, dataset name) -> [group, dtype, rows not yet written]
+        self._profiles = []  # (op, bvp) of the profiles not yet written
+        self._said = []  # messages held back until the points before them are written
+        self._last_write = time.monotonic()
         f.flush()
 
     def _group(self, name):
@@ -345,19 +368,50 @@ class BranchWriter:
         return g
 
     def _append(self, group, name, value, dtype):
-        """Append one row ``value`` to ``group/name`` (created by append_rows the first time;
-        later rows through the dataset's cached _Column)."""
-        key = ("col", group.name, name)
-        col = self._ds.get(key)
-        if col is None:
-            rows = [value] if dtype is str else np.asarray(value, dtype=dtype)[None, ...]
-            col = self._ds[key] = _Column(append_rows(group, name, rows, dtype=dtype, flush=False))
-            return
-        if dtype is str:
-            row = str_array([value])
+        """Queue one row ``value`` of ``group/name`` (written by :meth:`write`)."""
+        key = (group.name, name)
+        q = self._rows.get(key)
+        if q is None:
+            q = self._rows[key] = [group, dtype, []]
+        q[2].append(value)
+
+    def _write_rows(self):
+        for (gname, name), q in self._rows.items():
+            group, dtype, rows = q
+            if not rows:
+                continue
+            key = ("col", gname, name)
+            col = self._ds.get(key)
+            if col is None:
+                arr = rows if dtype is str else np.asarray(rows, dtype=dtype)
+                col = self._ds[key] = _Column(append_rows(group, name, arr, dtype=dtype, flush=False))
+            else:
+                arr = str_array(rows) if dtype is str else np.asarray(rows, dtype=col.dtype)
+                col.append(np.ascontiguousarray(arr.reshape((len(rows),) + col.tail)))
+            q[2] = []
+
+    def write(self):
+        """Write the queued points and profiles, flush the file, then print the messages held back."""
+        if self._rows or self._profiles:
+            self._write_rows()
+            for snap, bvp in self._profiles:
+                self._write_profile(snap, bvp)
+            self._profiles = []
+        self.f.flush()
+        self._last_write = time.monotonic()
+        said, self._said = self._said, []
+        for log, msg in said:
+            log(msg)
+
+    def _pending(self) -> bool:
+        return bool(self._profiles) or any(q[2] for q in self._rows.values())
+
+    def say(self, log, msg):
+        """``log(msg)`` now, or right after the points queued so far are written."""
+        if self._said or self._pending():
+            self._said.append((log, msg))
         else:
-            row = np.ascontiguousarray(np.asarray(value, dtype=col.dtype).reshape((1,) + col.tail))
-        col.append(row)
+            log(msg)
 
     def point(self, op, branch):
         g = self._group("points")
@@ -390,7 +444,8 @@ class BranchWriter:
                 add(s, k, float(v), float)
         if op.U is not None:
             self.profile(op, branch)
-        self.f.flush()
+        if time.monotonic() - self._last_write >= self.flush_interval:
+            self.write()
 
     def _monitor_units(self, units):
         """Merge the display units of a signature's monitors into the branch's ``monitor_units``."""
@@ -407,24 +462,30 @@ class BranchWriter:
 
     def profile(self, op, branch):
         bvp = branch.bvps[op.signature_id] if hasattr(branch, "bvps") else None
-        if bvp is None:
-            return
-        pg = self.g.require_group("profiles").create_group(str(op.index))
-        pg.attrs["label"] = str(op.label or "")
-        pg.attrs["param"] = op.param
-        pg.attrs["signature"] = op.signature_id
+        if bvp is not None:  # what the point is now (the driver renumbers points at the end)
+            snap = (op.index, str(op.label or ""), op.param, op.signature_id, np.array(op.U, dtype=float), op.pvec)
+            self._profiles.append((snap, bvp))
+
+    def _write_profile(self, snap, bvp):
+        index, label, param, signature_id, U, pvec = snap
+        pg = self.g.require_group("profiles").create_group(str(index))
+        pg.attrs["label"] = label
+        pg.attrs["param"] = param
+        pg.attrs["signature"] = signature_id
         pg.attrs["modes"] = _json(bvp.signature.modes)
         pg.attrs["exits"] = _json([s.exit for s in bvp.signature])
         pg.attrs["vias"] = _json([list(map(list, s.via)) for s in bvp.signature])
-        parts = bvp.unpack(op.U)
+        parts = bvp.unpack(U)
         pg.attrs["durations"] = _json([float(T) for _, T in parts])
-        pg.attrs["parameters"] = _json(op.pvec)
+        pg.attrs["parameters"] = _json(pvec)
+        gid = pg.id
         for i, ((X, T), c) in enumerate(zip(parts, bvp.colls)):
-            pg.create_dataset(f"seg{i}", data=X)
-            pg.create_dataset(f"tau{i}", data=c.basis_times())
-            pg.create_dataset(f"mesh{i}", data=c.mesh)
+            _float_dataset(gid, f"seg{i}", X)
+            _float_dataset(gid, f"tau{i}", c.basis_times())
+            _float_dataset(gid, f"mesh{i}", c.mesh)
 
     def set_attrs(self, **attrs):
+        self.write()
         for k, v in attrs.items():
             self.g.attrs[k] = v if isinstance(v, (str, int, float)) else _json(v)
         self.f.flush()
@@ -433,6 +494,7 @@ class BranchWriter:
         """Store the points in the order ``order`` (their indices as written), renumbered
         0..n-1: the rows of ``points``, the special points (and their indices) and the names of
         the profiles follow.  Used for a branch traced both ways from its start."""
+        self.write()
         order = np.asarray(order, dtype=np.int64)
         n = len(order)
         pts = self.g["points"] if "points" in self.g else None
@@ -460,9 +522,16 @@ class BranchWriter:
         self.f.flush()
 
     def close(self, status, message):
-        self.g.attrs["status"] = int(status)
-        self.g.attrs["message"] = message
-        self.f.flush()
+        """Write what is queued, then the branch's status (the messages held back follow the write)."""
+        try:
+            self._write_rows()
+            for snap, bvp in self._profiles:
+                self._write_profile(snap, bvp)
+            self._profiles = []
+            self.g.attrs["status"] = int(status)
+            self.g.attrs["message"] = message
+        finally:
+            self.write()
 
 
 def _s(x):

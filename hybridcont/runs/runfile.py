@@ -481,8 +481,10 @@ def execute_run(cr: ResolvedRun, *, log=None, command=None, append=False):
             "switched_from": cr.switched_from or ""})
         branch = None
         try:
+            # the writer stores points in batches: a line is printed once what it reports is in the file
+            said = (lambda m: writer.say(log, m)) if log else None
             branch = continue_orbits(cr.problem, pvec, start, parameter=cr.parameter, settings=cr.settings,
-                                     orbit_settings=cr.orbit_settings, bounds=cr.bounds, callback=on_point, log=log,
+                                     orbit_settings=cr.orbit_settings, bounds=cr.bounds, callback=on_point, log=said,
                                      extra_parameters=cr.extra_parameters, active=cr.active, events=cr.events,
                                      period_k=period_k, tangent0=tangent0, directions=cr.directions,
                                      switched_from=cr.switched_from)
