@@ -196,6 +196,7 @@ class SignatureEvaluator:
     def __init__(self, bvp, monitors_fn):
         system = bvp.system
         self.system = system
+        self.memo = {}  # data derived from this evaluator by its users (kept as long as it lives)
         n, S, N = bvp.n, bvp.S, bvp.n_unknowns
         npar = bvp.np
         self.N, self.np = N, npar

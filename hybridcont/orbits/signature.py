@@ -83,6 +83,7 @@ class SignatureProblem:
         self.pd_condition = False
         self.graze = []  # transitions whose grazing condition is held (monitors "graze:<exit>")
         self._cache = OrderedDict()
+        self._last = None  # (array, its copy, dict) of the last u asked
         # the multipliers of a signature with a non-affine segment read the Jacobian at every
         # corrected point, and Newton reads it at every other iterate: there the residual comes
         # with it, from the one compiled call (the separate residual call would be extra)
@@ -109,12 +110,17 @@ class SignatureProblem:
     # ---- evaluation cache --------------------------------------------------------
     def cached(self, u) -> dict:
         """The dict of everything computed at u (compiled outputs, conditions, tests)."""
+        last = self._last
+        if last is not None and u is last[0] and np.array_equal(u, last[1]):
+            return last[2]  # the same array again (and unchanged): the core asks many things at one u
         key = np.asarray(u, float).tobytes()
         d = self._cache.get(key)
         if d is None:
             d = self._cache[key] = {}
             if len(self._cache) > self._CACHE_SIZE:
                 self._cache.popitem(last=False)
+        if isinstance(u, np.ndarray) and u.dtype == float:
+            self._last = (u, u.copy(), d)
         return d
 
     def full(self, u) -> dict:
@@ -153,6 +159,16 @@ class SignatureProblem:
     def _jacobian_layout(self):
         """The pattern of dF/du = [dF/dU / w, dF/dq * factors] and where its values come from:
         (csc template, gather index into [jnz, jpnz], scale of each csc entry)."""
+        ev = self.bvp.compiled
+        # per evaluator (shared by the problems posed on one signature: restarts pose a candidate
+        # several times, pieces of a run meet a signature again) and free parameters
+        key = ("jacobian_layout", tuple(self.ips), self.factors.tobytes())
+        lay = ev.memo.get(key)
+        if lay is None:
+            lay = ev.memo[key] = self._build_jacobian_layout()
+        return lay
+
+    def _build_jacobian_layout(self):
         from .compiled import CscLayout
 
         ev = self.bvp.compiled

@@ -20,6 +20,7 @@ the first two derivatives of the (deflated) guard from one compiled call per ite
 from __future__ import annotations
 
 import bisect
+from collections import OrderedDict
 
 import casadi as ca
 import numpy as np
@@ -95,11 +96,20 @@ class ValidityTests:
         bvp, sys_ = self.bvp, self.system
         parts = bvp.unpack(U)
         S = len(bvp.signature)
+        # restarts pose one candidate's problem several times (plausibility, orientation, the
+        # new piece) at the same orbit: the orders found are kept per boundary and state
+        memo = cached_function(sys_, ("validity:implied_orders",), OrderedDict)
+        pb = np.asarray(p, dtype=float).tobytes()
         for i, sg in enumerate(bvp.signature):
             if not sys_.mode(sg.mode).exits:
                 continue
             xe = parts[(i - 1) % S][0][-1]
-            orders = implied_orders(sys_, bvp.signature[(i - 1) % S], sg.mode, i == 0, xe, p)
+            key = (bvp.signature[(i - 1) % S], sg.mode, i == 0, np.asarray(xe, dtype=float).tobytes(), pb)
+            orders = memo.get(key)
+            if orders is None:
+                orders = memo[key] = implied_orders(sys_, bvp.signature[(i - 1) % S], sg.mode, i == 0, xe, p)
+                if len(memo) > 256:
+                    memo.popitem(last=False)
             for k, order in enumerate(orders):
                 self.entry[(i, k)] = order
         self._row_entry = np.array([self.entry.get((i, k), 0) for i, k, _, _ in self._rows], dtype=int)
