@@ -583,3 +583,29 @@ def test_matrices_on_a_shared_pattern_are_the_matrices_scipy_builds():
         b = rng.standard_normal(n)
         x = factorize(M).solve(b)
         assert np.max(np.abs(x - np.linalg.solve(dense, b))) < 1e-10 * (1.0 + np.max(np.abs(x)))
+
+
+# --------------------------------------------------------------------------
+# several zeros in one step
+# --------------------------------------------------------------------------
+@pytest.mark.parametrize("x_event", [0.05, 0.0])
+def test_one_step_across_two_folds_and_an_event(x_event):
+    """p = x^3/3 - a^2 x has folds at x = -a and x = +a (p extremal); a step of 0.3 from x = -0.2
+    crosses both, so the fold test has the same sign at its ends.  An event at x = +a (a zero at
+    the second fold itself, as a grazing where a segment's duration vanishes is a fold of the old
+    sequence's branch) or between the folds is located on that step: the fold hidden before it
+    must be found too, and listed first (arclength order).  Truth: x = -a, +a exactly."""
+    a = 0.05
+    prob = scalar_problem(lambda x, p: p - (x**3 / 3 - a * a * x), lambda x, p: -(x * x - a * a), lambda x, p: 1.0)
+    p0 = -0.2**3 / 3 + a * a * 0.2
+    st = settings(ds=0.3, ds_max=0.3, ds_min=1e-6, bounds={"x": (-1.0, 0.4)}, direction_monitor="x",
+                  fold_monitors=("p",))
+    br = continuation(prob, PAL, st, [-0.2, p0], events=[Event("E", "x", x_event)])
+    folds = br.special("FP")
+    xs = [s.u[0] for s in folds]
+    assert xs == pytest.approx([-a, a], abs=1e-8)
+    x_path = br.monitor("x")
+    assert np.all(np.diff(x_path) > -1e-12)  # the branch is a graph over x: never goes back
+    i_e = next(s.index for s in br.special_points if s.label == "E")
+    assert folds[0].index < i_e
+    assert br.points[i_e].u[0] == pytest.approx(x_event, abs=1e-9)

@@ -892,6 +892,10 @@ class _Context:
                       border=np.asarray(c, dtype=float))
 
 
+COINCIDE_REL = 1e-6  # a test this small at a point located on a step (against its value at the start) vanishes there too
+COINCIDE_PROBES = (0.1, 1e-3)  # where a zero may hide before a located point: its sign read this far back
+
+
 class _Test:
     """Internal scalar test function evaluated at states."""
 
@@ -1177,30 +1181,30 @@ class ContinuationRun:
                 return x, k + 1, lu
         return x, max_extra, None
 
-    def _locate(self, test, a, b, h):
+    def _locate(self, test, a, b, h, piece=None):
         """Zero of ``test`` on the step a -> b; returns (sigma, state, located).
 
-        Illinois regula falsi on ``sigma in [0, h]``: the interpolation uses
-        weights that are halved when the same end is kept twice; bisection is
-        used when the interpolant leaves the bracket or the bracket failed to
-        halve within three iterations.
+        Illinois regula falsi on ``sigma in [0, h]`` (or on the piece ``[s1, s2]`` of it given
+        as ``piece = ((s1, state1), (s2, state2))``, points already on the step): the
+        interpolation uses weights that are halved when the same end is kept twice; bisection is
+        used when the interpolant leaves the bracket or the bracket failed to halve within three
+        iterations.
         """
         s = self.settings
         g = lambda st: test.value(st, a)  # noqa: E731
+        (lo, slo), (hi, shi) = piece if piece is not None else ((0.0, a), (h, b))
         if test.needs_tangent:
             solve = self._solve_at
-        else:  # chord iterations from the factorization at the step's end, no tangents
-            chord = {"lu": self._chord_factorization(a, b, h)}
+        else:  # chord iterations from the factorization at the bracket's end, no tangents
+            chord = {"lu": self._chord_factorization(a, shi, hi)}
             solve = lambda a_, h_, sig_, known_: self._solve_at_chord(a_, h_, sig_, known_, chord)  # noqa: E731
-        lo, hi = 0.0, h
-        glo, ghi = g(a), g(b)
-        slo, shi = a, b
+        glo, ghi = g(slo), g(shi)
         if glo == 0.0:
-            return 0.0, a, True
+            return lo, slo, True
         if ghi == 0.0:
-            return h, b, True
+            return hi, shi, True
         wlo, whi = glo, ghi  # Illinois weights
-        known = [(0.0, a), (h, b)]
+        known = [(lo, slo), (hi, shi)]
         tol_g = s.event_tol * max(abs(glo), abs(ghi))
         tol_s = s.event_tol * h
         side = 0
@@ -1341,6 +1345,51 @@ class ContinuationRun:
                 return found[: i + 1]
         return found
 
+    def _hidden_crossing(self, a, h, found):
+        """A test may change sign twice on one step (same sign at both ends), e.g. a fold of the
+        branch and, just after it, another event whose point is also a fold of the problem's
+        branch (a grazing where a segment's duration vanishes: README soft stop at A = 0.3 N, the
+        branch folds at T = 4.989902 and comes back down to the grazing at 4.988180, both in one
+        step).  At the first point located on the step, every test not found on the step that
+        vanishes there too (at the rounding level) or has the sign opposite to the one at the
+        step's start may hide a zero before it.  Its sign is read at points on the branch a
+        fraction ``COINCIDE_PROBES`` of the step's parameter back from the located point (from the
+        chord of the step; the tangent oriented towards the located point); at the first where it differs from the
+        sign at the start, ``(sigma, state)`` of that point is returned: the step is cut there, the
+        hidden zero is located on the shorter step and the located point found on a later one.
+        None if no test hides a zero."""
+        if not found:
+            return None
+        s_k, st_k, _, _ = min(found, key=lambda item: item[0])
+        if not 0.0 < s_k < h:
+            return None
+        keys = {t_.key for _, _, t_, _ in found}
+        hidden = []
+        for test in self._tests:
+            ga, gk = a.tests.get(test.key, math.nan), st_k.tests.get(test.key, math.nan)
+            if test.key in keys or test.boundary or not (math.isfinite(ga) and math.isfinite(gk)) or ga == 0.0:
+                continue
+            if abs(gk) <= COINCIDE_REL * abs(ga) or test.crossed(ga, gk):
+                hidden.append(test)
+        if not hidden:
+            return None
+        ctx = self._ctx
+        for frac in COINCIDE_PROBES:
+            sigma = (1.0 - frac) * s_k
+            cf, cg = self.algorithm.constraint(ctx, a.u, a.t, sigma)
+            fun, jac = ctx.system(cf, cg)
+            res = ctx.newton(fun, jac, a.u + (1.0 - frac) * (st_k.u - a.u))  # the chord of the step
+            if not res.converged:
+                continue
+            try:  # oriented towards the located point (the branch may have turned by more than a right angle)
+                st = ctx.state(res.x, st_k.u - res.x, res.iterations)
+            except np.linalg.LinAlgError:
+                continue
+            self._test_values(st)
+            if any(test.crossed(a.tests[test.key], st.tests[test.key]) for test in hidden):
+                return sigma, st
+        return None
+
     def _record(self, state, *, step, ds, label=None, kind=None, name=None, located=True):
         """Append a point to the branch and run the hooks; returns (point, action)."""
         index = len(self.branch.points)
@@ -1406,7 +1455,12 @@ class ContinuationRun:
                 ds = max(ds * s.step_shrink, s.ds_min)
             step += 1
             self._test_values(b)
-            for sigma, st, test, located in self._detect(a, b, ds):
+            found = self._detect(a, b, ds)
+            cut = self._hidden_crossing(a, ds, found)
+            if cut is not None:  # the step crossed a zero hidden behind the first located point
+                ds, b = cut
+                found = self._detect(a, b, ds)
+            for sigma, st, test, located in found:
                 pt, action = self._record(st, step=step, ds=sigma, label=test.label, kind=test.kind,
                                           name=test.key, located=located)
                 yield pt
