@@ -35,7 +35,7 @@ import numpy as np
 
 from .bvp import HybridOrbitBVP, SegmentSpec, Signature, exit_chain
 
-__all__ = ["neighbour_candidates"]
+__all__ = ["neighbour_candidates", "inserted_excursions"]
 
 
 def _exit_like(system, mode, template):
@@ -380,4 +380,47 @@ def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int,
         except Exception:
             continue
         out.append((name, bvp, U0))
+    return out
+
+
+def inserted_excursions(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, exit_name: str, *, ntst, ncol,
+                        monitors=None):
+    """The sequences with an excursion through the guard of ``exit_name`` inserted where that
+    guard grazes in segment ``index`` of the old orbit ``U_old`` (at the grazing itself: the new
+    excursion has zero depth there), as ``(name, bvp, U0, depth)``.  ``depth`` names the unknown
+    that measures how deep the new excursion is, to be held small and positive while the
+    parameter is freed (:func:`hybridcont.orbits.restarts.held_insert_candidates`):
+    ``("duration", k)`` - the duration of the inserted segment k (an excursion into another mode
+    and back); ``("rate", k, mode, exit)`` - the rate at which the guard crosses at the end of
+    segment k, into ``exit`` of ``mode`` (an impact: the excursion is the event itself)."""
+    system = problem.system
+    sig = bvp_old.signature
+    n = len(sig)
+    i = index % n
+    try:
+        tau = _grazing_time(system, bvp_old, U_old, p, i, exit_name)
+    except Exception:
+        return []
+    durs = np.abs(bvp_old.durations(U_old))
+    tiny = float(max(min(durs[i], 1e-6 * float(np.sum(durs))), 1e-10))
+    at_start = tau <= 1e-9
+    out = []
+    for name, new_sig, how in _insert(system, sig, i, exit_name, at_start):
+        how["tau"] = tau
+        try:
+            new_sig.validate(system)
+        except Exception:
+            continue
+        bvp = HybridOrbitBVP(system, new_sig, ntst=ntst, ncol=ncol, monitors=monitors)
+        try:
+            U0 = _guess(system, bvp_old, U_old, p, bvp, how, tiny)
+        except Exception:
+            continue
+        if how["mid"]:
+            depth = ("duration", i if at_start else i + 1)
+        elif not at_start:
+            depth = ("rate", i, sig[i].mode, exit_name)
+        else:
+            continue  # a zero-duration visit into the same mode: nothing measures its depth
+        out.append((name, bvp, U0, depth))
     return out

@@ -395,12 +395,67 @@ def _simulated_signature(problem, sp, U, p, orbit_settings, monitors_fn, k_per):
 
 def _solve_holding_duration(bvp, U0, p, ip, k):
     """Newton on the BVP with parameter ip free and the duration of segment k fixed."""
+    T_idx = int(bvp.offsets[k]) + bvp.colls[k].nx
+    return _solve_held(bvp, U0, p, ip, depth_function(bvp, ("duration", k)), float(U0[T_idx]))
+
+
+_RATES = {}  # (id(system), mode, exit index) -> (system, CasADi function of the guard's rate and its derivatives)
+
+
+def _rate_function(system, mode, k):
+    """CasADi Function (z, p) -> (dg_k, d dg_k/dz, d dg_k/dp): the time derivative of guard k of
+    ``mode`` along its flow, with its exact derivatives."""
+    import casadi as ca
+
+    key = (id(system), mode, k)
+    got = _RATES.get(key)
+    if got is None or got[0] is not system:
+        z = ca.SX.sym("z", system.n)
+        q = ca.SX.sym("p", len(system.parameters))
+        dg = system.guard_function(mode)(z, q)[1][k]
+        got = (system, ca.Function("rate", [z, q], [dg, ca.jacobian(dg, z), ca.jacobian(dg, q)]))
+        _RATES[key] = got
+    return got[1]
+
+
+def depth_function(bvp, depth):
+    """``(U, p) -> (value, columns, derivatives, derivative by p)`` of the quantity ``depth``
+    names (:func:`hybridcont.orbits.neighbours.inserted_excursions`): a segment's duration, or the
+    crossing rate of a guard at a segment's end (signed by the exit's direction: positive when
+    the guard is crossed the way the exit fires)."""
+    if depth[0] == "duration":
+        idx = int(bvp.offsets[depth[1]]) + bvp.colls[depth[1]].nx
+        n_p = bvp.np
+
+        def duration(U, p):
+            return float(U[idx]), np.array([idx]), np.array([1.0]), np.zeros(n_p)
+
+        return duration
+    _, k, mode, exit_name = depth
+    system = bvp.system
+    exits = system.mode(mode).exits
+    j = [e.name for e in exits].index(exit_name)
+    sign = float(exits[j].direction)
+    fn = _rate_function(system, mode, j)
+    c = bvp.colls[k]
+    first = int(bvp.offsets[k]) + (c.npts - 1) * c.n  # the segment's end state
+    cols = np.arange(first, first + c.n)
+
+    def rate(U, p):
+        v, dz, dp = fn(np.asarray(U, float)[cols], p)
+        return (sign * float(v), cols, sign * np.asarray(dz, float).ravel(), sign * np.asarray(dp, float).ravel())
+
+    return rate
+
+
+def _solve_held(bvp, U0, p, ip, depth_fn, target):
+    """Newton on the BVP with parameter ip free and the quantity ``depth_fn`` (see
+    :func:`depth_function`) held at ``target``; ``(U, p)`` or None."""
     import scipy.sparse as sp_
 
     from ..core.newton import newton
 
-    T_idx = int(bvp.offsets[k]) + bvp.colls[k].nx
-    T_fix = float(U0[T_idx])
+    N = len(U0)
 
     def split(v):
         pp = p.copy()
@@ -409,15 +464,21 @@ def _solve_holding_duration(bvp, U0, p, ip, k):
 
     def fun(v):
         U, pp = split(v)
-        return np.append(bvp.residual(U, pp), U[T_idx] - T_fix)
+        return np.append(bvp.residual(U, pp), depth_fn(U, pp)[0] - target)
 
     def jac(v):
         U, pp = split(v)
         _, JU, Jp = bvp.evaluate(U, pp)
-        row = sp_.csr_matrix(([1.0], ([0], [T_idx])), shape=(1, len(v)))
+        _, cols, vals, dp = depth_fn(U, pp)
+        v_, c_ = np.append(vals, dp[ip]), np.append(cols, N)
+        keep = v_ != 0.0
+        row = sp_.csr_matrix((v_[keep], (np.zeros(int(keep.sum()), int), c_[keep])), shape=(1, N + 1))
         return sp_.vstack([sp_.hstack([JU, sp_.csc_matrix(Jp[:, [ip]])]), row], format="csc")
 
-    res = newton(fun, jac, np.append(U0, p[ip]), tol=1e-10, max_iter=30)
+    try:
+        res = newton(fun, jac, np.append(U0, p[ip]), tol=1e-10, max_iter=30)
+    except (np.linalg.LinAlgError, RuntimeError, ValueError):
+        return None
     if not res.converged:
         return None
     return split(res.x)
@@ -721,6 +782,63 @@ def _converged(found, mon_old):
         yield how, cand, why
 
 
+HELD_DEPTHS = (1e-3, 1e-2, 1e-4)  # an inserted excursion's depth held at these fractions of its scale
+
+
+def _depth_scale(system, bvp, U, p, depth, k_old):
+    """The scale of an inserted excursion's depth: the old orbit's period for a duration, the
+    largest rate of the guard along the old segment ``k_old`` for a crossing rate."""
+    if depth[0] == "duration":
+        return float(np.sum(np.abs(bvp.durations(U))))
+    _, _, mode, exit_name = depth
+    j = [e.name for e in system.mode(mode).exits].index(exit_name)
+    gf = system.guard_function(mode)
+    X = bvp.states_at(U, k_old, np.linspace(0.0, 1.0, 65))
+    rates = [abs(float(np.asarray(gf(x, p)[1]).ravel()[j])) for x in X]
+    return max(rates) or 1.0
+
+
+def held_insert_candidates(lc, prefers=None):
+    """At a grazing (a guard change of a branch in one parameter): every sequence that inserts an
+    excursion where the guard grazes (:func:`hybridcont.orbits.neighbours.inserted_excursions`),
+    posed at the located orbit with the excursion's depth (the inserted segment's duration, or
+    an impact's crossing rate) held small and positive (``HELD_DEPTHS`` of its scale) and the
+    main parameter free.  The solution says on which side of the grazing the new family lives:
+    beyond it for an ordinary crossing, on the side the branch came from at a nonsmooth fold
+    (both families end at the grazing: square-wave forced oscillator with a stop, T = 8.706),
+    where no orbit of the new sequence exists at the parameters beyond the change.  ``prefers``
+    receives, per candidate, the direction in which the depth grows (away from the grazing, where
+    the new family meets the branch computed so far): the way on where the trial steps tie."""
+    from .neighbours import inserted_excursions
+
+    ch, sp = lc.change, lc.sp
+    if ch.kind != "guard" or sp.nf != 1 or lc.held:
+        return
+    U_s, p_s = sp.split(lc.point.u)
+    system = lc.problem.system
+    for name, bvp, U0, depth in inserted_excursions(lc.problem, sp.bvp, U_s, p_s, ch.segment, ch.exit,
+                                                    ntst=lc.orbit_settings.ntst, ncol=lc.orbit_settings.ncol,
+                                                    monitors=lc.monitors_fn):
+        fn = depth_function(bvp, depth)
+        scale = _depth_scale(system, sp.bvp, U_s, p_s, depth, ch.segment)
+        k = int(depth[1])
+        for frac in HELD_DEPTHS:
+            how = (f"{name} at segment {ch.segment}, its depth ({depth[0]} of segment {k}) held at {frac:g} of "
+                   f"its scale, {sp.param} free")
+            got = _solve_held(bvp, U0, p_s, sp.ip, fn, frac * scale)
+            if got is None:
+                yield how, (bvp, None, p_s, k), "Newton failed with the depth held"
+                continue
+            U1, p1 = got
+            if prefers is not None:  # the depth's gradient in the continuation unknowns (U / w, p * factor)
+                _, cols, vals, dp = fn(U1, p1)
+                g = np.zeros(bvp.n_unknowns + 1)
+                g[cols] = vals * math.sqrt(bvp.n_unknowns)
+                g[-1] = dp[sp.ip] * sp.factors[0]
+                prefers[how] = g
+            yield how, (bvp, U1, p1, k), None
+
+
 def coinciding_changes(sp, u, change, previous=None, rel=1e-6, drop=1e-3):
     """The other validity tests that vanish at the located point ``u`` too (a codimension-two
     point of the hybrid structure): ``|value| <= rel`` times the test's scale, or - given the
@@ -810,6 +928,7 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     mon_old = dict(lc.point.monitors)
     tried = []
     same = []
+    prefers = {}  # how -> the preferred orientation of a candidate posed with an excursion's depth held
     t_old = np.asarray(lc.point.tangent, float)
     direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
     dq_last = lc.param - float(lc.previous.u[-sp.nf]) if lc.previous is not None else 0.0
@@ -840,13 +959,16 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     def accept(how, cand):
         bvp, U, p, k_new = cand
         prefer = np.zeros(bvp.n_unknowns + sp.nf)
-        if len(bvp.signature) > len(sp.bvp.signature):
+        travel = lc.travel
+        if how in prefers:  # an excursion posed with its depth held: away from the grazing, where it grows
+            prefer, travel = prefers[how], None
+        elif len(bvp.signature) > len(sp.bvp.signature):
             prefer[int(bvp.offsets[k_new]) + bvp.colls[k_new].nx] = 1.0
         else:
             prefer[-sp.nf] = direction
         tangent, probe = None, None
         if sp.nf == 1 or lc.held:
-            tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, lc.travel, memory,
+            tangent, probe = orient(lc.problem, cand, sp, os_, 100 * os_.restart_step, prefer, travel, memory,
                                     origin, lc.held if sp.nf > 1 else None)
         piece, forward = memory.retrace(probe, origin) if probe is not None else (None, False)
         if piece is not None and memory.signature_of.get(piece) not in (None, tuple(bvp.signature)):
@@ -909,6 +1031,11 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     if res is not None:
         if log:
             log(f"new mode sequence at a corner of the hybrid structure ({res.how}) at {lc.change}")
+        return res
+    res = consider(held_insert_candidates(lc, prefers))
+    if res is not None:
+        if log:
+            log(f"new mode sequence from an excursion inserted with its depth held ({res.how}) at {lc.change}")
         return res
     lasting = _visit_lasts_at_once(lc)
     if lasting is not None:
