@@ -782,7 +782,7 @@ def _converged(found, mon_old):
         yield how, cand, why
 
 
-HELD_DEPTHS = (1e-3, 1e-2, 1e-4)  # an inserted excursion's depth held at these fractions of its scale
+HELD_DEPTHS = (1e-4, 1e-3, 1e-2)  # an inserted excursion's depth held at these fractions of its scale
 
 
 def _depth_scale(system, bvp, U, p, depth, k_old):
