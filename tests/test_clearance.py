@@ -117,3 +117,34 @@ def test_symmetric_gap_double_grazing(tmp_path):
     gr = [p["param"] for p in s["special_points"] if p["label"] == "GR"]
     assert min(abs(t - t_long) for t in gr) < 2e-6
     assert res.exit_code == 0 and s["coverage"]["fraction"] == pytest.approx(1.0)
+
+
+def test_period_doubling_of_the_one_contact_orbit_and_its_period_two_branch(tmp_path):
+    """d = 0.4 (only the left stop is met): the one-contact orbit doubles twice; runs/pd_T.toml
+    switches at the first PD onto the period-2 branch, which merges with period 1 at the second.
+    Truth: a chained simulated sweep is period 1 at T = 7.825 and 8.825, period 2 at 7.95..8.7."""
+    out = tmp_path / "pd.h5"
+    res = run("continue", PROBLEM / "runs" / "pd_T.toml", "--out", out, "--no-plot", "--quiet", "--json")
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    p1, p2 = s["branches"]
+    pds = sorted(p["param"] for p in p1["special_points"] if p["label"] == "PD")
+    assert len(pds) == 2 and 7.825 < pds[0] < 7.95 and 8.7 < pds[1] < 8.825
+    assert p2["coverage"]["ends"][0]["reason"] == "merge"
+    assert p2["coverage"]["ends"][0]["param"] == pytest.approx(pds[1], abs=1e-6)
+    assert [p["label"] for p in p2["special_points"]][0] == "BP"
+    prob = hc.load_problem(PROBLEM)
+    per = prob.system.periodic_mask
+    brs = {b.name: b for b in hc.load_branches(out)}
+    one, two = brs["period1"], brs["period2"]
+    assert all(len(m.split(" | ")) == 3 for m in one.signatures)
+    # the period-2 orbit: twice the segments, twice the period; a stable one is the attractor
+    assert len(two.signatures[0].split(" | ")) == 6
+    i = int(np.argmin(np.abs(two.param - 8.3)))
+    assert two["period"][i] == pytest.approx(2 * two.param[i], rel=1e-9)
+    prof = two.profile(min(two.profiles, key=lambda j: abs(two.param[int(j)] - 8.3)))
+    z0 = np.asarray(prof["segments"][0][0], float)
+    sim = hc.simulate(prob.system, np.asarray(prof["parameters"], float), z0 + 1e-7 * per, periods=400,
+                      mode0=str(prof["modes"][0]))
+    P = np.asarray(sim.poincare_z)[:, per]
+    assert np.max(np.abs(P[-1] - z0[per])) < 1e-6 and np.max(np.abs(P[-2] - z0[per])) > 1e-3
