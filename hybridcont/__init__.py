@@ -26,6 +26,10 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
+from . import jit as _jit
+
+_jit.install()  # compiled kernels cached per user and by content (survive a fresh install)
+
 from .errors import ConvergenceError, HybridContError, InputError, ProblemDefinitionError, ZenoError
 from .model.problem import Coordinate, Problem, load_problem
 from .model.system import HybridSystem, ModeLevels, Parameter, State, SystemBuilder
