@@ -34,22 +34,20 @@ Exit status 1 if a comparison fails.
 """
 from __future__ import annotations
 
-import argparse
-import json
-import math
-import re
-import shutil
 import time
-from pathlib import Path
 
-import numpy as np
+_T0 = time.perf_counter()  # a child process's imports are timed from here (numpy included)
 
-import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
-from hybridcont import load_problem
-from hybridcont.core.condensed import warm_up
-from hybridcont.core.continuation import ContinuationSettings
-from hybridcont.orbits.driver import OrbitSettings, continue_orbits
-from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import os  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 C, K, B = 0.2, 1.0, 1.0
@@ -78,7 +76,20 @@ def _folds(ws):
 # --------------------------------------------------------------------------
 # hybridcont
 # --------------------------------------------------------------------------
+def import_hybridcont():
+    """hybridcont's modules for the three runs (numpy, scipy, CasADi with them)."""
+    import hybridcont  # noqa: F401  (sets single-threaded BLAS before numpy work)
+    from hybridcont.orbits import driver  # noqa: F401
+
+
 def run_hybridcont(ntst, ncol):
+    import numpy as np
+
+    from hybridcont import load_problem
+    from hybridcont.core.continuation import ContinuationSettings
+    from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature
+    from hybridcont.orbits.driver import OrbitSettings, continue_orbits
+
     t_start = time.perf_counter()
     times = {}
     P = load_problem(ROOT / "problems" / "duffing")
@@ -90,7 +101,6 @@ def run_hybridcont(ntst, ncol):
     Z = np.zeros((len(tau), 3))
     Z[:, 2] = -math.pi + 2 * math.pi * tau  # x = 0, the phase from -pi to pi
     U0 = bvp.pack([(Z, 2 * math.pi / W0)])
-    warm_up()  # numba's one-time load of the condensation kernels (~0.3 s CPU per process), as setup
     times_setup = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
@@ -221,23 +231,81 @@ def have_bifpy():
 
 
 # --------------------------------------------------------------------------
+def _child(tool, ntst, ncol):
+    """One program's whole job in this fresh process (imports, then the three runs): one JSON line."""
+    if tool == "hybridcont":
+        import_hybridcont()
+        t_import = time.perf_counter() - _T0
+        out = run_hybridcont(ntst, ncol)
+    else:
+        import numpy  # noqa: F401
+        import bifpy.auto  # noqa: F401
+        t_import = time.perf_counter() - _T0
+        out = run_auto(ntst, ncol)
+    out["import"] = t_import
+    out["total"] = time.perf_counter() - _T0  # imports, setup and runs
+    print(json.dumps(out, default=float))
+
+
+def _spawn(tool, ntst, ncol, cache=None):
+    """Run one program in a fresh Python process (hybridcont's compiled kernels cached in ``cache``)."""
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    if cache is not None:
+        env["HYBRIDCONT_CACHE_DIR"] = str(cache)
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", tool, "--ntst", str(ntst),
+                        "--ncol", str(ncol)], capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t
+    lines = r.stdout.strip().splitlines()
+    if r.returncode != 0 or not lines:
+        tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        raise SystemExit(f"bench_duffing_auto: the {tool} process failed ({tail})")
+    out = json.loads(lines[-1])
+    out["process_wall"] = wall  # with the interpreter's own start
+    if cache is not None:
+        out["kernels_cached"] = sum(1 for _ in Path(cache).rglob("*.nbi"))
+    return out
+
+
+def _ratios(au, hc):
+    r = {k: au["times"][k] / hc["times"][k] for k in hc["times"]}
+    r["total"] = au["total"] / hc["total"]
+    return r
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ntst", type=int, default=30, help="mesh intervals (both programs; 30: every value within 3e-8 of the mesh limit)")
     ap.add_argument("--ncol", type=int, default=4, help="collocation points per interval (both programs)")
     ap.add_argument("--no-auto", action="store_true", help="skip AUTO-07p even if bifpy is installed")
+    ap.add_argument("--pairs", type=int, default=1, help="warm (hybridcont, AUTO) pairs after the cold one (default 1)")
     ap.add_argument("--json", action="store_true", help="print a JSON summary instead of the table")
+    ap.add_argument("--child", choices=["hybridcont", "auto"], help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child:
+        _child(args.child, args.ntst, args.ncol)
+        return 0
 
-    hc = run_hybridcont(args.ntst, args.ncol)
-    au = None
     skipped = None
     if args.no_auto:
         skipped = "AUTO-07p: skipped (--no-auto)"
     elif not have_bifpy():
         skipped = "AUTO-07p (bifpy) not installed: skipped"
-    else:
-        au = run_auto(args.ntst, args.ncol)
+    with_auto = skipped is None
+    # cold: hybridcont's kernel cache empty (as on a machine that never ran this version); warm: the
+    # same cache after that run (what every later run, also of a fresh install of this version, finds)
+    cache = Path(tempfile.mkdtemp(prefix="bench-duffing-cache-"))
+    try:
+        hc_cold = _spawn("hybridcont", args.ntst, args.ncol, cache)
+        au_cold = _spawn("auto", args.ntst, args.ncol) if with_auto else None
+        pairs = []
+        for _ in range(max(1, args.pairs)):
+            hc = _spawn("hybridcont", args.ntst, args.ncol, cache)
+            pairs.append((hc, _spawn("auto", args.ntst, args.ncol) if with_auto else None))
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    hc, au = pairs[-1]
 
     keys = ["fold_super1", "fold_super2", "fold_hi", "fold_lo", "cusp_w", "cusp_F"]
     rows, ok = [], True
@@ -260,13 +328,21 @@ def main(argv=None):
     end_w = hc["values"].get("curve_end_w")
     end_ok = end_w is not None and abs(end_w - hc["values"].get("fold_hi", math.nan)) < 1e-8
     ok &= end_ok and "CP" in hc["labels"]
+    same = all(p[0]["values"] == hc_cold["values"] and p[0]["points"] == hc_cold["points"] for p in pairs)
+    ok &= same
+    ratio_cold = _ratios(au_cold, hc_cold) if with_auto else None
+    ratio_warm = [_ratios(a, h) for h, a in pairs] if with_auto else None
     summary = {
         "ntst": args.ntst, "ncol": args.ncol,
-        "hybridcont": hc, "auto": au, "auto_skipped": skipped, "reference": ref_name,
+        "hybridcont_cold": hc_cold, "hybridcont_warm": [p[0] for p in pairs],
+        "auto": [au_cold] + [p[1] for p in pairs] if with_auto else None,
+        "auto_skipped": skipped, "reference": ref_name,
         "comparison": [{"value": k, "hybridcont": a, "reference": b, "difference": d, "tolerance": tol.get(k),
                         "ok": g} for k, a, b, d, g in rows],
         "fold_curve_ends_on_other_fold": bool(end_ok),
-        "time_ratio_auto_over_hybridcont": (au["wall"] / hc["wall"]) if au else None,
+        "cold_and_warm_identical": bool(same),
+        "ratio_auto_over_hybridcont_cold": ratio_cold,
+        "ratio_auto_over_hybridcont_warm": ratio_warm,
         "ok": bool(ok),
     }
     if args.json:
@@ -284,17 +360,50 @@ def main(argv=None):
         print(f"{k:12s} {fa} {fb} {fd}  {'' if g is None else ('ok' if g else 'FAIL')}")
     print(f"fold curve: labels {' '.join(hc['labels'])}; at F = 2.5 it ends at w = {end_w:.10f} "
           f"(the other fold: {'ok' if end_ok else 'FAIL'})")
-    print(f"{'run':12s} {'hybridcont s':>13s}" + (f" {'AUTO wall s':>12s} {'AUTO own s':>11s}" if au else ""))
-    for k, t in hc["times"].items():
-        extra = f" {au['times'][k]:12.3f} {au['own_times'][k]:11.3f}" if au else ""
-        print(f"{k:12s} {t:13.3f}{extra}")
-    print(f"{'(setup)':12s} {hc['setup']:13.3f}" + ("   (problem, BVP, kernels; AUTO's model compile is cached)" if au else ""))
-    print(f"{'total':12s} {hc['wall']:13.3f}" + (f" {au['wall']:12.3f} {sum(au['own_times'].values()):11.3f}" if au
-                                                  else "") + "   (hybridcont total includes setup)")
-    if au:
+    print(f"cold and warm runs give the same values and points: {'yes' if same else 'NO'}")
+    print("wall times in s, each program in its own fresh process; cold = hybridcont's kernel cache empty "
+          f"({hc_cold['kernels_cached']} kernels compiled), warm = that cache; AUTO: bifpy compiles the model "
+          "with gfortran in every run (its AUTO library was built at install)")
+    runs = list(hc["times"])
+    lines = [("import", "import", None), ("setup", "setup", None)] + [(k, None, k) for k in runs] + \
+            [("total", "total", "total")]
+
+    def val(d, key, run):
+        if d is None:
+            return None
+        if key is not None:
+            return d.get(key, 0.0)
+        return d["times"][run]
+
+    head = f"{'':12s} {'hc cold':>8s}" + (f" {'AUTO':>7s} {'ratio':>6s}" if with_auto else "") + f" {'hc warm':>8s}" + \
+        (f" {'AUTO':>7s} {'ratio':>6s} {'AUTO own':>8s}" if with_auto else "")
+    print(head)
+    for name, key, run in lines:
+        c, w = val(hc_cold, key, run), val(hc, key, run)
+        row = f"{name:12s} {c:8.3f}"
+        if with_auto:
+            a1 = val(au_cold, key, run) if name != "setup" else None
+            rc = ratio_cold.get(run) if run else None
+            row += f" {a1:7.3f}" if a1 is not None else f" {'-':>7s}"
+            row += f" {rc:6.2f}" if rc is not None else f" {'':6s}"
+        row += f" {w:8.3f}"
+        if with_auto:
+            a2 = val(au, key, run) if name != "setup" else None
+            rw = ratio_warm[-1].get(run) if run else None
+            own = au["own_times"].get(run) if run in au["own_times"] else (sum(au["own_times"].values())
+                                                                         if name == "total" else None)
+            row += f" {a2:7.3f}" if a2 is not None else f" {'-':>7s}"
+            row += f" {rw:6.2f}" if rw is not None else f" {'':6s}"
+            row += f" {own:8.3f}" if own is not None else ""
+        print(row)
+    if with_auto:
         print(f"points       hybridcont {hc['points']}, AUTO {au['points']}")
-        print(f"time ratio AUTO / hybridcont: {au['wall'] / hc['wall']:.2f} (wall), "
-              f"{sum(au['own_times'].values()) / hc['wall']:.2f} (AUTO's own time)")
+        if len(pairs) > 1:
+            tot = sorted(r["total"] for r in ratio_warm)
+            print(f"warm total ratios of the {len(pairs)} pairs: " + " ".join(f"{r:.2f}" for r in tot))
+        print(f"time ratio AUTO / hybridcont, whole job (imports, setup, runs): cold {ratio_cold['total']:.2f}, "
+              f"warm {ratio_warm[-1]['total']:.2f}; per run (warm): " +
+              ", ".join(f"{k} {ratio_warm[-1][k]:.2f}" for k in runs))
     print("all values agree" if ok else "COMPARISON FAILED")
     return 0 if ok else 1
 
