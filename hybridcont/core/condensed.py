@@ -230,8 +230,7 @@ def eliminate(A, B, perm):
     """Gaussian elimination with partial pivoting of the ``r x l`` matrix ``A`` (``l <= r``) in
     place: its first l rows become U, the multipliers are stored below the diagonal, and the row
     operations (swaps recorded in ``perm``) are applied to ``B`` (``r x w``).  False if a column
-    has no pivot (then A and B are partly eliminated).  Shared by the block factorization here
-    and the interval transfers of :mod:`hybridcont.orbits.floquet`."""
+    has no pivot (then A and B are partly eliminated)."""
     r, l = A.shape
     w = B.shape[1]
     for j in range(l):

@@ -23,9 +23,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import scipy.linalg as sla
-from numba import njit
 
-from ..core.condensed import eliminate
 from ..core.linalg import factorize
 from .bvp import HybridOrbitBVP
 from .compiled import Buffered, cached_function
@@ -99,7 +97,7 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     The collocation equations of mesh interval j involve only its own basis points, so R_rest is
     block bidiagonal and the elimination runs interval by interval (AUTO's condensation): the
     interval transfers dx_(j+1)/dx_j come from dense solves of the ntst square blocks, and their
-    product is the segment's transfer, all in one compiled call (:func:`_interval_product`)."""
+    product is the segment's transfer (:func:`_interval_product`)."""
     system = bvp.system
     sg = bvp.signature[i]
     if system.is_affine(sg.mode):
@@ -118,45 +116,23 @@ def _transfer(bvp: HybridOrbitBVP, T, pvec, i, data):
     return sol[-n:, :]
 
 
-@njit(cache=True)
 def _interval_product(jnz, a, take, flat, K, m, n):
     """The product of the interval transfers of one segment: the K blocks ``(m, m + n)`` of its
     collocation Jacobian (columns: the interval's first basis point, then its other m points)
-    gathered from the nonzeros ``jnz[a + take]``, each solved for its last point as a function of its first by LU
-    with partial pivoting, the transfers multiplied in order.  (Phi, False) if a block is singular."""
-    w = m + n
-    blocks = np.zeros(K * m * w)
-    for q in range(take.size):
-        blocks[flat[q]] = jnz[a + take[q]]
-    Phi = np.eye(n)
-    A = np.empty((m, m))
-    X = np.empty((m, n))
-    perm = np.empty(m, dtype=np.int64)
-    step = np.empty((n, n))
-    for k in range(K):
-        base = k * m * w
-        for i in range(m):
-            for j in range(m):
-                A[i, j] = blocks[base + i * w + n + j]
-            for j in range(n):
-                X[i, j] = -blocks[base + i * w + j]
-        for i in range(m):
-            perm[i] = i
-        if not eliminate(A, X, perm):
-            return Phi, False
-        for j in range(m - 1, m - n - 1, -1):  # back substitution; only the last n rows are needed,
-            for c in range(n):                 # but they depend on later rows only
-                t = X[j, c]
-                for q in range(j + 1, m):
-                    t -= A[j, q] * X[q, c]
-                X[j, c] = t / A[j, j]
-        for i in range(n):
-            for c in range(n):
-                t = 0.0
-                for q in range(n):
-                    t += X[m - n + i, q] * Phi[q, c]
-                step[i, c] = t
-        Phi[:, :] = step
+    gathered from the nonzeros ``jnz[a + take]``, each solved for its last point as a function of
+    its first (all K in one batched LAPACK call), the transfers multiplied in order.  (Phi, False)
+    if a block is singular.  numpy, not a compiled kernel: as fast at these block sizes, and
+    nothing to compile on a first run."""
+    blocks = np.zeros(K * m * (m + n))
+    blocks[flat] = jnz[a + take]
+    blocks = blocks.reshape(K, m, m + n)
+    try:
+        X = np.linalg.solve(blocks[:, :, n:], -blocks[:, :, :n])
+    except np.linalg.LinAlgError:
+        return np.eye(n), False
+    Phi = X[0, m - n:, :]
+    for k in range(1, K):
+        Phi = X[k, m - n:, :] @ Phi
     return Phi, True
 
 
