@@ -3,7 +3,8 @@
 Truths: numpy's dense ``solve`` and ``slogdet`` on random block-structured systems (collocation
 chains with border rows and columns, nested two levels deep, and structures that do not chain);
 SuperLU (``linalg.CONDENSATION = False``) on the real bordered systems of the Duffing orbit
-and along whole continuation runs (the same points to rounding).
+and along whole continuation runs (the same points to rounding).  These systems are smaller than
+``linalg.CONDENSE_MIN`` (below which ``factorize`` uses SuperLU), so the tests lower it to 0.
 """
 from __future__ import annotations
 
@@ -18,9 +19,14 @@ from hybridcont.core import linalg
 from hybridcont.core.condensed import BlockStructure, CondensedFactorization, factorize_condensed, plan
 from hybridcont.core.continuation import (ContinuationProblem, ContinuationSettings, Monitor, PseudoArclength,
                                           continuation)
-from hybridcont.core.linalg import augment, declare_blocks, factorize
+from hybridcont.core.linalg import CONDENSE_MIN, augment, declare_blocks, factorize
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _condense_every_size(monkeypatch):
+    monkeypatch.setattr(linalg, "CONDENSE_MIN", 0)
 
 
 def chain_system(rng, nb, n, ncol, kg, extra, periodic=True):
@@ -222,7 +228,7 @@ def duffing_F_runs():
     OS = OrbitSettings(ntst=30, ncol=4, detect_pd=False, detect_ns=False)
     out = {}
     for flag in (True, False):
-        linalg.CONDENSATION = flag
+        linalg.CONDENSATION, linalg.CONDENSE_MIN = flag, 0
         try:
             bvp = HybridOrbitBVP(P.system, Signature([SegmentSpec("free", "phase")]), ntst=30, ncol=4,
                                  monitors=P.orbit_monitors)
@@ -247,7 +253,7 @@ def duffing_F_runs():
                 newton_mod.factorize = orig
             out[flag] = (br, mats)
         finally:
-            linalg.CONDENSATION = True
+            linalg.CONDENSATION, linalg.CONDENSE_MIN = True, CONDENSE_MIN
     return out
 
 
@@ -282,3 +288,38 @@ def test_duffing_branch_condensed_equals_superlu_branch(duffing_F_runs):
         assert s.param == pytest.approx(t.param, rel=1e-12)
     for p, q in zip(a.points, b.points):
         assert p.param == pytest.approx(q.param, rel=1e-12)
+
+
+def test_below_condense_min_superlu_and_no_compiled_kernels(monkeypatch):
+    """Below CONDENSE_MIN a declared structure is factorized by SuperLU (same solution), and a
+    whole Duffing continuation (365 unknowns) runs without loading numba at all."""
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(3)
+    M, st = chain_system(rng, 8, 2, 4, kg=1, extra=2)
+    S = sp.csc_matrix(M)
+    declare_blocks(S, st)
+    monkeypatch.setattr(linalg, "CONDENSE_MIN", M.shape[0] + 1)
+    f = factorize(S)
+    assert not isinstance(f, CondensedFactorization)
+    check_against_dense(M, f, rng)
+    monkeypatch.setattr(linalg, "CONDENSE_MIN", M.shape[0])
+    assert isinstance(factorize(S), CondensedFactorization)
+    code = (
+        "import math, sys, numpy as np\n"
+        "from hybridcont import load_problem\n"
+        "from hybridcont.core.continuation import ContinuationSettings\n"
+        "from hybridcont.orbits.bvp import HybridOrbitBVP, SegmentSpec, Signature\n"
+        "from hybridcont.orbits.driver import OrbitSettings, continue_orbits\n"
+        f"P = load_problem({str(ROOT / 'problems' / 'duffing')!r})\n"
+        "pv = P.pvec(P.parameter_values('benchmark', {'w': 0.5, 'F': 0.0}))\n"
+        "bvp = HybridOrbitBVP(P.system, Signature([SegmentSpec('free', 'phase')]), ntst=30, ncol=4,\n"
+        "                     monitors=P.orbit_monitors)\n"
+        "tau = bvp.colls[0].basis_times(); Z = np.zeros((len(tau), 3)); Z[:, 2] = -math.pi + 2 * math.pi * tau\n"
+        "br = continue_orbits(P, pv, (bvp, bvp.pack([(Z, 4 * math.pi)])), parameter='F',\n"
+        "                     orbit_settings=OrbitSettings(ntst=30, ncol=4), bounds=(0.0, 0.5),\n"
+        "                     settings=ContinuationSettings(ds=0.05, ds_max=0.1, max_steps=30))\n"
+        "print(len(br.points), 'numba' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert int(out[0]) > 3 and out[1] == "False", out

@@ -26,6 +26,7 @@ def folder(tmp_path_factory):
 @pytest.mark.parametrize("condensation", [True, False], ids=["condensed", "superlu"])
 def test_side_and_stability_of_the_period_two_branch(folder, tmp_path, monkeypatch, condensation):
     monkeypatch.setattr(la, "CONDENSATION", condensation)
+    monkeypatch.setattr(la, "CONDENSE_MIN", 0)  # condense (when asked) also this small system
     prob = hc.load_problem(folder)
     br = hc.continue_branch(prob, parameter="T", range=["8.45 s", "8.62 s"], fixed={"T": "8.6 s", "g": "0.7 m"},
                             start={"x0": {"x": "100 mm"}, "periods": 600}, settings={"ds": 0.02, "ds_max": 0.05},

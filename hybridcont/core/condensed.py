@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from numba import njit
 from scipy.linalg.lapack import dgetrf, dgetrs
 
-from .sparse import Determinant, csc_template, perm_sign
+from .sparse import BlockStructure, Determinant, csc_template, perm_sign
 
 __all__ = ["BlockStructure", "CondensedPlan", "CondensedFactorization", "plan", "factorize_condensed",
            "DENSE_MAX"]
@@ -36,30 +36,6 @@ __all__ = ["BlockStructure", "CondensedPlan", "CondensedFactorization", "plan", 
 #: largest reduced system factorized densely (a LAPACK LU of 300 unknowns is ~0.4 ms; beyond
 #: that SuperLU on the whole sparse matrix is the better choice)
 DENSE_MAX = 300
-
-
-class BlockStructure:
-    """Local blocks of a matrix pattern: ``rows`` ``(nb, r)`` and ``cols`` ``(nb, l)`` integer
-    arrays, ``l <= r``: block b's unknowns ``cols[b]`` occur only in its equations ``rows[b]``
-    and in rows that belong to no block.  Matrices derived from the pattern by appending rows
-    or columns at the end keep the structure (the new rows are global, the new columns interface)."""
-
-    def __init__(self, rows, cols):
-        rows = np.asarray(rows, dtype=np.int64)
-        cols = np.asarray(cols, dtype=np.int64)
-        if rows.ndim != 2 or cols.ndim != 2 or rows.shape[0] != cols.shape[0] or cols.shape[1] > rows.shape[1]:
-            raise ValueError(f"block structure: rows {rows.shape} and cols {cols.shape} must be (nb, r) and "
-                             "(nb, l) with l <= r")
-        for name, a in (("rows", rows), ("cols", cols)):
-            if a.size and len(np.unique(a)) != a.size:
-                raise ValueError(f"block structure: {name} of the blocks overlap")
-        self.rows = rows
-        self.cols = cols
-        self.plans = {}  # per pattern of a matrix with this structure: its plan (see linalg)
-
-    @property
-    def shape(self):
-        return self.rows.shape[0], self.rows.shape[1], self.cols.shape[1]
 
 
 class CondensedPlan:

@@ -31,7 +31,7 @@ import scipy.sparse.linalg as spla
 from .sparse import Determinant, csc_on_pattern, csc_template, perm_sign
 
 __all__ = ["Factorization", "factorize", "augment", "append_columns", "perm_sign", "csc_template", "csc_on_pattern",
-           "declare_blocks", "block_structure", "LINALG_STATS", "PIVOT_THRESHOLD"]
+           "declare_blocks", "block_structure", "LINALG_STATS", "PIVOT_THRESHOLD", "CONDENSE_MIN"]
 
 #: cumulative time (s) and count of factorizations and solves, for benchmarks
 #: (reset with ``LINALG_STATS.update(time=0.0, count=0)``)
@@ -75,10 +75,15 @@ _COLUMNS = _PatternCache()
 
 #: condense declared block structures (False: SuperLU for every sparse matrix, for comparisons)
 CONDENSATION = True
+#: ... of matrices with at least this many unknowns.  Below it SuperLU: condensation's compiled
+#: kernels save ~0.3 ms per factorization at 365 unknowns (the Duffing orbit at ntst = 30), which
+#: does not pay their per-process load (~0.3 s) in a run of ~1000 factorizations, nor their
+#: first-run compile (~3 s); at 1000 unknowns a factorization saves ~0.7 ms
+CONDENSE_MIN = 1000
 
 
 def declare_blocks(J, structure) -> None:
-    """Declare a block structure (:class:`hybridcont.core.condensed.BlockStructure`) of the
+    """Declare a block structure (:class:`hybridcont.core.sparse.BlockStructure`) of the
     sparse matrix ``J``: local unknowns that occur only in their block's equations and in rows of
     no block.  The declaration travels with ``J`` and with the matrices :func:`augment` and
     :func:`append_columns` derive from it (border rows and columns appended); a square one of
@@ -96,7 +101,7 @@ def _condensation_plan(M):
     """The condensation plan of square csc M (None: no declared structure, or it does not pay
     or hold: factorize by SuperLU).  Plans are kept per structure and pattern arrays."""
     structure = getattr(M, "_hc_blocks", None)
-    if structure is None or not CONDENSATION:
+    if structure is None or not CONDENSATION or M.shape[0] < CONDENSE_MIN:
         return None
     key = (id(M.indptr), id(M.indices), M.shape)
     hit = structure.plans.get(key)

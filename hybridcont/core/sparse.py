@@ -1,13 +1,14 @@
 """Pieces shared by the factorizations of :mod:`hybridcont.core.linalg` (SuperLU) and
 :mod:`hybridcont.core.condensed` (block condensation): the determinant's sign and log from a
-factorization's triangular factors, the sign of a permutation, and csc matrices made on a fixed
-pattern without scipy's index scans."""
+factorization's triangular factors, the sign of a permutation, csc matrices made on a fixed
+pattern without scipy's index scans, and the block structure a matrix may declare (here, not in
+condensed, so that declaring one does not load the compiled kernels)."""
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Determinant", "perm_sign", "csc_template", "csc_on_pattern"]
+__all__ = ["Determinant", "perm_sign", "csc_template", "csc_on_pattern", "BlockStructure"]
 
 
 class Determinant:
@@ -64,3 +65,27 @@ def csc_on_pattern(template, data) -> sp.csc_matrix:
     M.__dict__.update(template.__dict__)
     M.data = data
     return M
+
+
+class BlockStructure:
+    """Local blocks of a matrix pattern: ``rows`` ``(nb, r)`` and ``cols`` ``(nb, l)`` integer
+    arrays, ``l <= r``: block b's unknowns ``cols[b]`` occur only in its equations ``rows[b]``
+    and in rows that belong to no block.  Matrices derived from the pattern by appending rows
+    or columns at the end keep the structure (the new rows are global, the new columns interface)."""
+
+    def __init__(self, rows, cols):
+        rows = np.asarray(rows, dtype=np.int64)
+        cols = np.asarray(cols, dtype=np.int64)
+        if rows.ndim != 2 or cols.ndim != 2 or rows.shape[0] != cols.shape[0] or cols.shape[1] > rows.shape[1]:
+            raise ValueError(f"block structure: rows {rows.shape} and cols {cols.shape} must be (nb, r) and "
+                             "(nb, l) with l <= r")
+        for name, a in (("rows", rows), ("cols", cols)):
+            if a.size and len(np.unique(a)) != a.size:
+                raise ValueError(f"block structure: {name} of the blocks overlap")
+        self.rows = rows
+        self.cols = cols
+        self.plans = {}  # per pattern of a matrix with this structure: its plan (see linalg)
+
+    @property
+    def shape(self):
+        return self.rows.shape[0], self.rows.shape[1], self.cols.shape[1]

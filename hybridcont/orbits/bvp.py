@@ -45,11 +45,11 @@ __all__ = ["SegmentSpec", "Signature", "HybridOrbitBVP", "MonitorContext", "sign
 
 def collocation_blocks(bvp):
     """The block structure of the BVP's Jacobian for condensation
-    (:class:`hybridcont.core.condensed.BlockStructure`): per mesh interval of every segment, its
+    (:class:`hybridcont.core.sparse.BlockStructure`): per mesh interval of every segment, its
     ``n ncol`` collocation equations and the ``n (ncol - 1)`` states at its interior basis points,
     which no other equation reads (the boundary conditions read segment ends, mesh points).
     None when the segments' ncol differ or ncol = 1 (no interior points)."""
-    from ..core.condensed import BlockStructure
+    from ..core.sparse import BlockStructure
 
     ncols = {c.ncol for c in bvp.colls}
     if len(ncols) != 1 or min(ncols) < 2:
