@@ -150,3 +150,26 @@ def test_restart_at_a_nonsmooth_fold_continues_back_away_from_the_grazing(monkey
     assert restarts.not_hybrid(sp, U, u) is None
     mismatch, events = _periodic_by_simulation(P, res.bvp, res.U, res.p)
     assert mismatch < 1e-7 and ("off", "impact") in events and ("on", "impact") in events
+
+
+def test_no_branch_point_where_a_multiplier_passes_through_infinity():
+    """Going down in T from T = 5 the branch folds at T = 3.545 and comes back up with an impact
+    in ``off``, which loses its velocity and vanishes at the grazing T = 4.4051847 (the branch
+    then goes on down without impacts): a multiplier grows without bound there (|mu| ~ 1e10 at the located
+    points) and the BP test, the product of (mu - 1), changes sign through infinity.
+    No branch emanates there (no multiplier near +1): the grazing is listed, a BP is not."""
+    from hybridcont.orbits.driver import continue_orbits
+
+    P = square_impact()
+    pv = np.array([0.1, 1.0, 1.2, 0.8, 5.0])
+    res = simulate(P.system, pv, [0.0, 0.0, 0.0], periods=400, mode0="on",
+                   options=SimulationOptions(stop_at_steady=True, min_periods=5, steady_tol=1e-12))
+    br = continue_orbits(P, pv, res, parameter="T", settings=ContinuationSettings(ds=0.05, ds_max=0.3, max_steps=200,
+                                                                                   direction=-1),
+                         orbit_settings=OrbitSettings(), bounds=(3.0, 5.0))
+    labels = [(s.label, s.param) for s in br.special]
+    grazings = [q for lab, q in labels if lab == "GR"]
+    assert any(abs(q - 4.40518472) < 1e-6 for q in grazings), labels
+    assert not [q for lab, q in labels if lab == "BP"], labels
+    mu_max = max(float(np.max(np.abs(op.multipliers))) for op in br.points if abs(op.param - 4.40518472) < 1e-6)
+    assert mu_max > 1e6  # the singularity is there

@@ -675,6 +675,10 @@ class _Tracer:
             # the PD test changed sign through infinity (multipliers blow up as an impact velocity
             # vanishes near a grazing), not through -1: not a period doubling
             label, info = None, ""
+        if label == Kind.BP and len(mu) and float(np.min(np.abs(np.asarray(mu) - 1.0))) > 1e-3:
+            # likewise a multiplier through infinity, not through +1 (a rigid impact's velocity
+            # vanishing at a grazing, Nordmark's square-root singularity): no branch emanates
+            label, info = None, ""
         if is_start and self.switched_from is not None:
             label, info = Kind.BP, f"branch point: {self.switched_from}"
         elif label == Kind.SN and self.switched_from is not None and self._at_switch_start(pt):
