@@ -240,6 +240,7 @@ class _HalfState:
     first_piece: bool = True
     travel: np.ndarray | None = None  # motion in orbit coordinates over the last step
     prev_e: np.ndarray | None = None
+    plain_e: np.ndarray | None = None  # orbit coordinates of the last regular point
     located: object = None  # the core point of the located change
     before: object = None  # the last regular core point before it
     op_before: object = None  # the last regular OrbitPoint recorded
@@ -441,7 +442,16 @@ class _Tracer:
         self.memory.add(e)
         if hs.prev_e is not None and pt.index > 0:
             hs.travel = e - hs.prev_e
+            if hs.plain_e is not None and (self.memory.step_length(e, hs.prev_e)
+                                           <= TRAVEL_MIN * self.memory.step_length(e, hs.plain_e)):
+                # located right at the point located before it (a fold of the old sequence's
+                # branch at a grazing where a soft contact vanishes, clearance d = 0.05 at
+                # T = 5.48381062): the motion between the two is rounding noise; the motion that
+                # brought the branch here is the one from the last regular point
+                hs.travel = e - hs.plain_e
         hs.prev_e = e
+        if not pt.label:
+            hs.plain_e = e
         if is_change:
             hs.located = pt
         elif not pt.label:
@@ -715,6 +725,7 @@ class _Tracer:
 
 
 
+TRAVEL_MIN = 1e-3  # a point this close to the one before it (against the last regular step) carries no motion
 DEGENERATE_REL = 1e-8  # held conditions this much less sensitive than at the start of a curve: degenerate
 MERGE_TOL = 1e-6  # relative mismatch below which a period-k orbit repeats itself after fewer forcing periods
 MERGE_DROP = 1e-2  # on a curve: a fold where the mismatch fell by this factor over the last step is a merge
