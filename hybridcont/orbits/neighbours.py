@@ -141,7 +141,8 @@ def _excise(system, sig, i):
 
 def _grazing_time(system, bvp_old, U_old, p, i, exit_name, n=201):
     """Where in segment i (rescaled time) the guard of its exit ``exit_name`` comes closest to
-    firing: the argmax of the guard (times the exit's direction) on a fine grid."""
+    firing: the argmax of the guard (times the exit's direction) on a fine grid; None where that
+    guard is the segment's own exit and rises up to the segment's end."""
     mode = bvp_old.signature[i].mode
     k = _exit_number(system, mode, exit_name)
     tau = np.linspace(0.0, 1.0, n)
@@ -151,6 +152,11 @@ def _grazing_time(system, bvp_old, U_old, p, i, exit_name, n=201):
     # (the segment's own exit is zero at its end by construction: look inside and at the start)
     own = bvp_old.signature[i].exit == exit_name
     j = int(np.argmax(g[:-1] if own else g))
+    if own and j == n - 2:
+        # the segment's own exit guard rises up to the segment's end: no grazing inside it (the
+        # change is the next segment vanishing there, e.g. a soft contact that shrinks to
+        # nothing, where the guard's test inside the segment before is zero too)
+        return None
     t, T = float(tau[j]), abs(float(bvp_old.durations(U_old)[i]))
     if 0 < j < n - 1 and T > 0:  # an interior maximum: Newton on the guard's rate, g' = 0
         for _ in range(6):
@@ -400,6 +406,8 @@ def inserted_excursions(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, 
     try:
         tau = _grazing_time(system, bvp_old, U_old, p, i, exit_name)
     except Exception:
+        return []
+    if tau is None:
         return []
     durs = np.abs(bvp_old.durations(U_old))
     tiny = float(max(min(durs[i], 1e-6 * float(np.sum(durs))), 1e-10))
