@@ -72,6 +72,8 @@ class _Boundary:
 
 def collocation_block(system, mode: str, c) -> _Coll:
     def build():
+        if c.f.is_a("SXFunction") and c.ncol >= 2:
+            return _collocation_block_by_intervals(c)
         Sym = ca.SX if c.f.is_a("SXFunction") else ca.MX
         X = Sym.sym("X", c.nx)
         T = Sym.sym("T")
@@ -85,6 +87,45 @@ def collocation_block(system, mode: str, c) -> _Coll:
         return _Coll(fr, fj, _pattern(Jx), _pattern(Jp))
 
     return cached_function(system, ("compiled:coll", mode, c.ntst, c.ncol), build)
+
+
+def _collocation_block_by_intervals(c) -> _Coll:
+    """The collocation block of an SX vector field from the Jacobian of one mesh interval: the
+    interval's equations read only its own ncol + 1 basis points, the duration and p, so the
+    block's Jacobian is the interval's (differentiated once, small) at every interval, placed by
+    index (the same pattern, nonzero order and values as differentiating the whole block, at
+    about half the cost; checked bit for bit on every mode of the shipped problems for ncol >= 2 -
+    with ncol = 1 CasADi's derivative of the whole block differs in the last bit of some entries,
+    so that case keeps it)."""
+    n, m, K = c.n, c.ncol, c.ntst
+    X, T = ca.SX.sym("X", c.nx), ca.SX.sym("T")
+    p, h = ca.SX.sym("p", c.n_params), ca.SX.sym("h", K)
+    xb, Ti, pi, hi = ca.SX.sym("xb", n, m + 1), ca.SX.sym("T"), ca.SX.sym("p", c.n_params), ca.SX.sym("h")
+    d = ca.vec(c.interval_function(xb, Ti, pi, hi))
+    Ji, Jpi = ca.jacobian(d, ca.vertcat(ca.vec(xb), Ti)), ca.jacobian(d, pi)
+    fi = ca.Function("coll_interval_j", [xb, Ti, pi, hi], [d, Ji.nz[:], Jpi.nz[:]])
+    (ri, ci), (rpi, cpi) = _pattern(Ji), _pattern(Jpi)
+    w = n * (m + 1)  # the interval's state columns; column w is the duration
+    Xm = ca.reshape(X, n, c.npts)
+    rs, jx, jp = [], [], []
+    for k in range(K):
+        dk, jk, jpk = fi(Xm[:, k * m:k * m + m + 1], T, p, h[k])
+        rs.append(dk)
+        jx.append(jk)
+        jp.append(jpk)
+    k = np.repeat(np.arange(K), len(ri))
+    rows = np.tile(ri, K) + k * (n * m)
+    cols = np.where(np.tile(ci, K) < w, np.tile(ci, K) + k * (n * m), c.nx)
+    order = np.argsort(cols * (n * m * K) + rows, kind="stable")  # compressed-column order
+    kp = np.repeat(np.arange(K), len(rpi))
+    prow, pcol = np.tile(rpi, K) + kp * (n * m), np.tile(cpi, K)
+    porder = np.argsort(pcol * (n * m * K) + prow, kind="stable")
+    r = ca.vertcat(*rs)
+    jx_nz = ca.vertcat(*jx)[order.tolist()]
+    jp_nz = ca.vertcat(*jp)[porder.tolist()] if len(porder) else ca.SX(0, 1)
+    fr = ca.Function("coll_r", [X, T, p, h], [r])
+    fj = ca.Function("coll_j", [X, T, p, h], [r, jx_nz, jp_nz])
+    return _Coll(fr, fj, (rows[order], cols[order]), (prow[porder], pcol[porder]))
 
 
 def boundary_block(system, sg, next_mode: str, wrap: bool) -> _Boundary:
@@ -257,7 +298,20 @@ class SignatureEvaluator:
             self.floq_slices.append(fpos)
             fpos += n * n + 3 * n
         self.n_equations = row0
-        mon = self._monitor_function(bvp, monitors_fn)
+        # the monitors read the mode sequence and the segments' layout only (not the exits or
+        # visits): signatures that differ in an event share their monitor Function
+        mkey = ("compiled:monitors", tuple(sg.mode for sg in sig),
+                tuple((c.ntst, c.ncol, np.asarray(c.h, dtype=float).tobytes()) for c in bvp.colls), monitors_fn)
+        try:
+            hash(mkey)
+        except TypeError:  # monitors not hashable: no reuse
+            mkey = None
+        if mkey is None:
+            mon = self._monitor_function(bvp, monitors_fn)
+        else:
+            mon, self.monitor_names, self.monitor_units, self._mon_pattern = cached_function(
+                system, mkey, lambda: (self._monitor_function(bvp, monitors_fn), self.monitor_names,
+                                       self.monitor_units, self._mon_pattern))
         m, mU, mp = mon(U, p)
         self._mU_pattern = self._mon_pattern
         r = ca.vertcat(*r_parts)
@@ -375,7 +429,8 @@ class CscLayout:
         key = (tuple(int(n) for n in shape), len(rows), h.digest())
         hit = _LAYOUTS.get(key)
         if hit is None:
-            order = np.lexsort((rows, cols))
+            # by column, then row (a stable sort of the combined key: the blocks come nearly sorted)
+            order = np.argsort(cols * max(int(shape[0]), 1) + rows, kind="stable")
             idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
             indices = rows[order].astype(idx_dtype)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
