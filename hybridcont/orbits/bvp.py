@@ -239,9 +239,8 @@ class HybridOrbitBVP:
 
     def monitors(self, U, pvec):
         """(values, dM/dU dense, dM/dp dense) of the monitor functions."""
-        d = self._full(U, pvec)
-        mU, mp = self.compiled.monitor_gradients(d["mU"], d["mp"])
-        return d["m"], mU, mp
+        mU, mp = self.compiled.monitor_gradients(np.asarray(U, float), np.asarray(pvec, float))
+        return self.point_data(U, pvec)["m"], mU, mp
 
     def point_data(self, U, pvec):
         """Monitors, guards on the fine grids and Floquet ingredients (no Jacobians), or the

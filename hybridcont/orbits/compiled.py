@@ -200,6 +200,42 @@ class MonitorContext:
         return sum(self.T(i) for i in range(self.S))
 
 
+class _Monitors:
+    """A BVP's monitor functions (``monitors_fn(ctx)`` with ctx a :class:`MonitorContext`, plus
+    ``period``): ``f`` (U, p) -> values, and their exact derivatives from :meth:`derivatives`,
+    differentiated the first time they are asked.  SX where the monitors' expressions allow it."""
+
+    def __init__(self, bvp, monitors_fn, Sym):
+        N, npar = bvp.n_unknowns, bvp.np
+        for S in dict.fromkeys((Sym, ca.MX)):
+            try:
+                U, p = S.sym("U", N), S.sym("p", npar)
+                ctx = MonitorContext(bvp, U, p)
+                mons = dict(monitors_fn(ctx)) if monitors_fn is not None else {}
+                mons.setdefault("period", (ctx.total_time, ""))
+                names = list(mons)
+                m = ca.vertcat(*[S(mons[k][0]) if not isinstance(mons[k][0], S) else mons[k][0] for k in names])
+                f = ca.Function("mon", [U, p], [m])
+            except (RuntimeError, NotImplementedError, TypeError):
+                if S is ca.MX:
+                    raise
+                continue
+            self.U, self.p, self.m, self.f = U, p, m, f
+            self.names = names
+            self.units = {k: mons[k][1] for k in names}
+            self._derivatives = None
+            return
+        raise AssertionError("unreachable")
+
+    def derivatives(self):
+        """(Buffered (U, p) -> (nonzeros of dM/dU, dense dM/dp), (rows, cols) of dM/dU's nonzeros)."""
+        if self._derivatives is None:
+            mU, mp = ca.jacobian(self.m, self.U), ca.jacobian(self.m, self.p)
+            f = Buffered(ca.Function("mon_jac", [self.U, self.p], [mU.nz[:], ca.densify(mp)]))
+            self._derivatives = (f, _pattern(mU))
+        return self._derivatives
+
+
 class Buffered:
     """A CasADi Function called through its zero-copy buffers: inputs U, p (numpy), outputs
     numpy vectors (fresh copies)."""
@@ -306,50 +342,23 @@ class SignatureEvaluator:
             hash(mkey)
         except TypeError:  # monitors not hashable: no reuse
             mkey = None
-        if mkey is None:
-            mon = self._monitor_function(bvp, monitors_fn)
-        else:
-            mon, self.monitor_names, self.monitor_units, self._mon_pattern = cached_function(
-                system, mkey, lambda: (self._monitor_function(bvp, monitors_fn), self.monitor_names,
-                                       self.monitor_units, self._mon_pattern))
-        m, mU, mp = mon(U, p)
-        self._mU_pattern = self._mon_pattern
+        build = lambda: _Monitors(bvp, monitors_fn, _sym(system))  # noqa: E731
+        self.monitors = build() if mkey is None else cached_function(system, mkey, build)
+        self.monitor_names = self.monitors.names
+        self.monitor_units = dict(self.monitors.units)
+        m = self.monitors.f(U, p)
         r = ca.vertcat(*r_parts)
         rj = ca.vertcat(*rj_parts)
         Fq = ca.vertcat(*floq)
         self._residual = Buffered(ca.Function("sig_r", [U, p], [r]))
         self._point = Buffered(ca.Function("sig_pt", [U, p], [m, Fq]))
-        self._full = Buffered(ca.Function("sig_full", [U, p], [rj, ca.vertcat(*jnz), ca.vertcat(*jpnz), m, mU, mp, Fq]))
+        self._full = Buffered(ca.Function("sig_full", [U, p], [rj, ca.vertcat(*jnz), ca.vertcat(*jpnz), m, Fq]))
         self._csc_U = CscLayout(np.concatenate(rows), np.concatenate(cols), (row0, N))
         self._csc_p = CscLayout(np.concatenate(prow), np.concatenate(pcol), (row0, npar))
         self.jac_rows = np.concatenate(rows)
         self.jac_cols = np.concatenate(cols)
         self.pjac_rows = np.concatenate(prow)
         self.pjac_cols = np.concatenate(pcol)
-
-    def _monitor_function(self, bvp, monitors_fn):
-        N, npar = self.N, self.np
-        for Sym in (_sym(self.system), ca.MX):
-            try:
-                U = Sym.sym("U", N)
-                p = Sym.sym("p", npar)
-                ctx = MonitorContext(bvp, U, p)
-                mons = dict(monitors_fn(ctx)) if monitors_fn is not None else {}
-                mons.setdefault("period", (ctx.total_time, ""))
-                names = list(mons)
-                exprs = [Sym(mons[k][0]) if not isinstance(mons[k][0], Sym) else mons[k][0] for k in names]
-                m = ca.vertcat(*exprs)
-                mU, mp = ca.jacobian(m, U), ca.jacobian(m, p)
-                f = ca.Function("mon", [U, p], [m, mU.nz[:], ca.densify(mp)])
-            except (RuntimeError, NotImplementedError, TypeError):
-                if Sym is ca.MX:
-                    raise
-                continue
-            self.monitor_names = names
-            self.monitor_units = {k: mons[k][1] for k in names}
-            self._mon_pattern = _pattern(mU)
-            return f
-        raise AssertionError("unreachable")
 
     # ---- evaluations --------------------------------------------------------
     def residual(self, U, p) -> np.ndarray:
@@ -360,8 +369,8 @@ class SignatureEvaluator:
         return {"m": m, "floquet": Fq}
 
     def full(self, U, p) -> dict:
-        r, jnz, jpnz, m, mU, mp, Fq = self._full(U, p)
-        return {"r": r, "jnz": jnz, "jpnz": jpnz, "m": m, "mU": mU, "mp": mp, "floquet": Fq}
+        r, jnz, jpnz, m, Fq = self._full(U, p)
+        return {"r": r, "jnz": jnz, "jpnz": jpnz, "m": m, "floquet": Fq}
 
     # ---- assembly -------------------------------------------------------------
     def jacobian_U(self, jnz, *, anti=False) -> sp.csc_matrix:
@@ -374,11 +383,13 @@ class SignatureEvaluator:
     def jacobian_p(self, jpnz) -> sp.csc_matrix:
         return self._csc_p.matrix(jpnz)
 
-    def monitor_gradients(self, mU, mp):
-        """(dM/dU dense, dM/dp dense)."""
+    def monitor_gradients(self, U, p):
+        """(dM/dU dense, dM/dp dense) at (U, p): one call of the monitors' derivative Function,
+        built the first time it is asked (a run holds no monitor fixed mostly: never)."""
+        f, (r, c) = self.monitors.derivatives()
+        mU, mp = f(U, p)
         nm = len(self.monitor_names)
         G = np.zeros((nm, self.N))
-        r, c = self._mon_pattern
         G[r, c] = mU
         return G, mp.reshape(self.np, nm).T
 

@@ -196,10 +196,10 @@ class SignatureProblem:
         return float(self.point(u)["m"][k])
 
     def _monitor_gradient(self, u, k):
-        d = self.full(u)
+        d = self.cached(u)
         g = d.get("mgrad")
         if g is None:
-            mU, mp = self.bvp.compiled.monitor_gradients(d["mU"], d["mp"])
+            mU, mp = self.bvp.compiled.monitor_gradients(*self.split(u))
             g = d["mgrad"] = np.hstack([mU / self.w, mp[:, self.ips] * self.factors[None, :]])
         return g[k]
 
