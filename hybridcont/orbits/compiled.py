@@ -20,7 +20,6 @@ point (the linear solver reuses its analysis of the pattern).
 """
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -434,14 +433,16 @@ class CscLayout:
     def __init__(self, rows, cols, shape):
         rows = np.ascontiguousarray(rows, dtype=np.int64)
         cols = np.ascontiguousarray(cols, dtype=np.int64)
-        h = hashlib.blake2b(digest_size=20)
-        h.update(rows.tobytes())
-        h.update(cols.tobytes())
-        key = (tuple(int(n) for n in shape), len(rows), h.digest())
+        combined = cols * max(int(shape[0]), 1) + rows  # column-major position of each nonzero
+        w = np.arange(len(combined), dtype=np.int64) % 8191 + 1
+        key = (tuple(int(n) for n in shape), len(rows), int(combined.sum()), int(combined @ w))
         hit = _LAYOUTS.get(key)
+        if hit is not None and not (np.array_equal(rows[hit[0]], hit[1])
+                                    and np.array_equal(cols[hit[0]], np.repeat(np.arange(shape[1]), np.diff(hit[2])))):
+            hit = None  # another pattern with the same fingerprint
         if hit is None:
             # by column, then row (a stable sort of the combined key: the blocks come nearly sorted)
-            order = np.argsort(cols * max(int(shape[0]), 1) + rows, kind="stable")
+            order = np.argsort(combined, kind="stable")
             idx_dtype = np.int32 if max(shape) < 2 ** 31 - 1 and len(rows) < 2 ** 31 - 1 else np.int64
             indices = rows[order].astype(idx_dtype)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))]).astype(idx_dtype)
