@@ -37,7 +37,6 @@ from .simulation.simulator import SimulationOptions, SimulationResult, SteadySta
 from .core.continuation import (ContinuationProblem, ContinuationSettings, Event, Monitor, PseudoArclength,
                                 continuation)
 from .orbits.driver import OrbitSettings, continue_orbits
-from .io.branches import SpecialPoint, StoredBranch, load_branch, load_branches
 from .api import continue_branch, continue_run, plot_branch, simulate_problem, summarize
 
 __all__ = [
@@ -51,3 +50,21 @@ __all__ = [
     "continue_orbits", "OrbitSettings", "continue_run", "continue_branch",
     "load_branch", "load_branches", "StoredBranch", "SpecialPoint", "plot_branch",
 ]
+
+#: imported on first use (the results API brings h5py, which a run that writes no file does not need)
+_LAZY = {"SpecialPoint": "io.branches", "StoredBranch": "io.branches", "load_branch": "io.branches",
+         "load_branches": "io.branches"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

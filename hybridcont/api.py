@@ -24,8 +24,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from .errors import InputError
-from .io.branches import StoredBranch, load_branch, load_branches
 from .model.problem import Problem, load_problem
+
+_LAZY = {"StoredBranch": "io.branches", "load_branch": "io.branches", "load_branches": "io.branches"}
 
 __all__ = ["simulate_problem", "summarize", "continue_run", "continue_branch", "plot_branch", "load_branch",
            "load_branches", "StoredBranch"]
@@ -95,12 +96,14 @@ def continue_run(run, *, set=None, out=None, plot=None, log=None) -> list:
         from .plot.figures import plot_branch_file
 
         plot_branch_file(path, plot, branch=None if len(done) > 1 else done[0][0].name)
+    from .io.branches import load_branch
+
     return [load_branch(path, cr.name) for cr, _ in done]
 
 
 def continue_branch(problem, *, parameter: str, range, out, fixed=None, start=None, direction=None,
                     settings=None, monitors=None, name: str = "branch", set: str | None = None, params=None,
-                    options=None, extra_parameters=(), active=None, plot=None, log=None) -> StoredBranch:
+                    options=None, extra_parameters=(), active=None, plot=None, log=None) -> "StoredBranch":
     """Continue a branch posed from arguments instead of a run file; the arguments are a run
     file's keys (README, "Run files"): ``problem`` (folder), ``parameter`` and ``range``
     (``["50 ms", "90 ms"]``), ``fixed`` parameter values with units (including the start value
@@ -136,3 +139,14 @@ def plot_branch(path, png, **options):
     from .plot.figures import plot_branch_file
 
     return plot_branch_file(path, png, **options)
+
+
+def __getattr__(name):
+    """The results API (h5py with it) is imported on first use, not with the package."""
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"hybridcont.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
