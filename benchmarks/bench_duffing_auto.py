@@ -22,13 +22,24 @@ appended oscillator,
 whose stable orbit is x3 = sin(w t), x4 = cos(w t), and the forcing F x4.  The same mesh
 (``--ntst``, ``--ncol``) for both; AUTO with exact Jacobians (``AUTO_JACOBIAN``).
 
-Prints both sets of values, their differences (they must agree to 1e-6) and the ratio of
-wall times.  AUTO's time is given twice: the wall time of the bifpy calls (tracing the
-model with sympy, gfortran compile and link, AUTO's run, parsing the output) and AUTO's
-own "Total Time".  Without bifpy (CI does not install it) the AUTO part is skipped and
-hybridcont's values are compared with AUTO-07p's published ones.
+Each program runs the whole job in its own fresh Python process, timed from the top of the
+script: its imports (numpy included; bifpy for AUTO), hybridcont's setup (problem, BVP), the
+three runs.  hybridcont runs twice: *cold*, with an empty cache of compiled (numba) kernels
+(``HYBRIDCONT_CACHE_DIR`` pointed at a new folder: a machine that never ran this version), and
+*warm*, with the cache that run left (every later run, also of a fresh install of the same
+version: see hybridcont/jit.py); each is paired with an AUTO process (``--pairs N`` warm pairs).
+The Duffing runs need no compiled kernel (their systems are below ``linalg.CONDENSE_MIN``), so
+cold and warm differ only by noise; the script checks both give the same values and points.
 
-    .venv/bin/python benchmarks/bench_duffing_auto.py [--ntst 30] [--ncol 4] [--no-auto] [--json]
+Prints both sets of values, their differences (they must agree to 1e-6), the wall times per
+part and the ratios AUTO / hybridcont per run and for the whole job, cold and warm.  AUTO's
+time is also given as AUTO's own "Total Time" (without bifpy's tracing of the model with
+sympy, its gfortran compile and link of the model in every run, and the parsing of AUTO's
+output; AUTO's own library was compiled when bifpy was installed).  Without bifpy (CI does not
+install it) the AUTO part is skipped and hybridcont's values are compared with AUTO-07p's
+published ones.
+
+    .venv/bin/python benchmarks/bench_duffing_auto.py [--ntst 30] [--ncol 4] [--pairs 1] [--no-auto] [--json]
 
 Exit status 1 if a comparison fails.
 """
