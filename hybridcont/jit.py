@@ -5,15 +5,17 @@ fresh clone or reinstall of hybridcont compiles all its kernels again (tens of s
 simulator's).  :class:`PackageCacheLocator` keeps them instead in a per-user folder,
 
     $HYBRIDCONT_CACHE_DIR, else $XDG_CACHE_HOME/hybridcont, else ~/.cache/hybridcont
-    (then numba-<numba version>/<module path inside the package>/)
+    (then numba-<numba version>/<kernel digest>/<module path inside the package>/)
 
-named by the module's path *inside the package* (not on disk), and stamped with the hash of
-every kernel module of the package (each file that uses ``njit``; numba does not see a
-change in a kernel called from another file, so any change to any kernel file recompiles
-them all).  A fresh install of the same version therefore finds the kernels compiled by an
-earlier one; another version compiles its own.  numba still keys each entry by signature and
-CPU.  Functions outside hybridcont, and a cache folder that cannot be written, fall back to
-numba's own locators.
+named by the module's path *inside the package* (not on disk) under the hash of every kernel
+module of the package (each file that uses ``njit``; numba does not see a change in a kernel
+called from another file, so any change to any kernel file recompiles them all), which is
+also the entries' stamp.  A fresh install of the same version therefore finds the kernels
+compiled by an earlier one; another version (or a working tree with edited kernels) compiles
+its own into its own folder, so two versions in use side by side do not evict each other
+(about 10 MB per version; delete the folder to reclaim it).  numba still keys each entry by
+signature and CPU.  Functions outside hybridcont, and a cache folder that cannot be written,
+fall back to numba's own locators.
 
 :func:`install` switches it on through numba's ``NUMBA_CACHE_LOCATOR_CLASSES`` setting without
 importing numba (hybridcont/__init__ calls it; a value the user set is left alone).
@@ -68,7 +70,7 @@ def _locator_class():
             self._py_file = py_file
             self._lineno = py_func.__code__.co_firstlineno
             rel = Path(py_file).resolve().parent.relative_to(_PACKAGE)
-            self._cache_path = str(cache_dir() / f"numba-{numba.__version__}" / rel.as_posix())
+            self._cache_path = str(cache_dir() / f"numba-{numba.__version__}" / _kernel_digest()[:16] / rel.as_posix())
 
         def get_cache_path(self):
             return self._cache_path
