@@ -250,6 +250,8 @@ class _HalfState:
     last_core: object = None  # the previous core point of the piece being traced
     mismatch: float = math.inf  # how far the last point's period-k orbit is from repeating itself
     mismatch_before: float = math.inf  # the same at the point before it
+    mismatch_plain: float = math.inf  # on a branch of period-k orbits: the mismatch at the last regular point
+    mismatch_max: float = 0.0  # ... and the largest at its regular points so far
 
 
 def _travel_sign(point, sp, sign):
@@ -452,6 +454,10 @@ class _Tracer:
         hs.prev_e = e
         if not pt.label:
             hs.plain_e = e
+            if self.k_per > 1 and len(self.params) == 1:
+                hs.mismatch_plain = _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per)
+                if math.isfinite(hs.mismatch_plain):
+                    hs.mismatch_max = max(hs.mismatch_max, hs.mismatch_plain)
         if is_change:
             hs.located = pt
         elif not pt.label:
@@ -613,11 +619,19 @@ class _Tracer:
         curve the fold is located in the main parameter, where the orbit's distance from
         repeating itself vanishes like the square root of the distance along the curve: a fold
         at which that distance has fallen below MERGE_DROP of its value at the point before is
-        the merge too."""
+        the merge too; on a branch likewise against the last regular point, or below MERGE_REL
+        of the largest distance on the branch so far (the period-2 family through a PD of the
+        period-1 orbit folds there, its halves apart like the square root of the location
+        error: 2.5e-6 against 0.22 at clearance d = 0.1, A = 0.5, T = 9.22011424, started on the
+        period-2 orbit by simulation)."""
         if op.label not in (Kind.BP, Kind.SN) or self.k_per <= 1:
             return False
         m = _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per)
-        dropped = len(self.params) > 1 and math.isfinite(hs.mismatch_before) and m <= MERGE_DROP * hs.mismatch_before
+        if len(self.params) > 1:
+            dropped = math.isfinite(hs.mismatch_before) and m <= MERGE_DROP * hs.mismatch_before
+        else:
+            dropped = (math.isfinite(hs.mismatch_plain) and m <= MERGE_DROP * hs.mismatch_plain) or \
+                (hs.mismatch_max > 0 and m <= MERGE_REL * hs.mismatch_max)
         if not (m <= MERGE_TOL or dropped):
             return False
         op.label, op.info = Kind.BP, f"the period-{self.k_per} orbit merges with the lower-period orbit (its PD)"
@@ -728,7 +742,8 @@ class _Tracer:
 TRAVEL_MIN = 1e-3  # a point this close to the one before it (against the last regular step) carries no motion
 DEGENERATE_REL = 1e-8  # held conditions this much less sensitive than at the start of a curve: degenerate
 MERGE_TOL = 1e-6  # relative mismatch below which a period-k orbit repeats itself after fewer forcing periods
-MERGE_DROP = 1e-2  # on a curve: a fold where the mismatch fell by this factor over the last step is a merge
+MERGE_DROP = 1e-2  # a fold where the mismatch fell by this factor over the last step is a merge
+MERGE_REL = 1e-3  # on a branch: ... or where it is this small against the largest on the branch so far
 
 
 def _label(sp, pt):
