@@ -38,6 +38,7 @@ from .core.continuation import (ContinuationProblem, ContinuationSettings, Event
                                 continuation)
 from .orbits.driver import OrbitSettings, continue_orbits
 from .api import continue_branch, continue_run, plot_branch, simulate_problem, summarize
+from .api import _lazy as _lazy_attribute
 
 __all__ = [
     "__version__",
@@ -57,13 +58,7 @@ _LAZY = {"SpecialPoint": "io.branches", "StoredBranch": "io.branches", "load_bra
 
 
 def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return _lazy_attribute(globals(), _LAZY, name)
 
 
 def __dir__():

@@ -141,12 +141,16 @@ def plot_branch(path, png, **options):
     return plot_branch_file(path, png, **options)
 
 
-def __getattr__(name):
-    """The results API (h5py with it) is imported on first use, not with the package."""
-    if name in _LAZY:
-        import importlib
+def _lazy(namespace, table, name):
+    """Module attribute ``name`` imported on first use from the submodule ``table[name]`` (of
+    hybridcont) and kept in ``namespace`` (a module's globals); for modules' ``__getattr__``."""
+    if name not in table:
+        raise AttributeError(f"module {namespace['__name__']!r} has no attribute {name!r}")
+    import importlib
 
-        value = getattr(importlib.import_module(f"hybridcont.{_LAZY[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = namespace[name] = getattr(importlib.import_module(f"hybridcont.{table[name]}"), name)
+    return value
+
+
+def __getattr__(name):  # the results API (h5py with it) is imported on first use, not with the package
+    return _lazy(globals(), _LAZY, name)
