@@ -256,8 +256,8 @@ class HybridOrbitBVP:
 
     def solve(self, U0, pvec, *, tol=1e-10, max_iter=25):
         """Newton with the parameters fixed; returns U (raises ConvergenceError)."""
-        res = newton(lambda U: self.residual(U, pvec), lambda U: self.evaluate(U, pvec)[1], U0, tol=tol,
-                     max_iter=max_iter)
+        res = newton(lambda U: self.residual(U, pvec), lambda U: self.compiled.jacobian_U(self._full(U, pvec)["jnz"]),
+                     U0, tol=tol, max_iter=max_iter)
         if not res.converged:
             raise ConvergenceError(f"periodic-orbit Newton solve did not converge ({res.message}); "
                                    f"start closer to an orbit or refine the mesh (ntst)")

@@ -37,7 +37,7 @@ Poincare transition fires (the start of a forcing period).
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -278,6 +278,22 @@ def _slow_split(M, h_full, h_cap):
     return None
 
 
+_SPLITS: OrderedDict = OrderedDict()  # (M, h_full, h_cap) -> _slow_split's result
+
+
+def _slow_split_cached(M, h_full, h_cap):
+    """:func:`_slow_split`, kept per matrix: a mode's matrix often does not depend on the parameter
+    that a sweep or a restart moves (the forcing period), so the tables at the next parameter
+    vector need no new Schur forms."""
+    key = (M.tobytes(), float(h_full), float(h_cap))
+    hit = _SPLITS.get(key, _SPLITS)
+    if hit is _SPLITS:
+        hit = _SPLITS[key] = _slow_split(M, h_full, h_cap)
+        if len(_SPLITS) > 512:
+            _SPLITS.popitem(last=False)
+    return hit
+
+
 KIND_CODES = {"exact": 0, "curved": 1, "series": 2}
 
 
@@ -444,7 +460,7 @@ class ModeTables:
             M[:-1, -1] = b
             self.H[q] = _taylor_step(M, h_cap)
             Ms[q] = M * self.H[q]
-            split = _slow_split(M, self.H[q], h_cap)
+            split = _slow_split_cached(M, self.H[q], h_cap)
             if split is not None:
                 hs, Ps = split
                 self.HS[q] = hs
