@@ -248,12 +248,18 @@ class SignatureProblem:
             vals.update(self.validity_tests.values(U, p, data, missing))
         return vals if labels is None else {k: vals[k] for k in want}
 
+    def _validity_value(self, u, label) -> float:
+        """One validity test at u (the others of the point, once computed, are looked up)."""
+        vals = self.cached(u).get("validity")
+        v = None if vals is None else vals.get(label)
+        return float(self.validity(u, (label,))[label] if v is None else v)
+
     def test_functions(self):
         tfs = []
         for label, *_ in (self.tests if self.settings.check_validity else ()):
             if label.kind == "guard" and label.exit in self.graze:
                 continue  # held at zero: its own grazing is the curve, not a change of sequence
-            tfs.append(TestFunction(label, lambda pt, label=label: float(self.validity(pt.u, (label,))[label]),
+            tfs.append(TestFunction(label, lambda pt, label=label: self._validity_value(pt.u, label),
                                     uses_tangent=False))
         if self.settings.detect_pd:
             tfs.append(TestFunction("PD", lambda pt: float(np.real(pd_test(self.multipliers(pt.u)))),
