@@ -2,8 +2,9 @@
 (explore2, BOARD LOG 2026-12-15): each test states what a correct run does, against an independent
 truth (a closed form, a simulation, a fixed point of the simulated period map found by scipy).
 
-They are in the slow tier and marked ``xfail(strict=True)`` while the bug stands: when a fix makes
-one pass, pytest reports it (XPASS counts as a failure) and its marker should be removed.
+They are in the slow tier; those still open are marked ``xfail(strict=True)``: when a fix makes one
+pass, pytest reports it (XPASS counts as a failure) and its marker should be removed.  Fixed by
+95e7301 (robust7): the vanishing soft contacts, the README problem at k2 = 30, the BP at grazing.
 Run them with ``python -m pytest -m slow tests/test_hidden_cases.py``."""
 import json
 from pathlib import Path
@@ -59,7 +60,6 @@ def map_fixed_point(T, guess, **values):
     return z, [s.mode for s in sim.segments if s.t1 - s.t0 > 1e-9]
 
 
-@pytest.mark.xfail(strict=True, reason="spurious SN where a soft contact vanishes on an unstable branch")
 @pytest.mark.parametrize("sets, t_graze", [(("d=0.05",), 5.48381062), (("d=0.1", "A=0.15"), 5.7412827)])
 def test_clearance_unstable_branch_passes_the_vanishing_contact(tmp_path, sets, t_graze):
     """The simulated map's fixed point is monotone in T through the grazing: two contacts below,
@@ -99,7 +99,6 @@ def test_clearance_switched_period_two_merges_at_the_subcritical_pd(tmp_path):
     no_retrace([b for b in hc.load_branches(out) if b.name == "period2"][0], ("x_max", "x_min"))
 
 
-@pytest.mark.xfail(strict=True, reason="soft contact vanishing: SN + turn-back, then invalid one-contact orbits")
 def test_readme_problem_stiffer_stop_no_retrace_and_valid_orbits(tmp_path_factory, tmp_path):
     """The README's problem with k2 = 30: no point computed twice, and every stored orbit's free
     segments stay below the stop (g = 0.5)."""
@@ -120,7 +119,6 @@ def test_readme_problem_stiffer_stop_no_retrace_and_valid_orbits(tmp_path_factor
     no_retrace(br, ("x_max", "x_min"))
 
 
-@pytest.mark.xfail(strict=True, reason="BP test fires where a multiplier passes through infinity at a grazing")
 def test_impact_oscillator_no_branch_point_at_grazing(tmp_path):
     """w = 0.9: the impacting orbit's largest multiplier goes -2.5e10 -> +6.5e13 at the grazing
     A = sqrt((1 - w^2)^2 + (c w)^2) (square-root singularity), not through +1: no BP."""
