@@ -107,8 +107,6 @@ def test_offset_gap_whole_branch_against_linear_orbit_and_simulation(tmp_path):
         assert not near.any(), br.param[i]
 
 
-@pytest.mark.xfail(reason="double grazing of both stops at once (symmetric gap): restart refuses two inserts "
-                          "(explore2, BOARD 2026-12-15); remove this marker when it passes", strict=False)
 def test_symmetric_gap_double_grazing(tmp_path):
     """d = 0: the linear orbit touches both stops at the same T; the branch must go on with both
     contacts (a simulation at T = 7.4 gives free, right, free, left)."""

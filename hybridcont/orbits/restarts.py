@@ -516,15 +516,16 @@ def orbit_distance(bvp_a, U_a, bvp_b, U_b, bound=None) -> float:
                      cKDTree(A).query(B, distance_upper_bound=ub)[0].max()))
 
 
-def _implausible(problem, cand, sp_old, orbit_settings, mon_old, period_k=1):
+def _implausible(problem, cand, sp_old, orbit_settings, mon_old, period_k=1, changes=1):
     """Why a converged candidate is not the continuation of the old orbit (None if it is): it
     must be a neighbour of the old signature (at most two segments more or fewer per forcing
-    period of the orbit: an event may appear in each of them at once), continue the
+    period of the orbit and per change that coincides at the point: an event may appear in each
+    of them at once, and at a double grazing two excursions are inserted at once), continue the
     old orbit (monitors and free parameters close to their values at the change) and pass its own
     validity tests with a margin (positive durations, zero-duration visits that fire clearly, no
     guard on its firing side inside a segment long enough for the sign to mean something)."""
     bvp, U, p, _ = cand
-    if abs(len(bvp.signature) - len(sp_old.bvp.signature)) > 2 * max(1, int(period_k)):
+    if abs(len(bvp.signature) - len(sp_old.bvp.signature)) > 2 * max(1, int(period_k)) * max(1, int(changes)):
         return f"{len(bvp.signature)} segments against {len(sp_old.bvp.signature)}: not one local change away"
     sp = SignatureProblem(problem, bvp, p, sp_old.params, sp_old.factors, orbit_settings)
     sp.set_reference(U, p)
@@ -929,6 +930,8 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
     tried = []
     same = []
     prefers = {}  # how -> the preferred orientation of a candidate posed with an excursion's depth held
+    # changes that coincide at the point (a double grazing: two excursions inserted at once)
+    n_changes = 1 + len(coinciding_changes(sp, lc.point.u, lc.change, lc.previous))
     t_old = np.asarray(lc.point.tangent, float)
     direction = 1.0 if t_old[-sp.nf] >= 0 else -1.0
     dq_last = lc.param - float(lc.previous.u[-sp.nf]) if lc.previous is not None else 0.0
@@ -948,7 +951,7 @@ def restart(lc: LocatedChange, memory: BranchMemory | None = None, *, log=None):
             return "returns to a sequence left at this point"
         if key in taken:
             return "already taken from this point, and the branch came back to this change"
-        why = _implausible(lc.problem, cand, sp, os_, mon_old, lc.period_k)
+        why = _implausible(lc.problem, cand, sp, os_, mon_old, lc.period_k, n_changes)
         if why:
             return why
         if orbit_distance(cand[0], cand[1], sp.bvp, U_s, bound=JUMP_TOL) > JUMP_TOL:
