@@ -351,8 +351,7 @@ def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int,
     system = problem.system
     sig = bvp_old.signature
     n = len(sig)
-    durs = np.abs(bvp_old.durations(U_old))
-    tiny = float(max(min(durs[index % n], 1e-6 * float(np.sum(durs))), 1e-10))
+    tiny = _tiny(bvp_old, U_old, index % n)
     cands = []
     for i in (index % n, (index + 1) % n):
         cands += _swap(system, sig, i)
@@ -376,17 +375,30 @@ def neighbour_candidates(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int,
         if key in seen or key == tuple(sig):
             continue
         seen.add(key)
-        try:
-            new_sig.validate(system)
-        except Exception:
-            continue
-        bvp = HybridOrbitBVP(system, new_sig, ntst=ntst, ncol=ncol, monitors=monitors)
-        try:
-            U0 = _guess(system, bvp_old, U_old, p, bvp, how, tiny)
-        except Exception:
-            continue
-        out.append((name, bvp, U0))
+        posed = _posed(system, bvp_old, U_old, p, new_sig, how, tiny, ntst, ncol, monitors)
+        if posed is not None:
+            out.append((name,) + posed)
     return out
+
+
+def _posed(system, bvp_old, U_old, p, new_sig, how, tiny, ntst, ncol, monitors):
+    """``(bvp, U0)`` of the sequence ``new_sig`` with its guess from the old profile (see
+    :func:`_guess`), or None where the sequence is not valid for the system or has no guess."""
+    try:
+        new_sig.validate(system)
+    except Exception:
+        return None
+    bvp = HybridOrbitBVP(system, new_sig, ntst=ntst, ncol=ncol, monitors=monitors)
+    try:
+        return bvp, _guess(system, bvp_old, U_old, p, bvp, how, tiny)
+    except Exception:
+        return None
+
+
+def _tiny(bvp_old, U_old, i):
+    """The duration given to a new short segment near segment i: of the order of the shortest."""
+    durs = np.abs(bvp_old.durations(U_old))
+    return float(max(min(durs[i], 1e-6 * float(np.sum(durs))), 1e-10))
 
 
 def inserted_excursions(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, exit_name: str, *, ntst, ncol,
@@ -409,21 +421,15 @@ def inserted_excursions(problem, bvp_old: HybridOrbitBVP, U_old, p, index: int, 
         return []
     if tau is None:
         return []
-    durs = np.abs(bvp_old.durations(U_old))
-    tiny = float(max(min(durs[i], 1e-6 * float(np.sum(durs))), 1e-10))
+    tiny = _tiny(bvp_old, U_old, i)
     at_start = tau <= 1e-9
     out = []
     for name, new_sig, how in _insert(system, sig, i, exit_name, at_start):
         how["tau"] = tau
-        try:
-            new_sig.validate(system)
-        except Exception:
+        posed = _posed(system, bvp_old, U_old, p, new_sig, how, tiny, ntst, ncol, monitors)
+        if posed is None:
             continue
-        bvp = HybridOrbitBVP(system, new_sig, ntst=ntst, ncol=ncol, monitors=monitors)
-        try:
-            U0 = _guess(system, bvp_old, U_old, p, bvp, how, tiny)
-        except Exception:
-            continue
+        bvp, U0 = posed
         if how["mid"]:
             depth = ("duration", i if at_start else i + 1)
         elif not at_start:
