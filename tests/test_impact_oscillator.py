@@ -234,21 +234,19 @@ def test_monitor_gradients_match_finite_differences(P, pv, orbit):
     bvp, _, U = orbit
     m, mU, mp = bvp.monitors(U, pv)
     assert np.allclose(m, [bvp.monitor_values(U, pv)[k] for k in bvp.monitor_names], rtol=0, atol=0)
-    rng = np.random.default_rng(2)
-    for j in list(rng.choice(bvp.n_unknowns, 12, replace=False)) + [int(bvp.offsets[1]) - 1]:  # incl. a duration
-        h = 1e-6 * (1.0 + abs(U[j]))
-        up, dn = U.copy(), U.copy()
+
+    def central(f, x, j):  # central difference of the monitor values along coordinate j of x
+        h = 1e-6 * (1.0 + abs(x[j]))
+        up, dn = x.copy(), x.copy()
         up[j] += h
         dn[j] -= h
-        fd = (np.array(list(bvp.monitor_values(up, pv).values())) - np.array(list(bvp.monitor_values(dn, pv).values()))) / (2 * h)
-        assert np.allclose(mU[:, j], fd, rtol=1e-6, atol=1e-7)
+        return (np.array(list(f(up).values())) - np.array(list(f(dn).values()))) / (2 * h)
+
+    rng = np.random.default_rng(2)
+    for j in list(rng.choice(bvp.n_unknowns, 12, replace=False)) + [int(bvp.offsets[1]) - 1]:  # incl. a duration
+        assert np.allclose(mU[:, j], central(lambda V: bvp.monitor_values(V, pv), U, j), rtol=1e-6, atol=1e-7)
     for i in range(len(pv)):
-        h = 1e-6 * (1.0 + abs(pv[i]))
-        up, dn = pv.copy(), pv.copy()
-        up[i] += h
-        dn[i] -= h
-        fd = (np.array(list(bvp.monitor_values(U, up).values())) - np.array(list(bvp.monitor_values(U, dn).values()))) / (2 * h)
-        assert np.allclose(mp[:, i], fd, rtol=1e-6, atol=1e-7)
+        assert np.allclose(mp[:, i], central(lambda q: bvp.monitor_values(U, q), pv, i), rtol=1e-6, atol=1e-7)
     assert np.any(mU != 0)
 
 

@@ -10,8 +10,10 @@ numeric outputs, called through CasADi's zero-copy buffers:
 
 * ``residual``: the residual only (chord iterations of the location of special points);
 * ``point``: monitors and Floquet ingredients (test functions);
-* ``full``: residual, the nonzeros of dF/dU and dF/dp, monitors with their gradients, and the
-  point outputs (every Newton step and tangent of the continuation).
+* ``full``: residual, the nonzeros of dF/dU and dF/dp, monitor values, and the
+  point outputs (every Newton step and tangent of the continuation);
+* ``monitor_gradients``: the monitors' derivatives, a Function of their own built when first
+  asked (only a monitor held fixed reads them).
 
 The Jacobian's nonzeros come out in a fixed order; :class:`SignatureEvaluator` knows their
 rows and columns and the permutation to compressed-column order, so a ``scipy.sparse``
