@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -51,7 +51,7 @@ from .labels import Change, Kind
 from .restarts import (BranchMemory, FalseAlarm, Joins, LocatedChange, Refusal, Restart, forcing_periods,
                        held_sensitivity, orbit_coordinates, restart, step_beyond)
 from .signature import OrbitSettings, SignatureProblem
-from .switching import fold_sides, pd_emanation, period_doubling_start
+from .switching import MergeTest, fold_sides, merge_point, pd_emanation, period_doubling_start
 
 __all__ = ["OrbitSettings", "OrbitPoint", "OrbitBranch", "BranchEnd", "continue_orbits", "orbit_from_simulation",
            "period_doubling_start"]
@@ -252,6 +252,7 @@ class _HalfState:
     mismatch_before: float = math.inf  # the same at the point before it
     mismatch_plain: float = math.inf  # on a branch of period-k orbits: the mismatch at the last regular point
     mismatch_max: float = 0.0  # ... and the largest at its regular points so far
+    merge: object = None  # the MergeTest of a period-2m branch (one free parameter), else None
 
 
 def _travel_sign(point, sp, sign):
@@ -438,7 +439,11 @@ class _Tracer:
         merged_from = self._curve_merges(hs, sp, pt)
         if merged_from is not None:
             return self._merge_end(hs, sp, sid, merged_from, pt, muted)
+        if pt.label == MergeTest.label or self._merge_like(hs, sp, pt):
+            pt = self._merge_refined(hs, sp, pt)
         op = self._record(sp, pt, sid, hs.h, hs.first_piece and pt.index == 0, muted)
+        if pt.label == MergeTest.label and op.label == Kind.BP:
+            return self._merge_located(hs, sp, pt, op)
         e = self._coordinates(sp, pt)
         joined = self.memory.runs_into(e, hs.prev_e) if hs.prev_e is not None and pt.index > 0 else None
         self.memory.add(e)
@@ -494,6 +499,60 @@ class _Tracer:
             return _HalfEnd(Status.CLOSED, f"the branch returned to its start at {self.parameter} = "
                                            f"{op.param:.9g}: it is closed")
         return None
+
+    def _merge_like(self, hs, sp, pt):
+        """True for a BP or fold of a period-2m branch with a MergeTest that :meth:`_merges` reads
+        as the merge (the orbit repeats itself after fewer forcing periods there, or its distance
+        from repeating fell sharply: found on the step before the split's zero, a multiplier of
+        the doubled orbit through +1, or the parameter's turning point at the merge): it is
+        refined and ends the half like the test's zero, one mechanism for both."""
+        if not hs.merge or not (pt.label == "BP" or str(pt.label or "").startswith("FP")):
+            return False
+        if hs.first_piece and (pt.index == 0 or self.switched_from is not None and self._at_switch_start(pt)):
+            return False  # a switched branch starts at the merge: its turning point there is no end
+        return self._mismatch_merged(hs, _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per))
+
+    def _merge_refined(self, hs, sp, pt):
+        """The located merge replaced by the PD of the period-m orbit, doubled
+        (:func:`~hybridcont.orbits.switching.merge_point`), searched from the located point both
+        ways (first the way the branch went) within MERGE_REACH times the main parameter's motion
+        from the last regular point: where a step jumped onto the period-m orbit (the families
+        cross at the merge) the located zero can lie a step's fraction beyond the merge."""
+        before = hs.before
+        q = float(pt.u[-sp.nf])
+        qb = q if before is None else float(before.u[-sp.nf])
+        toward = _travel_sign(pt, sp, 1.0 if q >= qb else -1.0)
+        reach = max(MERGE_REACH * abs(q - qb), 1e-6 * (1.0 + abs(q)))
+        u = merge_point(self.problem, sp, pt.u, k=self.k_per, toward=toward, reach=reach, settings=self.settings,
+                        orbit_settings=self.os)
+        if u is None:
+            return replace(pt, label=MergeTest.label, kind="test")
+        cp = sp.continuation_problem()
+        return ContinuationPoint(pt.index, pt.step, u, np.asarray(pt.tangent, float),
+                                 {m.name: float(m.fun(u)) for m in cp.monitors}, pt.ds, 0, label=MergeTest.label,
+                                 kind="test")
+
+    def _merge_located(self, hs, sp, pt, op):
+        """The half ends at the merge its MergeTest located: the period-2m orbit has become the
+        period-m orbit traversed twice (that orbit's PD).  A fold held back at the same value is
+        the parameter's turning point at the merge itself (the branch beyond it is the shifted
+        copy): it is not listed."""
+        m = self.k_per // 2
+        if hs.pending is not None and abs(hs.pending[0].param - op.param) <= 1e-6 * (1.0 + abs(op.param)):
+            fold = hs.pending[0]
+            fold.label, fold.info = None, ""
+            self.branch.special = [s for s in self.branch.special if s is not fold]
+            hs.pending = None
+            self._emit(fold)
+        self._flush(hs)
+        split = hs.merge.split(sp, pt.u)
+        op.info = (f"the period-{self.k_per} orbit merges with the period-{m} orbit (its period doubling): the split "
+                   f"between its halves vanishes ({float(np.max(np.abs(split))) if split is not None else 0.0:.1e}); "
+                   f"beyond it the branch is its own copy shifted by {m} forcing period{'s' if m > 1 else ''}")
+        self.memory.add(self._coordinates(sp, pt))
+        self._emit(op)
+        return _HalfEnd(Status.MERGED, f"the period-{self.k_per} orbit merges with the period-{m} orbit at BP "
+                                       f"({self.parameter} = {op.param:.9g}, its period doubling): the branch ends there")
 
     def _flush(self, hs, turns=None):
         """Emit a held-back fold (relabelled as a regular point when the branch goes on in the
@@ -558,7 +617,7 @@ class _Tracer:
         step, jumped over - is taken again with a tenth of the step, down to ds_min."""
         ds = self.settings.ds
         while True:
-            run = self._iterate(sp, U, p, sign, tangent_hint, steps_left, muted, ds=ds)
+            run = self._iterate(sp, U, p, sign, tangent_hint, steps_left, muted, ds=ds, merge=self._merge_test(hs))
             head = [next(run)]
             if not hs.first_piece or tangent_hint is not None or len(self.params) > 1:
                 return run, head
@@ -575,8 +634,18 @@ class _Tracer:
             if self.log:
                 self.log(f"the first step from the start came back across it: again with ds = {ds:.3g}")
 
-    def _iterate(self, sp, U, p, sign, tangent_hint, steps_left, muted, ds=None):
+    def _merge_test(self, hs):
+        """The half's MergeTest (one free parameter, period 2m), made at its first piece."""
+        if hs.merge is None and len(self.params) == 1:
+            hs.merge = MergeTest.for_orbits(self.problem.system, self.k_per) or False
+        return hs.merge or None
+
+    def _iterate(self, sp, U, p, sign, tangent_hint, steps_left, muted, ds=None, merge=None):
         cp = sp.continuation_problem()
+        tfs = sp.test_functions()
+        if merge is not None:
+            merge.update(sp, sp.join(U, p))
+            tfs.append(merge.test_function(sp))
         ds = self.settings.ds if ds is None else ds
         st = self.settings.replace(bounds=self.core_bounds, direction=int(sign), direction_monitor=self.parameter,
                                    max_steps=max(1, steps_left), detect_branch_points=False, ds=ds,
@@ -584,11 +653,13 @@ class _Tracer:
                                    fold_monitors=() if sp.fold_condition else (self.parameter,))  # fold curve: CP
 
         def hook(pt):
+            if merge is not None and not pt.label:
+                merge.update(sp, pt.u)
             if isinstance(pt.label, Change) and not self._is_muted(pt, sp, muted):
                 return HookAction.RESTART
             return None
 
-        return iterate(cp, PseudoArclength(), st, sp.join(U, p), test_functions=sp.test_functions(), callback=hook,
+        return iterate(cp, PseudoArclength(), st, sp.join(U, p), test_functions=tfs, callback=hook,
                        tangent0=tangent_hint, active=self.active or None, events=self.events)
 
     def _is_muted(self, pt, sp, muted):
@@ -627,15 +698,19 @@ class _Tracer:
         if op.label not in (Kind.BP, Kind.SN) or self.k_per <= 1:
             return False
         m = _mismatch(self.problem.system, sp.bvp, sp.split(pt.u)[0], self.k_per)
+        if not self._mismatch_merged(hs, m):
+            return False
+        op.label, op.info = Kind.BP, f"the period-{self.k_per} orbit merges with the lower-period orbit (its PD)"
+        return True
+
+    def _mismatch_merged(self, hs, m):
+        """True where a BP/fold with the mismatch ``m`` is a merge (see :meth:`_merges`)."""
         if len(self.params) > 1:
             dropped = math.isfinite(hs.mismatch_before) and m <= MERGE_DROP * hs.mismatch_before
         else:
             dropped = (math.isfinite(hs.mismatch_plain) and m <= MERGE_DROP * hs.mismatch_plain) or \
                 (hs.mismatch_max > 0 and m <= MERGE_REL * hs.mismatch_max)
-        if not (m <= MERGE_TOL or dropped):
-            return False
-        op.label, op.info = Kind.BP, f"the period-{self.k_per} orbit merges with the lower-period orbit (its PD)"
-        return True
+        return m <= MERGE_TOL or dropped
 
     def _degenerate(self, sp, located, where, u=None):
         """On a curve (monitors held fixed): a _HalfEnd where the held conditions no longer
@@ -699,7 +774,8 @@ class _Tracer:
             # the PD test changed sign through infinity (multipliers blow up as an impact velocity
             # vanishes near a grazing), not through -1: not a period doubling
             label, info = None, ""
-        if label == Kind.BP and len(mu) and float(np.min(np.abs(np.asarray(mu) - 1.0))) > 1e-3:
+        if label == Kind.BP and pt.label != MergeTest.label and len(mu) and \
+                float(np.min(np.abs(np.asarray(mu) - 1.0))) > 1e-3:
             # likewise a multiplier through infinity, not through +1 (a rigid impact's velocity
             # vanishing at a grazing, Nordmark's square-root singularity): no branch emanates
             label, info = None, ""
@@ -744,6 +820,7 @@ DEGENERATE_REL = 1e-8  # held conditions this much less sensitive than at the st
 MERGE_TOL = 1e-6  # relative mismatch below which a period-k orbit repeats itself after fewer forcing periods
 MERGE_DROP = 1e-2  # a fold where the mismatch fell by this factor over the last step is a merge
 MERGE_REL = 1e-3  # on a branch: ... or where it is this small against the largest on the branch so far
+MERGE_REACH = 4.0  # the PD behind a located merge is sought this many times the last step's parameter motion away
 
 
 def _label(sp, pt):
@@ -757,6 +834,8 @@ def _label(sp, pt):
         return Kind.SN, "fold", None
     if lab.startswith("EP"):
         return Kind.EP, "end point", None
+    if lab == MergeTest.label:
+        return Kind.BP, "merge", None
     if lab == "CP":
         return Kind.CP, "cusp: two fold curves meet (quadratic fold coefficient zero)", None
     for k in (Kind.PD, Kind.NS, Kind.BP):

@@ -8,6 +8,9 @@
   along the emanating branch itself.
 * :func:`fold_sides` - at a fold, the side on which the branch lies and the stability of its two
   halves.
+* :class:`MergeTest` - the test function of a period-2m branch (a switched one, or a start that
+  landed on a period-2m orbit) for the point where it merges with the period-m orbit (the PD of
+  that orbit), and :func:`section_split`, the split between the orbit's two halves it reads.
 """
 from __future__ import annotations
 
@@ -16,13 +19,13 @@ import math
 import numpy as np
 
 from ..core.bifurcation import is_stable
-from ..core.continuation import ContinuationPoint, ContinuationSettings, PseudoArclength, iterate
+from ..core.continuation import ContinuationPoint, ContinuationSettings, PseudoArclength, TestFunction, iterate
 from ..errors import InputError
 from .bvp import HybridOrbitBVP, signature_from_steady
 from .restarts import forcing_periods, one_period, pack_simulated, step_beyond
 from .signature import OrbitSettings, SignatureProblem
 
-__all__ = ["period_doubling_start", "pd_emanation", "fold_sides"]
+__all__ = ["period_doubling_start", "pd_emanation", "fold_sides", "MergeTest", "section_split"]
 
 
 def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, orbit_settings=OrbitSettings(),
@@ -189,3 +192,135 @@ def fold_sides(q_fold, before, after, parameter, unit="", side=None):
         return "stable" if op.stable else f"unstable ({n} multiplier{'s' if n != 1 else ''} outside)"
     return (f"fold: the branch turns back, both halves at {_side_word(parameter, q_fold, side, unit)}; "
             f"{word(before)} before, {word(after)} after")
+
+
+def section_split(system, bvp, U, k):
+    """The split between the two halves of a period-k orbit (k even): the state just after the
+    (k/2)-th pass through the Poincare section minus the initial state (periodic coordinates,
+    relative to the initial state's size).  It vanishes where the orbit is the period-k/2 orbit
+    traversed twice, and changes sign on the copy shifted by k/2 forcing periods.  None when k is
+    odd, the system has no section, or the orbit's transitions pass it fewer than k/2 times."""
+    if k < 2 or k % 2 or system.poincare is None:
+        return None
+    sig = bvp.signature
+    for i in range(len(sig) - 1):
+        if forcing_periods(system, sig[:i + 1]) == k // 2:
+            per = np.asarray(system.periodic_mask, dtype=bool)
+            parts = bvp.unpack(U)
+            z0 = np.asarray(parts[0][0][0], float)[per]
+            zh = np.asarray(parts[i + 1][0][0], float)[per]
+            return (zh - z0) / (1.0 + float(np.max(np.abs(z0))))
+    return None
+
+
+REF_MIN = 1e-4  # the split (relative) from which its direction is the merge test's reference
+VALID_MAX = 1e-4  # a located zero of the merge test with a larger split (relative) is no merge
+
+
+class MergeTest:
+    """Test function for the merge of a period-k branch (k = 2m) with the period-m orbit.
+
+    Near the merge (a PD of the period-m orbit, a pitchfork of the period-k problem) the split
+    between the orbit's halves (:func:`section_split`) is proportional to the arclength along the
+    period-k branch: it goes through zero there, and the branch goes on as the copy shifted by m
+    forcing periods (the same orbits again, traversed back to where it came from), or a step
+    lands on the period-m orbit traversed twice (split zero to rounding), which crosses the
+    period-k branch there.  The test is the split's component along its direction at the last
+    recorded point, less ``tol``: it changes sign on both routes and is located like any event
+    (between a point of the period-k branch and the first beyond), where the split has fallen to
+    ``tol`` (relative): the parameter there is that of the merge to second order.  Call
+    :meth:`update` with every recorded point (the direction follows the branch); before the first
+    point with a clear split (a switched branch starts at the merge itself) the test is +1."""
+
+    label = "MERGE"
+
+    def __init__(self, system, k, tol=SPLIT_TOL):
+        self.system, self.k, self.tol = system, int(k), float(tol)
+        self.ref = None
+
+    @classmethod
+    def for_orbits(cls, system, k):
+        """A MergeTest for period-k orbits of ``system``, or None where none can merge (k odd)."""
+        return cls(system, k) if k >= 2 and k % 2 == 0 and system.poincare is not None else None
+
+    def split(self, sp, u):
+        return section_split(self.system, sp.bvp, sp.split(u)[0], self.k)
+
+    def value(self, sp, u):
+        d = None if self.ref is None else self.split(sp, u)
+        return 1.0 if d is None else float(d @ self.ref) - self.tol
+
+    def update(self, sp, u):
+        """Follow the split's direction to the point ``u``; the first direction is taken where the
+        split is clear (REF_MIN: next to a branch point the split is rounding noise of any sign)."""
+        d = self.split(sp, u)
+        n = 0.0 if d is None else float(np.linalg.norm(d))
+        if n > (REF_MIN if self.ref is None else 10.0 * self.tol):
+            self.ref = d / n
+
+    def valid(self, sp, u):
+        """A located zero is the merge only where the split has vanished there (not where its
+        direction turned against the reference: rounding at the first points of a switched branch,
+        or a restart onto the other orientation)."""
+        d = self.split(sp, u)
+        return d is not None and float(np.max(np.abs(d))) <= VALID_MAX
+
+    def test_function(self, sp):
+        return TestFunction(self.label, lambda pt: self.value(sp, pt.u), validate=lambda pt: self.valid(sp, pt.u),
+                            uses_tangent=False, terminal=True)
+
+
+def merge_point(problem, sp, u, *, k, toward, reach, settings, orbit_settings):
+    """The merge of a period-k branch (k = 2m) located precisely, from a point ``u`` of the
+    branch's problem ``sp`` near it (on either family): the period-doubling point of the period-m
+    orbit, traversed twice.  The first half of the orbit at ``u`` (its mode sequence must repeat
+    in the second half) is converged as a period-m orbit and continued in the main parameter, at
+    most ``reach`` (display units) from ``u``'s value, first the way ``toward`` (+1/-1), until its
+    PD test (a multiplier through -1) changes sign; the located PD orbit, doubled, is returned as
+    a point of ``sp`` (``None`` where the halves differ, no PD is found within reach, or a solve
+    fails: the caller keeps its own estimate).  The event on the period-k problem (the split
+    through zero) is located near a pitchfork of that problem, where its Jacobian is nearly
+    singular and a step may jump onto the crossing family; the period-m problem is regular
+    there, so its PD is located to the core's event tolerance."""
+    from ..core.bifurcation import pd_test
+
+    system = problem.system
+    bvp = sp.bvp
+    sig = tuple(bvp.signature)
+    S = len(sig) // 2
+    if S == 0 or len(sig) % 2 or sig[:S] != sig[S:] or forcing_periods(system, sig[:S]) != k // 2:
+        return None
+    c1, c2 = bvp.colls[:S], bvp.colls[S:]
+    if any(a.ntst != b.ntst or a.ncol != b.ncol or not np.array_equal(a._mesh, b._mesh) for a, b in zip(c1, c2)):
+        return None
+    try:
+        U, p = sp.split(u)
+        parts = bvp.unpack(U)
+        bvp_m = HybridOrbitBVP(system, sig[:S], ntst=[c.ntst for c in c1], ncol=[c.ncol for c in c1],
+                               meshes=[c._mesh for c in c1], monitors=getattr(problem, "orbit_monitors", None))
+        U_m = bvp_m.solve(bvp_m.pack(parts[:S]), p)
+        spm = SignatureProblem(problem, bvp_m, p, sp.params[:1], sp.factors[:1], orbit_settings)
+        spm.set_reference(U_m, p)
+        cp = spm.continuation_problem()
+        q0 = float(p[sp.ip] / sp.factors[0])
+        pd = TestFunction("PD", lambda pt: float(np.real(pd_test(spm.multipliers(pt.u)))), uses_tangent=False,
+                          terminal=True)
+        ds = max(min(settings.ds, 0.25 * reach), settings.ds_min)
+        found = []
+        for sign in (toward, -toward):
+            st = ContinuationSettings(ds=ds, ds_min=min(settings.ds_min, 1e-3 * ds), ds_max=max(ds, 0.5 * reach),
+                                      max_steps=40, newton_tol=settings.newton_tol,
+                                      newton_max_iter=settings.newton_max_iter, direction=int(sign),
+                                      direction_monitor=sp.params[0], detect_folds=False, detect_branch_points=False,
+                                      bounds={sp.params[0]: (q0 - reach, q0 + reach)})
+            for pt in iterate(cp, PseudoArclength(), st, spm.join(U_m, p), test_functions=[pd]):
+                if pt.label == "PD":
+                    found.append(pt.u)
+                    break
+    except Exception:  # a refinement only (a solve failed): the located estimate stands
+        return None
+    if not found:
+        return None
+    Um, pm = spm.split(min(found, key=lambda v: abs(float(v[-1]) - q0)))  # the PD nearest to the estimate
+    half = bvp_m.unpack(Um)
+    return sp.join(bvp.pack(half + half), pm)
