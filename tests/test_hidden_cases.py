@@ -77,7 +77,6 @@ def test_clearance_fixed_points_through_the_vanishing_contact():
     assert np.max(np.abs(z2 - z1)) < 1e-3  # one family, continuous in T
 
 
-@pytest.mark.xfail(strict=True, reason="a period-2 start: merges with period 1 labelled SN, shifted copy re-traced")
 def test_clearance_period_two_start_ends_at_both_merges(tmp_path):
     """d = 0.1, A = 0.5: the start simulation lands on a period-2 orbit, which exists between two
     PDs of period 1 (simulated sweep: period 1 at T = 7.8 and 9.3, period 2 at 7.9..9.2)."""
@@ -87,7 +86,6 @@ def test_clearance_period_two_start_ends_at_both_merges(tmp_path):
     no_retrace(hc.load_branches(out)[0], ("x_max", "x_min"))
 
 
-@pytest.mark.xfail(strict=True, reason="switched period-2 branch: merge at a subcritical PD missed")
 def test_clearance_switched_period_two_merges_at_the_subcritical_pd(tmp_path):
     """d = 0.1, k2 = 50: period 1 doubles at T = 5.36667023 (subcritical) and 5.88653237; the
     period-2 branch from the second folds at 5.3503 and merges at the first."""
