@@ -163,3 +163,32 @@ def test_clearance_two_attractors_at_a_below_the_reported_cusp():
     linear = 0.11 * (1 - w * w) / ((1 - w * w) ** 2 + (0.1 * w) ** 2)  # x of the linear orbit at s = 0
     assert ends[1][0] == pytest.approx(linear, abs=1e-6)
     assert abs(ends[0][0] - linear) > 0.1
+
+
+@pytest.mark.xfail(strict=True, reason="PD just after a grazing reported 'stable there (subcritical)'")
+def test_readme_problem_pd_after_grazing_is_supercritical(tmp_path_factory, tmp_path):
+    """The README's problem continued in A at T = 8 s: the PD at A = 0.196604 just after the grazing
+    (A_g = 0.5 sqrt((1 - w^2)^2 + (c w)^2)) is supercritical: chained simulated sweeps, up and
+    down alike, give period 1 at A = 0.1965 and period 2 at A = 0.1975."""
+    folder = readme_problem(tmp_path_factory)
+    runf = folder / "runs" / "cont_A.toml"
+    runf.write_text('problem = ".."\nname = "A"\n[fixed]\nT = "8 s"\nA = "0.4 N"\n'
+                    '[continuation]\nparameter = "A"\nrange = ["0.02 N", "1.5 N"]\n'
+                    '[start]\nx0 = {x = "100 mm"}\nperiods = 300\n'
+                    '[settings]\nds = 0.05\nds_max = 0.3\nmax_steps = 400\n')
+    res, s, out = cont(runf, tmp_path)
+    w = 2 * np.pi / 8
+    gr = [p["param"] for p in s["special_points"] if p["label"] == "GR"]
+    assert min(abs(a - 0.5 * np.hypot(1 - w * w, 0.1 * w)) for a in gr) < 1e-8
+    pd = [p for p in s["special_points"] if p["label"] == "PD" and abs(p["param"] - 0.196604) < 1e-5]
+    assert pd and "supercritical" in pd[0]["info"] and "towards A >" in pd[0]["info"]
+
+
+def test_readme_problem_period_two_onset_by_simulation(tmp_path_factory):
+    """The truth of the test above (passes today): period 1 at A = 0.1965, period 2 at 0.1975."""
+    prob = hc.load_problem(readme_problem(tmp_path_factory))
+    per = prob.system.periodic_mask
+    for A, k in ((0.1965, 1), (0.1975, 2)):
+        sim = hc.simulate_problem(prob, T=8.0, A=A, x0={"x": 0.47, "v": 0.077}, periods=1500)
+        P = np.asarray(sim.poincare_z)[:, per]
+        assert np.max(np.abs(P[-1] - P[-1 - k])) < 1e-7 and np.max(np.abs(P[-1] - P[-2])) > (1e-5 if k == 2 else -1)
