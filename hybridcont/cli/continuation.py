@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.schema import parse_grid
+from ..orbits.accuracy import accuracy_line
 from .app import (check_data_output, check_plot_output, emit_json, executor_from_options, executor_options, guarded,
                   info, option_settings, parse_assignments)
 
@@ -65,6 +66,8 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
     if png is not None:
         regions = _run_file_regions(run, cr.out, png, quiet or as_json, log)
     summaries = [_branch_summary(b, c, png) for c, b in branches]
+    for (c, b), summary in zip(branches, summaries):
+        summary["accuracy"] = _accuracy(c.out, c.name) if b.points else None
     failed = [s["name"] for s in summaries if s["coverage"]["failed"]]
     if as_json:
         obj = summaries[0] if len(summaries) == 1 else {"branches": summaries, "out": str(cr.out),
@@ -76,6 +79,9 @@ def continue_cmd(runfile, overrides, out, plot_path, no_plot, as_json, quiet):
         for (c, b), summary in zip(branches, summaries):
             click.echo(f"{c.name}: {len(b.points)} points, {len(b.special)} special points; {b.message}")
             for line in _coverage_lines(summary["coverage"], c.parameter, b.unit):
+                click.echo(line)
+            line = accuracy_line(summary["accuracy"], c.parameter, b.unit)
+            if line:
                 click.echo(line)
             for note in b.notes:
                 click.echo(f"  note: {note}")
@@ -163,6 +169,7 @@ def info_cmd(file, as_json):
             "special_points": br["special"],
             "profiles": len(br["profiles"]),
             "coverage": _stored_coverage(br),
+            "accuracy": _accuracy(file, br["name"]) if n else None,
         })
     if as_json:
         emit_json(out)
@@ -178,9 +185,23 @@ def info_cmd(file, as_json):
         click.echo(f"  monitors: {', '.join(b['monitors'])}")
         for line in _coverage_lines(b["coverage"], b["parameter"], b["unit"]):
             click.echo(line)
+        line = accuracy_line(b["accuracy"], b["parameter"], b["unit"] or "")
+        if line:
+            click.echo(line)
         for sp in b["special_points"]:
             click.echo(f"  {str(sp.get('label', '')):3s} #{_int_attr(sp.get('index', -1)):<5d} {b['parameter']} = "
                        f"{_float(sp.get('param')):.9g} {b['unit']}  {sp.get('info', '')}")
+
+
+def _accuracy(path, name):
+    """The mesh-error summary of a stored branch (orbits/accuracy.py); None where the file keeps
+    no readable orbit of it (the file's own error is reported by whoever reads it next)."""
+    from ..orbits.accuracy import branch_accuracy
+
+    try:
+        return branch_accuracy(path, name)
+    except (InputError, ValueError):  # an unreadable profile, or one whose shapes fit no mesh
+        return None
 
 
 def _int_attr(v):
