@@ -25,6 +25,7 @@ would meet it.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -33,9 +34,11 @@ from .collocation import collocation_scheme
 MESH_TOL = 1e-4  # relative interior error of a stored orbit above which continue/info warn
 
 
-def _node_polynomial_max(z) -> float:
-    s = np.linspace(0.0, 1.0, 1001)
-    return float(np.max(np.abs(np.prod(s[:, None] - np.asarray(z)[None, :], axis=1))))
+@lru_cache(maxsize=None)
+def _node_polynomial_max(ncol: int) -> float:
+    """max over [0, 1] of |prod_k (s - z_k)| for the ``ncol`` Gauss points z_k."""
+    s = np.linspace(0.0, 1.0, 100001)
+    return float(np.max(np.abs(np.prod(s[:, None] - collocation_scheme(ncol).z[None, :], axis=1))))
 
 
 def interval_errors(X, mesh) -> np.ndarray:
@@ -58,7 +61,7 @@ def interval_errors(X, mesh) -> np.ndarray:
         return np.zeros((1, X.shape[1]))
     jumps = np.abs(np.diff(D, axis=0)) / (0.5 * (h[:-1] + h[1:]))[:, None]
     higher = 0.5 * (np.vstack([jumps[:1], jumps]) + np.vstack([jumps, jumps[-1:]]))
-    return h[:, None] ** (m + 1) * higher * (_node_polynomial_max(sch.z) / math.factorial(m + 1))
+    return h[:, None] ** (m + 1) * higher * (_node_polynomial_max(m) / math.factorial(m + 1))
 
 
 def orbit_error(segments, meshes) -> float:
@@ -88,25 +91,44 @@ def suggested_ntst(error: float, ntst: int, ncol: int, tol: float = MESH_TOL) ->
     return int(math.ceil(1.2 * ntst * (error / tol) ** (1.0 / (ncol + 1))))
 
 
+def _stored_orbits(path, name):
+    """``(index, param, label, segments, meshes)`` of every stored orbit of branch ``name``, read
+    in one pass over the file (profiles without a mesh, from old files, are skipped)."""
+    import h5py
+
+    from ..io.hdf5 import open_existing
+
+    with open_existing(path) as f:
+        g = f["branches"][name]
+        if "profiles" not in g:
+            return
+        for key in sorted(g["profiles"], key=int):
+            pg = g["profiles"][key]
+            n = sum(1 for k in pg if k.startswith("seg"))
+            if not n or not all(f"mesh{i}" in pg for i in range(n)):
+                continue
+            segs = [np.asarray(pg[f"seg{i}"][()], dtype=float) for i in range(n)]
+            meshes = [np.asarray(pg[f"mesh{i}"][()], dtype=float) for i in range(n)]
+            label = pg.attrs.get("label", "")
+            label = label.decode() if isinstance(label, bytes) else str(label)
+            param = pg.attrs.get("param", np.nan)
+            yield int(key), float(param if not isinstance(param, h5py.Empty) else np.nan), label, segs, meshes
+
+
 def branch_accuracy(path, name: str, *, tol: float = MESH_TOL) -> dict | None:
     """Accuracy summary of the stored orbits of branch ``name`` in the HDF5 file ``path``:
     ``{"max": e, "index", "param", "label"}`` of the worst stored orbit, ``"profiles"`` (how many
     were checked), ``"tol"``, ``"ok"`` (``e <= tol``), ``"ntst"``/``"ncol"`` of the worst one and
     ``"suggested_ntst"``.  None when the branch stores no orbit."""
-    from ..io.hdf5 import read_branch, read_profile
-
-    br = read_branch(path, name)
     worst = None
     n = 0
-    for i in sorted(br["profiles"]):
-        prof = read_profile(path, name, int(i))
-        segs = [np.asarray(X, dtype=float) for X in prof["segments"]]
-        e = orbit_error(segs, prof["mesh"])
+    for i, q, label, segs, meshes in _stored_orbits(path, name):
+        e = orbit_error(segs, meshes)
         n += 1
         if worst is None or e > worst[0]:
-            ntst = max(len(m) - 1 for m in prof["mesh"])
-            ncol = max((X.shape[0] - 1) // (len(m) - 1) for X, m in zip(segs, prof["mesh"]))
-            worst = (e, int(i), float(prof["param"]), str(prof["label"]), ntst, ncol)
+            ntst = max(len(m) - 1 for m in meshes)
+            ncol = max((X.shape[0] - 1) // (len(m) - 1) for X, m in zip(segs, meshes))
+            worst = (e, i, q, label, ntst, ncol)
     if worst is None:
         return None
     e, i, q, label, ntst, ncol = worst
