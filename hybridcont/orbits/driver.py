@@ -585,7 +585,8 @@ class _Tracer:
         return pd_emanation(self.problem, sp.bvp, U, p, parameter=self.parameter, factor=self.factors[0],
                             settings=self.settings, orbit_settings=self.os,
                             q_before=None if before is None else before.param,
-                            mu_before=None if before is None else before.multipliers, unit=self.unit)[2]
+                            mu_before=None if before is None else before.multipliers, unit=self.unit,
+                            mu_at=sp.multipliers(pt.u))[2]
 
     def _emit(self, op):
         if self.callback is not None:

@@ -83,14 +83,26 @@ def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, orbit_settin
     return bvp2, U2, t0
 
 
-def _critical_outside_side(q_pd, q_before, mu_before, target):
+def _critical_outside_side(q_pd, q_before, mu_before, target, mu_at=None):
     """+1/-1: the side of the special point (in the main parameter) where the critical
-    multiplier (the one nearest ``target``, +1 or -1) is outside the unit circle."""
+    multiplier (the one through ``target``, +1 or -1) is outside the unit circle.  Given the
+    multipliers ``mu_at`` at the point itself: the before side where more real multipliers lie
+    beyond the unit circle on ``target``'s side there than at the point (the critical one is on
+    it at the point; a step before it may have moved it far from ``target``: -1.86 next to
+    -0.24, README soft stop in A at T = 8 s, PD at A = 0.196604194); else the side of the one
+    nearest ``target`` at the point before."""
     if q_before is None or mu_before is None or not len(mu_before):
         return 0
     mu = np.asarray(mu_before)
-    m = mu[int(np.argmin(np.abs(mu - target)))]
     toward = 1 if q_pd > q_before else -1
+    if mu_at is not None and len(mu_at):
+        def beyond(m, tol):
+            m = np.asarray(m, complex)
+            real = np.abs(m.imag) <= 1e-9 * (1.0 + np.abs(m))
+            return int(np.sum(real & (m.real * target > 0) & (np.abs(m) > 1.0 + tol)))
+
+        return -toward if beyond(mu, 0.0) > beyond(mu_at, 1e-3) else toward
+    m = mu[int(np.argmin(np.abs(mu - target)))]
     return toward if abs(m) < 1.0 else -toward
 
 
@@ -100,7 +112,7 @@ def _side_word(parameter, q, side, unit=""):
 
 
 def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_settings, q_before=None,
-                 mu_before=None, unit=""):
+                 mu_before=None, unit="", mu_at=None):
     """On which side of a period doubling of ``(bvp, U)`` the period-2k branch emanates, and
     whether it is stable there.  A few pseudo-arclength steps are taken along the emanating
     branch (from :func:`period_doubling_start`) until the main parameter has moved clearly; the
@@ -155,7 +167,7 @@ def pd_emanation(problem, bvp, U, pvec, *, parameter, factor, settings, orbit_se
     mu = sp.multipliers(moved.u)
     stable = bool(is_stable(mu, orbit_settings.stability_tol))
     k = forcing_periods(system, bvp.signature) or 1
-    outside = _critical_outside_side(q_pd, q_before, mu_before, -1.0)
+    outside = _critical_outside_side(q_pd, q_before, mu_before, -1.0, mu_at)
     crit = "" if outside == 0 else (" (supercritical)" if side == outside else " (subcritical)")
     text = (f"period doubling: the period-{2 * k} branch emanates towards {_side_word(parameter, q_pd, side, unit)}, "
             f"{'stable' if stable else 'unstable'} there{crit}")
