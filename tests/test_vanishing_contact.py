@@ -99,3 +99,26 @@ def test_soft_contact_vanishing_on_an_unstable_branch_goes_on_without_a_fold(tmp
             assert z0[:2] == pytest.approx([x, v], abs=2e-2)
         checked += 1
     assert checked >= 1
+
+
+def test_a_point_with_a_segment_run_backwards_is_refused():
+    """The driver never records a point whose segment has a negative duration beyond rounding
+    (1e-9 of the period, as the HDF5 reader allows): such a BVP solution is no orbit of the
+    system.  Rounding-level negatives (a segment stored at zero at an MS point) pass."""
+    from types import SimpleNamespace
+
+    from hybridcont.orbits.driver import _negative_duration
+    from hybridcont.orbits.signature import OrbitSettings, SignatureProblem
+
+    P, pv, bvp, U = _soft_stop_orbit(9.87)
+    sp = SignatureProblem(P, bvp, pv, ["T"], [1.0], OrbitSettings(ntst=10, ncol=4))
+    sp.set_reference(U, pv)
+    k = int(bvp.offsets[1]) + bvp.colls[1].nx  # the contact's duration
+    period = float(np.sum(bvp.durations(U)))
+    for dur, refused in ((-1e-6 * period, True), (-1e-13 * period, False), (0.3, False)):
+        V = U.copy()
+        V[k] = dur
+        why = _negative_duration(sp, SimpleNamespace(u=sp.join(V, pv)))
+        assert (why is not None) is refused, (dur, why)
+        if refused:
+            assert "segment 1 (contact)" in why

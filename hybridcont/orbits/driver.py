@@ -435,6 +435,11 @@ class _Tracer:
             self._first_tangent = np.asarray(pt.tangent, float)
             if self.active and len(self.params) > 1:
                 self._sensitivity_ref = held_sensitivity(sp, pt.u, list(self.active))
+        negative = _negative_duration(sp, pt)
+        if negative is not None:
+            # no orbit of the system (a segment run backwards): never recorded, the half ends here
+            return _HalfEnd(Status.FAILED, f"the branch stops at {self.parameter} = {float(pt.u[-sp.nf]):.9g}: "
+                                           f"{negative} - no valid orbit of this sequence there")
         is_change = isinstance(pt.label, Change) and not self._is_muted(pt, sp, muted)
         merged_from = self._curve_merges(hs, sp, pt)
         if merged_from is not None:
@@ -843,6 +848,22 @@ def _label(sp, pt):
         if lab == k.value:
             return k, pt.kind or "", None
     return lab, pt.kind or "", None
+
+
+DURATION_ROUNDING = 1e-9  # relative to the period: a segment duration below -1e-9 T is no rounding (as io.hdf5 reads)
+
+
+def _negative_duration(sp, pt):
+    """Why the core point ``pt`` is no orbit of the system (a segment of negative duration
+    beyond rounding: the BVP continued past a change that was not located, e.g. with its test
+    muted near a false alarm), or None."""
+    U, _ = sp.split(pt.u)
+    durs = np.asarray(sp.bvp.durations(U), float)
+    total = float(np.sum(np.abs(durs)))
+    k = int(np.argmin(durs))
+    if durs[k] < -DURATION_ROUNDING * max(1.0, total):
+        return f"segment {k} ({sp.bvp.signature[k].mode}) has the negative duration {durs[k]:.3g}"
+    return None
 
 
 def _mismatch(system, bvp, U, k):
