@@ -77,6 +77,14 @@ def period_doubling_start(problem, bvp: HybridOrbitBVP, U, pvec, *, orbit_settin
         raise InputError("the period-doubled orbit changes its mode sequence within the switching perturbation; "
                          "start from a PD point away from grazing")
     dU = pack_simulated(problem, bvp2, rp, fp, pvec) - pack_simulated(problem, bvp2, rm, fm, pvec)
+    # Newton at the PD (a pitchfork of the period-2k problem: singular there) leaves U2 a little way
+    # along the new branch, to one side; the tangent points to that side, so the first steps do not
+    # cross the branch point at once (where a step can fall onto the doubled period-k orbit: the
+    # period-8 branch of the bouncing ball's cascade)
+    d0 = section_split(system, bvp2, U2, 2 * k)
+    d1 = section_split(system, bvp2, U2 + dU, 2 * k)
+    if d0 is not None and d1 is not None and float(d0 @ (d1 - d0)) < 0.0:
+        dU = -dU
     w_scale = 1.0 / math.sqrt(bvp2.n_unknowns)
     t0 = np.append(dU * w_scale, 0.0)
     t0 /= np.linalg.norm(t0)
