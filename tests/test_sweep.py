@@ -195,3 +195,23 @@ def test_full_sweep_183mN_multistable_window_at_small_T(tmp_path):
     vavg = res.quantity("Vavg")
     assert np.all(vavg[big & (r["status"] == ST_PERIODIC)] > 0)  # forward motion at large T
     assert np.all(vavg[r["value"] < 0.053] == 0)  # stationary at the smallest T
+
+
+def test_sweep_monitor_of_a_problem_without_orbit_summary_is_refused_before_the_work(tmp_path):
+    # problems/clearance (written from the README) declares no orbit_summary: its sweeps carry the
+    # period k alone, so --monitor x_max (a continuation monitor) and an overlay without a monitor are
+    # refused at once, with exit 2 and the fix named, before any simulation runs (no output file)
+    from click.testing import CliRunner
+
+    from hybridcont.cli.app import main
+
+    root = Path(__file__).resolve().parents[1]
+    base = ["sweep", "--problem", str(root / "problems" / "clearance"), "--d", "0.1", "--parameter", "T",
+            "--range", "3.8s:4.3s:0.05s", "--x0", "x=0", "--out", str(tmp_path / "s.h5"), "--quiet"]
+    res = CliRunner().invoke(main, base + ["--monitor", "x_max"])
+    assert res.exit_code == 2 and "has no orbit_summary" in res.output and "--monitor k" in res.output
+    cont = tmp_path / "c.h5"
+    cont.write_bytes(b"")  # never read: the overlay is refused before its file is opened
+    res = CliRunner().invoke(main, base + ["--overlay", str(cont)])
+    assert res.exit_code == 2 and "has no orbit_summary" in res.output
+    assert not (tmp_path / "s.h5").exists()

@@ -173,6 +173,10 @@ def register(main):
             from ..explore.sweep import branches_from_file
 
             mon = monitor or (job.problem.summary_keys[0] if job.problem.summary_keys else None)
+            if mon is None and job.problem.orbit_summary is None:
+                raise InputError(f"--overlay: problem {job.problem.name} has no orbit_summary, so a sweep carries only "
+                                 f"the period k and nothing to draw over a branch's monitors; give problem.py an "
+                                 f"orbit_summary returning the monitor to compare (README, 'Problem files')")
             if mon is None:
                 raise InputError(f"--overlay: problem {job.problem.name} declares no headline quantity; name the "
                                  f"monitor to overlay with --monitor")
@@ -232,7 +236,13 @@ def register(main):
 def _check_monitor(monitor, problem):
     """--monitor before the work: k, or one of the declared summary_keys (undeclared ones are known
     only from the summaries, so they are checked after the sweep)."""
-    if monitor is None or monitor == "k" or not problem.summary_keys:
+    if monitor is None or monitor == "k":
+        return
+    if problem.orbit_summary is None:  # then a sweep or basin run carries the period k alone
+        raise InputError(f"--monitor {monitor}: problem {problem.name} has no orbit_summary, so explorations carry "
+                         f"only the period k; give problem.py an orbit_summary (README, 'Problem files') or use "
+                         f"--monitor k")
+    if not problem.summary_keys:
         return
     if monitor not in problem.summary_keys:
         raise InputError(f"--monitor {monitor}: not a headline quantity of problem {problem.name}; use one of "
