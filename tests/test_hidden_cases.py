@@ -165,7 +165,6 @@ def test_clearance_two_attractors_at_a_below_the_reported_cusp():
     assert abs(ends[0][0] - linear) > 0.1
 
 
-@pytest.mark.xfail(strict=True, reason="PD just after a grazing reported 'stable there (subcritical)'")
 def test_readme_problem_pd_after_grazing_is_supercritical(tmp_path_factory, tmp_path):
     """The README's problem continued in A at T = 8 s: the PD at A = 0.196604 just after the grazing
     (A_g = 0.5 sqrt((1 - w^2)^2 + (c w)^2)) is supercritical: chained simulated sweeps, up and
