@@ -22,6 +22,18 @@ two tuples ``EX = (H, PT, PHI, G, NE, DIRS, TGT, R, POIN, HS, PTS, PHIS, GS)`` a
   flow on its slow invariant subspace (``PTS[q, 0]`` is the spectral projector ``P_s``);
   :func:`advance` takes them once the fast part of the state has decayed to rounding.
 
+``SR[22]`` is None when no mode of the system is curved or general (every mode an exact flow
+with linear guards, resets affine or by program): numba then compiles the event loop without
+the Taylor-series and curved-guard code (a variant per type of ``SR[22]``, each compiled on
+first use and cached), which a first run on a machine would otherwise wait for.
+
+Compile time (the first run of a version on a machine compiles every kernel it calls; see
+:mod:`hybridcont.jit`): kernels called only from kernels are compiled without Python or C
+entry points (:data:`.series.inner`); ``inline="always"`` only for small helpers in hot
+loops (numba types and lowers an inlined body again at every call site); no slice
+assignments (they compile numba's shape-mismatch error formatting) and no literal
+arguments that would compile a kernel twice.
+
 See :mod:`hybridcont.simulation.simulator` for the algorithm.
 """
 from __future__ import annotations
@@ -30,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from . import series
+from .series import inner as _inner
 
 NSUB = 16
 KIND_EXACT, KIND_CURVED, KIND_SERIES = 0, 1, 2
@@ -49,7 +62,15 @@ ST_BUDGET, ST_STEPS, ST_PEREVENTS, ST_FAIL = 7, 8, 9, 10
 WK_STEPS, WK_EVENTS, WK_RESUME, WK_CALL = 0, 1, 2, 3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _copy(dst, src):
+    """dst[:] = src[:len(dst)] by a loop (a slice assignment compiles numba's shape-mismatch
+    error formatting into every kernel that has one)."""
+    for r in range(dst.shape[0]):
+        dst[r] = src[r]
+
+
+@_inner
 def horner2(c, nc, x):
     f = 0.0
     d = 0.0
@@ -59,7 +80,7 @@ def horner2(c, nc, x):
     return f, d
 
 
-@njit(cache=True)
+@_inner
 def first_root_on(c, nc, a, b):
     """Root of the polynomial c[:nc] in [a, b] with c(a) < 0 <= c(b): safeguarded Newton."""
     fa, _ = horner2(c, nc, a)
@@ -163,7 +184,7 @@ def scan_poly(c, nc, tmax, gtol):
     return -1.0
 
 
-@njit(cache=True)
+@_inner
 def taylor_eval(PTq, w, tau, out):
     m1 = PTq.shape[0]
     n1 = w.shape[0]
@@ -214,7 +235,7 @@ def _guard_tau(c, m1, d, deflated, lim, gtol):
     return scan_poly(c, m1, lim, gtol)
 
 
-@njit(cache=True)
+@_inner
 def _prg(SR):
     return (SR[9], SR[10], SR[11], SR[12], SR[13], SR[14], SR[15], SR[16], SR[17], SR[18], SR[19], SR[20])
 
@@ -232,7 +253,7 @@ def scratch(EX, SR, n1):
             np.empty((max(n, n1), 1)))
 
 
-@njit(cache=True)
+@_inner
 def _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT):
     """Taylor coefficients (local time tau of the grid step) of the guards of an exact-flow
     mode with curved guards: the exact state polynomial pushed through the guard program."""
@@ -260,15 +281,7 @@ def advance(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS,
     e = np.empty((1, 1))
     return _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS, GS, w_out,
                           max_steps, -1, 0, H,
-                          (H, H, H, H, H, H, H, H, H, H, H, H), np.empty(n1), np.empty(n1), np.empty(m1), e, e, e)
-
-
-@njit(cache=True)
-def advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
-    """:func:`advance` for a mode whose guards are evaluated by their program on the exact flow."""
-    return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], EX[9], EX[10],
-                          EX[11], EX[12], w_out, max_steps, SR[2][q], SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2],
-                          SC[3], SC[4], SC[5])
+                          (H, H, H, H, H, H, H, H, H, H, H, H), np.empty(n1), np.empty(n1), np.empty(m1), e, e, e, None)
 
 
 @njit(cache=True, inline="always")
@@ -299,13 +312,13 @@ def _projector_norm(PSq):
     return max(pfn, 1.0)
 
 
-@njit(cache=True, inline="always")
+@_inner
 def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS, PHIS, GS, w_out, max_steps,
-                   pid, n, P, PRG, w, wn, c, Zs, W, OUT):
+                   pid, n, P, PRG, w, wn, c, Zs, W, OUT, general):
     ne = NE[q]
     m1 = PT.shape[1]
     n1 = w0.shape[0]
-    w[:] = w0
+    _copy(w, w0)
     curved = pid >= 0
     t_done = 0.0
     first = True
@@ -327,8 +340,9 @@ def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS
             tmax = (t_rem - t_done) / h
         best_tau = -1.0
         best_i = -1
-        if curved and ne > 0:
-            _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT)
+        if general is not None:  # (pruned at compile time for systems without curved modes)
+            if curved and ne > 0:
+                _guard_series_exact(w, PTq, pid, n, P, PRG, Zs, W, OUT)
         for i in range(ne):
             if curved:
                 for j in range(m1):
@@ -355,16 +369,16 @@ def _advance_exact(q, w0, t_rem, deflate, gtol, H, PT, PHI, G, NE, DIRS, HS, PTS
             for k in range(n1):
                 s += PHIq[r, k] * w[k]
             wn[r] = s
-        w[:] = wn
+        _copy(w, wn)
         t_done += h
         first = False
         steps += 1
         if steps >= max_steps:
-            w_out[:] = w
+            _copy(w_out, w)
             return t_done, -2, steps
 
 
-@njit(cache=True)
+@_inner
 def _series_step(Z, OUT, n, ne, m, z, hmax):
     """Jorba-Zou step size: the last two terms of the state and guard series below TAYLOR_TOL (relative)."""
     zs = 1.0
@@ -384,7 +398,7 @@ def _series_step(Z, OUT, n, ne, m, z, hmax):
     return min(h, hmax)
 
 
-@njit(cache=True)
+@_inner
 def _series_eval(Z, n, m, s, out):
     for i in range(n):
         acc = 0.0
@@ -393,7 +407,7 @@ def _series_eval(Z, n, m, s, out):
         out[i] = acc
 
 
-@njit(cache=True)
+@_inner
 def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
     """Advance general mode q (Taylor series of its program) from w0 by at most t_rem; same
     returns as :func:`advance`, plus exit index -3 when the state stops being finite."""
@@ -405,9 +419,9 @@ def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
     m1 = m + 1
     Z, W, OUT, c, zn = SC[3], SC[4], SC[5], SC[2], SC[6]
     z = SC[0][:n]
-    z[:] = w0[:n]
+    _copy(z, w0)
     prg = _prg(SR)
-    w_out[:] = w0
+    _copy(w_out, w0)
     t_done = 0.0
     first = True
     steps = 0
@@ -461,20 +475,30 @@ def taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
             return t_done, -2, steps
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC):
     """Advance mode q of any compiled kind (see :func:`advance`); SC: :func:`scratch`."""
-    kind = SR[0][q]
-    if kind == KIND_SERIES:
-        return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
-    if kind == KIND_CURVED:
-        return advance_curved(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
+    return _advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC, SR[22])
+
+
+@_inner
+def _advance_any(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC, general):
+    """:func:`advance_any`; ``general`` (``SR[22]``) is None when no mode of the system is curved
+    or general: the Taylor-series and curved-guard code is then pruned at compile time (numba
+    compiles a variant per type of ``general``)."""
+    pid = -1  # exact flow, linear guards
+    if general is not None:
+        kind = SR[0][q]
+        if kind == KIND_SERIES:
+            return taylor_advance(q, w0, t_rem, deflate, gtol, EX, SR, w_out, max_steps, SC)
+        if kind == KIND_CURVED:
+            pid = SR[2][q]  # guards evaluated by their program on the flow
     return _advance_exact(q, w0, t_rem, deflate, gtol, EX[0], EX[1], EX[2], EX[3], EX[4], EX[5], EX[9], EX[10],
-                          EX[11], EX[12], w_out, max_steps, -1, SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3],
-                          SC[4], SC[5])
+                          EX[11], EX[12], w_out, max_steps, pid, SR[5], SR[7], _prg(SR), SC[0], SC[1], SC[2], SC[3],
+                          SC[4], SC[5], general)
 
 
-@njit(cache=True)
+@_inner
 def _firing_from(GC, ne, h, DIRSq, tol, deflate_out):
     """Exit that fires at once from guard coefficients GC[i, 0..2] in local time tau = t / h."""
     best = -1
@@ -488,7 +512,7 @@ def _firing_from(GC, ne, h, DIRSq, tol, deflate_out):
     return best
 
 
-@njit(cache=True)
+@_inner
 def _fires(g, dg, ddg, d, tol):
     """(score, zero) of a guard with value g and time derivatives dg, ddg, crossing direction d:
     score >= 0 if it fires at once (its violation, 0 at a touching zero), -1 if not; zero: the
@@ -516,7 +540,7 @@ def _fires(g, dg, ddg, d, tol):
     return best, zero
 
 
-@njit(cache=True)
+@_inner
 def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
     """Exit of exact-flow mode q (linear guards) that fires at once at augmented state w (-1 if
     none); also marks in deflate_out the guards that are zero to rounding (to be deflated)."""
@@ -548,7 +572,15 @@ def firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out):
 @njit(cache=True)
 def firing_any(q, w, gtol_rel, EX, SR, deflate_out, SC):
     """:func:`firing` for a mode of any kind (the guard series of curved or general modes)."""
+    return _firing_any(q, w, gtol_rel, EX, SR, deflate_out, SC, SR[22])
+
+
+@_inner
+def _firing_any(q, w, gtol_rel, EX, SR, deflate_out, SC, general):
+    """:func:`firing_any`; ``general`` as in :func:`_advance_any`."""
     H, PT, G, NE, DIRS = EX[0], EX[1], EX[3], EX[4], EX[5]
+    if general is None:
+        return firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out)
     kind = SR[0][q]
     if kind == KIND_EXACT:
         return firing(q, w, gtol_rel, H, G, NE, DIRS, deflate_out)
@@ -578,7 +610,7 @@ def firing_any(q, w, gtol_rel, EX, SR, deflate_out, SC):
     return _firing_from(GC, ne, 1.0, DIRS[q], gtol_rel * scale, deflate_out)
 
 
-@njit(cache=True)
+@_inner
 def reset_any(q, i, w, wr, EX, SR, SC):
     """State after exit i of mode q: the affine reset R[q, i] or the reset program; then the
     oscillator states of the extended state are set from the new state (cos, sin of their phases)."""
@@ -593,7 +625,7 @@ def reset_any(q, i, w, wr, EX, SR, SC):
         for r in range(n):
             Z[r, 0] = w[r]
         prg = _prg(SR)
-        series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
+        series.prog_eval0(pid, Z, SR[7], W, OUT, *prg)
         for r in range(n):
             wr[r] = OUT[r, 0]
         wr[n1 - 1] = 1.0
@@ -624,12 +656,12 @@ def augment(w, SR, SC):
         Z[r, 0] = w[r]
     no = SR[20][pid]
     prg = _prg(SR)
-    series.prog_eval(pid, 0, False, 0, Z, SR[7], W, OUT, *prg)
+    series.prog_eval0(pid, Z, SR[7], W, OUT, *prg)
     for r in range(no):
         w[n + r] = OUT[r, 0]
 
 
-@njit(cache=True)
+@_inner
 def _mismatch(PZ, a, lag, mask):
     scale = 1.0
     e = 0.0
@@ -661,19 +693,16 @@ def _steady_check(PZ, npz, mask, kmax, tol):
 
 @njit(cache=True, inline="always")
 def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr, record,
-               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC):
+               SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC, general):
     """Transitions that fire at once at time t (recorded as zero-duration segments); w is
     updated in place.  Returns (ok, q, nseg, npz, nev); ok is False after more than
     max_chain of them (Zeno)."""
-    H, G, NE, DIRS, TGT, R, POIN = EX[0], EX[3], EX[4], EX[5], EX[6], EX[7], EX[8]
-    KIND, PIDR, K = SR[0], SR[3], SR[6]
+    TGT, R, POIN = EX[6], EX[7], EX[8]
+    PIDR, K = SR[3], SR[6]
     n1 = w.shape[0]
     chain = 0
     while True:
-        if KIND[q] == KIND_EXACT:
-            i = firing(q, w, gtol_rel, H, G, NE, DIRS, deflate)
-        else:
-            i = firing_any(q, w, gtol_rel, EX, SR, deflate, SC)
+        i = _firing_any(q, w, gtol_rel, EX, SR, deflate, SC, general)
         if i < 0:
             return True, q, nseg, npz, nev
         chain += 1
@@ -683,18 +712,18 @@ def _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr
             SEG_Q[nseg] = q
             SEG_T[nseg, 0] = t
             SEG_T[nseg, 1] = t
-            SEG_Z0[nseg, :] = w[: n1 - 1]
-            SEG_Z1[nseg, :] = w[: n1 - 1]
+            _copy(SEG_Z0[nseg], w)
+            _copy(SEG_Z1[nseg], w)
             SEG_X[nseg] = i
             nseg += 1
         if PIDR[q, i] < 0 and K == 0:
             affine_reset(R, q, i, w, wr)
         else:
             reset_any(q, i, w, wr, EX, SR, SC)
-        w[:] = wr
+        _copy(w, wr)
         nev += 1
         if POIN[q, i]:
-            PZ[npz, :] = w[: n1 - 1]
+            _copy(PZ[npz], w)
             PT_T[npz] = t
             PT_SEG[npz] = nseg
             npz += 1
@@ -729,7 +758,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     ne_max = G.shape[1]
     cap_seg = SEG_Q.shape[0]
     cap_p = PZ.shape[0]
-    nseg = 0
+    nseg = np.int64(0)  # not the literal 0: _immediate is then compiled once, not for Literal[int](0) too
     npz = n_poin0
     nev = n_events0
     ring = np.empty(zeno_n)
@@ -739,6 +768,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     wr = np.empty(n1)
     seg_z0 = np.empty(n1 - 1)
     SC = scratch(EX, SR, n1)
+    general = SR[22]  # None: no curved or general mode (their code is not compiled)
     margin = max_chain + 2
     steps_call = 0
     WORK[WK_CALL] = 0
@@ -747,11 +777,12 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
     resume = WORK[WK_RESUME] == 1
     if resume:
         seg_t0 = PEND[0]
-        seg_z0[:] = PEND[1:]
+        _copy(seg_z0, PEND[1:])
     else:
         # immediate transitions at the initial state
         ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
-                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC)
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC,
+                                           general)
         if not ok:
             return ST_CHAIN, q, t, nseg, npz, nev
         seg_t0 = t
@@ -766,7 +797,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
             if (record and nseg + margin > cap_seg) or npz + margin > cap_p:
                 return ST_FULL, q, t, nseg, npz, nev
             seg_t0 = t
-            seg_z0[:] = w[: n1 - 1]
+            _copy(seg_z0, w)
         resume = False
         scale = 1.0
         for k in range(n1 - 1):
@@ -775,21 +806,16 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         budget = min((max_steps_call - steps_call) // cost, max_steps_period + 1 - WORK[WK_STEPS])
         # an event at the final time to rounding belongs to the run: look a few ulps beyond it
         t_rem = t_stop - t + END_SLACK * max(1.0, abs(t_stop))
-        if KIND[q] == KIND_EXACT:
-            dt, i, ns = _advance_exact(q, w, t_rem, deflate, gtol_rel * scale, H, PT, PHI, G, NE, DIRS, EX[9], EX[10],
-                                       EX[11], EX[12], w_end, max(budget, 1), -1, 0, H, (H, H, H, H, H, H, H, H, H, H, H, H), SC[0], SC[1],
-                                       SC[2], SC[3], SC[4], SC[5])
-        else:
-            dt, i, ns = advance_any(q, w, t_rem, deflate, gtol_rel * scale, EX, SR, w_end, max(budget, 1), SC)
+        dt, i, ns = _advance_any(q, w, t_rem, deflate, gtol_rel * scale, EX, SR, w_end, max(budget, 1), SC, general)
         steps_call += ns * cost
         WORK[WK_CALL] = steps_call
         WORK[WK_STEPS] += ns
         if i <= -2:
             # step budget spent inside the segment (or the state blew up): keep its start
             t = t + dt
-            w[:] = w_end
+            _copy(w, w_end)
             PEND[0] = seg_t0
-            PEND[1:] = seg_z0
+            _copy(PEND[1:], seg_z0)
             WORK[WK_RESUME] = 1
             for k in range(ne_max):
                 deflate[k] = False
@@ -804,19 +830,19 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
             SEG_Q[nseg] = q
             SEG_T[nseg, 0] = seg_t0
             SEG_T[nseg, 1] = t1
-            SEG_Z0[nseg, :] = seg_z0
-            SEG_Z1[nseg, :] = w_end[: n1 - 1]
+            _copy(SEG_Z0[nseg], seg_z0)
+            _copy(SEG_Z1[nseg], w_end)
             SEG_X[nseg] = i
             nseg += 1
         t = t1
         if i < 0:
-            w[:] = w_end
+            _copy(w, w_end)
             return ST_TIME, q, t, nseg, npz, nev
         if PIDR[q, i] < 0 and K == 0:
             affine_reset(R, q, i, w_end, wr)
         else:
             reset_any(q, i, w_end, wr, EX, SR, SC)
-        w[:] = wr
+        _copy(w, wr)
         nev += 1
         ring[nring % zeno_n] = t
         nring += 1
@@ -828,7 +854,7 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         q = TGT[q, i]
         npz_before = npz
         if poin:
-            PZ[npz, :] = w[: n1 - 1]
+            _copy(PZ[npz], w)
             PT_T[npz] = t
             PT_SEG[npz] = nseg
             npz += 1
@@ -841,7 +867,8 @@ def run_kernel(q, w, t, t_stop, max_periods, n_poin0, max_events, n_events0, EX,
         # immediate transitions
         nev_before = nev
         ok, q, nseg, npz, nev = _immediate(q, w, t, nseg, npz, nev, gtol_rel, max_chain, EX, SR, deflate, wr,
-                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC)
+                                           record, SEG_Q, SEG_T, SEG_Z0, SEG_Z1, SEG_X, PZ, PT_T, PT_SEG, SC,
+                                           general)
         if npz > npz_before + (1 if poin else 0):
             WORK[WK_STEPS] = 0
             WORK[WK_EVENTS] = 0
@@ -881,13 +908,13 @@ def sample_segment(q, w0, dts, H, PT, PHI, HS, PTS, PHIS, out):
                 for c in range(n1):
                     s += PHIq[r, c] * w[c]
                 wn[r] = s
-            w[:] = wn
+            _copy(w, wn)
             t_k += h
         tau = (dt - t_k) / h
         if tau < 0.0:
             tau = 0.0
         taylor_eval(PTq, w, tau, tmp)
-        out[idx, :] = tmp[: out.shape[1]]
+        _copy(out[idx], tmp)
 
 
 @njit(cache=True)
@@ -925,5 +952,5 @@ def sample_series(q, z0, dts, EX, SR, out):
                 out[idx, i] = zn[i]
             idx += 1
         _series_eval(Z, n, m, h, zn)
-        z[:] = zn
+        _copy(z, zn)
         t_k += h

@@ -34,6 +34,11 @@ import casadi as ca
 import numpy as np
 from numba import njit
 
+#: decorator of the kernels called only from other kernels (here and in :mod:`.kernels`): no
+#: Python entry point and no C callback is compiled for them (each would be compiled,
+#: optimised and cached for nothing; calling one from Python raises)
+inner = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+
 TAYLOR_DEGREE = 20
 TAYLOR_TOL = 1e-16
 
@@ -65,7 +70,12 @@ def _sgn(x):
     return 1.0 if x >= 0.0 else -1.0
 
 
-@njit(cache=True)
+@inner
+def _log0(x):
+    return math.log(x) if x > 0.0 else (-math.inf if x == 0.0 else math.nan)
+
+
+@inner
 def _eval0(op, x, y):
     """Value of an elementary operation (order 0)."""
     if op == OP_ASSIGN:
@@ -83,7 +93,7 @@ def _eval0(op, x, y):
     if op == OP_EXP:
         return math.exp(x)
     if op == OP_LOG:
-        return math.log(x) if x > 0.0 else (-math.inf if x == 0.0 else math.nan)
+        return _log0(x)
     if op == OP_POW or op == OP_CONSTPOW:
         if x < 0.0 and y != math.floor(y):
             return math.nan
@@ -196,7 +206,7 @@ def _divide_rec(W, j, d, num_k, k):
     return (k * num_k - s) / (k * W[d, 0])
 
 
-@njit(cache=True)
+@inner
 def _sqrt_rec(W, j, s, k):
     """k-th coefficient (k >= 1) of sqrt of the series in row s, row j holding the lower ones"""
     acc = 0.0
@@ -205,14 +215,14 @@ def _sqrt_rec(W, j, s, k):
     return (W[s, k] - acc) / (2.0 * W[j, 0])
 
 
-@njit(cache=True)
+@inner
 def _node_var(op, j, a, b, x1, x2, var_a, var_b, k, W):
     """Coefficient k of state-dependent node j (all nodes before j known to order k)."""
     if k == 0:
         xa = W[a, 0]
         xb = W[b, 0] if b >= 0 else 0.0
         if op == OP_POW and var_b:
-            W[x1, 0] = _eval0(OP_LOG, xa, 0.0)
+            W[x1, 0] = _log0(xa)
             W[x2, 0] = xb * W[x1, 0]
             W[j, 0] = math.exp(W[x2, 0])
             return
@@ -411,3 +421,42 @@ def prog_eval(pid, kmax, ode, nrhs, Z, P, W, OUT, P_OP, P_A, P_B, P_X1, P_X2, P_
         if ode and k < kmax:
             for i in range(nrhs):
                 Z[i, k + 1] = OUT[i, k] / (k + 1)
+
+
+@njit(cache=True)
+def prog_eval0(pid, Z, P, W, OUT, P_OP, P_A, P_B, P_X1, P_X2, P_CST, P_VAR, P_START, P_LEN, O_NODE, O_START, O_LEN):
+    """Order 0 of :func:`prog_eval` (``kmax = 0``, no ODE): the outputs' values OUT[:, 0] from
+    the states Z[:, 0], the same operations in the same order (auxiliary rows are not
+    filled), without the Taylor recurrences (resets and oscillator states need no more, and
+    a system whose modes are all exact flows then never compiles them)."""
+    s0 = P_START[pid]
+    nn = P_LEN[pid]
+    o0 = O_START[pid]
+    no = O_LEN[pid]
+    for jj in range(nn):
+        g = s0 + jj
+        op = P_OP[g]
+        if op < 0:
+            continue
+        if op == IN_Z:
+            W[jj, 0] = Z[P_A[g], 0]
+            continue
+        if not P_VAR[g]:
+            if op == IN_P:
+                W[jj, 0] = P[P_A[g]]
+            elif op == OP_CONST:
+                W[jj, 0] = P_CST[g]
+            else:
+                b = P_B[g]
+                W[jj, 0] = _eval0(op, W[P_A[g], 0], W[b, 0] if b >= 0 else 0.0)
+            continue
+        a = P_A[g]
+        b = P_B[g]
+        xa = W[a, 0]
+        xb = W[b, 0] if b >= 0 else 0.0
+        if op == OP_POW and b >= 0 and P_VAR[s0 + b] != 0:
+            W[jj, 0] = math.exp(xb * _log0(xa))  # as _node_var: exp(b log a)
+        else:
+            W[jj, 0] = _eval0(op, xa, xb)
+    for o in range(no):
+        OUT[o, 0] = W[O_NODE[o0 + o], 0]

@@ -484,7 +484,8 @@ class ModeTables:
         self.P = np.asarray(pvec, float).copy()
         self.h_cap = float(h_cap)
         self._sr = (self.KIND, pr.pid_flow, pr.pid_guard, pr.pid_reset, pr.pid_osc, n, pr.K, self.P,
-                    float(h_cap) if math.isfinite(h_cap) else 1e300) + tuple(pr.programs) + (int(pr.max_length),)
+                    float(h_cap) if math.isfinite(h_cap) else 1e300) + tuple(pr.programs) + (
+            int(pr.max_length), True if any(k in ("curved", "series") for k in self.kind) else None)
         self.all_affine = bool(self.compiled and pr.K == 0 and all(k == "exact" for k in self.kind)
                                and np.all(pr.pid_reset < 0))
         self._fk = fk
