@@ -57,6 +57,33 @@ def test_taylor_coefficients_of_every_operation():
     assert np.max(err) < 1e-14, [(str(exprs[i]), float(np.max(err[i]))) for i in np.argsort(-np.max(err, 1))[:3]]
 
 
+def test_order_zero_program_values_of_every_operation():
+    """prog_eval0 (resets, oscillator states: values only, no Taylor recurrences) against CasADi's
+    own evaluation, and bit for bit against order 0 of the full interpreter (same operations)."""
+    z = ca.SX.sym("z", 2)
+    p = ca.SX.sym("p", 2)
+    exprs = [z[0] * z[1], z[0] / z[1], ca.exp(z[0]), ca.log(z[1]), ca.sqrt(z[1]), z[0] ** 2.5, z[1] ** z[0],
+             ca.sin(z[0]), ca.cos(z[1] * p[0]), ca.tan(z[0]), ca.tanh(z[1]), ca.atan(z[0]), ca.asin(z[0] / 3),
+             ca.acos(z[0] / 3), ca.asinh(z[0]), ca.acosh(z[1] + 1), ca.atanh(z[0] / 3), ca.erf(z[0]),
+             ca.fabs(z[0] - 3), 1 / z[1], ca.sinh(z[0]), ca.cosh(z[0]), ca.atan2(z[0], z[1]), ca.hypot(z[0], z[1]),
+             ca.log1p(z[0]), ca.expm1(z[0]), ca.if_else(z[0] > p[1], z[1] ** 2, -z[0]), ca.fmin(z[0], z[1]),
+             ca.fmax(z[0], -z[1]), p[0] * p[1] + z[0], ca.sign(z[0]) * z[1], ca.floor(z[1] * 3), p[1] ** p[0]]
+    e = ca.vertcat(*exprs)
+    ps = ProgramSet()
+    pid = ps.add(e, z, p)
+    zv, pv = np.array([0.7, 1.3]), np.array([1.7, 0.2])
+    Z = np.zeros((2, 1))
+    Z[:, 0] = zv
+    W = np.zeros((ps.max_length, 1))
+    OUT0 = np.zeros((len(exprs), 1))
+    ts.prog_eval0(pid, Z, pv, W, OUT0, *ps.arrays())
+    ref = np.array(ca.Function("f", [z, p], [e])(zv, pv)).ravel()
+    assert np.max(np.abs(OUT0[:, 0] - ref) / (1 + np.abs(ref))) < 1e-15
+    OUT = np.zeros((len(exprs), 1))
+    ts.prog_eval(pid, 0, False, 0, Z.copy(), pv, np.zeros((ps.max_length, 1)), OUT, *ps.arrays())
+    assert np.array_equal(OUT0, OUT)
+
+
 def test_taylor_series_of_an_ode_is_its_solution():
     """z' = z^2 from z(0) = 1: z = 1 / (1 - t), all Taylor coefficients 1; z' = -z from 2: 2 (-1)^k / k!."""
     z = ca.SX.sym("z", 2)
