@@ -18,9 +18,9 @@ import math
 
 import numpy as np
 
-from ..core.bifurcation import is_stable
+from ..core.bifurcation import is_stable, pd_test
 from ..core.continuation import ContinuationPoint, ContinuationSettings, PseudoArclength, TestFunction, iterate
-from ..errors import InputError
+from ..errors import ConvergenceError, InputError
 from .bvp import HybridOrbitBVP, signature_from_steady
 from .restarts import forcing_periods, one_period, pack_simulated, step_beyond
 from .signature import OrbitSettings, SignatureProblem
@@ -302,8 +302,6 @@ def merge_point(problem, sp, u, *, k, toward, reach, settings, orbit_settings):
     through zero) is located near a pitchfork of that problem, where its Jacobian is nearly
     singular and a step may jump onto the crossing family; the period-m problem is regular
     there, so its PD is located to the core's event tolerance."""
-    from ..core.bifurcation import pd_test
-
     system = problem.system
     bvp = sp.bvp
     sig = tuple(bvp.signature)
@@ -337,7 +335,8 @@ def merge_point(problem, sp, u, *, k, toward, reach, settings, orbit_settings):
                 if pt.label == "PD":
                     found.append(pt.u)
                     break
-    except Exception:  # a refinement only (a solve failed): the located estimate stands
+    except (ConvergenceError, InputError, np.linalg.LinAlgError, ValueError, RuntimeError):
+        # a refinement only (a solve failed, CasADi refused a point): the located estimate stands
         return None
     if not found:
         return None
