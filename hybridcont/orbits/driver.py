@@ -835,6 +835,9 @@ def _label(sp, pt):
     if not lab:
         return None, "", None
     if isinstance(lab, Change):
+        across = _across_section(sp, pt, lab)
+        if across is not None:
+            return Kind.MS, across, lab
         return lab.special, lab.describe(sp.bvp.signature), lab
     if lab.startswith("FP"):
         return Kind.SN, "fold", None
@@ -864,6 +867,47 @@ def _negative_duration(sp, pt):
     if durs[k] < -DURATION_ROUNDING * max(1.0, total):
         return f"segment {k} ({sp.bvp.signature[k].mode}) has the negative duration {durs[k]:.3g}"
     return None
+
+
+def _across_section(sp, pt, change, n=201):
+    """Where a grazing test fired because an event moved across the Poincare section, not
+    because a guard touched zero: the description of that change (reported MS), else None.  So
+    it is where the guard is the section's own (a clock does not graze), or where the guard's
+    largest value over the segment sits at the section itself (the start of the first segment,
+    the end of the last, anywhere in either where it has zero length) and the guard is crossed
+    there at a rate (transversally: above 0.1 of its largest rate along the segment): the event now falls on the other side of the section, the
+    sequence read from the section is rotated, nothing touches (clearance d = 0.1 at
+    T = 6.28289576: x_max 1.197 against the stop at 1.1)."""
+    system = sp.bvp.system
+    if change.kind != "guard" or system.poincare is None:
+        return None
+    sig = sp.bvp.signature
+    i, last = change.segment, len(sig) - 1
+    mode = sig[i].mode
+    names = [e.name for e in system.mode(mode).exits]
+    if change.exit not in names:
+        return None
+    k = names.index(change.exit)
+    direction = float(system.mode(mode).exits[k].direction)
+    U, p = sp.split(pt.u)
+    X = sp.bvp.states_at(U, i, np.linspace(0.0, 1.0, n))
+    gf = system.guard_function(mode)
+    vals = [gf(x, p) for x in X]
+    g = np.array([float(np.asarray(v[0]).ravel()[k]) for v in vals]) * direction
+    rate = np.array([float(np.asarray(v[1]).ravel()[k]) for v in vals]) * direction
+    own = sig[i].exit == change.exit
+    j = int(np.argmax(g[:-1] if own else g))
+    durs = np.abs(sp.bvp.durations(U))
+    tiny = durs[i] <= 1e-9 * float(np.sum(durs))  # a segment of zero length lies at its ends
+    at_section = (i == 0 and (j == 0 or tiny)) or (i == last and (j == n - 1 or tiny))
+    transversal = abs(rate[j]) > 0.1 * max(float(np.max(np.abs(rate))), 1e-300)
+    if not transversal or not (at_section or change.exit == system.poincare):
+        return None
+    if change.exit == system.poincare:
+        return (f"the Poincare section ({system.poincare}) passes inside segment {i} ({mode}): an event changes "
+                f"sides of the section, no grazing")
+    return (f"{change.exit} moves across the Poincare section ({system.poincare}) in segment {i} ({mode}): "
+            f"an event changes sides of the section, no grazing")
 
 
 def _mismatch(system, bvp, U, k):
