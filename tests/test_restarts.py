@@ -509,8 +509,10 @@ def test_vanishing_contact_phase_goes_on_as_the_orbit_without_contact(monkeypatc
                          bounds=(lo, hi))
     T_cross = brentq(lambda T: _entry_before_section(P, T), 9.85, 9.86, xtol=1e-12)  # 9.85422936
     T_graze = brentq(lambda T: _linear_amplitude(T) - 0.5, 9.5, 11.0)  # 9.8929904526
-    grazings = sorted((s for s in br.special if s.label == "GR"), key=lambda s: s.param)
+    grazings = sorted((s for s in br.special if s.label == "GR" or (s.label == "MS" and "Poincare section" in s.info)),
+                      key=lambda s: s.param)
     assert len(grazings) == 2  # the entry into contact across the section, the contact phase's end
+    assert grazings[0].label == "MS" and grazings[1].label == "GR"  # moving across the section is no grazing
     assert grazings[0].param == pytest.approx(T_cross, rel=1e-7)  # to the discretisation error
     assert grazings[1].param == pytest.approx(T_graze, rel=3e-7)  # (one segment, 10 intervals: 1e-7)
     last = br.signatures[br.points[-1].signature_id].describe()
