@@ -139,8 +139,11 @@ def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_
     sn = sorted(q for lab, q in below if lab == "SN")
     assert min(abs(t - grazing_period()) for t in gr) < 1e-6
     assert len(sn) == 2 and sn[0] < grazing_period() < sn[1] < grazing_period() + 0.01
-    # the other GR below 6 s: the impact crossing the Poincare section (phase 0), above T_g
-    assert all(abs(t - grazing_period()) < 1e-6 or grazing_period() < t < 6 for t in gr) and len(gr) == 2
+    # the other change below 6 s: the impact crossing the Poincare section (phase 0), above T_g,
+    # reported MS (it moves across the section; nothing grazes)
+    across = [p["param"] for p in s["special_points"] if p["label"] == "MS" and "Poincare section" in p["info"]
+              and p["param"] < 6]
+    assert len(gr) == 1 and len(across) == 1 and grazing_period() < across[0] < 6, (gr, across)
     res = run("continue", free_run(folder), "--out", tmp_path / "free.h5", "--no-plot", "--quiet", "--json")
     assert res.exit_code == 0, res.stderr  # the same folds, reached from the linear orbit's side
     assert sorted(p["param"] for p in json.loads(res.stdout)["special_points"] if p["label"] == "SN") \
@@ -156,7 +159,9 @@ def test_continuation_from_the_impacting_orbit_runs_through_both_folds_onto_the_
     assert prof["modes"] == ["free"]
     assert float(np.max(prof["segments"][0][:, 0])) == pytest.approx(free_orbit(2.0)[2], rel=1e-3)
     up = sorted(p["param"] for p in s["special_points"] if p["label"] == "GR" and p["param"] > 6)
-    assert len(up) == 3 and T[-1] == pytest.approx(12.0) and np.all(np.diff(T[T > 6]) > 0)
-    for T_sim, n_seg in ((0.5 * (up[1] + up[2]), 5), (up[2] + 0.1, 3)):  # two contacts between, one beyond
+    across = [p["param"] for p in s["special_points"] if p["label"] == "MS" and "Poincare section" in p["info"]
+              and p["param"] > 6]  # an impact moving across the section on the way (no grazing)
+    assert len(up) == 2 and len(across) == 1 and T[-1] == pytest.approx(12.0) and np.all(np.diff(T[T > 6]) > 0)
+    for T_sim, n_seg in ((0.5 * (up[0] + up[1]), 5), (up[1] + 0.1, 3)):  # two contacts between, one beyond
         res = run("simulate", folder, "--T", f"{T_sim}s", "--x0", "x=100mm", "--periods", "400", "--quiet", "--json")
         assert res.exit_code == 0 and len(json.loads(res.stdout)["mode_sequence"]) == n_seg
