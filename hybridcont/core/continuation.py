@@ -1181,30 +1181,30 @@ class ContinuationRun:
                 return x, k + 1, lu
         return x, max_extra, None
 
-    def _locate(self, test, a, b, h, piece=None):
+    def _locate(self, test, a, b, h):
         """Zero of ``test`` on the step a -> b; returns (sigma, state, located).
 
-        Illinois regula falsi on ``sigma in [0, h]`` (or on the piece ``[s1, s2]`` of it given
-        as ``piece = ((s1, state1), (s2, state2))``, points already on the step): the
-        interpolation uses weights that are halved when the same end is kept twice; bisection is
-        used when the interpolant leaves the bracket or the bracket failed to halve within three
-        iterations.
+        Illinois regula falsi on ``sigma in [0, h]``: the interpolation uses
+        weights that are halved when the same end is kept twice; bisection is
+        used when the interpolant leaves the bracket or the bracket failed to
+        halve within three iterations.
         """
         s = self.settings
         g = lambda st: test.value(st, a)  # noqa: E731
-        (lo, slo), (hi, shi) = piece if piece is not None else ((0.0, a), (h, b))
         if test.needs_tangent:
             solve = self._solve_at
-        else:  # chord iterations from the factorization at the bracket's end, no tangents
-            chord = {"lu": self._chord_factorization(a, shi, hi)}
+        else:  # chord iterations from the factorization at the step's end, no tangents
+            chord = {"lu": self._chord_factorization(a, b, h)}
             solve = lambda a_, h_, sig_, known_: self._solve_at_chord(a_, h_, sig_, known_, chord)  # noqa: E731
-        glo, ghi = g(slo), g(shi)
+        lo, hi = 0.0, h
+        glo, ghi = g(a), g(b)
+        slo, shi = a, b
         if glo == 0.0:
-            return lo, slo, True
+            return 0.0, a, True
         if ghi == 0.0:
-            return hi, shi, True
+            return h, b, True
         wlo, whi = glo, ghi  # Illinois weights
-        known = [(lo, slo), (hi, shi)]
+        known = [(0.0, a), (h, b)]
         tol_g = s.event_tol * max(abs(glo), abs(ghi))
         tol_s = s.event_tol * h
         side = 0
