@@ -200,7 +200,7 @@ def _accuracy(path, name):
 
     try:
         return branch_accuracy(path, name)
-    except (InputError, ValueError):  # an unreadable profile, or one whose shapes fit no mesh
+    except (InputError, ValueError, KeyError, TypeError, OSError):  # a file not as hybridcont writes them
         return None
 
 

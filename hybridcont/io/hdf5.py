@@ -339,7 +339,7 @@ class BranchWriter:
                                             and tau<i> (rescaled basis times)
     """
 
-    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8, flush_interval=1.0):
+    def __init__(self, f: h5py.File, name: str, *, parameter, unit, attrs=None, n_mu=8, flush_interval=0.25):
         self.f = f
         g = f.require_group("branches")
         if name in g:

@@ -102,17 +102,25 @@ def _stored_orbits(path, name):
         g = f["branches"][name]
         if "profiles" not in g:
             return
-        for key in sorted(g["profiles"], key=int):
-            pg = g["profiles"][key]
-            n = sum(1 for k in pg if k.startswith("seg"))
-            if not n or not all(f"mesh{i}" in pg for i in range(n)):
+        for key in sorted(g["profiles"], key=lambda k: int(k) if k.isdigit() else -1):
+            try:  # a profile that is not as hybridcont writes them is skipped (info reports the file)
+                pg = g["profiles"][key]
+                n = sum(1 for k in pg if k.startswith("seg"))
+                if not n or not all(f"seg{i}" in pg and f"mesh{i}" in pg for i in range(n)):
+                    continue
+                segs = [np.asarray(pg[f"seg{i}"][()], dtype=float) for i in range(n)]
+                meshes = [np.asarray(pg[f"mesh{i}"][()], dtype=float) for i in range(n)]
+                if any(X.ndim != 2 or m.ndim != 1 or len(m) < 2 or (len(X) - 1) % (len(m) - 1) or len(X) < 2
+                       or not np.all(np.isfinite(X)) for X, m in zip(segs, meshes)):
+                    continue
+                label = pg.attrs.get("label", "")
+                label = label.decode() if isinstance(label, bytes) else str(label)
+                param = pg.attrs.get("param", np.nan)
+                q = float(param) if not isinstance(param, h5py.Empty) else np.nan
+                i = int(key)
+            except (KeyError, ValueError, TypeError, OSError):
                 continue
-            segs = [np.asarray(pg[f"seg{i}"][()], dtype=float) for i in range(n)]
-            meshes = [np.asarray(pg[f"mesh{i}"][()], dtype=float) for i in range(n)]
-            label = pg.attrs.get("label", "")
-            label = label.decode() if isinstance(label, bytes) else str(label)
-            param = pg.attrs.get("param", np.nan)
-            yield int(key), float(param if not isinstance(param, h5py.Empty) else np.nan), label, segs, meshes
+            yield i, q, label, segs, meshes
 
 
 def branch_accuracy(path, name: str, *, tol: float = MESH_TOL) -> dict | None:
