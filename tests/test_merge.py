@@ -127,3 +127,10 @@ def test_capsule_period_two_start_merges_at_the_period_one_doublings(tmp_path):
     prob = hc.load_problem(CAPSULE)
     assert settled_period(prob, br, merges[0] + 0.1) == 2
     assert settled_period(prob, br, merges[0] - 0.1) == 1
+    # the merge point is the period-1 orbit traversed twice: its monitors are those of the period-1
+    # branch's PD (the capsule's drift goes on over the second traversal: Vavg was halved there)
+    for s in two["special_points"]:
+        if s["label"] == "BP":
+            pd = min((p for p in one["special_points"] if p["label"] == "PD"), key=lambda p: abs(p["param"] - s["param"]))
+            v, v1 = s["monitors"]["Vavg"], pd["monitors"]["Vavg"]
+            assert abs(v - v1) < 1e-5 * max(1.0, abs(v1)), (s["param"], v, v1)

@@ -342,4 +342,14 @@ def merge_point(problem, sp, u, *, k, toward, reach, settings, orbit_settings):
         return None
     Um, pm = spm.split(min(found, key=lambda v: abs(float(v[-1]) - q0)))  # the PD nearest to the estimate
     half = bvp_m.unpack(Um)
-    return sp.join(bvp.pack(half + half), pm)
+    # the second traversal starts where the first ends: drift coordinates (a capsule's position)
+    # go on from the first half's end, they do not start again from its start
+    shift = np.zeros(system.n)
+    drift = ~np.asarray(system.periodic_mask, bool)
+    shift[drift] = half[-1][0][-1][drift] - half[0][0][0][drift]
+    U2 = bvp.pack(half + [(X + shift[None, :], T) for X, T in half])
+    try:  # converged on the period-k problem (nearly singular at the merge: the guess stands if it fails)
+        U2 = bvp.solve(U2, pm)
+    except (ConvergenceError, InputError, np.linalg.LinAlgError, ValueError, RuntimeError):
+        pass
+    return sp.join(U2, pm)
