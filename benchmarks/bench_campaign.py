@@ -148,7 +148,9 @@ class Checker:
             zp = z0 * (1.0 + 1e-9) + 1e-12
             kk, v, _ = _attractor(self.problem, pv, zp, mode0, 400 * k, max(8, 2 * k))
             v_branch = float(self.pts["Vavg"][i])
-            ok = kk == k and v is not None and abs(v - v_branch) <= VTOL
+            # a merge point (BP of a period-k branch) is the lower-period orbit traversed k/d times
+            k_ok = kk == k or (str(self.labels[i]) == "BP" and kk is not None and k % kk == 0)
+            ok = k_ok and v is not None and abs(v - v_branch) <= VTOL
             total += 1
             passed += ok
             if not ok:
@@ -301,9 +303,14 @@ class Checker:
         seen, twice = [], []
         for sp in self.br["special"]:
             key, q = (sp["label"], sp.get("info", "")), float(sp["param"])
-            if any(k == key and abs(q - q0) <= 1e-7 * max(span, 1e-12) for k, q0 in seen):
+            # the same orbit: its monitors agree too (both ends of a branch can meet a range bound
+            # at one value on different orbits: two EPs, not a repeat)
+            mon = np.array([float(sp[m]) for m in sorted(sp) if m not in ("label", "info", "index", "param")
+                            and isinstance(sp[m], (int, float, np.floating, np.integer))])
+            if any(k == key and abs(q - q0) <= 1e-7 * max(span, 1e-12) and m0.shape == mon.shape
+                   and np.allclose(mon, m0, rtol=1e-6, atol=1e-9) for k, q0, m0 in seen):
                 twice.append(f"{key[0]} {key[1]} at {q:.10g}")
-            seen.append((key, q))
+            seen.append((key, q, mon))
         if twice:
             self.notes.append("listed twice: " + "; ".join(twice[:3]))
         return (0 if twice else 1), 1
