@@ -29,7 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .collocation import collocation_scheme
+from .collocation import collocation_scheme, higher_derivative
 
 MESH_TOL = 1e-4  # relative interior error of a stored orbit above which continue/info warn
 
@@ -53,15 +53,8 @@ def interval_errors(X, mesh) -> np.ndarray:
     m = (X.shape[0] - 1) // N
     if m < 1:
         raise ValueError("a segment needs at least one collocation point per interval")
-    sch = collocation_scheme(m)
     h = np.diff(mesh)
-    idx = (np.arange(N)[:, None] * m + np.arange(m + 1)[None, :]).ravel()
-    D = np.einsum("i,jin->jn", sch.Dm, X[idx].reshape(N, m + 1, -1)) / h[:, None] ** m
-    if N == 1:  # no neighbour to difference with: nothing to estimate from
-        return np.zeros((1, X.shape[1]))
-    jumps = np.abs(np.diff(D, axis=0)) / (0.5 * (h[:-1] + h[1:]))[:, None]
-    higher = 0.5 * (np.vstack([jumps[:1], jumps]) + np.vstack([jumps, jumps[-1:]]))
-    return h[:, None] ** (m + 1) * higher * (_node_polynomial_max(m) / math.factorial(m + 1))
+    return h[:, None] ** (m + 1) * higher_derivative(X, mesh, m) * (_node_polynomial_max(m) / math.factorial(m + 1))
 
 
 def orbit_error(segments, meshes) -> float:

@@ -614,26 +614,11 @@ class SegmentCollocation:
     # -------------------------------------------------------- adaptation
     def ncol_derivative(self, X) -> np.ndarray:
         """``(ntst, n)``: the (constant) ``ncol``-th ``tau``-derivative on each interval."""
-        Xv = self._values(X)
-        blocks = Xv[self._block_index].reshape(self.ntst, self.ncol + 1, self.n)
-        return np.einsum("i,jin->jn", self.scheme.Dm, blocks) / self._h[:, None] ** self.ncol
+        return ncol_derivative(self._values(X), self._mesh, self.ncol)
 
     def _higher_derivative(self, X, periodic: bool) -> np.ndarray:
         """``(ntst, n)`` estimate of ``|x^(ncol+1)|`` per interval from derivative jumps."""
-        N = self.ntst
-        D = self.ncol_derivative(X)
-        if N == 1:
-            return np.zeros_like(D)
-        h = self._h
-        jumps = np.abs(np.diff(D, axis=0)) / (0.5 * (h[:-1] + h[1:]))[:, None]  # at mesh points 1..N-1
-        if periodic:
-            j0 = np.abs(D[0] - D[-1]) / (0.5 * (h[0] + h[-1]))
-            left = np.vstack([j0, jumps])
-            right = np.vstack([jumps, j0])
-        else:
-            left = np.vstack([jumps[:1], jumps])
-            right = np.vstack([jumps, jumps[-1:]])
-        return 0.5 * (left + right)
+        return higher_derivative(self._values(X), self._mesh, self.ncol, periodic=periodic)
 
     def error_indicators(self, X, *, periodic: bool = False) -> np.ndarray:
         """``(ntst,)`` local error estimates ``h_j^(ncol+1) |x^(ncol+1)|_2`` per interval.
@@ -696,6 +681,38 @@ class SegmentCollocation:
         """Adapt the mesh to ``X``: returns ``(new_segment, X_on_new_mesh)``."""
         mesh = self.adapted_mesh(X, ntst=ntst, periodic=periodic, density_floor=density_floor)
         return self.with_mesh(mesh), self.remesh(X, mesh)
+
+
+def ncol_derivative(X, mesh, ncol: int) -> np.ndarray:
+    """``(ntst, n)``: the (constant) ``ncol``-th ``tau``-derivative on each interval of the
+    collocation polynomial with values ``X`` (``ntst * ncol + 1`` rows) at the basis points of
+    ``mesh``."""
+    mesh = np.asarray(mesh, dtype=float)
+    N, m = mesh.size - 1, int(ncol)
+    h = np.diff(mesh)
+    idx = (np.arange(N)[:, None] * m + np.arange(m + 1)[None, :]).ravel()
+    blocks = np.asarray(X, dtype=float)[idx].reshape(N, m + 1, -1)
+    return np.einsum("i,jin->jn", collocation_scheme(m).Dm, blocks) / h[:, None] ** m
+
+
+def higher_derivative(X, mesh, ncol: int, *, periodic: bool = False) -> np.ndarray:
+    """``(ntst, n)`` estimate of ``|x^(ncol+1)|`` per interval from the jumps of
+    :func:`ncol_derivative` between neighbouring intervals (AUTO's and COCO's estimate);
+    ``periodic`` also uses the jump across ``tau = 1 ~ 0``."""
+    mesh = np.asarray(mesh, dtype=float)
+    D = ncol_derivative(X, mesh, ncol)
+    if D.shape[0] == 1:
+        return np.zeros_like(D)
+    h = np.diff(mesh)
+    jumps = np.abs(np.diff(D, axis=0)) / (0.5 * (h[:-1] + h[1:]))[:, None]  # at mesh points 1..N-1
+    if periodic:
+        j0 = np.abs(D[0] - D[-1]) / (0.5 * (h[0] + h[-1]))
+        left = np.vstack([j0, jumps])
+        right = np.vstack([jumps, j0])
+    else:
+        left = np.vstack([jumps[:1], jumps])
+        right = np.vstack([jumps, jumps[-1:]])
+    return 0.5 * (left + right)
 
 
 # ---------------------------------------------------------------------------
