@@ -643,19 +643,45 @@ def read_profile(path, branch: str, index: int) -> dict:
             if "profiles" not in g or str(index) not in g["profiles"]:
                 have = sorted(int(k) for k in g["profiles"]) if "profiles" in g else []
                 raise InputError(f"{path}: branch {branch} stores no profile for point {index}; stored: {have[:20]}")
-            pg = g["profiles"][str(index)]
-            out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
-                       (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
-            n = len(out["modes"])
-            out["segments"] = [np.asarray(pg[f"seg{i}"][()], float) for i in range(n)]
-            out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
-            meshes = [f"mesh{i}" in pg for i in range(n)]
-            if any(meshes) and not all(meshes):
-                raise KeyError(f"mesh{meshes.index(False)} missing")
-            out["mesh"] = [np.asarray(pg[f"mesh{i}"][()], float) for i in range(n)] if n and all(meshes) else None
-            _check_profile(out)
+            return _profile(path, branch, index, g["profiles"][str(index)])
     except InputError:
         raise
+    except _MALFORMED as exc:
+        raise _malformed(path, f"the profile of point {index} of branch {branch}", exc) from None
+
+
+def iter_profiles(path, branch: str, *, skip_malformed: bool = False):
+    """``(index, profile)`` of every stored profile of ``branch`` in index order, as
+    :func:`read_profile` gives them, from one opening of the file; ``skip_malformed`` leaves out
+    the profiles :func:`read_profile` would refuse instead of raising."""
+    with open_existing(path) as f:
+        try:
+            g = f["branches"][branch]
+            keys = sorted((k for k in g["profiles"] if k.isdigit()), key=int) if "profiles" in g else []
+        except _MALFORMED as exc:
+            raise _malformed(path, f"branch {branch}", exc) from None
+        for k in keys:
+            try:
+                prof = _profile(path, branch, int(k), g["profiles"][k])
+            except InputError:
+                if skip_malformed:
+                    continue
+                raise
+            yield int(k), prof
+
+
+def _profile(path, branch, index, pg) -> dict:
+    try:
+        out = {k: (json.loads(v) if k in ("modes", "exits", "vias", "durations", "parameters") else
+                   (v.decode() if isinstance(v, bytes) else v)) for k, v in pg.attrs.items()}
+        n = len(out["modes"])
+        out["segments"] = [np.asarray(pg[f"seg{i}"][()], float) for i in range(n)]
+        out["tau"] = [pg[f"tau{i}"][()] for i in range(n)]
+        meshes = [f"mesh{i}" in pg for i in range(n)]
+        if any(meshes) and not all(meshes):
+            raise KeyError(f"mesh{meshes.index(False)} missing")
+        out["mesh"] = [np.asarray(pg[f"mesh{i}"][()], float) for i in range(n)] if n and all(meshes) else None
+        _check_profile(out)
     except _MALFORMED as exc:
         raise _malformed(path, f"the profile of point {index} of branch {branch}", exc) from None
     return out

@@ -84,46 +84,20 @@ def suggested_ntst(error: float, ntst: int, ncol: int, tol: float = MESH_TOL) ->
     return int(math.ceil(1.2 * ntst * (error / tol) ** (1.0 / (ncol + 1))))
 
 
-def _stored_orbits(path, name):
-    """``(index, param, label, segments, meshes)`` of every stored orbit of branch ``name``, read
-    in one pass over the file (profiles without a mesh, from old files, are skipped)."""
-    import h5py
-
-    from ..io.hdf5 import open_existing
-
-    with open_existing(path) as f:
-        g = f["branches"][name]
-        if "profiles" not in g:
-            return
-        for key in sorted(g["profiles"], key=lambda k: int(k) if k.isdigit() else -1):
-            try:  # a profile that is not as hybridcont writes them is skipped (info reports the file)
-                pg = g["profiles"][key]
-                n = sum(1 for k in pg if k.startswith("seg"))
-                if not n or not all(f"seg{i}" in pg and f"mesh{i}" in pg for i in range(n)):
-                    continue
-                segs = [np.asarray(pg[f"seg{i}"][()], dtype=float) for i in range(n)]
-                meshes = [np.asarray(pg[f"mesh{i}"][()], dtype=float) for i in range(n)]
-                if any(X.ndim != 2 or m.ndim != 1 or len(m) < 2 or (len(X) - 1) % (len(m) - 1) or len(X) < 2
-                       or not np.all(np.isfinite(X)) for X, m in zip(segs, meshes)):
-                    continue
-                label = pg.attrs.get("label", "")
-                label = label.decode() if isinstance(label, bytes) else str(label)
-                param = pg.attrs.get("param", np.nan)
-                q = float(param) if not isinstance(param, h5py.Empty) else np.nan
-                i = int(key)
-            except (KeyError, ValueError, TypeError, OSError):
-                continue
-            yield i, q, label, segs, meshes
-
-
 def branch_accuracy(path, name: str, *, tol: float = MESH_TOL) -> dict | None:
     """Accuracy summary of the stored orbits of branch ``name`` in the HDF5 file ``path``:
     ``{"max": e, "index", "param", "label"}`` of the worst stored orbit, ``"profiles"`` (how many
     were checked), ``"tol"``, ``"ok"`` (``e <= tol``), ``"ntst"``/``"ncol"`` of the worst one and
     ``"suggested_ntst"``.  None when the branch stores no orbit."""
+    from ..io.hdf5 import iter_profiles
+
     worst = None
     n = 0
-    for i, q, label, segs, meshes in _stored_orbits(path, name):
+    for i, prof in iter_profiles(path, name, skip_malformed=True):
+        if prof["mesh"] is None:  # written before meshes were stored
+            continue
+        segs, meshes = prof["segments"], prof["mesh"]
+        q, label = float(prof.get("param", np.nan)), str(prof.get("label", ""))
         e = orbit_error(segs, meshes)
         n += 1
         if worst is None or e > worst[0]:
